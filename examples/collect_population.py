@@ -1,0 +1,61 @@
+"""Collect a random policy population and summarise it on every task of its env.
+
+The first stage of the paper's pipeline (Sec. 4, App. E): draw policies with
+weights ~ U(-2.5, 2.5), roll each one out with deterministic actions in a
+reward-free batched env, store the trajectories on disk, then score the
+stored trajectories on each downstream task.
+
+    python examples/collect_population.py --env mountain_car --num-policies 5000
+"""
+
+import argparse
+import time
+
+import torch
+
+from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.envs import ENV_NAMES, TASKS
+from torchrl_opc.modules import PolicyPopulation, PolicySpec
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="mountain_car", choices=ENV_NAMES)
+    parser.add_argument("--num-policies", type=int, default=5000)
+    parser.add_argument("--trajectories-per-policy", type=int, default=1)
+    parser.add_argument("--storage-dir", default=None, help="store directory (resumable)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    spec = PolicySpec.for_env(args.env)
+    population = PolicyPopulation.uniform(
+        spec, args.num_policies, generator=torch.Generator().manual_seed(args.seed)
+    )
+    print(f"{args.num_policies} random {args.env} policies, {spec.num_params} parameters each")
+    start = time.perf_counter()
+    store = PolicyPopulationCollector(
+        args.env,
+        population,
+        trajectories_per_policy=args.trajectories_per_policy,
+        storage_dir=args.storage_dir,
+        seed=args.seed,
+    ).collect()
+    seconds = time.perf_counter() - start
+    data = store.trajectories()
+    lengths = data["mask"].sum(-1).float()
+    print(
+        f"stored {len(store)} trajectories in {store.path} "
+        f"({seconds:.1f} s, {lengths.sum().item() / seconds:,.0f} env-steps/s)"
+    )
+    print(f"episode length: mean {lengths.mean():.1f}, min {lengths.min():.0f}, max {lengths.max():.0f}")
+    print(f"{'task':<12} {'mean':>10} {'p95':>10} {'max':>10} {'nonzero':>8}")
+    for task in TASKS[args.env]:
+        returns = store.episode_returns(task).flatten()
+        print(
+            f"{task:<12} {returns.mean():10.2f} {returns.quantile(0.95):10.2f} "
+            f"{returns.max():10.2f} {(returns != 0).float().mean():8.1%}"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,144 @@
+import json
+import math
+
+import pytest
+import torch
+
+from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.data import TrajectoryStore
+from torchrl_opc.envs import TASKS, make_env
+from torchrl_opc.modules import PolicyPopulation, PolicySpec
+
+
+def population(env_name, num_policies, seed=0):
+    spec = PolicySpec.for_env(env_name)
+    return PolicyPopulation.uniform(spec, num_policies, generator=torch.Generator().manual_seed(seed))
+
+
+def collect(env_name, pop, path, **kwargs):
+    kwargs.setdefault("progress", False)
+    return PolicyPopulationCollector(env_name, pop, storage_dir=path, **kwargs).collect()
+
+
+@pytest.mark.parametrize("env_name", ["mountain_car", "reacher", "hopper"])
+def test_layout_ids_and_masks(env_name, tmp_path):
+    pop = population(env_name, 5)
+    store = collect(env_name, pop, tmp_path, trajectories_per_policy=3, policies_per_chunk=2)
+    data = store.trajectories()
+    max_steps = type(make_env(env_name)).MAX_STEPS
+    assert data.batch_size == (5, 3, max_steps)
+    assert (data["policy_id"] == torch.arange(5).view(5, 1, 1)).all()
+    assert (data["trajectory_id"] == torch.arange(3).view(1, 3, 1)).all()
+    mask = data["mask"]
+    length = mask.sum(-1)
+    assert (length >= 1).all()
+    # valid steps form a prefix, and the last valid step is the (only) done one
+    assert torch.equal(mask, torch.arange(max_steps) < length.unsqueeze(-1))
+    done = data["next", "done"].squeeze(-1)
+    assert torch.equal(done & mask, torch.arange(max_steps) == (length - 1).unsqueeze(-1))
+    assert (data["observation"][~mask] == 0).all()
+    # distinct initial states for the trajectories of one policy
+    first = data["observation"][:, :, 0]
+    assert (first[:, 0] != first[:, 1]).any(-1).all()
+
+
+@pytest.mark.parametrize("env_name", ["mountain_car", "reacher", "hopper"])
+def test_stored_actions_are_each_policys_mean_action(env_name, tmp_path):
+    pop = population(env_name, 4)
+    data = collect(env_name, pop, tmp_path, trajectories_per_policy=2).trajectories()
+    for i in range(4):
+        mask = data["mask"][i]
+        mean, _ = pop.to_module(i)(data["observation"][i][mask])
+        # float32 sums of 32 terms of size ~100 (weights in +-2.5) in another order
+        torch.testing.assert_close(data["action"][i][mask], mean, atol=1e-4, rtol=1e-4)
+    # transitions chain: next observation of step t is the observation of step t + 1
+    both = data["mask"][..., 1:]
+    torch.testing.assert_close(
+        data["next", "observation"][..., :-1, :][both], data["observation"][..., 1:, :][both]
+    )
+
+
+def test_same_seed_bit_identical_other_seed_differs(tmp_path):
+    pop = population("hopper", 6)
+    a = collect("hopper", pop, tmp_path / "a", trajectories_per_policy=2, seed=3).trajectories()
+    b = collect("hopper", pop, tmp_path / "b", trajectories_per_policy=2, seed=3).trajectories()
+    c = collect("hopper", pop, tmp_path / "c", trajectories_per_policy=2, seed=4).trajectories()
+    assert (a == b).all()
+    assert not torch.equal(a["observation"][:, :, 0], c["observation"][:, :, 0])
+
+
+def test_store_reloads_exactly(tmp_path):
+    pop = population("reacher", 3)
+    store = collect("reacher", pop, tmp_path, trajectories_per_policy=2)
+    loaded = TrajectoryStore.load(tmp_path)
+    assert loaded.complete and loaded.meta == store.meta
+    assert (loaded.trajectories() == store.trajectories()).all()
+    sample = loaded.buffer.sample(4)
+    assert sample.batch_size == (4, 50)
+
+
+def test_interrupted_collection_resumes_without_duplicates_or_gaps(tmp_path, monkeypatch):
+    pop = population("mountain_car", 10)
+    kwargs = dict(trajectories_per_policy=2, policies_per_chunk=3, seed=1, progress=False)
+    reference = collect("mountain_car", pop, tmp_path / "ref", **kwargs).trajectories()
+
+    original = PolicyPopulationCollector.collect_chunk
+
+    def crash_on_third_chunk(self, chunk):
+        if chunk == 2:
+            raise KeyboardInterrupt("simulated interruption")
+        return original(self, chunk)
+
+    monkeypatch.setattr(PolicyPopulationCollector, "collect_chunk", crash_on_third_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        collect("mountain_car", pop, tmp_path / "run", **kwargs)
+    meta = json.loads((tmp_path / "run" / "meta.json").read_text())
+    assert meta["completed_chunks"] == [0, 1]
+    monkeypatch.setattr(PolicyPopulationCollector, "collect_chunk", original)
+
+    resumed = PolicyPopulationCollector("mountain_car", pop, storage_dir=tmp_path / "run", **kwargs)
+    chunks = [chunk["policy_id"][:, 0].unique().tolist() for chunk in resumed]
+    assert chunks == [[6, 7, 8], [9]]  # only the chunks that were missing
+    assert (resumed.store.trajectories() == reference).all()
+    assert list(PolicyPopulationCollector("mountain_car", pop, storage_dir=tmp_path / "run", **kwargs)) == []
+
+
+def test_resuming_with_other_arguments_is_refused(tmp_path):
+    pop = population("mountain_car", 4)
+    collect("mountain_car", pop, tmp_path, seed=0)
+    with pytest.raises(ValueError, match="seed"):
+        collect("mountain_car", pop, tmp_path, seed=1)
+    with pytest.raises(ValueError, match="population_sha1"):
+        collect("mountain_car", population("mountain_car", 4, seed=9), tmp_path, seed=0)
+
+
+def test_downsampling_keeps_every_kth_step(tmp_path):
+    pop = population("reacher", 3)
+    full = collect("reacher", pop, tmp_path / "full").trajectories()
+    down = collect("reacher", pop, tmp_path / "down", downsample=4).trajectories()
+    assert down.shape[-1] == math.ceil(50 / 4)
+    torch.testing.assert_close(down["observation"], full["observation"][..., ::4, :])
+    assert torch.equal(down["mask"], full["mask"][..., ::4])
+
+
+@pytest.mark.parametrize("env_name", ["mountain_car", "reacher", "hopper"])
+def test_rewards_recomputed_from_reward_free_store_equal_env_rewards(env_name, tmp_path):
+    pop = population(env_name, 8)
+    free = collect(env_name, pop, tmp_path / "free", trajectories_per_policy=2)
+    for task in TASKS[env_name]:
+        paid = collect(env_name, pop, tmp_path / task, task=task, trajectories_per_policy=2)
+        data = paid.trajectories()
+        expected = (data["next", "reward"].squeeze(-1) * data["mask"]).sum(-1)
+        torch.testing.assert_close(free.episode_returns(task), expected)
+
+
+def test_bad_arguments_raise(tmp_path):
+    pop = population("mountain_car", 2)
+    with pytest.raises(ValueError, match="mountain_car"):
+        PolicyPopulationCollector("cartpole", pop)
+    with pytest.raises(ValueError, match="trajectories_per_policy"):
+        PolicyPopulationCollector("mountain_car", pop, trajectories_per_policy=0)
+    with pytest.raises(TypeError, match="PolicyPopulation"):
+        PolicyPopulationCollector("mountain_car", pop.params)
+    with pytest.raises(ValueError, match="not a trajectory store"):
+        TrajectoryStore.load(tmp_path)

@@ -1,0 +1,145 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+
+from torchrl_opc.envs import make_env
+from torchrl_opc.modules import PolicyMLP, PolicyPopulation, PolicySpec
+
+PAPER_NUM_PARAMS = {"mountain_car": 1218, "reacher": 1412, "hopper": 1638}
+
+
+def population(env_name, num_policies, seed=0, **kwargs):
+    spec = PolicySpec.for_env(env_name)
+    return PolicyPopulation.uniform(
+        spec, num_policies, generator=torch.Generator().manual_seed(seed), **kwargs
+    )
+
+
+@pytest.mark.parametrize("env_name", list(PAPER_NUM_PARAMS))
+def test_num_params_match_paper(env_name):
+    spec = PolicySpec.for_env(env_name)
+    assert spec.num_params == PAPER_NUM_PARAMS[env_name]
+    assert sum(p.numel() for p in PolicyMLP(spec).parameters()) == PAPER_NUM_PARAMS[env_name]
+    env = make_env(env_name)
+    assert spec.obs_dim == env.observation_spec["observation"].shape[-1]
+    assert spec.action_dim == env.action_spec.shape[-1]
+
+
+def test_normalization_maps_bounds_to_unit_interval():
+    spec = PolicySpec.for_env("hopper")
+    low, high = torch.tensor(spec.obs_low), torch.tensor(spec.obs_high)
+    torch.testing.assert_close(spec.normalize(low), -torch.ones(11))
+    torch.testing.assert_close(spec.normalize(high), torch.ones(11))
+    torch.testing.assert_close(spec.normalize((low + high) / 2), torch.zeros(11))
+
+
+def test_uniform_init_is_seeded_and_bounded():
+    a, b, c = population("reacher", 7, 1), population("reacher", 7, 1), population("reacher", 7, 2)
+    assert torch.equal(a.params, b.params)
+    assert not torch.equal(a.params, c.params)
+    assert a.params.min() >= -2.5 and a.params.max() <= 2.5
+    assert a.params.std() > 1.0  # spread over the interval, std of U(-2.5, 2.5) is 1.44
+
+
+@pytest.mark.parametrize("env_name", list(PAPER_NUM_PARAMS))
+def test_batched_evaluation_matches_each_plain_module(env_name):
+    pop = population(env_name, 6)
+    obs = torch.randn(6, 9, pop.policy_spec.obs_dim) * 2
+    mean, log_std = pop.distribution_params(obs)
+    for i in range(len(pop)):
+        ref_mean, ref_log_std = pop.to_module(i)(obs[i])
+        # float32 sums of 32 terms of size ~100 (weights in +-2.5) in another order
+        torch.testing.assert_close(mean[i], ref_mean, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(log_std[i], ref_log_std, atol=1e-4, rtol=1e-4)
+    assert mean.abs().max() <= 1
+    assert log_std.min() >= pop.policy_spec.log_std_min and log_std.max() <= pop.policy_spec.log_std_max
+
+
+def test_shared_states_are_broadcast_to_every_policy():
+    pop = population("hopper", 4)
+    obs = torch.randn(5, 11)
+    torch.testing.assert_close(pop.mean_action(obs), pop.mean_action(obs.expand(4, 5, 11)))
+
+
+def test_log_prob_matches_torch_distributions_and_is_differentiable():
+    pop = population("reacher", 3)
+    params = pop.params.clone().double().requires_grad_(True)
+    pop = PolicyPopulation(pop.policy_spec, params)
+    obs = torch.randn(3, 4, 6, dtype=torch.float64)
+    action = torch.rand(3, 4, 2, dtype=torch.float64) * 2 - 1
+    log_prob = pop.log_prob(obs, action)
+    assert log_prob.shape == (3, 4)
+    for i in range(3):
+        module = pop.to_module(i).double()
+        mean, log_std = module(obs[i])
+        ref = torch.distributions.Normal(mean, log_std.exp()).log_prob(action[i]).sum(-1)
+        torch.testing.assert_close(log_prob[i], ref.detach())
+    (grad,) = torch.autograd.grad(log_prob.sum(), params)
+    assert torch.isfinite(grad).all() and grad.abs().sum() > 0
+    # gradcheck away from tanh saturation, where finite differences are ill-conditioned
+    small = (params[:1].detach() * 0.2).requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda p: PolicyPopulation(pop.policy_spec, p).log_prob(obs[:1], action[:1]), (small,)
+    )
+
+
+def test_wrong_shapes_raise_value_errors():
+    spec = PolicySpec.for_env("mountain_car")
+    with pytest.raises(ValueError, match=r"\[M, 1218\].*\[4, 1000\]"):
+        PolicyPopulation(spec, torch.zeros(4, 1000))
+    with pytest.raises(ValueError, match=r"\[M, 1218\].*\[1218\]"):
+        PolicyPopulation(spec, torch.zeros(1218))
+    with pytest.raises(TypeError, match="params"):
+        PolicyPopulation(spec, [0.0] * 1218)
+    pop = PolicyPopulation(spec, torch.zeros(4, 1218))
+    with pytest.raises(ValueError, match="observation"):
+        pop.mean_action(torch.zeros(4, 3, 5))
+    with pytest.raises(ValueError, match="4 policies"):
+        pop.mean_action(torch.zeros(3, 3, 2))
+    with pytest.raises(ValueError, match="split evenly"):
+        pop(TensorDict(observation=torch.zeros(6, 2), batch_size=[6]))
+    with pytest.raises(ValueError, match="obs_high"):
+        PolicySpec(obs_low=(0.0,), obs_high=(0.0,), action_dim=1)
+
+
+def test_population_acts_policy_major_in_a_batched_env():
+    pop = population("mountain_car", 3)
+    env = make_env("mountain_car", num_envs=6, seed=0)
+    td = pop(env.reset())
+    obs = td["observation"].view(3, 2, 2)
+    expected = torch.stack([pop.to_module(i)(obs[i])[0] for i in range(3)])
+    torch.testing.assert_close(td["action"].view(3, 2, 1), expected, atol=1e-4, rtol=1e-4)
+
+
+def test_sampled_actions_are_seeded_and_clipped():
+    params = population("hopper", 2).params
+    obs = torch.randn(2, 11, generator=torch.Generator().manual_seed(0))
+
+    def act(seed):
+        generator = torch.Generator().manual_seed(seed)
+        pop = PolicyPopulation(pop_spec, params, deterministic=False, generator=generator)
+        return pop(TensorDict(observation=obs, batch_size=[2]))["action"]
+
+    pop_spec = PolicySpec.for_env("hopper")
+
+    assert torch.equal(act(0), act(0))
+    assert not torch.equal(act(0), act(1))
+    assert act(0).abs().max() <= 1
+
+
+def test_single_policy_runs_in_torchrl_collector():
+    pop = population("reacher", 1)
+    collector = Collector(
+        lambda: make_env("reacher", "speed", num_envs=2, seed=0),
+        pop,
+        frames_per_batch=20,
+        total_frames=40,
+        auto_register_policy_transforms=False,
+    )
+    batches = [batch for batch in collector]
+    collector.shutdown()
+    assert len(batches) == 2 and batches[0].numel() == 20
+    obs = batches[0]["observation"].reshape(-1, 6)
+    expected = pop.to_module(0)(obs)[0]
+    torch.testing.assert_close(batches[0]["action"].reshape(-1, 2), expected, atol=1e-4, rtol=1e-4)

@@ -1,0 +1,297 @@
+"""The OPC uniqueness score of each policy (eq. 5), estimated as in App. B.
+
+``rho(theta_i) = H(d_i) + KL(d_i || d_Psi)``: policy ``i``'s contribution to the
+entropy of the mixture occupancy, ``H(d_Psi) = mean_i rho(theta_i)`` (App. B.1).
+Each occupancy ``d_i`` is a Gaussian mixture fitted to the policy's states
+(:func:`~torchrl_opc.curation.fit_gmms`), ``d_Psi`` the uniform mixture of the
+fitted mixtures of a reference subset (App. B.3), and both terms are Monte
+Carlo averages over particles drawn from ``d_i`` (App. B.2).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_opc.curation.gmm import (
+    Backend,
+    CovarianceType,
+    _check_gmms,
+    _check_positive_int,
+    _check_seed,
+    _child_seed,
+    fit_gmms,
+    gmm_log_prob,
+    gmm_sample,
+    log_density_coefficients,
+    quadratic_features,
+)
+
+__all__ = ["DEFAULT_REFERENCE_SIZE", "occupancy_uniqueness", "uniqueness_from_gmms"]
+
+DEFAULT_REFERENCE_SIZE = 256
+"""Policies in the reference mixture by default: ``KL <= log 256 = 5.5`` nats (App. B.3)."""
+
+
+def _reference_indices(
+    reference: int | torch.Tensor | None, num: int, generator: torch.Generator
+) -> torch.Tensor:
+    """Sorted indices of the reference policies (a seeded uniform subset for an int)."""
+    if reference is None:
+        return torch.arange(num)
+    if isinstance(reference, torch.Tensor):
+        if reference.ndim != 1 or reference.is_floating_point() or reference.dtype == torch.bool:
+            raise ValueError(
+                f"reference must be a 1-D tensor of policy indices, got {reference.dtype} "
+                f"{list(reference.shape)}."
+            )
+        idx = torch.unique(reference.long())  # sorted
+        if len(idx) != len(reference) or not len(idx) or idx[0] < 0 or idx[-1] >= num:
+            raise ValueError(
+                f"reference must hold distinct policy indices in [0, {num}), got "
+                f"{reference.tolist()[:10]}{'...' if len(reference) > 10 else ''}."
+            )
+        return idx
+    if isinstance(reference, bool) or not isinstance(reference, int) or reference < 1:
+        raise ValueError(
+            f"reference must be a positive int, a tensor of indices or None, got {reference!r}."
+        )
+    if reference >= num:
+        return torch.arange(num)
+    return torch.randperm(num, generator=generator)[:reference].sort().values
+
+
+def uniqueness_from_gmms(
+    gmms: TensorDictBase,
+    *,
+    reference: int | torch.Tensor | None = DEFAULT_REFERENCE_SIZE,
+    num_particles: int = 128,
+    entropy_particles: int = 1024,
+    include_self: bool = True,
+    seed: int = 0,
+    chunk_rows: int = 4096,
+) -> TensorDict:
+    """Eq. 5 for fitted occupancy mixtures, by Monte Carlo integration (App. B.2, B.3).
+
+    For each policy ``i``, particles ``s_j ~ d_i`` give (App. B.2)
+
+    * ``H_i = -mean_j log d_i(s_j)`` over ``entropy_particles`` particles,
+    * ``KL_i = mean_j [log d_i(s_j) - log d_Psi(s_j)]`` over ``num_particles``
+      other particles,
+    * ``rho_i = H_i + KL_i`` (eq. 5),
+
+    where ``d_Psi`` is the uniform mixture of the reference policies' mixtures
+    (App. B.3: with a reference of ``R`` policies that includes ``i``,
+    ``KL_i <= log R``, Prop. 1, so a small reference keeps the KL term from
+    saturating). With ``include_self``, a policy outside the reference is scored
+    against the reference plus itself (``R + 1`` policies, ``KL_i <= log(R + 1)``):
+    without it, a degenerate policy far from every reference policy (one that
+    falls at once) would get an unbounded KL and a top score.
+
+    **Estimator form.** ``rho`` is estimated in the sum form ``H + KL``, not in
+    the cross-entropy form ``-mean_j log d_Psi(s_j)``, because the sum form has
+    the lower variance at the same cost. ``Var[log d_Psi(s)]`` is about
+    ``Var[log d_i(s)]`` (``d / 2`` for a Gaussian), the variance of the entropy
+    term, while the paired log-ratio of ``KL`` varies little (it is exactly
+    ``log R`` for a policy far from all others and ``0`` for one identical to all
+    of them); and the costly part, ``log d_Psi`` (``R * K`` components per
+    particle), enters only the ``KL`` term, so ``KL`` gets few particles and
+    ``H``, which only evaluates the policy's own ``K`` components, many cheap
+    ones. ``test_curation.py`` checks the variance against the cross-entropy
+    form. Component counts are stratified
+    (:func:`~torchrl_opc.curation.gmm_sample`), which lowers the variance
+    further, and the bound ``KL_i <= log R`` holds exactly for the estimate.
+
+    Args:
+        gmms: ``M`` fitted mixtures (:func:`~torchrl_opc.curation.fit_gmms`).
+        reference: the policies of ``d_Psi``: a number ``R`` (a uniform random
+            subset of that size, drawn with ``seed``; the whole population if
+            ``R >= M``), a 1-D tensor of policy indices, or ``None`` (all ``M``,
+            when ``mean(rho)`` estimates ``H(d_Psi)``, App. B.1).
+        num_particles: Monte Carlo particles per policy for ``KL`` (each is
+            evaluated under all ``R * K`` reference components).
+        entropy_particles: Monte Carlo particles per policy for ``H`` (each is
+            evaluated under the policy's own ``K`` components only).
+        include_self: score a policy outside the reference against the
+            reference plus itself (see above); ``False`` scores it against the
+            reference alone.
+        seed: seed of the reference subset and of the particles.
+        chunk_rows: particles evaluated at once against the reference (memory
+            ~ ``chunk_rows * R * K * 16`` bytes).
+
+    Returns:
+        A TensorDict ``[M]`` (indexed like the population) of float64
+        ``"entropy"``, ``"kl"``, ``"score"`` and boolean ``"in_reference"``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.curation import fit_gmms, uniqueness_from_gmms
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> centres = torch.tensor([0.0, 0.0, 0.0, 50.0]).view(4, 1, 1)
+        >>> gmms = fit_gmms(torch.randn(4, 500, 1, generator=gen) + centres, num_components=1)
+        >>> out = uniqueness_from_gmms(gmms, reference=None, num_particles=1000)
+        >>> out["kl"].round(decimals=1).tolist()  # log 4/3 for the three alike, log 4 alone
+        [0.3, 0.3, 0.3, 1.4]
+        >>> bool(torch.allclose(out["entropy"] + out["kl"], out["score"]))
+        True
+    """
+    covariance_type = _check_gmms(gmms)
+    _check_positive_int("num_particles", num_particles)
+    _check_positive_int("entropy_particles", entropy_particles)
+    _check_positive_int("chunk_rows", chunk_rows)
+    _check_seed(seed)
+    if not isinstance(include_self, bool):
+        raise TypeError(f"include_self must be a bool, got {type(include_self).__name__}.")
+    num = gmms.batch_size[0]
+    ref = _reference_indices(reference, num, torch.Generator().manual_seed(_child_seed(seed, 0)))
+    num_ref = len(ref)
+    position = torch.full((num,), -1, dtype=torch.long)
+    position[ref] = torch.arange(num_ref)
+    # d_Psi's log density is one matrix product with the particles' quadratic features
+    # (shifted to the reference's centre, which keeps float64 cancellation negligible)
+    weights, means, prec = (gmms[key][ref] for key in ("weights", "means", "precisions_cholesky"))
+    centre = (weights.unsqueeze(-1) * means).sum(1).mean(0)
+    full = covariance_type == "full"
+    coef = log_density_coefficients(weights, means - centre, prec)  # [R, F, K]
+    k = coef.shape[-1]
+    coef = coef.permute(1, 0, 2).reshape(coef.shape[1], num_ref * k)
+    own_count = torch.where(position >= 0, num_ref, num_ref + 1 if include_self else num_ref)
+    entropy = torch.empty(num, dtype=torch.float64)
+    kl = torch.empty(num, dtype=torch.float64)
+    per_chunk = max(1, chunk_rows // num_particles)
+    for chunk, start in enumerate(range(0, num, per_chunk)):
+        idx = torch.arange(start, min(start + per_chunk, num))
+        gen = torch.Generator().manual_seed(_child_seed(seed, 1, chunk))
+        sub = gmms[idx]
+        entropy[idx] = -gmm_log_prob(sub, gmm_sample(sub, entropy_particles, generator=gen)).mean(
+            -1
+        )
+        particles = gmm_sample(sub, num_particles, generator=gen)  # [B, N, d]
+        log_own = gmm_log_prob(sub, particles)  # [B, N]
+        phi = quadratic_features(particles - centre, full).flatten(0, 1)
+        log_ref = (phi @ coef).view(len(idx), num_particles, num_ref * k)  # [B, N, R * K]
+        # a reference policy's own components are left out here and enter as log_own below
+        # (one evaluation of d_i for both terms: the estimate obeys KL <= log R exactly)
+        members = (position[idx] >= 0).nonzero().squeeze(-1)
+        own_cols = position[idx][members].unsqueeze(-1) * k + torch.arange(k)  # [b, K]
+        log_ref[members.unsqueeze(-1), :, own_cols] = -math.inf
+        log_others = log_ref.logsumexp(-1)
+        with_self = (position[idx] >= 0) | include_self
+        log_sum = torch.where(
+            with_self.unsqueeze(-1), torch.logaddexp(log_own, log_others), log_others
+        )
+        log_mix = log_sum - own_count[idx].to(torch.float64).log().unsqueeze(-1)
+        kl[idx] = (log_own - log_mix).mean(-1)
+    in_reference = position >= 0
+    return TensorDict(
+        {"entropy": entropy, "kl": kl, "score": entropy + kl, "in_reference": in_reference},
+        batch_size=[num],
+    )
+
+
+def occupancy_uniqueness(
+    trajectories: TensorDictBase,
+    *,
+    num_components: int = 3,
+    covariance_type: CovarianceType = "full",
+    backend: Backend = "torch",
+    reference: int | torch.Tensor | None = DEFAULT_REFERENCE_SIZE,
+    num_particles: int = 128,
+    entropy_particles: int = 1024,
+    include_self: bool = True,
+    stride: int = 1,
+    reg_covar: float = 1e-6,
+    max_iter: int = 100,
+    tol: float = 1e-3,
+    seed: int = 0,
+    n_jobs: int = 1,
+    observation_key: str | tuple[str, ...] = "observation",
+    mask_key: str | tuple[str, ...] = "mask",
+) -> TensorDict:
+    """The OPC score ``rho = H(d_i) + KL(d_i || d_Psi)`` of every policy (eq. 5, App. B).
+
+    One Gaussian mixture per policy is fitted to its temporally downsampled
+    valid states (App. B.2, :func:`~torchrl_opc.curation.fit_gmms`), and the
+    score is estimated from them by :func:`uniqueness_from_gmms` (Monte Carlo in
+    the sum form ``H + KL``, the lower-variance one; reference subset of App.
+    B.3). Degenerate policies (a few states, all states identical) get finite
+    scores.
+
+    Args:
+        trajectories: batch ``[M, n, T]`` (``M`` policies, ``n`` trajectories
+            each, ``T`` padded steps) with float ``observation_key``
+            ``[M, n, T, d]`` and boolean ``mask_key`` ``[M, n, T]`` (valid steps).
+        num_components: Gaussian components per policy.
+        covariance_type: ``"full"`` or ``"diag"``.
+        backend: ``"torch"`` (batched EM, fast) or ``"sklearn"`` (reference).
+        reference: policies of ``d_Psi``: a subset size (seeded uniform
+            subset), a 1-D tensor of indices, or ``None`` for the whole population.
+        num_particles: Monte Carlo particles per policy for the KL term.
+        entropy_particles: Monte Carlo particles per policy for the entropy.
+        include_self: score policies outside the reference against the
+            reference plus themselves (:func:`uniqueness_from_gmms`).
+        stride: keep every ``stride``-th step of each trajectory (``t = 0,
+            stride, ...``) on top of the collector's own ``downsample``.
+        reg_covar: added to every covariance diagonal.
+        max_iter: EM iterations at most.
+        tol: EM convergence threshold on the mean log-likelihood.
+        seed: seed of the EM initialisations, the reference subset and the particles.
+        n_jobs: worker processes of the sklearn backend.
+        observation_key: key of the states.
+        mask_key: key of the valid-step mask.
+
+    Returns:
+        A TensorDict ``[M]`` of float64 ``"entropy"``, ``"kl"``, ``"score"``,
+        boolean ``"in_reference"``, and the fitted mixtures under ``"gmm"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.curation import occupancy_uniqueness, select_top
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> obs = torch.randn(6, 2, 30, 3, generator=gen).cumsum(2)  # random walks
+        >>> mask = torch.ones(6, 2, 30, dtype=torch.bool)
+        >>> mask[0, :, 3:] = False  # policy 0 falls after 3 steps
+        >>> td = TensorDict({"observation": obs, "mask": mask}, batch_size=[6, 2, 30])
+        >>> scores = occupancy_uniqueness(td, reference=4, num_particles=64)
+        >>> scores.batch_size, bool(scores["score"].isfinite().all())
+        (torch.Size([6]), True)
+        >>> 0 in select_top(scores["score"], 0.5).tolist()
+        False
+    """
+    if not isinstance(trajectories, TensorDictBase):
+        raise TypeError(f"trajectories must be a TensorDict, got {type(trajectories).__name__}.")
+    for name, key in (("observation_key", observation_key), ("mask_key", mask_key)):
+        if key not in trajectories.keys(include_nested=True):
+            raise ValueError(f"trajectories has no entry {key!r} ({name}).")
+    obs, mask = trajectories.get(observation_key), trajectories.get(mask_key)
+    if obs.ndim != 4 or mask.shape != obs.shape[:3]:
+        raise ValueError(
+            f"trajectories[{observation_key!r}] must be [M, n, T, d] and "
+            f"trajectories[{mask_key!r}] [M, n, T], got {list(obs.shape)} and {list(mask.shape)}."
+        )
+    _check_positive_int("stride", stride)
+    gmms = fit_gmms(
+        obs[:, :, ::stride],
+        mask[:, :, ::stride],
+        num_components=num_components,
+        covariance_type=covariance_type,
+        backend=backend,
+        reg_covar=reg_covar,
+        max_iter=max_iter,
+        tol=tol,
+        seed=seed,
+        n_jobs=n_jobs,
+    )
+    scores = uniqueness_from_gmms(
+        gmms,
+        reference=reference,
+        num_particles=num_particles,
+        entropy_particles=entropy_particles,
+        include_self=include_self,
+        seed=seed,
+    )
+    scores.set("gmm", gmms)
+    return scores

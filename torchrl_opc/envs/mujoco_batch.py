@@ -1,0 +1,303 @@
+"""Many MuJoCo simulations of one gymnasium model stepped at once, as one TorchRL env (App. E).
+
+:class:`BatchedMujocoEnv` is the shared base of the Reacher and Hopper envs. It
+loads gymnasium's own XML file, keeps one simulation per env slot in a
+:class:`mujoco.batch.Batch` (MuJoCo's native thread pool, which steps the
+simulations with the GIL released) and reproduces gymnasium's ``MujocoEnv``
+step: write the action to ``ctrl``, then ``frame_skip`` calls to ``mj_step``.
+Subclasses only say how initial states are drawn, what is observed and when an
+episode terminates.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import ClassVar
+
+import gymnasium
+import mujoco
+import mujoco.batch
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+__all__ = ["BatchedMujocoEnv", "gymnasium_model"]
+
+RewardFn = Callable[[TensorDictBase], torch.Tensor]
+
+
+def gymnasium_model(xml_file: str) -> mujoco.MjModel:
+    """Compile one of gymnasium's MuJoCo models (``"reacher.xml"``, ``"hopper.xml"``).
+
+    Args:
+        xml_file: file name inside gymnasium's ``envs/mujoco/assets`` folder.
+
+    Returns:
+        The model, exactly as gymnasium's ``MujocoEnv`` compiles it.
+    """
+    assets = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets")
+    return mujoco.MjModel.from_xml_path(os.path.join(assets, xml_file))
+
+
+def _default_num_threads() -> int:
+    """The CPUs this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+class BatchedMujocoEnv(EnvBase):
+    """Base of the batched MuJoCo envs (App. E): ``num_envs`` gymnasium simulations at once.
+
+    Each env slot is one simulation of gymnasium's model, stored as a row of
+    MuJoCo's full integration state (``mjSTATE_INTEGRATION``: time, ``qpos``,
+    ``qvel``, controls *and* the constraint solver's warm start
+    ``qacc_warmstart``) in a :class:`mujoco.batch.Batch`. A step writes the
+    clipped actions to ``ctrl`` and advances the live slots by ``FRAME_SKIP``
+    calls to ``mj_step`` on ``num_threads`` native threads; a reset is MuJoCo's
+    ``mj_resetData`` followed by writing ``qpos`` and ``qvel``, as gymnasium's
+    ``reset``/``set_state`` do. MuJoCo documents the batch as bit-identical to a
+    loop over one ``MjData`` per simulation, at any thread count.
+
+    Equivalence with gymnasium (tested in ``test/test_mujoco_envs.py``): from
+    the same state and with the same actions, ``qpos`` and ``qvel`` equal
+    gymnasium's **bitwise** over whole episodes, for Reacher and Hopper alike,
+    so the float32 observations equal gymnasium's float64 observations rounded
+    to float32, bitwise. This holds because the solver's warm start is part of
+    the stored state. (The alternative of one ``mujoco.rollout.rollout`` call per
+    env step cannot chain it: ``rollout`` accepts an ``initial_warmstart`` but
+    returns only the ``mjSTATE_FULLPHYSICS`` state, which excludes it. Every step
+    then starts the solver cold; on Reacher, whose joint limit is an active
+    constraint, that changes joint velocities by up to ~0.05 within 50 steps.)
+    Actions outside ``[-1, 1]`` are clipped, which is exactly MuJoCo's own clamp
+    of ``ctrl`` to the models' ``ctrlrange`` that gymnasium relies on; the reward
+    functions receive the raw action, as gymnasium's rewards do.
+
+    A slot that is done (terminated or truncated) is frozen: it is not
+    simulated, keeps its observation, pays reward 0 and stays done until it is
+    reset (through ``"_reset"`` or a full reset). Episodes are truncated after
+    ``MAX_STEPS`` steps, counted by the env.
+
+    Initial states are drawn by the subclass from the env's ``torch.Generator``
+    (seeded by ``set_seed``). To start slots from given states, as the tests do
+    with states copied from gymnasium, pass float64 ``"qpos"`` ``[num_envs, nq]``
+    and ``"qvel"`` ``[num_envs, nv]`` entries to ``reset`` with
+    ``set_state=True``; only the slots selected by ``"_reset"`` (all by
+    default) take them. :attr:`qpos` and :attr:`qvel` return the current state.
+
+    Subclasses set the class constants and implement :meth:`_initial_state`,
+    :meth:`_observation` and, where needed, :meth:`_terminal` and
+    :meth:`_extras` (per-step ``[N, 1]`` quantities named in ``EXTRA_KEYS``,
+    declared in the observation spec).
+
+    Args:
+        task: a key of ``TASK_REWARDS``, or ``None`` for the reward-free env
+            (reward always 0).
+        num_envs: number of simulations (the env's batch size).
+        device: torch device of the returned tensors (simulation runs on CPU).
+        num_threads: native threads stepping the simulations; defaults to the
+            CPUs available to the process.
+
+    Raises:
+        ValueError: if ``task`` is unknown or ``num_envs`` is not positive.
+
+    Examples:
+        >>> from torchrl_opc.envs.hopper import HopperEnv
+        >>> env = HopperEnv("forward", num_envs=4, num_threads=1)
+        >>> _ = env.set_seed(0)
+        >>> td = env.reset()
+        >>> env.qpos.shape, env.qvel.shape
+        ((4, 6), (4, 6))
+        >>> env.rollout(3)["next", "observation"].shape
+        torch.Size([4, 3, 11])
+    """
+
+    ENV_NAME: ClassVar[str]
+    XML_FILE: ClassVar[str]
+    FRAME_SKIP: ClassVar[int]
+    MAX_STEPS: ClassVar[int]
+    OBSERVATION_LOW: ClassVar[tuple[float, ...]]
+    OBSERVATION_HIGH: ClassVar[tuple[float, ...]]
+    TASK_REWARDS: ClassVar[dict[str, RewardFn]]
+    EXTRA_KEYS: ClassVar[tuple[str, ...]] = ()
+
+    batch_locked = True
+    _supports_set_state = True
+
+    def __init__(
+        self,
+        task: str | None = None,
+        *,
+        num_envs: int = 1,
+        device: torch.device | str = "cpu",
+        num_threads: int | None = None,
+    ) -> None:
+        if task is not None and task not in self.TASK_REWARDS:
+            raise ValueError(
+                f"Unknown {self.ENV_NAME} task {task!r}: expected None (reward-free) "
+                f"or one of {list(self.TASK_REWARDS)}."
+            )
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}.")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.task = task
+        self.max_steps = self.MAX_STEPS
+        self._reward_fn = self.TASK_REWARDS[task] if task is not None else None
+        self.model = gymnasium_model(self.XML_FILE)
+        self.dt = self.model.opt.timestep * self.FRAME_SKIP
+        self.obs_dim = len(self.OBSERVATION_LOW)
+        self.action_dim = self.model.nu
+        if num_threads is None:
+            num_threads = _default_num_threads()
+        self.num_threads = max(1, min(num_threads, num_envs))
+        self._sims = mujoco.batch.Batch(self.model, num_envs, nthread=self.num_threads)
+        self._sims.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
+        # Live [N, nq] / [N, nv] / [N, nu] views of the simulations' state rows.
+        self._qpos = self._sims.bind("qpos")
+        self._qvel = self._sims.bind("qvel")
+        self._ctrl = self._sims.bind("ctrl")
+        self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._terminated = np.zeros(num_envs, dtype=bool)
+        self._truncated = np.zeros(num_envs, dtype=bool)
+        self._generator = torch.Generator()
+        self._set_seed(None)
+        self._make_specs()
+
+    # ----------------------------------------------------------------- subclass hooks
+    def _initial_state(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Draw ``n`` gymnasium initial states ``(qpos [n, nq], qvel [n, nv])``, float64."""
+        raise NotImplementedError
+
+    def _observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        """Gymnasium's observation ``[N, obs_dim]`` (float64) of the states."""
+        raise NotImplementedError
+
+    def _terminal(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        """Bool ``[N]``: whether each state ends its episode (never, by default)."""
+        return np.zeros(qpos.shape[0], dtype=bool)
+
+    def _extras(
+        self, qpos_before: np.ndarray, qpos: np.ndarray, qvel: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """Per-step quantities ``[N]`` named in ``EXTRA_KEYS`` (zero state change gives 0)."""
+        return {}
+
+    # ----------------------------------------------------------------------- specs
+    def _make_specs(self) -> None:
+        shape, dev = self.batch_size, self.device
+        flag = Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=dev)
+        scalar = Unbounded(shape=(*shape, 1), dtype=torch.float32, device=dev)
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*shape, self.obs_dim), dtype=torch.float32, device=dev),
+            **{key: scalar.clone() for key in self.EXTRA_KEYS},
+            shape=shape,
+        )
+        self.action_spec = Bounded(
+            low=-1.0, high=1.0, shape=(*shape, self.action_dim), dtype=torch.float32, device=dev
+        )
+        self.reward_spec = scalar.clone()
+        self.done_spec = Composite(
+            done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=shape
+        )
+
+    # ----------------------------------------------------------------------- state
+    @property
+    def qpos(self) -> np.ndarray:
+        """The slots' float64 ``qpos`` ``[num_envs, nq]`` (a copy)."""
+        return self._qpos.copy()
+
+    @property
+    def qvel(self) -> np.ndarray:
+        """The slots' float64 ``qvel`` ``[num_envs, nv]`` (a copy)."""
+        return self._qvel.copy()
+
+    def _tensor(self, array: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        # a copy: the env's own state arrays change in place at every step
+        return torch.tensor(array, dtype=dtype, device=self.device)
+
+    def _output(self, extras: dict[str, np.ndarray]) -> TensorDict:
+        """Observation, extra quantities and done flags of every slot."""
+        terminated = self._tensor(self._terminated[:, None], torch.bool)
+        truncated = self._tensor(self._truncated[:, None], torch.bool)
+        out = {
+            "observation": self._tensor(self._observation(self._qpos, self._qvel)),
+            "done": terminated | truncated,
+            "terminated": terminated,
+            "truncated": truncated,
+        }
+        for key in self.EXTRA_KEYS:
+            out[key] = self._tensor(extras[key][:, None])
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    # --------------------------------------------------------------- reset / step
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        n = self.batch_size[0]
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        if reset is None:
+            ids = np.arange(n)
+        else:
+            ids = np.flatnonzero(reset.reshape(n).cpu().numpy())
+        if ids.size:
+            if kwargs.get("set_state", False):
+                if tensordict is None or not {"qpos", "qvel"} <= set(tensordict.keys()):
+                    raise KeyError(
+                        'reset(set_state=True) needs float64 "qpos" [N, nq] and "qvel" [N, nv].'
+                    )
+                qpos = tensordict["qpos"].cpu().to(torch.float64).numpy()[ids]
+                qvel = tensordict["qvel"].cpu().to(torch.float64).numpy()[ids]
+            else:
+                qpos, qvel = self._initial_state(ids.size)
+            self._sims.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+            self._qpos[ids] = qpos
+            self._qvel[ids] = qvel
+            self._steps[ids] = 0
+            self._terminated[ids] = False
+            self._truncated[ids] = False
+        zeros = np.zeros(n)
+        return self._output({key: zeros for key in self.EXTRA_KEYS})
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict["action"]
+        active = ~(self._terminated | self._truncated)
+        partial = tensordict.get("_step", None)
+        if partial is not None:
+            active &= partial.reshape(-1).cpu().numpy()
+        # MuJoCo clamps ctrl to ctrlrange ([-1, 1] in both models) exactly like this.
+        np.clip(action.detach().cpu().numpy(), -1.0, 1.0, out=self._ctrl)
+        qpos_before = self._qpos.copy() if self.EXTRA_KEYS else self._qpos
+        if active.any():
+            self._sims.step(active, nstep=self.FRAME_SKIP)
+        self._steps += active
+        self._terminated |= active & self._terminal(self._qpos, self._qvel)
+        self._truncated |= active & (self._steps >= self.MAX_STEPS)
+        out = self._output(self._extras(qpos_before, self._qpos, self._qvel))
+        if self._reward_fn is None:
+            reward = torch.zeros(*self.batch_size, 1, dtype=torch.float32, device=self.device)
+        else:
+            transition = TensorDict(
+                {
+                    "observation": tensordict["observation"],
+                    "action": action,
+                    "next": out.select("observation", "terminated", *self.EXTRA_KEYS),
+                },
+                batch_size=self.batch_size,
+                device=self.device,
+            )
+            reward = self._reward_fn(transition)
+            reward = torch.where(self._tensor(active[:, None], torch.bool), reward, 0.0)
+        out["reward"] = reward
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            self._generator.seed()
+        else:
+            self._generator.manual_seed(seed)
+
+    def _uniform(self, low: float, high: float, *shape: int) -> np.ndarray:
+        """Float64 ``U(low, high)`` samples from the env's generator."""
+        u = torch.rand(*shape, generator=self._generator, dtype=torch.float64)
+        return (low + (high - low) * u).numpy()

@@ -1,0 +1,352 @@
+"""The paper's policy network (App. E) and populations of them evaluated at once.
+
+A policy is a fixed normalisation layer (the env's state bounds mapped to
+``[-1, 1]``), two hidden layers of 32 units with ELU, a mean head squashed by
+``tanh`` and a state-dependent log-std head read from the last hidden layer.
+Its parameters are one flat vector laid out exactly as
+``torch.nn.utils.parameters_to_vector(PolicyMLP(spec).parameters())``, so a
+population of ``M`` policies is one ``[M, P]`` tensor: the form the
+autoencoder consumes and produces.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torch.distributions import Independent, Normal
+
+__all__ = ["PolicyMLP", "PolicyPopulation", "PolicySpec"]
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """Architecture of the paper's policy for one env (App. E, "Policy Networks").
+
+    Args:
+        obs_low: lower state bounds; the normalisation layer maps them to -1.
+        obs_high: upper state bounds; mapped to +1.
+        action_dim: number of action dimensions.
+        hidden: sizes of the hidden layers (ELU after each).
+        log_std_min: lower bound of the log standard deviation.
+        log_std_max: upper bound of the log standard deviation. The log-std
+            head's output ``x`` becomes
+            ``log_std_min + (log_std_max - log_std_min) * (tanh(x) + 1) / 2``:
+            random weights in ``U(-2.5, 2.5)`` give head outputs in the tens, and
+            this smooth squashing keeps every likelihood finite and every
+            gradient defined.
+
+    Examples:
+        >>> from torchrl_opc.modules import PolicySpec
+        >>> PolicySpec.for_env("hopper").num_params
+        1638
+    """
+
+    obs_low: tuple[float, ...]
+    obs_high: tuple[float, ...]
+    action_dim: int
+    hidden: tuple[int, ...] = (32, 32)
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    def __post_init__(self) -> None:
+        if len(self.obs_low) != len(self.obs_high):
+            raise ValueError(
+                f"obs_low and obs_high must have the same length, got {len(self.obs_low)} "
+                f"and {len(self.obs_high)}."
+            )
+        if any(hi <= lo for lo, hi in zip(self.obs_low, self.obs_high, strict=True)):
+            raise ValueError(f"obs_high must exceed obs_low, got {self.obs_low}, {self.obs_high}.")
+        if self.action_dim < 1 or not self.hidden or min(self.hidden) < 1:
+            raise ValueError(
+                f"action_dim and hidden sizes must be positive, got {self.action_dim}, "
+                f"{self.hidden}."
+            )
+
+    @classmethod
+    def for_env(cls, name: str) -> PolicySpec:
+        """The paper's policy for env ``name`` (1,218 / 1,412 / 1,638 parameters).
+
+        Args:
+            name: ``"mountain_car"``, ``"reacher"`` or ``"hopper"``.
+        """
+        from torchrl_opc.envs import check_env_name
+
+        module = importlib.import_module(f"torchrl_opc.envs.{check_env_name(name)}")
+        return cls(
+            obs_low=tuple(module.OBSERVATION_LOW),
+            obs_high=tuple(module.OBSERVATION_HIGH),
+            action_dim=module.ACTION_DIM,
+        )
+
+    @property
+    def obs_dim(self) -> int:
+        """Number of observation dimensions."""
+        return len(self.obs_low)
+
+    @property
+    def layer_shapes(self) -> list[tuple[int, int]]:
+        """``(out_features, in_features)`` of each linear layer, heads last (mean, log-std)."""
+        sizes = (self.obs_dim, *self.hidden)
+        hidden = [(out, inp) for inp, out in zip(sizes[:-1], sizes[1:], strict=True)]
+        head = (self.action_dim, self.hidden[-1])
+        return [*hidden, head, head]
+
+    @property
+    def num_params(self) -> int:
+        """Length ``P`` of the flat parameter vector."""
+        return sum(out * inp + out for out, inp in self.layer_shapes)
+
+    def normalize(self, observation: torch.Tensor) -> torch.Tensor:
+        """The fixed normalisation layer: maps ``[obs_low, obs_high]`` to ``[-1, 1]``."""
+        low = observation.new_tensor(self.obs_low)
+        high = observation.new_tensor(self.obs_high)
+        return (observation - (high + low) / 2) / ((high - low) / 2)
+
+    def squash_log_std(self, raw: torch.Tensor) -> torch.Tensor:
+        """Map the log-std head's output smoothly into ``[log_std_min, log_std_max]``."""
+        span = self.log_std_max - self.log_std_min
+        return self.log_std_min + span * (torch.tanh(raw) + 1) / 2
+
+
+class PolicyMLP(nn.Module):
+    """One policy of a :class:`PolicySpec` as a plain ``nn.Module``.
+
+    Its ``parameters()`` flatten (``parameters_to_vector``) to the layout that
+    :class:`PolicyPopulation` uses; it is the straightforward reference the
+    batched evaluation is tested against.
+
+    Args:
+        spec: the architecture.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.modules import PolicyMLP, PolicySpec
+        >>> mlp = PolicyMLP(PolicySpec.for_env("mountain_car"))
+        >>> mean, log_std = mlp(torch.zeros(5, 2))
+        >>> mean.shape, log_std.shape
+        (torch.Size([5, 1]), torch.Size([5, 1]))
+    """
+
+    def __init__(self, spec: PolicySpec) -> None:
+        super().__init__()
+        self.policy_spec = spec
+        *hidden, head, _ = spec.layer_shapes
+        self.hidden = nn.ModuleList(nn.Linear(inp, out) for out, inp in hidden)
+        self.mean_head = nn.Linear(head[1], head[0])
+        self.log_std_head = nn.Linear(head[1], head[0])
+
+    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return the action mean (``tanh``-squashed) and the bounded log-std."""
+        x = self.policy_spec.normalize(observation)
+        for layer in self.hidden:
+            x = nn.functional.elu(layer(x))
+        return torch.tanh(self.mean_head(x)), self.policy_spec.squash_log_std(self.log_std_head(x))
+
+
+def _batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``x [M, B, in] @ weight[M, out, in]^T + bias [M, 1, out]`` for every policy at once."""
+    # einsum beat baddbmm on strided weight views by ~1.3x for 50k policies on 2 cores.
+    return torch.einsum("moi,mbi->mbo", weight, x) + bias
+
+
+class PolicyPopulation(TensorDictModuleBase):
+    """``M`` policies of one :class:`PolicySpec`, held as one ``[M, P]`` tensor.
+
+    All policies are evaluated in one batched matrix product per layer. As a
+    TorchRL policy it reads ``"observation"`` and writes ``"action"`` (the
+    deterministic mean by default, as the paper rolls out): the flattened batch
+    of the input must be laid out policy-major, ``M`` blocks of equal size
+    (env slot ``j`` is acted on by policy ``j // (N // M)``); with ``M == 1``
+    any batch shape works, so a single policy runs in ``env.rollout`` and
+    TorchRL's ``Collector``.
+
+    Args:
+        spec: the architecture.
+        params: ``[M, P]`` flat parameter vectors. Gradients flow through
+            every output into ``params`` (it is stored as given, not copied).
+
+    Keyword Args:
+        deterministic: write the mean action (``True``, default) or a sample of
+            the Gaussian policy, clipped to ``[-1, 1]``, drawn with ``generator``.
+        generator: random generator for sampled actions.
+        in_keys: the observation key (default ``["observation"]``).
+        out_keys: the action key (default ``["action"]``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.envs import make_env
+        >>> from torchrl_opc.modules import PolicyPopulation, PolicySpec
+        >>> spec = PolicySpec.for_env("mountain_car")
+        >>> pop = PolicyPopulation.uniform(spec, 4, generator=torch.Generator().manual_seed(0))
+        >>> env = make_env("mountain_car", num_envs=8, seed=0)  # 2 slots per policy
+        >>> env.rollout(3, pop)["action"].shape
+        torch.Size([8, 3, 1])
+        >>> obs = torch.zeros(4, 10, 2)  # 10 states per policy
+        >>> pop.log_prob(obs, torch.zeros(4, 10, 1)).shape
+        torch.Size([4, 10])
+    """
+
+    def __init__(
+        self,
+        spec: PolicySpec,
+        params: torch.Tensor,
+        *,
+        deterministic: bool = True,
+        generator: torch.Generator | None = None,
+        in_keys: Sequence[str | tuple[str, ...]] = ("observation",),
+        out_keys: Sequence[str | tuple[str, ...]] = ("action",),
+    ) -> None:
+        super().__init__()
+        if not isinstance(params, torch.Tensor):
+            raise TypeError(f"params must be a torch.Tensor, got {type(params).__name__}.")
+        if params.ndim != 2 or params.shape[-1] != spec.num_params:
+            raise ValueError(
+                f"params must have shape [M, {spec.num_params}] for this spec, "
+                f"got {list(params.shape)}."
+            )
+        self.policy_spec = spec
+        self.params = params
+        self.deterministic = deterministic
+        self.generator = generator
+        self.in_keys = list(in_keys)
+        self.out_keys = list(out_keys)
+
+    @classmethod
+    def uniform(
+        cls,
+        spec: PolicySpec,
+        num_policies: int,
+        low: float = -2.5,
+        high: float = 2.5,
+        *,
+        generator: torch.Generator | None = None,
+        **kwargs,
+    ) -> PolicyPopulation:
+        """The paper's random initialisation: every weight ~ ``U(low, high)`` (App. E).
+
+        Args:
+            spec: the architecture.
+            num_policies: ``M``.
+            low: lower bound of the uniform distribution.
+            high: upper bound.
+            generator: random generator (same seed, same population).
+            **kwargs: forwarded to the constructor.
+        """
+        if not isinstance(num_policies, int) or num_policies < 1:
+            raise ValueError(f"num_policies must be a positive int, got {num_policies!r}.")
+        if not high > low:
+            raise ValueError(f"high must exceed low, got low={low}, high={high}.")
+        params = torch.empty(num_policies, spec.num_params)
+        params.uniform_(low, high, generator=generator)
+        return cls(spec, params, **kwargs)
+
+    def __len__(self) -> int:
+        return self.params.shape[0]
+
+    def __getitem__(self, index) -> PolicyPopulation:
+        """A sub-population (``index`` selects rows of :attr:`params`)."""
+        params = self.params[index]
+        return type(self)(
+            self.policy_spec,
+            params.unsqueeze(0) if params.ndim == 1 else params,
+            deterministic=self.deterministic,
+            generator=self.generator,
+            in_keys=self.in_keys,
+            out_keys=self.out_keys,
+        )
+
+    def to_module(self, index: int) -> PolicyMLP:
+        """Policy ``index`` as a standalone :class:`PolicyMLP` (a copy of its parameters)."""
+        module = PolicyMLP(self.policy_spec)
+        nn.utils.vector_to_parameters(self.params[index].detach().clone(), module.parameters())
+        return module
+
+    def _layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Views ``(weight [M, out, in], bias [M, 1, out])`` into :attr:`params`."""
+        layers, offset = [], 0
+        for out, inp in self.policy_spec.layer_shapes:
+            weight = self.params[:, offset : offset + out * inp].view(-1, out, inp)
+            offset += out * inp
+            bias = self.params[:, offset : offset + out].view(-1, 1, out)
+            offset += out
+            layers.append((weight, bias))
+        return layers
+
+    def distribution_params(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log-std of every policy's action distribution.
+
+        Args:
+            observation: ``[M, B, obs_dim]`` (policy ``i`` acts on row ``i``) or
+                ``[B, obs_dim]`` (every policy acts on the same states).
+
+        Returns:
+            ``mean`` and ``log_std``, each ``[M, B, action_dim]``.
+        """
+        if observation.ndim not in (2, 3) or observation.shape[-1] != self.policy_spec.obs_dim:
+            raise ValueError(
+                f"observation must have shape [M, B, {self.policy_spec.obs_dim}] or "
+                f"[B, {self.policy_spec.obs_dim}], got {list(observation.shape)}."
+            )
+        if observation.ndim == 3 and observation.shape[0] != len(self):
+            raise ValueError(
+                f"observation's leading dim must equal the {len(self)} policies, "
+                f"got {list(observation.shape)}."
+            )
+        x = self.policy_spec.normalize(observation.to(self.params.dtype))
+        if x.ndim == 2:
+            x = x.expand(len(self), *x.shape)
+        *hidden, (w_mean, b_mean), (w_std, b_std) = self._layers()
+        for weight, bias in hidden:
+            x = nn.functional.elu(_batched_linear(x, weight, bias))
+        mean = torch.tanh(_batched_linear(x, w_mean, b_mean))
+        log_std = self.policy_spec.squash_log_std(_batched_linear(x, w_std, b_std))
+        return mean, log_std
+
+    def mean_action(self, observation: torch.Tensor) -> torch.Tensor:
+        """Deterministic actions ``[M, B, action_dim]`` (shapes as :meth:`distribution_params`)."""
+        return self.distribution_params(observation)[0]
+
+    def distribution(self, observation: torch.Tensor) -> Independent:
+        """Every policy's Gaussian action distribution, batch ``[M, B]``."""
+        mean, log_std = self.distribution_params(observation)
+        return Independent(Normal(mean, log_std.exp()), 1)
+
+    def log_prob(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Differentiable ``log pi_i(a | s)`` of every policy, ``[M, B]``.
+
+        Args:
+            observation: ``[M, B, obs_dim]`` or ``[B, obs_dim]``.
+            action: ``[M, B, action_dim]`` or ``[B, action_dim]`` (broadcast).
+        """
+        if action.shape[-1] != self.policy_spec.action_dim:
+            raise ValueError(
+                f"action's last dim must be {self.policy_spec.action_dim}, got {list(action.shape)}."
+            )
+        return self.distribution(observation).log_prob(action.to(self.params.dtype))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Act on ``tensordict[in_keys[0]]``, writing ``out_keys[0]``."""
+        observation = tensordict.get(self.in_keys[0])
+        batch = observation.shape[:-1]
+        num_slots = math.prod(batch)
+        if num_slots % len(self):
+            raise ValueError(
+                f"the observation batch {list(batch)} ({num_slots} slots) cannot be split "
+                f"evenly among {len(self)} policies."
+            )
+        obs = observation.reshape(len(self), num_slots // len(self), -1)
+        if self.deterministic:
+            action = self.mean_action(obs)
+        else:
+            mean, log_std = self.distribution_params(obs)
+            noise = torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype)
+            action = (mean + log_std.exp() * noise).clamp(-1, 1)
+        tensordict.set(self.out_keys[0], action.reshape(*batch, -1).to(observation.dtype))
+        return tensordict
