@@ -82,13 +82,7 @@ def bench_env(env_name: str, args: argparse.Namespace) -> dict:
         "valid_states_per_policy": round(mask.flatten(1).sum(1).float().mean().item(), 1),
     }
     gmms, torch_fit_s = timed(fit_gmms, obs, mask, backend="torch", **fit_kwargs)
-    _, mc_s = timed(
-        uniqueness_from_gmms,
-        gmms,
-        reference=args.reference,
-        num_particles=args.num_particles,
-        seed=0,
-    )
+    _, mc_s = timed(uniqueness_from_gmms, gmms, reference=args.reference, seed=0)
     result.update(torch_fit_s=round(torch_fit_s, 1), monte_carlo_s=round(mc_s, 1))
     result["torch_total_s"] = round(torch_fit_s + mc_s, 1)
 
@@ -133,9 +127,9 @@ def main() -> None:
     parser.add_argument("--envs", nargs="+", default=list(SHAPES), choices=list(SHAPES))
     parser.add_argument("--num-policies", type=int, default=50_000)
     parser.add_argument("--reference", type=int, default=DEFAULT_REFERENCE_SIZE)
-    parser.add_argument("--num-particles", type=int, default=256)
     parser.add_argument("--apc-states", type=int, default=100)
     parser.add_argument("--n-jobs", type=int, default=2, help="sklearn worker processes")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
     parser.add_argument(
         "--sklearn-budget",
         type=float,
@@ -143,9 +137,12 @@ def main() -> None:
         help="seconds above which the sklearn loop is extrapolated from a subset",
     )
     args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     print(
         f"torch threads: {torch.get_num_threads()}, cpus: {os.cpu_count()}, "
-        f"reference: {args.reference}, particles: {args.num_particles}"
+        f"reference: {args.reference}, "
+        f"load average: {os.getloadavg()[0]:.1f}"
     )
     for env_name in args.envs:
         result = bench_env(env_name, args)

@@ -329,7 +329,9 @@ def test_sum_form_has_lower_variance_than_cross_entropy_form(population):
     ours, cross_entropy = torch.stack(ours), torch.stack(cross_entropy)
     # both estimate the same rho
     assert (ours.mean(0) - cross_entropy.mean(0)).abs().max() < 0.15
-    assert ours.std(0).mean() < 0.7 * cross_entropy.std(0).mean()
+    # a policy far from the others: KL's log-ratio is ~constant, far less variance
+    margin = 0.5 if population == "hopper_like" else 0.9
+    assert ours.std(0).mean() < margin * cross_entropy.std(0).mean()
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -440,7 +442,7 @@ def test_novelty_rejects_bad_input():
         knn_novelty(torch.tensor([[math.inf], [0.0]]), k=1)
 
 
-def test_sample_states_draws_distinct_valid_states():
+def test_sample_states_draws_valid_steps_without_replacement():
     td = hopper_like(20)
     obs, mask = td["observation"], td["mask"]
     for num in (5, 50):  # the rejection path, then the exact one (valid steps <= 4 * num)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import check_env_specs, step_mdp
 
 from torchrl_opc.envs import TASKS, make_env, task_reward
 from torchrl_opc.envs.hopper import HopperEnv
@@ -44,7 +44,7 @@ def mlp_population(num: int, obs_low, obs_high, act_dim: int, seed: int):
             torch.rand(num, out, inp, generator=gen) * 5 - 2.5,
             torch.rand(num, out, generator=gen) * 5 - 2.5,
         )
-        for inp, out in zip(dims[:-1], dims[1:])
+        for inp, out in zip(dims[:-1], dims[1:], strict=True)
     ]
     low, high = torch.tensor(obs_low), torch.tensor(obs_high)
 
@@ -56,6 +56,16 @@ def mlp_population(num: int, obs_low, obs_high, act_dim: int, seed: int):
         return td.set("action", x)
 
     return policy
+
+
+def collect(env, policy, steps: int) -> TensorDict:
+    """One episode per slot from a reset, ``[N, steps]``: done slots stay frozen (no auto-reset)."""
+    td, out = env.reset(), []
+    for _ in range(steps):
+        td = env.step(policy(td))
+        out.append(td)
+        td = step_mdp(td)
+    return torch.stack(out, 1)
 
 
 @pytest.mark.parametrize(
@@ -233,10 +243,13 @@ def test_rewards_recomputable_from_stored_trajectory(name):
     for task in TASKS[name]:
         env = make_env(name, task, num_envs=4, seed=5)
         policy = mlp_population(4, env.OBSERVATION_LOW, env.OBSERVATION_HIGH, env.action_dim, 0)
-        rollout = env.rollout(60, policy, break_when_any_done=False)
+        rollout = collect(env, policy, 60)
+        valid = ~rollout["done"]  # steps taken from a live state
         torch.testing.assert_close(
-            task_reward(name, task, rollout) * ~rollout["done"], rollout["next", "reward"]
+            task_reward(name, task, rollout) * valid, rollout["next", "reward"]
         )
+        if name == "hopper":
+            assert not valid.all()  # frozen steps, paid 0, were seen
 
 
 def test_hopper_standard_reward_on_terminal_step():
@@ -258,7 +271,7 @@ def test_random_policies_score_on_every_task(name, steps):
     num = 300
     env = make_env(name, num_envs=num, seed=0)
     policy = mlp_population(num, env.OBSERVATION_LOW, env.OBSERVATION_HIGH, env.action_dim, 0)
-    rollout = env.rollout(steps, policy, break_when_any_done=False)
+    rollout = collect(env, policy, steps)  # Hopper: the first 150 steps of each episode
     valid = ~rollout["done"]
     assert (rollout["next", "reward"] == 0).all()  # reward-free
     for task in TASKS[name]:

@@ -138,12 +138,12 @@ def sample_states(
     observation_key: str | tuple[str, ...] = "observation",
     mask_key: str | tuple[str, ...] = "mask",
 ) -> torch.Tensor:
-    """Distinct valid states drawn uniformly from a trajectory TensorDict.
+    """States of valid steps drawn uniformly, without replacement, from trajectories.
 
     Args:
         trajectories: any batch shape, with ``observation_key`` ``[..., d]`` and
             the boolean ``mask_key`` of valid steps ``[...]``.
-        num_states: states to draw (all valid ones if there are fewer).
+        num_states: steps to draw (all valid ones if there are fewer).
         seed: seed of the draw.
         observation_key: key of the states.
         mask_key: key of the valid-step mask.

@@ -35,6 +35,20 @@ DEFAULT_REFERENCE_SIZE = 256
 """Policies in the reference mixture by default: ``KL <= log 256 = 5.5`` nats (App. B.3)."""
 
 
+def _logsumexp_(x: torch.Tensor) -> torch.Tensor:
+    """``logsumexp`` over the last dim, overwriting ``x``.
+
+    Terms below ``e^-60`` times the largest are raised to it: a change below
+    float64 resolution that avoids the slow path of ``exp`` on very negative
+    inputs (far components). With the work done in place, ~2x faster than
+    ``torch.logsumexp`` here.
+    """
+    top = x.amax(-1, keepdim=True)
+    finite_top = top.clamp_min(torch.finfo(x.dtype).min)  # rows of -inf only stay -inf below
+    out = x.sub_(finite_top).clamp_(min=-60.0).exp_().sum(-1).log_().add_(finite_top.squeeze(-1))
+    return torch.where(top.squeeze(-1) == -math.inf, -math.inf, out)
+
+
 def _reference_indices(
     reference: int | torch.Tensor | None, num: int, generator: torch.Generator
 ) -> torch.Tensor:
@@ -118,8 +132,8 @@ def uniqueness_from_gmms(
             reference plus itself (see above); ``False`` scores it against the
             reference alone.
         seed: seed of the reference subset and of the particles.
-        chunk_rows: particles evaluated at once against the reference (memory
-            ~ ``chunk_rows * R * K * 16`` bytes).
+        chunk_rows: particles evaluated at once against the reference, at most
+            (fewer when ``R * K`` is large: the buffer stays under ~64 MiB).
 
     Returns:
         A TensorDict ``[M]`` (indexed like the population) of float64
@@ -160,24 +174,27 @@ def uniqueness_from_gmms(
     own_count = torch.where(position >= 0, num_ref, num_ref + 1 if include_self else num_ref)
     entropy = torch.empty(num, dtype=torch.float64)
     kl = torch.empty(num, dtype=torch.float64)
-    per_chunk = max(1, chunk_rows // num_particles)
+    # at most chunk_rows particles and ~64 MiB of reference log densities at once
+    rows = min(chunk_rows, 2**23 // (num_ref * k))
+    per_chunk = max(1, rows // num_particles)
+    buffer = torch.empty(min(per_chunk, num) * num_particles, num_ref * k, dtype=torch.float64)
     for chunk, start in enumerate(range(0, num, per_chunk)):
         idx = torch.arange(start, min(start + per_chunk, num))
         gen = torch.Generator().manual_seed(_child_seed(seed, 1, chunk))
         sub = gmms[idx]
-        entropy[idx] = -gmm_log_prob(sub, gmm_sample(sub, entropy_particles, generator=gen)).mean(
-            -1
-        )
+        cheap = gmm_sample(sub, entropy_particles, generator=gen)  # only d_i is evaluated here
+        entropy[idx] = -gmm_log_prob(sub, cheap).mean(-1)
         particles = gmm_sample(sub, num_particles, generator=gen)  # [B, N, d]
         log_own = gmm_log_prob(sub, particles)  # [B, N]
         phi = quadratic_features(particles - centre, full).flatten(0, 1)
-        log_ref = (phi @ coef).view(len(idx), num_particles, num_ref * k)  # [B, N, R * K]
+        log_ref = torch.mm(phi, coef, out=buffer[: len(phi)])  # one buffer for all chunks
+        log_ref = log_ref.view(len(idx), num_particles, num_ref * k)  # [B, N, R * K]
         # a reference policy's own components are left out here and enter as log_own below
         # (one evaluation of d_i for both terms: the estimate obeys KL <= log R exactly)
         members = (position[idx] >= 0).nonzero().squeeze(-1)
         own_cols = position[idx][members].unsqueeze(-1) * k + torch.arange(k)  # [b, K]
         log_ref[members.unsqueeze(-1), :, own_cols] = -math.inf
-        log_others = log_ref.logsumexp(-1)
+        log_others = _logsumexp_(log_ref)
         with_self = (position[idx] >= 0) | include_self
         log_sum = torch.where(
             with_self.unsqueeze(-1), torch.logaddexp(log_own, log_others), log_others

@@ -22,8 +22,9 @@ __all__ = ["HopperEnv", "TASK_REWARDS", "is_healthy"]
 MAX_STEPS: int = 1000
 FRAME_SKIP: int = 4
 ACTION_DIM: int = 3
-OBSERVATION_LOW: tuple[float, ...] = (0.7, -0.2, -2.7, -2.7, -0.8, -5.0, -5.0, -5.0, -5.0, -5.0, -5.0)
-OBSERVATION_HIGH: tuple[float, ...] = (1.5, 0.2, 0.0, 0.0, 0.8, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0)
+# Paper's bounds: torso height and angle, thigh, leg and foot angles, then the 6 velocities.
+OBSERVATION_LOW: tuple[float, ...] = (0.7, -0.2, -2.7, -2.7, -0.8, *(-5.0,) * 6)
+OBSERVATION_HIGH: tuple[float, ...] = (1.5, 0.2, 0.0, 0.0, 0.8, *(5.0,) * 6)
 
 # Hopper-v5 defaults.
 RESET_NOISE_SCALE = 5e-3

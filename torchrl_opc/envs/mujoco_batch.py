@@ -70,8 +70,9 @@ class BatchedMujocoEnv(EnvBase):
     the stored state. (The alternative of one ``mujoco.rollout.rollout`` call per
     env step cannot chain it: ``rollout`` accepts an ``initial_warmstart`` but
     returns only the ``mjSTATE_FULLPHYSICS`` state, which excludes it. Every step
-    then starts the solver cold; on Reacher, whose joint limit is an active
-    constraint, that changes joint velocities by up to ~0.05 within 50 steps.)
+    then starts the solver cold, which moved Reacher's states (its elbow's joint
+    limit is an active constraint) by up to 3e-7 over 50 steps of the paper's
+    random policies, and Hopper's by up to 1e-13: close, but not bitwise.)
     Actions outside ``[-1, 1]`` are clipped, which is exactly MuJoCo's own clamp
     of ``ctrl`` to the models' ``ctrlrange`` that gymnasium relies on; the reward
     functions receive the raw action, as gymnasium's rewards do.
@@ -162,6 +163,9 @@ class BatchedMujocoEnv(EnvBase):
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._terminated = np.zeros(num_envs, dtype=bool)
         self._truncated = np.zeros(num_envs, dtype=bool)
+        # The observation and extras of every slot, updated for the slots that move.
+        self._obs = np.zeros((num_envs, self.obs_dim), dtype=np.float32)
+        self._extra = {key: np.zeros(num_envs) for key in self.EXTRA_KEYS}
         self._generator = torch.Generator()
         self._set_seed(None)
         self._make_specs()
@@ -214,22 +218,31 @@ class BatchedMujocoEnv(EnvBase):
         """The slots' float64 ``qvel`` ``[num_envs, nv]`` (a copy)."""
         return self._qvel.copy()
 
-    def _tensor(self, array: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        # a copy: the env's own state arrays change in place at every step
-        return torch.tensor(array, dtype=dtype, device=self.device)
+    def _tensor(self, array: np.ndarray, dtype: type = np.float32) -> torch.Tensor:
+        # A copy (the env's arrays change in place at every step), made by numpy:
+        # torch's own copies of such small arrays go through its intra-op thread pool.
+        return torch.from_numpy(np.array(array, dtype=dtype)).to(self.device)
 
-    def _output(self, extras: dict[str, np.ndarray]) -> TensorDict:
-        """Observation, extra quantities and done flags of every slot."""
-        terminated = self._tensor(self._terminated[:, None], torch.bool)
-        truncated = self._tensor(self._truncated[:, None], torch.bool)
+    def _refresh(
+        self, sel: slice | np.ndarray, qpos_before: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Recompute the cached observation and extras of the slots ``sel``; return their state."""
+        qpos, qvel = self._qpos[sel], self._qvel[sel]
+        self._obs[sel] = self._observation(qpos, qvel)
+        for key, value in self._extras(qpos_before, qpos, qvel).items():
+            self._extra[key][sel] = value
+        return qpos, qvel
+
+    def _output(self) -> TensorDict:
+        """Observation, extra quantities and done flags of every slot (fresh tensors)."""
         out = {
-            "observation": self._tensor(self._observation(self._qpos, self._qvel)),
-            "done": terminated | truncated,
-            "terminated": terminated,
-            "truncated": truncated,
+            "observation": self._tensor(self._obs),
+            "done": self._tensor((self._terminated | self._truncated)[:, None], bool),
+            "terminated": self._tensor(self._terminated[:, None], bool),
+            "truncated": self._tensor(self._truncated[:, None], bool),
         }
         for key in self.EXTRA_KEYS:
-            out[key] = self._tensor(extras[key][:, None])
+            out[key] = self._tensor(self._extra[key][:, None])
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
     # --------------------------------------------------------------- reset / step
@@ -256,8 +269,8 @@ class BatchedMujocoEnv(EnvBase):
             self._steps[ids] = 0
             self._terminated[ids] = False
             self._truncated[ids] = False
-        zeros = np.zeros(n)
-        return self._output({key: zeros for key in self.EXTRA_KEYS})
+            self._refresh(ids, qpos)
+        return self._output()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict["action"]
@@ -265,18 +278,23 @@ class BatchedMujocoEnv(EnvBase):
         partial = tensordict.get("_step", None)
         if partial is not None:
             active &= partial.reshape(-1).cpu().numpy()
+        # Work on the live slots only: a slice when all are live, else their indices.
+        everyone = bool(active.all())
+        sel = slice(None) if everyone else np.flatnonzero(active)
         # MuJoCo clamps ctrl to ctrlrange ([-1, 1] in both models) exactly like this.
-        np.clip(action.detach().cpu().numpy(), -1.0, 1.0, out=self._ctrl)
-        qpos_before = self._qpos.copy() if self.EXTRA_KEYS else self._qpos
-        if active.any():
-            self._sims.step(active, nstep=self.FRAME_SKIP)
-        self._steps += active
-        self._terminated |= active & self._terminal(self._qpos, self._qvel)
-        self._truncated |= active & (self._steps >= self.MAX_STEPS)
-        out = self._output(self._extras(qpos_before, self._qpos, self._qvel))
-        if self._reward_fn is None:
-            reward = torch.zeros(*self.batch_size, 1, dtype=torch.float32, device=self.device)
-        else:
+        self._ctrl[sel] = np.clip(action.detach().cpu().numpy()[sel], -1.0, 1.0)
+        for extra in self._extra.values():
+            extra[~active] = 0.0  # a slot that does not move has no velocity
+        if everyone or sel.size:
+            qpos_before = self._qpos[sel].copy()
+            self._sims.step(None if everyone else sel, nstep=self.FRAME_SKIP)
+            qpos, qvel = self._refresh(sel, qpos_before)
+            self._steps[sel] += 1
+            self._terminated[sel] = self._terminal(qpos, qvel)
+            self._truncated[sel] = self._steps[sel] >= self.MAX_STEPS
+        out = self._output()
+        reward = self._tensor(np.zeros((self.batch_size[0], 1)))
+        if self._reward_fn is not None and (everyone or sel.size):
             transition = TensorDict(
                 {
                     "observation": tensordict["observation"],
@@ -286,8 +304,11 @@ class BatchedMujocoEnv(EnvBase):
                 batch_size=self.batch_size,
                 device=self.device,
             )
-            reward = self._reward_fn(transition)
-            reward = torch.where(self._tensor(active[:, None], torch.bool), reward, 0.0)
+            if everyone:
+                reward = self._reward_fn(transition)
+            else:
+                index = torch.from_numpy(sel).to(self.device)
+                reward[index] = self._reward_fn(transition[index])
         out["reward"] = reward
         return out
 

@@ -279,16 +279,8 @@ class PolicyPopulation(TensorDictModuleBase):
             layers.append((weight, bias))
         return layers
 
-    def distribution_params(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and log-std of every policy's action distribution.
-
-        Args:
-            observation: ``[M, B, obs_dim]`` (policy ``i`` acts on row ``i``) or
-                ``[B, obs_dim]`` (every policy acts on the same states).
-
-        Returns:
-            ``mean`` and ``log_std``, each ``[M, B, action_dim]``.
-        """
+    def _features(self, observation: torch.Tensor) -> torch.Tensor:
+        """Last hidden layer ``[M, B, hidden[-1]]`` of every policy."""
         if observation.ndim not in (2, 3) or observation.shape[-1] != self.policy_spec.obs_dim:
             raise ValueError(
                 f"observation must have shape [M, B, {self.policy_spec.obs_dim}] or "
@@ -302,16 +294,30 @@ class PolicyPopulation(TensorDictModuleBase):
         x = self.policy_spec.normalize(observation.to(self.params.dtype))
         if x.ndim == 2:
             x = x.expand(len(self), *x.shape)
-        *hidden, (w_mean, b_mean), (w_std, b_std) = self._layers()
-        for weight, bias in hidden:
+        for weight, bias in self._layers()[:-2]:
             x = nn.functional.elu(_batched_linear(x, weight, bias))
+        return x
+
+    def distribution_params(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log-std of every policy's action distribution.
+
+        Args:
+            observation: ``[M, B, obs_dim]`` (policy ``i`` acts on row ``i``) or
+                ``[B, obs_dim]`` (every policy acts on the same states).
+
+        Returns:
+            ``mean`` and ``log_std``, each ``[M, B, action_dim]``.
+        """
+        x = self._features(observation)
+        (w_mean, b_mean), (w_std, b_std) = self._layers()[-2:]
         mean = torch.tanh(_batched_linear(x, w_mean, b_mean))
         log_std = self.policy_spec.squash_log_std(_batched_linear(x, w_std, b_std))
         return mean, log_std
 
     def mean_action(self, observation: torch.Tensor) -> torch.Tensor:
         """Deterministic actions ``[M, B, action_dim]`` (shapes as :meth:`distribution_params`)."""
-        return self.distribution_params(observation)[0]
+        weight, bias = self._layers()[-2]
+        return torch.tanh(_batched_linear(self._features(observation), weight, bias))
 
     def distribution(self, observation: torch.Tensor) -> Independent:
         """Every policy's Gaussian action distribution, batch ``[M, B]``."""

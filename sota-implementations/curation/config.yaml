@@ -1,0 +1,37 @@
+# Q1 of the paper (Sec. 5.1, Fig. 1, App. F.1): curate the top 5 % of a random
+# population by the APC novelty score and by the OPC uniqueness score.
+envs: [mountain_car, reacher, hopper]
+seed: 0                      # App. E: seed 0 for generation, collection and scoring
+
+population:
+  num_policies: 50000        # per env; override per env below if it does not fit
+  num_policies_per_env: {}   # e.g. {hopper: 10000}
+
+collector:
+  trajectories_per_policy: 1
+  policies_per_chunk: null   # default: chunks of at most 8,192 env slots
+
+curation:
+  fraction: 0.05
+
+opc:                         # occupancy_uniqueness (eq. 5, App. B)
+  num_components: 3
+  covariance_type: full
+  backend: torch
+  reference: 1000            # size of the reference subset of d_Psi (App. B.3)
+  num_particles: 128
+  stride_per_env: {mountain_car: 10, reacher: 1, hopper: 2}   # temporal downsampling
+
+apc:                         # action_novelty (eq. 3)
+  num_states: 100
+  k: 10
+
+paths:
+  work_dir: runs/curation    # trajectory stores and scores (large, resumable), from the launch dir
+  results_dir: null          # tables and figures; null: results/ beside this script
+
+hydra:
+  run:
+    dir: ${paths.work_dir}/hydra/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false
