@@ -40,7 +40,9 @@ REACHER_OBS = [0, 1, 2, 3, 6, 7]  # gymnasium's Reacher-v5 observation without t
 
 def random_population(env_name: str, num_policies: int, seed: int = 0) -> PolicyPopulation:
     spec = PolicySpec.for_env(env_name)
-    return PolicyPopulation.uniform(spec, num_policies, generator=torch.Generator().manual_seed(seed))
+    return PolicyPopulation.uniform(
+        spec, num_policies, generator=torch.Generator().manual_seed(seed)
+    )
 
 
 def collector_steps_per_s(env_name: str, num_policies: int) -> float:
@@ -108,7 +110,8 @@ def full_collection(env_name: str, num_policies: int) -> dict:
         f"pop = random_population({env_name!r}, {num_policies})\n"
         "with tempfile.TemporaryDirectory() as path:\n"
         "    t = time.perf_counter()\n"
-        f"    store = PolicyPopulationCollector({env_name!r}, pop, storage_dir=path, progress=False).collect()\n"
+        f"    store = PolicyPopulationCollector({env_name!r}, pop, storage_dir=path,\n"
+        "                                      progress=False).collect()\n"
         "    s = time.perf_counter() - t\n"
         "    steps = store.trajectories()['mask'].sum().item()\n"
         "rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20\n"

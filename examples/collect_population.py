@@ -47,7 +47,10 @@ def main() -> None:
         f"stored {len(store)} trajectories in {store.path} "
         f"({seconds:.1f} s, {lengths.sum().item() / seconds:,.0f} env-steps/s)"
     )
-    print(f"episode length: mean {lengths.mean():.1f}, min {lengths.min():.0f}, max {lengths.max():.0f}")
+    print(
+        f"episode length: mean {lengths.mean():.1f}, "
+        f"min {lengths.min():.0f}, max {lengths.max():.0f}"
+    )
     print(f"{'task':<12} {'mean':>10} {'p95':>10} {'max':>10} {'nonzero':>8}")
     for task in TASKS[args.env]:
         returns = store.episode_returns(task).flatten()

@@ -12,7 +12,9 @@ from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
 def population(env_name, num_policies, seed=0):
     spec = PolicySpec.for_env(env_name)
-    return PolicyPopulation.uniform(spec, num_policies, generator=torch.Generator().manual_seed(seed))
+    return PolicyPopulation.uniform(
+        spec, num_policies, generator=torch.Generator().manual_seed(seed)
+    )
 
 
 def collect(env_name, pop, path, **kwargs):
@@ -70,10 +72,10 @@ def test_same_seed_bit_identical_other_seed_differs(tmp_path):
 def test_store_reloads_exactly(tmp_path):
     pop = population("reacher", 3)
     store = collect("reacher", pop, tmp_path, trajectories_per_policy=2)
-    loaded = TrajectoryStore.load(tmp_path)
+    loaded = TrajectoryStore.load(tmp_path, batch_size=4)
     assert loaded.complete and loaded.meta == store.meta
     assert (loaded.trajectories() == store.trajectories()).all()
-    sample = loaded.buffer.sample(4)
+    sample = loaded.buffer.sample()
     assert sample.batch_size == (4, 50)
 
 
@@ -100,7 +102,10 @@ def test_interrupted_collection_resumes_without_duplicates_or_gaps(tmp_path, mon
     chunks = [chunk["policy_id"][:, 0].unique().tolist() for chunk in resumed]
     assert chunks == [[6, 7, 8], [9]]  # only the chunks that were missing
     assert (resumed.store.trajectories() == reference).all()
-    assert list(PolicyPopulationCollector("mountain_car", pop, storage_dir=tmp_path / "run", **kwargs)) == []
+    assert (
+        list(PolicyPopulationCollector("mountain_car", pop, storage_dir=tmp_path / "run", **kwargs))
+        == []
+    )
 
 
 def test_resuming_with_other_arguments_is_refused(tmp_path):

@@ -189,12 +189,15 @@ def transitions(obs, next_obs, action, terminated=None):
     next_obs = torch.tensor(next_obs, dtype=torch.float32)
     if terminated is None:
         terminated = [False] * len(next_obs)
+    visited = torch.tensor([o[0] for o in obs]).reshape(-1, 1) <= -1.1
     return TensorDict(
         {
             "observation": torch.tensor(obs, dtype=torch.float32),
+            "left_visited": visited,
             "action": torch.tensor(action, dtype=torch.float32).reshape(-1, 1),
             "next": {
                 "observation": next_obs,
+                "left_visited": visited | (next_obs[:, :1] <= -1.1),
                 "terminated": torch.tensor(terminated).reshape(-1, 1),
             },
         },
@@ -210,7 +213,7 @@ def test_task_rewards_by_formula():
     td = transitions(obs, nxt, act, term)
     cost = [0.1 * np.float32(a) ** 2 for a in act]
     expected = {
-        # +100 only on entering the left goal (rows 0 and 3): staying or leaving pays nothing
+        # +100 only on first reaching the left goal (rows 0 and 3): staying or leaving pays nothing
         "left": [100 - cost[0], -cost[1], -cost[2], 100 - cost[3], -cost[4]],
         "standard": [-cost[0], -cost[1], -cost[2], -cost[3], 100 - cost[4]],
         "speed": [np.float32(v) ** 2 for _, v in nxt],
@@ -275,3 +278,22 @@ def test_random_policies_score_on_every_task():
             assert (reward > 50).any(), task  # some policy reaches the goal
         else:
             assert (reward.sum(-1) > 0).any(), task
+
+
+def test_left_goal_is_paid_once_per_episode():
+    """Random policies that swing in and out of the left goal are paid +100 only once."""
+    from torchrl_opc.modules import PolicyPopulation, PolicySpec
+
+    spec = PolicySpec.for_env("mountain_car")
+    pop = PolicyPopulation.uniform(spec, 64, generator=torch.Generator().manual_seed(0))
+    env = MountainCarEnv("left", num_envs=64)
+    _ = env.set_seed(0)
+    rollout = env.rollout(MAX_STEPS, policy=pop, break_when_any_done=False)  # auto-resets
+    done = rollout["next", "done"][..., 0].long()
+    first_episode = (done.cumsum(-1) - done) == 0
+    position = rollout["next", "observation"][..., 0]
+    entered = (rollout["observation"][..., 0] > -1.1) & (position <= -1.1)
+    entries = (entered & first_episode).sum(-1)
+    paid = ((rollout["next", "reward"][..., 0] > 50) & first_episode).sum(-1)
+    assert entries.max() >= 2  # some cars re-entered the goal region
+    assert torch.equal(paid, (entries > 0).long())

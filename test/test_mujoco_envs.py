@@ -280,3 +280,23 @@ def test_random_policies_score_on_every_task(name, steps):
         assert 0.05 < scoring, (task, scoring)
         if task != "standard":  # binary tasks: nobody always meets the condition
             assert (returns < valid.sum((1, 2))).float().mean() > 0.5, task
+
+
+def test_outputs_do_not_alias_env_state():
+    env = make_env("hopper", num_envs=2, seed=0)
+    td = env.reset()
+    td["action"] = torch.ones(2, 3)
+    first = env.step(td)["next"]
+    kept = first.clone()
+    second = env.step(step_mdp(td).set("action", -torch.ones(2, 3)))["next"]
+    assert (first == kept).all()
+    assert not torch.equal(first["observation"], second["observation"])
+
+
+def test_hopper_truncates_at_max_steps():
+    env = make_env("hopper", "standard", num_envs=2, seed=0)
+    td = env.reset()
+    env._steps[:] = HopperEnv.MAX_STEPS - 1  # as if 999 healthy steps had been taken
+    td = env.step(td.set("action", torch.zeros(2, 3)))["next"]
+    assert td["truncated"].all() and not td["terminated"].any() and td["done"].all()
+    assert (td["reward"] > 0.5).all()  # healthy on the last step

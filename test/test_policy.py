@@ -53,7 +53,10 @@ def test_batched_evaluation_matches_each_plain_module(env_name):
         torch.testing.assert_close(mean[i], ref_mean, atol=1e-4, rtol=1e-4)
         torch.testing.assert_close(log_std[i], ref_log_std, atol=1e-4, rtol=1e-4)
     assert mean.abs().max() <= 1
-    assert log_std.min() >= pop.policy_spec.log_std_min and log_std.max() <= pop.policy_spec.log_std_max
+    assert (
+        log_std.min() >= pop.policy_spec.log_std_min
+        and log_std.max() <= pop.policy_spec.log_std_max
+    )
 
 
 def test_shared_states_are_broadcast_to_every_policy():

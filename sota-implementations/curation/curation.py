@@ -38,7 +38,9 @@ def score_env(cfg: DictConfig, env_name: str, work_dir: Path) -> dict:
     """Collect, score and curate one env; returns what the figures and table need."""
     num_policies = cfg.population.num_policies_per_env.get(env_name, cfg.population.num_policies)
     population = PolicyPopulation.uniform(
-        PolicySpec.for_env(env_name), num_policies, generator=torch.Generator().manual_seed(cfg.seed)
+        PolicySpec.for_env(env_name),
+        num_policies,
+        generator=torch.Generator().manual_seed(cfg.seed),
     )
     start = time.perf_counter()
     store = PolicyPopulationCollector(

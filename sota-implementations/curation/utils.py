@@ -37,9 +37,11 @@ def write_tables(rows: list[dict], results_dir: Path) -> None:
         file.write(",".join(columns) + "\n")
         for row in rows:
             file.write(",".join(_fmt(row[c]) for c in columns) + "\n")
-    header = ["env", "task"] + [
-        f"{name} {stat}" for name in SETS for stat in ("mean", "p95")
-    ] + ["APC top-1% kept", "OPC top-1% kept"]
+    header = (
+        ["env", "task"]
+        + [f"{name} {stat}" for name in SETS for stat in ("mean", "p95")]
+        + ["APC top-1% kept", "OPC top-1% kept"]
+    )
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
         cells = [row["env"], row["task"]]
@@ -63,8 +65,14 @@ def plot_env(env_name: str, returns: dict, scores: dict, curated: dict, results_
         ax = axes[0, col]
         for name in SETS:
             ids = torch.arange(len(ret)) if name == "full" else curated[name]
-            ax.hist(ret[ids].numpy(), bins=bins, log=True, alpha=0.6, color=COLORS[name],
-                    label=f"{name} ({len(ids)})")
+            ax.hist(
+                ret[ids].numpy(),
+                bins=bins,
+                log=True,
+                alpha=0.6,
+                color=COLORS[name],
+                label=f"{name} ({len(ids)})",
+            )
         ax.set_title(f"{env_name}, {task}")
         ax.set_xlabel("return")
         ax.set_ylabel("frequency (log)")
@@ -82,4 +90,3 @@ def plot_env(env_name: str, returns: dict, scores: dict, curated: dict, results_
     fig.tight_layout()
     fig.savefig(results_dir / f"q1_{env_name}.png", dpi=110)
     plt.close(fig)
-

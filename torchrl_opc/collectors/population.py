@@ -295,7 +295,9 @@ class PolicyPopulationCollector(BaseCollector):
 
     def state_dict(self) -> OrderedDict:
         """The seed and the committed chunks."""
-        return OrderedDict(seed=self.seed, completed_chunks=list(self.store.meta["completed_chunks"]))
+        return OrderedDict(
+            seed=self.seed, completed_chunks=list(self.store.meta["completed_chunks"])
+        )
 
     def load_state_dict(self, state_dict: OrderedDict) -> None:
         """Check that ``state_dict`` describes this collection (progress lives in the store)."""

@@ -119,7 +119,7 @@ class TrajectoryStore:
         return len(self.buffer)
 
     def trajectories(self) -> TensorDictBase:
-        """All trajectories as a memory-mapped ``[num_policies, trajectories_per_policy, T]`` view."""
+        """All trajectories, a memory-mapped ``[num_policies, trajectories_per_policy, T]`` view."""
         if not self.complete:
             raise RuntimeError(
                 f"the store in {str(self.path)!r} is incomplete "

@@ -133,16 +133,16 @@ def standard_reward(td: TensorDictBase) -> torch.Tensor:
 def left_reward(td: TensorDictBase) -> torch.Tensor:
     """Task ``left`` (App. E): ``standard`` with the goal on the left peak, position ``<= -1.1``.
 
-    The episode does not end at the left goal (episodes end only at the standard
-    goal or by time), so the ``+100`` is paid on the transition that *enters* the
-    goal region (position ``> -1.1`` before, ``<= -1.1`` after). This keeps the
-    reward stateless and recomputable from stored transitions; the caveat is that
-    a car that leaves the region and re-enters it is paid again.
+    Episodes end only at the standard goal or by time (App. E), so reaching the
+    left goal cannot end the episode the way the right goal does. To pay it once
+    per episode, as ``standard`` does, the env carries a per-step flag
+    ``"left_visited"`` (the car has been at the left goal during this episode)
+    and ``+100`` is paid on the transition that sets it; ``0.1 * a^2`` is
+    subtracted every step. The flag is stored with every transition, so the
+    reward stays recomputable from a reward-free collection.
     """
-    before = td["observation"][..., :1]
-    after = td["next", "observation"][..., :1]
-    entered = ((before > LEFT_GOAL_POSITION) & (after <= LEFT_GOAL_POSITION)).to(torch.float64)
-    return (GOAL_REWARD * entered - _control_cost(td)).to(torch.float32)
+    reached = td["next", "left_visited"] & ~td["left_visited"]
+    return (GOAL_REWARD * reached.to(torch.float64) - _control_cost(td)).to(torch.float32)
 
 
 def height_reward(td: TensorDictBase) -> torch.Tensor:
@@ -233,6 +233,7 @@ class MountainCarEnv(EnvBase):
         self._exact = torch.ones(n, dtype=torch.bool, device=dev)
         self._steps = torch.zeros(n, dtype=torch.int64, device=dev)
         self._terminated = torch.zeros(n, dtype=torch.bool, device=dev)
+        self._left_visited = torch.zeros(n, dtype=torch.bool, device=dev)
         self._truncated = torch.zeros(n, dtype=torch.bool, device=dev)
         self._generator = torch.Generator(device=dev)
         self._set_seed(int(torch.empty((), dtype=torch.int64).random_().item()))
@@ -248,6 +249,7 @@ class MountainCarEnv(EnvBase):
                 dtype=torch.float32,
                 device=dev,
             ),
+            left_visited=flag.clone(),
             shape=shape,
         )
         self.action_spec = Bounded(
@@ -267,6 +269,7 @@ class MountainCarEnv(EnvBase):
         terminated, truncated = self._terminated.unsqueeze(-1), self._truncated.unsqueeze(-1)
         return TensorDict(
             observation=observation,
+            left_visited=self._left_visited.unsqueeze(-1).clone(),
             done=terminated | truncated,
             terminated=terminated,
             truncated=truncated,
@@ -294,6 +297,8 @@ class MountainCarEnv(EnvBase):
         self._steps = torch.where(reset, 0, self._steps)
         self._terminated = self._terminated & ~reset
         self._truncated = self._truncated & ~reset
+        at_left = self._state[:, 0] <= LEFT_GOAL_POSITION
+        self._left_visited = torch.where(reset, at_left, self._left_visited)
         return self._done_td(self._state.to(torch.float32))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -303,6 +308,7 @@ class MountainCarEnv(EnvBase):
         if partial is not None:
             active = active & partial.reshape(self.batch_size)
         observation = self._state.to(torch.float32)
+        left_visited = self._left_visited.unsqueeze(-1).clone()
         position, velocity, at_goal = gym_step(
             self._state[:, 0], self._state[:, 1], action[:, 0], self._exact
         )
@@ -313,6 +319,7 @@ class MountainCarEnv(EnvBase):
         self._steps = self._steps + active
         self._terminated = self._terminated | (active & at_goal)
         self._truncated = self._truncated | (active & (self._steps >= MAX_STEPS))
+        self._left_visited = self._left_visited | (active & (position <= LEFT_GOAL_POSITION))
         out = self._done_td(self._state.to(torch.float32))
         if self._reward_fn is None:
             reward = torch.zeros(*self.batch_size, 1, dtype=torch.float32, device=self.device)
@@ -320,8 +327,9 @@ class MountainCarEnv(EnvBase):
             transition = TensorDict(
                 {
                     "observation": observation,
+                    "left_visited": left_visited,
                     "action": action,
-                    "next": {"observation": out["observation"], "terminated": out["terminated"]},
+                    "next": out.select("observation", "left_visited", "terminated"),
                 },
                 batch_size=self.batch_size,
             )

@@ -333,7 +333,8 @@ class PolicyPopulation(TensorDictModuleBase):
         """
         if action.shape[-1] != self.policy_spec.action_dim:
             raise ValueError(
-                f"action's last dim must be {self.policy_spec.action_dim}, got {list(action.shape)}."
+                f"action's last dim must be {self.policy_spec.action_dim}, "
+                f"got {list(action.shape)}."
             )
         return self.distribution(observation).log_prob(action.to(self.params.dtype))
 
