@@ -72,10 +72,10 @@ def test_same_seed_bit_identical_other_seed_differs(tmp_path):
 def test_store_reloads_exactly(tmp_path):
     pop = population("reacher", 3)
     store = collect("reacher", pop, tmp_path, trajectories_per_policy=2)
-    loaded = TrajectoryStore.load(tmp_path, batch_size=4)
+    loaded = TrajectoryStore.load(tmp_path)
     assert loaded.complete and loaded.meta == store.meta
     assert (loaded.trajectories() == store.trajectories()).all()
-    sample = loaded.buffer.sample()
+    sample = loaded.buffer.sample(4)
     assert sample.batch_size == (4, 50)
 
 

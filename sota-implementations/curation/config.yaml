@@ -18,13 +18,13 @@ opc:                         # occupancy_uniqueness (eq. 5, App. B)
   num_components: 3
   covariance_type: full
   backend: torch
-  reference: 1000            # size of the reference subset of d_Psi (App. B.3)
+  reference: 256             # size of the reference subset of d_Psi (App. B.3)
   num_particles: 128
   stride_per_env: {mountain_car: 10, reacher: 1, hopper: 2}   # temporal downsampling
 
 apc:                         # action_novelty (eq. 3)
   num_states: 100
-  k: 10
+  k: 15                      # k_n nearest policies
 
 paths:
   work_dir: runs/curation    # trajectory stores and scores (large, resumable), from the launch dir

@@ -5,9 +5,11 @@
   reference mixture (App. B.3);
 * :func:`action_novelty`: the APC baseline, mean distance to the ``k_n`` nearest
   policies in action space (eq. 3);
-* :func:`select_top`: the curated dataset, the top 5 % by default.
+* :func:`select_top`: the curated dataset, the top 5 % by default, persisted as a
+  :class:`CuratedDataset`.
 """
 
+from torchrl_opc.curation.dataset import CuratedDataset
 from torchrl_opc.curation.gmm import fit_gmms, gmm_log_prob, gmm_sample
 from torchrl_opc.curation.novelty import (
     DEFAULT_NUM_NEIGHBORS,
@@ -23,6 +25,7 @@ from torchrl_opc.curation.uniqueness import (
 )
 
 __all__ = [
+    "CuratedDataset",
     "DEFAULT_NUM_NEIGHBORS",
     "DEFAULT_REFERENCE_SIZE",
     "action_novelty",

@@ -212,11 +212,11 @@ def gmm_sample(
 # ------------------------------------------------------- densities as one matrix product
 
 
-def quadratic_features(x: torch.Tensor, full: bool) -> torch.Tensor:
+def _quadratic_features(x: torch.Tensor, full: bool) -> torch.Tensor:
     """``[1, x, x_i x_j (i <= j)]`` (full) or ``[1, x, x^2]`` (diag) of ``x [..., d]``.
 
     A Gaussian log density is linear in these features (coefficients from
-    :func:`log_density_coefficients`), so the log densities of many components
+    :func:`_log_density_coefficients`), so the log densities of many components
     at many points are one matrix product, and their sufficient statistics too.
     """
     if full:  # row by row, in torch.triu_indices order (3x faster than gathering)
@@ -226,8 +226,8 @@ def quadratic_features(x: torch.Tensor, full: bool) -> torch.Tensor:
     return torch.cat([torch.ones_like(x[..., :1]), x, *quad], -1)
 
 
-def log_density_coefficients(weights, means, prec) -> torch.Tensor:
-    """Coefficients ``[..., F, K]``: ``quadratic_features(x) @ C = log w_k + log N(x | k)``."""
+def _log_density_coefficients(weights, means, prec) -> torch.Tensor:
+    """Coefficients ``[..., F, K]``: ``_quadratic_features(x) @ C = log w_k + log N(x | k)``."""
     d = means.shape[-1]
     if prec.ndim == means.ndim + 1:  # full: precision P P^T
         precision = prec @ prec.mT  # [..., K, d, d]
@@ -334,7 +334,7 @@ def _em_batch(
     n = w.sum(-1)
     centre = (w.unsqueeze(-1) * x).sum(1) / n.unsqueeze(-1)
     x = (x - centre.unsqueeze(1)) * w.unsqueeze(-1)
-    phi = quadratic_features(x, full) * w.unsqueeze(-1)  # [B, L, F], padding rows zero
+    phi = _quadratic_features(x, full) * w.unsqueeze(-1)  # [B, L, F], padding rows zero
     total = phi.sum(1)
     resp = _kmeans_responsibilities(x, w, k, generator)
     params = _m_step(resp.mT @ phi, total, d, reg_covar, full)
@@ -343,7 +343,7 @@ def _em_batch(
     finished = torch.zeros(x.shape[0], dtype=torch.bool)
     lower = torch.full((x.shape[0],), -math.inf, dtype=x.dtype)
     for _ in range(max_iter):
-        joint = phi @ log_density_coefficients(*params)  # [b, L, K]
+        joint = phi @ _log_density_coefficients(*params)  # [b, L, K]
         norm = joint.logsumexp(-1, keepdim=True)
         # padding rows have zero features: they add nothing. Clamping at e^-60 changes
         # nothing measurable and avoids exp's slow path on very negative inputs

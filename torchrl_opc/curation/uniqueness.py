@@ -22,11 +22,11 @@ from torchrl_opc.curation.gmm import (
     _check_positive_int,
     _check_seed,
     _child_seed,
+    _log_density_coefficients,
+    _quadratic_features,
     fit_gmms,
     gmm_log_prob,
     gmm_sample,
-    log_density_coefficients,
-    quadratic_features,
 )
 
 __all__ = ["DEFAULT_REFERENCE_SIZE", "occupancy_uniqueness", "uniqueness_from_gmms"]
@@ -168,7 +168,7 @@ def uniqueness_from_gmms(
     weights, means, prec = (gmms[key][ref] for key in ("weights", "means", "precisions_cholesky"))
     centre = (weights.unsqueeze(-1) * means).sum(1).mean(0)
     full = covariance_type == "full"
-    coef = log_density_coefficients(weights, means - centre, prec)  # [R, F, K]
+    coef = _log_density_coefficients(weights, means - centre, prec)  # [R, F, K]
     k = coef.shape[-1]
     coef = coef.permute(1, 0, 2).reshape(coef.shape[1], num_ref * k)
     own_count = torch.where(position >= 0, num_ref, num_ref + 1 if include_self else num_ref)
@@ -186,7 +186,7 @@ def uniqueness_from_gmms(
         entropy[idx] = -gmm_log_prob(sub, cheap).mean(-1)
         particles = gmm_sample(sub, num_particles, generator=gen)  # [B, N, d]
         log_own = gmm_log_prob(sub, particles)  # [B, N]
-        phi = quadratic_features(particles - centre, full).flatten(0, 1)
+        phi = _quadratic_features(particles - centre, full).flatten(0, 1)
         log_ref = torch.mm(phi, coef, out=buffer[: len(phi)])  # one buffer for all chunks
         log_ref = log_ref.view(len(idx), num_particles, num_ref * k)  # [B, N, R * K]
         # a reference policy's own components are left out here and enter as log_own below

@@ -52,7 +52,7 @@ class TrajectoryStore:
     Args:
         path: the store's directory.
         meta: what was collected (env, task, counts, seed, ...).
-        batch_size: default sample size of :attr:`buffer`.
+        batch_size: default sample size of :attr:`buffer` (``None``: pass it to ``sample``).
 
     Examples:
         >>> import tempfile, torch
@@ -73,7 +73,9 @@ class TrajectoryStore:
         3
     """
 
-    def __init__(self, path: str | os.PathLike, meta: dict[str, Any], batch_size: int = 1):
+    def __init__(
+        self, path: str | os.PathLike, meta: dict[str, Any], batch_size: int | None = None
+    ):
         self.path = Path(path)
         self.meta = meta
         capacity = meta["num_policies"] * meta["trajectories_per_policy"]
@@ -81,7 +83,7 @@ class TrajectoryStore:
         self.buffer = TensorDictReplayBuffer(storage=storage, batch_size=batch_size)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, batch_size: int = 1) -> TrajectoryStore:
+    def load(cls, path: str | os.PathLike, batch_size: int | None = None) -> TrajectoryStore:
         """Open the store in ``path`` (memory-mapped: nothing is read into RAM)."""
         path = Path(path)
         if not (path / META_FILE).is_file():
