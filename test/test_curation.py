@@ -8,6 +8,7 @@ from tensordict import TensorDict
 from threadpoolctl import threadpool_limits
 
 from torchrl_opc.curation import (
+    CuratedDataset,
     action_novelty,
     fit_gmms,
     gmm_log_prob,
@@ -492,3 +493,21 @@ def test_select_top_rejects_bad_input():
         select_top([1.0, 2.0])
     with pytest.raises(ValueError, match="score"):
         select_top(TensorDict({"kl": scores}, [10]))
+
+
+def test_curated_dataset_round_trip_and_bad_scores(tmp_path):
+    spec = PolicySpec.for_env("hopper")
+    pop = PolicyPopulation.uniform(spec, 30, generator=torch.Generator().manual_seed(0))
+    scores = torch.linspace(0, 1, 30).flip(0)
+    data = CuratedDataset.from_scores(pop, scores, select_top(scores, 0.1), name="OPC")
+    assert data.policy_ids.tolist() == [0, 1, 2]
+    data.save(tmp_path / "curated")
+    data.save(tmp_path / "curated")  # overwriting replaces the whole directory
+    loaded = CuratedDataset.load(tmp_path / "curated")
+    assert torch.equal(loaded.params, pop.params[:3]) and loaded.name == "OPC"
+    assert torch.equal(loaded.scores, scores[:3])
+    assert [p.name for p in tmp_path.iterdir()] == ["curated"]  # no temporary left behind
+    with pytest.raises(ValueError, match=r"\[30\]"):
+        CuratedDataset.from_scores(pop, scores[:5], [0], name="OPC")
+    with pytest.raises(ValueError, match="not a curated dataset"):
+        CuratedDataset.load(tmp_path)
