@@ -1,7 +1,7 @@
 """torchrl_opc: Occupancy-based Policy Compression, TorchRL-native."""
 
-from torchrl_opc.modules import PolicyMLP, PolicyPopulation, PolicySpec
+from torchrl_opc.modules import PolicyAutoencoder, PolicyMLP, PolicyPopulation, PolicySpec
 
 __version__ = "0.1.0"
 
-__all__ = ["PolicyMLP", "PolicyPopulation", "PolicySpec", "__version__"]
+__all__ = ["PolicyAutoencoder", "PolicyMLP", "PolicyPopulation", "PolicySpec", "__version__"]

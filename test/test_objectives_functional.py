@@ -1,0 +1,303 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_opc.objectives import (
+    effective_sample_size,
+    knn_indices,
+    knn_kl_divergence,
+    trajectory_log_weights,
+)
+
+# ---------------------------------------------------------------- references
+
+
+def brute_knn(x: np.ndarray, k: int) -> np.ndarray:
+    """Self first, then the k - 1 nearest other points, brute force in float64."""
+    x = np.asarray(x, dtype=np.float64)
+    out = []
+    for i in range(len(x)):
+        d = [float(np.sum((x[i] - x[j]) ** 2)) for j in range(len(x))]
+        others = sorted((j for j in range(len(x)) if j != i), key=lambda j: d[j])
+        out.append([i] + others[: k - 1])
+    return np.array(out, dtype=np.int64)
+
+
+def reference_kl(x: np.ndarray, log_w: np.ndarray, k: int) -> float:
+    """Eq. 1 literally: exponentiate, normalise, loop."""
+    n = len(x)
+    wbar = [math.exp(v) for v in log_w]
+    w = [v / sum(wbar) for v in wbar]
+    nbrs = brute_knn(x, k)
+    total = 0.0
+    for i in range(n):
+        total += math.log((k / n) / sum(w[j] for j in nbrs[i]))
+    return total / n
+
+
+def reference_log_weights(target: np.ndarray, behavior: np.ndarray) -> np.ndarray:
+    out = []
+    for j in range(target.shape[1]):
+        num = sum(math.exp(v) for v in target[:, j])
+        den = sum(math.exp(v) for v in behavior[:, j])
+        out.append(math.log(num) - math.log(den))
+    return np.array(out)
+
+
+def gen(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+# ---------------------------------------------------------------- knn_indices
+
+
+@pytest.mark.parametrize("n,d,k", [(30, 2, 1), (40, 3, 5), (25, 11, 25), (60, 1, 7)])
+def test_knn_indices_match_brute_force(n, d, k):
+    x = torch.randn(n, d, generator=gen(n + d + k), dtype=torch.float64)
+    idx = knn_indices(x, k)
+    assert idx.dtype == torch.int64 and idx.shape == (n, k)
+    np.testing.assert_array_equal(idx.numpy(), brute_knn(x.numpy(), k))
+
+
+def test_knn_indices_float32_uses_exact_float64_search():
+    x = (torch.randn(200, 11, generator=gen(1), dtype=torch.float64) * 50).float()
+    np.testing.assert_array_equal(knn_indices(x, 6).numpy(), brute_knn(x.double().numpy(), 6))
+
+
+def test_knn_indices_self_first_with_duplicates():
+    x = torch.zeros(6, 2)  # all at distance 0 of each other
+    idx = knn_indices(x, 3)
+    assert (idx[:, 0] == torch.arange(6)).all()
+    assert all(len(set(row)) == 3 for row in idx.tolist())
+
+
+@pytest.mark.parametrize(
+    "particles,k,exc,match",
+    [
+        ([[0.0, 1.0]], 1, TypeError, "particles"),
+        (torch.zeros(5), 1, ValueError, "particles"),
+        (torch.zeros(5, 2, dtype=torch.int64), 1, ValueError, "particles"),
+        (torch.tensor([[0.0], [float("nan")]]), 1, ValueError, "particles"),
+        (torch.zeros(5, 2), 0, ValueError, "k"),
+        (torch.zeros(5, 2), 6, ValueError, "k"),
+        (torch.zeros(5, 2), 2.0, TypeError, "k"),
+        (torch.zeros(5, 2), True, TypeError, "k"),
+    ],
+)
+def test_knn_indices_bad_input(particles, k, exc, match):
+    with pytest.raises(exc, match=match):
+        knn_indices(particles, k)
+
+
+# ---------------------------------------------------------------- knn_kl_divergence
+
+
+@pytest.mark.parametrize(
+    "seed,n,d,k", [(0, 20, 2, 3), (1, 35, 4, 1), (2, 50, 3, 10), (3, 15, 1, 15)]
+)
+def test_kl_matches_reference(seed, n, d, k):
+    x = torch.randn(n, d, generator=gen(seed), dtype=torch.float64)
+    log_w = torch.randn(n, generator=gen(seed + 100), dtype=torch.float64) * 2 + 3
+    got = knn_kl_divergence(x, log_w, k)
+    assert got.dtype == torch.float64 and got.shape == ()
+    assert got.item() == pytest.approx(reference_kl(x.numpy(), log_w.numpy(), k), rel=1e-10)
+    # float32 agrees to float32 precision
+    got32 = knn_kl_divergence(x.float(), log_w.float(), k)
+    assert got32.item() == pytest.approx(got.item(), abs=1e-5)
+
+
+def test_kl_reuses_neighbors():
+    x = torch.randn(40, 3, generator=gen(4), dtype=torch.float64)
+    nbrs = knn_indices(x, 6)
+    for step in range(3):
+        log_w = torch.randn(40, generator=gen(step), dtype=torch.float64)
+        a = knn_kl_divergence(None, log_w, neighbors=nbrs)
+        b = knn_kl_divergence(x, log_w, 6, nbrs)
+        c = knn_kl_divergence(x, log_w, 6)
+        assert a.item() == b.item() == c.item()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("lengths", [[10, 10, 10], [1, 7, 23, 4], [50]])
+@pytest.mark.parametrize("value", [0.0, -1234.5, 3000.0])
+def test_kl_exactly_zero_for_equal_weights(dtype, lengths, value):
+    lengths_t = torch.tensor(lengths)
+    n = int(lengths_t.sum())
+    x = torch.randn(n, 3, generator=gen(n), dtype=dtype)
+    traj_log_w = torch.full((len(lengths),), value, dtype=dtype)
+    log_w = traj_log_w.repeat_interleave(lengths_t)
+    for k in {1, min(5, n), n}:
+        assert knn_kl_divergence(x, log_w, k).item() == 0.0
+
+
+def test_kl_gradient_gradcheck_float64():
+    x = torch.randn(25, 2, generator=gen(5), dtype=torch.float64)
+    nbrs = knn_indices(x, 4)
+    log_w = torch.randn(25, generator=gen(6), dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda lw: knn_kl_divergence(None, lw, neighbors=nbrs), (log_w,)
+    )
+    loss = knn_kl_divergence(None, log_w, neighbors=nbrs)
+    (grad,) = torch.autograd.grad(loss, log_w)
+    assert torch.isfinite(grad).all()
+    # shift invariance: the gradient sums to zero
+    assert grad.sum().item() == pytest.approx(0.0, abs=1e-12)
+
+
+def test_kl_gradient_through_trajectory_weights():
+    lengths = torch.tensor([5, 12, 8])
+    x = torch.randn(int(lengths.sum()), 2, generator=gen(7), dtype=torch.float64)
+    nbrs = knn_indices(x, 3)
+    target = torch.randn(3, 3, generator=gen(8), dtype=torch.float64, requires_grad=True)
+    behavior = torch.randn(3, 3, generator=gen(9), dtype=torch.float64)
+
+    def loss(t):
+        lam = trajectory_log_weights(t, behavior).repeat_interleave(lengths)
+        return knn_kl_divergence(None, lam, neighbors=nbrs)
+
+    assert torch.autograd.gradcheck(loss, (target,))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_kl_finite_for_hopper_scale_log_likelihoods(dtype):
+    # 4 behaviour / 4 target policies, 6 trajectories of up to 1,000 steps:
+    # per-trajectory log-likelihoods in the thousands, differing by hundreds.
+    lengths = torch.tensor([1000, 400, 1000, 20, 700, 1000])
+    behavior = -3000.0 + 300 * torch.randn(4, 6, generator=gen(10), dtype=dtype)
+    target = (-3000.0 + 300 * torch.randn(4, 6, generator=gen(11), dtype=dtype)).requires_grad_()
+    lam = trajectory_log_weights(target, behavior)
+    assert torch.isfinite(lam).all() and lam.abs().max() > 100  # exp() would overflow/underflow
+    x = torch.randn(int(lengths.sum()), 11, generator=gen(12), dtype=dtype)
+    loss = knn_kl_divergence(x, lam.repeat_interleave(lengths), 10)
+    assert torch.isfinite(loss)
+    loss.backward()
+    assert torch.isfinite(target.grad).all()
+    ess = effective_sample_size(lam)
+    assert torch.isfinite(ess) and 1.0 - 1e-5 <= ess.item() <= 6.0 + 1e-5
+
+
+def test_kl_zero_when_neighbourhoods_cover_everything():
+    # k = N: every neighbourhood holds all the mass, whatever the weights
+    x = torch.randn(30, 2, generator=gen(13), dtype=torch.float64)
+    log_w = torch.full((30,), -1e4, dtype=torch.float64)
+    log_w[0] = 0.0
+    nbrs = knn_indices(x, 30)  # every neighbourhood is everything
+    assert knn_kl_divergence(None, log_w, neighbors=nbrs).item() == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "args,kwargs,exc,match",
+    [
+        ((torch.zeros(4, 2), [0.0] * 4, 2), {}, TypeError, "log_weights"),
+        ((torch.zeros(4, 2), torch.zeros(4, 1), 2), {}, ValueError, "log_weights"),
+        ((torch.zeros(4, 2), torch.zeros(5), 2), {}, ValueError, "particles"),
+        ((None, torch.zeros(4), 2), {}, ValueError, "particles"),
+        ((torch.zeros(4, 2), torch.zeros(4)), {}, ValueError, "k"),
+        ((None, torch.zeros(4)), {"neighbors": [[0]] * 4}, TypeError, "neighbors"),
+        (
+            (None, torch.zeros(4)),
+            {"neighbors": torch.zeros(3, 2, dtype=torch.int64)},
+            ValueError,
+            "neighbors",
+        ),
+        ((None, torch.zeros(4)), {"neighbors": torch.zeros(4, 2)}, ValueError, "neighbors"),
+        (
+            (None, torch.zeros(4), 3),
+            {"neighbors": torch.zeros(4, 2, dtype=torch.int64)},
+            ValueError,
+            "neighbors",
+        ),
+        (
+            (None, torch.zeros(4)),
+            {"neighbors": torch.full((4, 2), 4, dtype=torch.int64)},
+            ValueError,
+            "neighbors",
+        ),
+    ],
+)
+def test_kl_bad_input(args, kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        knn_kl_divergence(*args, **kwargs)
+
+
+# ---------------------------------------------------------------- trajectory_log_weights
+
+
+@pytest.mark.parametrize("p_target,p_behavior,n", [(3, 3, 5), (1, 4, 7), (6, 2, 1)])
+def test_trajectory_log_weights_match_direct(p_target, p_behavior, n):
+    target = torch.randn(p_target, n, generator=gen(p_target), dtype=torch.float64) * 10 - 20
+    behavior = (
+        torch.randn(p_behavior, n, generator=gen(p_behavior + 50), dtype=torch.float64) * 10 - 20
+    )
+    got = trajectory_log_weights(target, behavior)
+    assert got.shape == (n,) and got.dtype == torch.float64
+    np.testing.assert_allclose(
+        got.numpy(), reference_log_weights(target.numpy(), behavior.numpy()), rtol=1e-12, atol=1e-12
+    )
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_trajectory_log_weights_huge_values(dtype):
+    target = torch.tensor([[-5000.0, -1e5, 8000.0], [-5002.0, -1.1e5, 7990.0]], dtype=dtype)
+    behavior = torch.tensor([[-5001.0, -1e5, 8000.0], [-5003.0, -1e5, 8010.0]], dtype=dtype)
+    got = trajectory_log_weights(target, behavior)
+    assert torch.isfinite(got).all()
+    # shifts cancel: lambda_j equals the direct formula on values offset by the column max
+    shift_t = target.double() - target.double().amax(0)
+    shift_b = behavior.double() - behavior.double().amax(0)
+    expected = reference_log_weights(shift_t.numpy(), shift_b.numpy())
+    expected += (target.double().amax(0) - behavior.double().amax(0)).numpy()
+    # up to rounding of the inputs' magnitude (1e5) in dtype
+    atol = 8 * torch.finfo(dtype).eps * 1.1e5
+    np.testing.assert_allclose(got.double().numpy(), expected, rtol=0, atol=atol)
+
+
+@pytest.mark.parametrize(
+    "target,behavior,exc,match",
+    [
+        ([[0.0]], torch.zeros(1, 1), TypeError, "log_prob_target"),
+        (torch.zeros(1, 1), [[0.0]], TypeError, "log_prob_behavior"),
+        (torch.zeros(3), torch.zeros(1, 3), ValueError, "log_prob_target"),
+        (torch.zeros(1, 3), torch.zeros(1, 3, dtype=torch.int64), ValueError, "log_prob_behavior"),
+        (torch.zeros(0, 3), torch.zeros(1, 3), ValueError, "log_prob_target"),
+        (torch.zeros(2, 3), torch.zeros(2, 4), ValueError, "same number of trajectories"),
+        (torch.zeros(2, 3), torch.zeros(2, 3, dtype=torch.float64), ValueError, "dtype"),
+    ],
+)
+def test_trajectory_log_weights_bad_input(target, behavior, exc, match):
+    with pytest.raises(exc, match=match):
+        trajectory_log_weights(target, behavior)
+
+
+# ---------------------------------------------------------------- effective_sample_size
+
+
+@pytest.mark.parametrize("n", [1, 7, 1000])
+def test_ess_equal_weights(n):
+    for value in (0.0, -3000.0, 5000.0):
+        ess = effective_sample_size(torch.full((n,), value, dtype=torch.float64))
+        assert ess.item() == pytest.approx(n, rel=1e-12)
+
+
+def test_ess_dominant_weight_and_batch():
+    log_w = torch.tensor([[0.0, -800.0, -900.0, -1000.0], [0.0, 0.0, 0.0, 0.0]])
+    ess = effective_sample_size(log_w)
+    assert ess.shape == (2,)
+    assert ess[0].item() == pytest.approx(1.0) and ess[1].item() == pytest.approx(4.0)
+
+
+def test_ess_matches_direct():
+    log_w = torch.randn(20, generator=gen(14), dtype=torch.float64)
+    w = torch.softmax(log_w, 0)
+    assert effective_sample_size(log_w).item() == pytest.approx(1 / (w**2).sum().item(), rel=1e-12)
+
+
+def test_ess_bad_input():
+    with pytest.raises(TypeError, match="log_weights"):
+        effective_sample_size([0.0])
+    with pytest.raises(ValueError, match="log_weights"):
+        effective_sample_size(torch.zeros(()))
+    with pytest.raises(ValueError, match="log_weights"):
+        effective_sample_size(torch.zeros(3, 0))

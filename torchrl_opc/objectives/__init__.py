@@ -1,0 +1,21 @@
+"""Objectives of latent behavior compression (Sec. 4 item 2): the eq. 1 k-NN KL estimator.
+
+* :func:`trajectory_log_weights`: log importance weights of trajectories (App. C);
+* :func:`knn_indices`: each particle's ``k`` nearest particles, itself included;
+* :func:`knn_kl_divergence`: the importance sampling k-NN estimator (eq. 1);
+* :func:`effective_sample_size`: ``1 / sum w^2``, a diagnostic of the weights.
+"""
+
+from torchrl_opc.objectives.functional import (
+    effective_sample_size,
+    knn_indices,
+    knn_kl_divergence,
+    trajectory_log_weights,
+)
+
+__all__ = [
+    "effective_sample_size",
+    "knn_indices",
+    "knn_kl_divergence",
+    "trajectory_log_weights",
+]

@@ -1,0 +1,311 @@
+"""Functional pieces of the OPC compression loss (Sec. 4 item 2, eq. 1, App. C).
+
+* :func:`trajectory_log_weights`: the unnormalised log importance weight of each
+  trajectory, ``lambda_j = LSE_i l'_{i,j} - LSE_i l_{i,j}`` (App. C);
+* :func:`knn_indices`: the ``k`` nearest particles of every particle, itself
+  included, found once with a k-d tree and reusable across gradient steps;
+* :func:`knn_kl_divergence`: the importance sampling k-NN estimator of
+  ``KL(f || f')`` (eq. 1, Ajgl & Simandl, 2011), differentiable in the log weights;
+* :func:`effective_sample_size`: ``1 / sum_j w_j^2`` of the self-normalised weights.
+
+Everything stays in log space until the very end (App. C), so per-trajectory
+log-likelihoods in the thousands (1,000-step Hopper trajectories) neither
+underflow nor overflow.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = [
+    "effective_sample_size",
+    "knn_indices",
+    "knn_kl_divergence",
+    "trajectory_log_weights",
+]
+
+
+def _check_float_tensor(name: str, value: object, ndim: int, shape_doc: str) -> torch.Tensor:
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}.")
+    if value.ndim != ndim or not value.is_floating_point():
+        raise ValueError(
+            f"{name} must be a float tensor {shape_doc}, got {value.dtype} {list(value.shape)}."
+        )
+    return value
+
+
+def _check_k(k: object, num_particles: int) -> int:
+    if isinstance(k, bool) or not isinstance(k, int):
+        raise TypeError(f"k must be an int, got {type(k).__name__}.")
+    if not 1 <= k <= num_particles:
+        raise ValueError(f"k must be in [1, {num_particles}] (the number of particles), got {k}.")
+    return k
+
+
+def trajectory_log_weights(
+    log_prob_target: torch.Tensor, log_prob_behavior: torch.Tensor
+) -> torch.Tensor:
+    """Unnormalised log importance weights of trajectories under two policy mixtures (App. C).
+
+    With ``l'_{i,j}`` the log-likelihood of trajectory ``tau_j`` under the ``i``-th
+    target (reconstructed) policy and ``l_{i,j}`` the one under the ``i``-th
+    behaviour (original) policy, each ``sum_t log pi(a_t^j | s_t^j)`` over the
+    valid steps of ``tau_j``, the log of the unnormalised weight
+    ``w_j = sum_i p(tau_j | theta'_i) / sum_i p(tau_j | theta_i)`` (Sec. 4 item 2) is
+
+    ``lambda_j = LSE_i(l'_{i,j}) - LSE_i(l_{i,j})``,
+
+    computed with :func:`torch.logsumexp`, never leaving log space. The dynamics
+    and initial-state terms cancel in the ratio. The sums (not means) over the
+    policies differ from the uniform-mixture density ratio by the constant
+    ``P / P'``, which self-normalisation removes.
+
+    Args:
+        log_prob_target: ``[P', N]`` log-likelihoods of the ``N`` trajectories
+            under the ``P'`` target policies.
+        log_prob_behavior: ``[P, N]`` log-likelihoods of the same trajectories
+            under the ``P`` behaviour policies.
+
+    Returns:
+        ``[N]`` log weights ``lambda_j``, differentiable in both inputs.
+
+    Raises:
+        TypeError: if an input is not a tensor.
+        ValueError: if an input is not a float ``[*, N]`` matrix with at least one
+            policy, or the two disagree on ``N``, dtype or device.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.objectives import trajectory_log_weights
+        >>> behavior = torch.tensor([[-1000.0, -2.0], [-1000.0, -2.0]])
+        >>> target = torch.tensor([[-999.0, -2.0], [-999.0, -2.0]])
+        >>> trajectory_log_weights(target, behavior)
+        tensor([1., 0.])
+    """
+    _check_float_tensor("log_prob_target", log_prob_target, 2, "[P', N]")
+    _check_float_tensor("log_prob_behavior", log_prob_behavior, 2, "[P, N]")
+    for name, value in (
+        ("log_prob_target", log_prob_target),
+        ("log_prob_behavior", log_prob_behavior),
+    ):
+        if value.shape[0] < 1:
+            raise ValueError(f"{name} must hold at least one policy, got {list(value.shape)}.")
+    if log_prob_target.shape[1] != log_prob_behavior.shape[1]:
+        raise ValueError(
+            "log_prob_target and log_prob_behavior must have the same number of trajectories N, "
+            f"got {list(log_prob_target.shape)} and {list(log_prob_behavior.shape)}."
+        )
+    if log_prob_target.dtype != log_prob_behavior.dtype:
+        raise ValueError(
+            "log_prob_target and log_prob_behavior must have the same dtype, "
+            f"got {log_prob_target.dtype} and {log_prob_behavior.dtype}."
+        )
+    if log_prob_target.device != log_prob_behavior.device:
+        raise ValueError(
+            "log_prob_target and log_prob_behavior must be on the same device, "
+            f"got {log_prob_target.device} and {log_prob_behavior.device}."
+        )
+    return torch.logsumexp(log_prob_target, dim=0) - torch.logsumexp(log_prob_behavior, dim=0)
+
+
+def knn_indices(particles: torch.Tensor, k: int, *, workers: int = -1) -> torch.Tensor:
+    """The ``k`` nearest particles of every particle, the particle itself included.
+
+    This is the neighbour set ``N_i^k`` of eq. 1 under MEPOL's convention (Mutti
+    et al., 2021): ``x_i`` is its own first neighbour, followed by its ``k - 1``
+    nearest other particles in increasing Euclidean distance. The search runs
+    once, in float64, with :class:`scipy.spatial.cKDTree` (exact; float32
+    :func:`torch.cdist` can be off by several hundredths), and the result can be
+    reused by :func:`knn_kl_divergence` for every gradient step on the same
+    particles. The particles carry no gradient through the neighbour choice.
+
+    Args:
+        particles: ``[N, d]`` float particles (e.g. the states of all trajectories,
+            flattened over time).
+        k: neighbours per particle, itself included (``1 <= k <= N``).
+        workers: parallel workers of the tree query (``-1``: all cores).
+
+    Returns:
+        ``[N, k]`` int64 indices on ``particles.device``; row ``i`` starts with ``i``.
+
+    Raises:
+        TypeError: if ``particles`` is not a tensor or ``k`` / ``workers`` not an int.
+        ValueError: if ``particles`` is not a finite float ``[N, d]`` matrix or ``k``
+            is out of range.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.objectives import knn_indices
+        >>> knn_indices(torch.tensor([[0.0], [1.0], [3.0], [3.5]]), k=2).tolist()
+        [[0, 1], [1, 0], [2, 3], [3, 2]]
+    """
+    from scipy.spatial import cKDTree
+
+    _check_float_tensor("particles", particles, 2, "[N, d]")
+    if particles.shape[0] < 1 or particles.shape[1] < 1:
+        raise ValueError(
+            f"particles must have shape [N, d] with N, d >= 1, got {list(particles.shape)}."
+        )
+    if not torch.isfinite(particles).all():
+        raise ValueError("particles must be finite.")
+    num = particles.shape[0]
+    _check_k(k, num)
+    if isinstance(workers, bool) or not isinstance(workers, int):
+        raise TypeError(f"workers must be an int, got {type(workers).__name__}.")
+    data = particles.detach().cpu().to(torch.float64).numpy()
+    _, idx = cKDTree(data).query(data, k=k, workers=workers)
+    idx = np.asarray(idx, dtype=np.int64).reshape(num, k)
+    # Exact duplicates tie with x_i at distance 0 and may push it out of its own row:
+    # make x_i the first neighbour in every row (dropping the farthest one if absent).
+    rows = np.arange(num, dtype=np.int64)[:, None]
+    is_self = idx == rows
+    missing = ~is_self.any(axis=1)
+    idx[missing, -1] = rows[missing, 0]
+    is_self = idx == rows
+    order = np.argsort(~is_self, axis=1, kind="stable")
+    idx = np.take_along_axis(idx, order, axis=1)
+    return torch.from_numpy(idx).to(particles.device)
+
+
+def knn_kl_divergence(
+    particles: torch.Tensor | None,
+    log_weights: torch.Tensor,
+    k: int | None = None,
+    neighbors: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Importance sampling k-NN estimator of ``KL(f || f')`` (eq. 1, Ajgl & Simandl, 2011).
+
+    For ``N`` particles ``x_i ~ f`` with self-normalised importance weights
+    ``w_j = (f'(x_j) / f(x_j)) / sum_n (f'(x_n) / f(x_n))``,
+
+    ``D = 1/N sum_i ln[(k / N) / sum_{j in N_i^k} w_j]``,
+
+    where ``N_i^k`` holds the ``k`` nearest particles of ``x_i``, ``x_i`` itself
+    included (:func:`knn_indices`). The weights are normalised over the particles
+    inside, in log space: ``D = ln k - ln N - mean_i LSE_{j in N_i^k}(lambda_j) +
+    LSE_n(lambda_n)``, so ``log_weights`` may be unnormalised and huge. Each
+    particle carries the log weight of the trajectory that produced it (Sec. 4
+    item 2), e.g. ``trajectory_log_weights(...).repeat_interleave(lengths)``;
+    with all weights equal the estimate is exactly 0, whatever the trajectory
+    lengths. The result is differentiable in ``log_weights`` (the neighbours are
+    fixed).
+
+    Args:
+        particles: ``[N, d]`` particles, used to find the neighbours when
+            ``neighbors`` is not given; may be ``None`` otherwise.
+        log_weights: ``[N]`` unnormalised log importance weights, one per particle.
+        k: neighbours per particle, itself included; inferred from ``neighbors``
+            when omitted, and required without it.
+        neighbors: ``[N, k]`` int64 indices from :func:`knn_indices`, computed once
+            and reused across steps.
+
+    Returns:
+        A scalar tensor, the estimate of ``KL(f || f')``, in the dtype of
+        ``log_weights``.
+
+    Raises:
+        TypeError: if an argument has the wrong type.
+        ValueError: if the shapes disagree or neither ``particles`` nor
+            ``neighbors`` is given.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.objectives import knn_indices, knn_kl_divergence
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> states = torch.randn(50, 2, generator=gen)  # 2 trajectories: 20 + 30 steps
+        >>> lengths = torch.tensor([20, 30])
+        >>> nbrs = knn_indices(states, k=5)
+        >>> equal = torch.zeros(2).repeat_interleave(lengths)
+        >>> knn_kl_divergence(states, equal, neighbors=nbrs).item()
+        0.0
+        >>> lam = torch.tensor([0.0, 1.0], requires_grad=True)
+        >>> loss = knn_kl_divergence(None, lam.repeat_interleave(lengths), neighbors=nbrs)
+        >>> loss.backward()
+        >>> bool(loss > 0), lam.grad.shape
+        (True, torch.Size([2]))
+    """
+    if not isinstance(log_weights, torch.Tensor):
+        raise TypeError(f"log_weights must be a torch.Tensor, got {type(log_weights).__name__}.")
+    if log_weights.ndim != 1 or not log_weights.is_floating_point() or not len(log_weights):
+        raise ValueError(
+            f"log_weights must be a float tensor [N] with N >= 1, "
+            f"got {log_weights.dtype} {list(log_weights.shape)}."
+        )
+    num = log_weights.shape[0]
+    if particles is not None:
+        _check_float_tensor("particles", particles, 2, "[N, d]")
+        if particles.shape[0] != num:
+            raise ValueError(
+                f"particles must have one row per log weight ({num}), got {list(particles.shape)}."
+            )
+    if neighbors is None:
+        if particles is None:
+            raise ValueError("particles must be given when neighbors is None.")
+        if k is None:
+            raise ValueError("k must be given when neighbors is None.")
+        neighbors = knn_indices(particles, k)
+    else:
+        if not isinstance(neighbors, torch.Tensor):
+            raise TypeError(f"neighbors must be a torch.Tensor, got {type(neighbors).__name__}.")
+        if neighbors.ndim != 2 or neighbors.shape[0] != num or neighbors.dtype != torch.int64:
+            raise ValueError(
+                f"neighbors must be an int64 tensor [{num}, k], "
+                f"got {neighbors.dtype} {list(neighbors.shape)}."
+            )
+        if k is None:
+            k = neighbors.shape[1]
+        _check_k(k, num)
+        if neighbors.shape[1] != k:
+            raise ValueError(f"neighbors must have k = {k} columns, got {neighbors.shape[1]}.")
+        if neighbors.numel() and (neighbors.min() < 0 or neighbors.max() >= num):
+            raise ValueError(f"neighbors must hold indices in [0, {num}).")
+        neighbors = neighbors.to(log_weights.device)
+    # Shifting by the (detached) maximum changes nothing mathematically and makes equal
+    # weights exactly zero, so both log-sum-exps below are exactly ln k and ln N.
+    shifted = log_weights - log_weights.detach().max()
+    log_norm = torch.logsumexp(shifted, dim=0)  # ln sum_n wbar_n
+    log_mass = torch.logsumexp(shifted[neighbors], dim=1)  # ln sum_{j in N_i^k} wbar_j
+    log_k = torch.tensor(float(k), dtype=shifted.dtype, device=shifted.device).log()
+    log_n = torch.tensor(float(num), dtype=shifted.dtype, device=shifted.device).log()
+    return (log_k - log_mass).mean() - (log_n - log_norm)
+
+
+def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
+    """Effective sample size ``1 / sum_j w_j^2`` of self-normalised importance weights.
+
+    With ``w = softmax(log_weights)`` it is computed in log space as
+    ``exp(2 LSE(lambda) - LSE(2 lambda))``: ``N`` for equal weights, ``1`` when one
+    weight dominates. A diagnostic of how far the target mixture has drifted from
+    the behaviour one (MEPOL stops reusing a batch when it drops too low).
+
+    Args:
+        log_weights: ``[..., N]`` unnormalised log weights, normalised over the
+            last dimension.
+
+    Returns:
+        ``[...]`` effective sample sizes, in ``[1, N]``.
+
+    Raises:
+        TypeError: if ``log_weights`` is not a tensor.
+        ValueError: if ``log_weights`` is not a float tensor with a non-empty last
+            dimension.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.objectives import effective_sample_size
+        >>> effective_sample_size(torch.zeros(4)).item()
+        4.0
+        >>> effective_sample_size(torch.tensor([0.0, -1000.0, -1000.0])).item()
+        1.0
+    """
+    if not isinstance(log_weights, torch.Tensor):
+        raise TypeError(f"log_weights must be a torch.Tensor, got {type(log_weights).__name__}.")
+    if log_weights.ndim < 1 or not log_weights.is_floating_point() or not log_weights.shape[-1]:
+        raise ValueError(
+            f"log_weights must be a float tensor [..., N] with N >= 1, "
+            f"got {log_weights.dtype} {list(log_weights.shape)}."
+        )
+    shifted = log_weights - log_weights.detach().amax(dim=-1, keepdim=True)
+    return torch.exp(2 * torch.logsumexp(shifted, dim=-1) - torch.logsumexp(2 * shifted, dim=-1))
