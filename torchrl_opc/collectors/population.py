@@ -282,8 +282,8 @@ class PolicyPopulationCollector(BaseCollector):
 
     def collect(self) -> TrajectoryStore:
         """Run the collection to the end (resuming if interrupted) and return the store."""
-        for _ in self:
-            pass
+        for _ in self:  # each chunk is written to the store as soon as it is collected
+            continue
         return self.store
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:

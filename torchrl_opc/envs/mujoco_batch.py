@@ -11,6 +11,7 @@ episode terminates.
 
 from __future__ import annotations
 
+import abc
 import os
 from collections.abc import Callable
 from typing import ClassVar
@@ -182,10 +183,12 @@ class BatchedMujocoEnv(EnvBase):
         self._make_specs()
 
     # ----------------------------------------------------------------- subclass hooks
+    @abc.abstractmethod
     def _initial_state(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Draw ``n`` gymnasium initial states ``(qpos [n, nq], qvel [n, nv])``, float64."""
         raise NotImplementedError
 
+    @abc.abstractmethod
     def _observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         """Gymnasium's observation ``[N, obs_dim]`` (float64) of the states."""
         raise NotImplementedError
