@@ -3,7 +3,9 @@
 * :func:`trajectory_log_weights`: log importance weights of trajectories (App. C);
 * :func:`knn_indices`: each particle's ``k`` nearest particles, itself included;
 * :func:`knn_kl_divergence`: the importance sampling k-NN estimator (eq. 1);
-* :func:`effective_sample_size`: ``1 / sum w^2``, a diagnostic of the weights.
+* :func:`effective_sample_size`: ``1 / sum w^2``, a diagnostic of the weights;
+* :class:`OccupancyKLLoss`: OPC's TorchRL loss ``KL(d_psi || d_psi_hat)`` (eq. 1, Alg. 1);
+* :class:`ActionKLLoss`: APC's baseline loss ``E[KL(pi_theta || pi_theta_hat)]``.
 """
 
 from torchrl_opc.objectives.functional import (
@@ -12,8 +14,11 @@ from torchrl_opc.objectives.functional import (
     knn_kl_divergence,
     trajectory_log_weights,
 )
+from torchrl_opc.objectives.occupancy_kl import ActionKLLoss, OccupancyKLLoss
 
 __all__ = [
+    "ActionKLLoss",
+    "OccupancyKLLoss",
     "effective_sample_size",
     "knn_indices",
     "knn_kl_divergence",

@@ -1,0 +1,224 @@
+"""Tests of the TorchRL losses :class:`OccupancyKLLoss` and :class:`ActionKLLoss`."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_opc.modules import PolicyPopulation, PolicySpec
+from torchrl_opc.modules.autoencoder import PolicyAutoencoder
+from torchrl_opc.objectives import (
+    ActionKLLoss,
+    OccupancyKLLoss,
+    knn_indices,
+    knn_kl_divergence,
+    trajectory_log_weights,
+)
+
+SPEC = PolicySpec(obs_low=(-1.0, -1.0, -1.0), obs_high=(1.0, 1.0, 1.0), action_dim=2, hidden=(8,))
+
+
+class Identity(nn.Module):
+    """A perfect "autoencoder": returns the parameters unchanged (and owns a parameter)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scale = nn.Parameter(torch.ones(()))
+
+    def forward(self, params: torch.Tensor) -> torch.Tensor:
+        return params * self.scale
+
+
+def make_batch(
+    spec: PolicySpec = SPEC,
+    num_policies: int = 3,
+    num_traj: int = 2,
+    horizon: int = 12,
+    seed: int = 0,
+    low: float = -1.0,
+    high: float = 1.0,
+) -> TensorDict:
+    """Deterministic rollouts-like data: actions are the policies' mean actions, padded."""
+    gen = torch.Generator().manual_seed(seed)
+    params = torch.empty(num_policies, spec.num_params).uniform_(low, high, generator=gen)
+    obs_low, obs_high = torch.tensor(spec.obs_low), torch.tensor(spec.obs_high)
+    obs = obs_low + (obs_high - obs_low) * torch.rand(
+        num_policies, num_traj, horizon, spec.obs_dim, generator=gen
+    )
+    pop = PolicyPopulation(spec, params)
+    with torch.no_grad():
+        action = pop.mean_action(obs.reshape(num_policies, -1, spec.obs_dim))
+    action = action.reshape(num_policies, num_traj, horizon, spec.action_dim)
+    lengths = torch.randint(horizon // 2, horizon + 1, (num_policies, num_traj), generator=gen)
+    mask = torch.arange(horizon) < lengths[..., None]
+    obs = torch.where(mask[..., None], obs, torch.full_like(obs, float("nan")))  # junk padding
+    return TensorDict(
+        params=params, observation=obs, action=action, mask=mask, batch_size=[num_policies]
+    )
+
+
+def direct_occupancy_kl(
+    autoencoder: nn.Module, spec: PolicySpec, td: TensorDict, k: int
+) -> torch.Tensor:
+    """Eq. 1 computed trajectory by trajectory with the functional core."""
+    params, obs, action, mask = td["params"], td["observation"], td["action"], td["mask"]
+    recon = autoencoder(params)
+    num_policies, num_traj = obs.shape[:2]
+    log_p, log_q, states, lengths = [], [], [], []
+    for p in range(num_policies):
+        for j in range(num_traj):
+            s, a = obs[p, j][mask[p, j]], action[p, j][mask[p, j]]
+            log_p.append(PolicyPopulation(spec, params).log_prob(s, a).sum(-1))
+            log_q.append(PolicyPopulation(spec, recon).log_prob(s, a).sum(-1))
+            states.append(s)
+            lengths.append(len(s))
+    lam = trajectory_log_weights(torch.stack(log_q, 1), torch.stack(log_p, 1).detach())
+    particles = torch.cat(states)
+    lam = lam.repeat_interleave(torch.tensor(lengths))
+    return knn_kl_divergence(particles, lam, k=k)
+
+
+def test_set_keys_renamed_and_unknown() -> None:
+    td = make_batch()
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    loss_fn = OccupancyKLLoss(ae, SPEC, k=5)
+    expected = loss_fn(td)["loss_occupancy_kl"]
+    renamed = td.rename_key_("observation", "state").rename_key_("mask", ("collector", "valid"))
+    loss_fn.set_keys(observation="state", mask=("collector", "valid"))
+    assert loss_fn.tensor_keys.observation == "state"
+    torch.testing.assert_close(loss_fn(renamed)["loss_occupancy_kl"], expected)
+    with pytest.raises(ValueError, match="not an accepted"):
+        loss_fn.set_keys(obs="state")
+    action_loss = ActionKLLoss(ae, SPEC)
+    action_loss.set_keys(params="theta")
+    out = action_loss(TensorDict(theta=td["params"], observation=torch.zeros(3, 4, 3)))
+    assert out["loss_action_kl"].ndim == 0
+    with pytest.raises(ValueError, match="not an accepted"):
+        action_loss.set_keys(action="a")
+
+
+def test_perfect_reconstruction_gives_zero() -> None:
+    td = make_batch()
+    out = OccupancyKLLoss(Identity(), SPEC, k=5)(td)
+    assert out["loss_occupancy_kl"].item() == 0.0
+    assert out["effective_sample_size"].item() == pytest.approx(td["mask"].numel() / 12)
+    assert out["num_particles"].item() == int(td["mask"].sum())
+    obs = td["observation"].nan_to_num(0.0).flatten(1, 2)
+    action_out = ActionKLLoss(Identity(), SPEC)(TensorDict(params=td["params"], observation=obs))
+    assert action_out["loss_action_kl"].item() == 0.0
+
+
+def test_matches_direct_computation() -> None:
+    torch.manual_seed(0)
+    td = make_batch(num_policies=3, num_traj=2, horizon=15)
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    out = OccupancyKLLoss(ae, SPEC, k=7)(td)
+    torch.testing.assert_close(out["loss_occupancy_kl"], direct_occupancy_kl(ae, SPEC, td, 7))
+    assert out["loss_occupancy_kl"].item() > 0
+    assert not out["effective_sample_size"].requires_grad
+
+
+def test_action_kl_matches_direct_computation() -> None:
+    torch.manual_seed(0)
+    td = make_batch()
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    obs = torch.rand(3, 5, 3) * 2 - 1
+    out = ActionKLLoss(ae, SPEC)(TensorDict(params=td["params"], observation=obs, batch_size=[3]))
+    recon = ae(td["params"])
+    expected = torch.stack(
+        [
+            torch.distributions.kl_divergence(
+                PolicyPopulation(SPEC, td["params"][i : i + 1]).distribution(obs[i]),
+                PolicyPopulation(SPEC, recon[i : i + 1]).distribution(obs[i]),
+            ).mean()
+            for i in range(3)
+        ]
+    ).mean()
+    torch.testing.assert_close(out["loss_action_kl"], expected)
+    shared = ActionKLLoss(ae, SPEC)(TensorDict(params=td["params"], observation=obs[0]))
+    expanded = TensorDict(params=td["params"], observation=obs[0].expand(3, 5, 3), batch_size=[3])
+    torch.testing.assert_close(
+        shared["loss_action_kl"], ActionKLLoss(ae, SPEC)(expanded)["loss_action_kl"]
+    )
+
+
+def test_precomputed_neighbors_same_loss() -> None:
+    td = make_batch()
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    loss_fn = OccupancyKLLoss(ae, SPEC, k=5)
+    computed = loss_fn(td)["loss_occupancy_kl"]
+    nbrs = loss_fn.neighbors(td)
+    assert nbrs.shape == (int(td["mask"].sum()), 5)
+    torch.testing.assert_close(nbrs, knn_indices(td["observation"][td["mask"]], 5))
+    td.set_non_tensor("knn_indices", nbrs)
+    torch.testing.assert_close(loss_fn(td)["loss_occupancy_kl"], computed)
+    flat = TensorDict(td.exclude("knn_indices").to_dict(), batch_size=[])
+    flat["knn_indices"] = nbrs  # a plain entry works when the input is unbatched
+    torch.testing.assert_close(loss_fn(flat)["loss_occupancy_kl"], computed)
+    with pytest.raises(ValueError, match="knn_indices"):
+        flat["knn_indices"] = nbrs[:, :3]
+        loss_fn(flat)
+
+
+def test_gradients_finite_hopper_magnitudes() -> None:
+    spec = PolicySpec.for_env("hopper")
+    assert spec.obs_dim == 11
+    td = make_batch(spec, num_policies=2, num_traj=1, horizon=1000, low=-2.5, high=2.5, seed=1)
+    torch.manual_seed(0)
+    ae = PolicyAutoencoder.from_dataset(td["params"], 2)
+    loss_fn = OccupancyKLLoss(ae, spec, k=30)
+    _ = td.set_non_tensor("knn_indices", loss_fn.neighbors(td))
+    out = loss_fn(td)
+    assert torch.isfinite(out["loss_occupancy_kl"])
+    out["loss_occupancy_kl"].backward()
+    grads = [p.grad for p in ae.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert any(g.abs().sum() > 0 for g in grads)
+    ae.zero_grad()
+    obs = td["observation"].nan_to_num(0.0)[:, 0, :50]
+    action_out = ActionKLLoss(ae, spec)(TensorDict(params=td["params"], observation=obs))
+    action_out["loss_action_kl"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in ae.parameters())
+
+
+def test_action_kl_adam_reduces_loss() -> None:
+    torch.manual_seed(0)
+    td = make_batch(num_policies=8)
+    ae = PolicyAutoencoder.from_dataset(td["params"], 2)
+    data = TensorDict(params=td["params"], observation=torch.rand(8, 32, 3) * 2 - 1, batch_size=[8])
+    loss_fn = ActionKLLoss(ae, SPEC)
+    opt = torch.optim.Adam(loss_fn.parameters(), lr=1e-2)
+    first = loss_fn(data)["loss_action_kl"].item()
+    for _ in range(40):
+        opt.zero_grad()
+        loss_fn(data)["loss_action_kl"].backward()
+        opt.step()
+    assert loss_fn(data)["loss_action_kl"].item() < 0.8 * first
+
+
+def test_bad_shapes_raise() -> None:
+    td = make_batch()
+    loss_fn = OccupancyKLLoss(PolicyAutoencoder(SPEC.num_params, 2), SPEC, k=5)
+    cases = {
+        "params": td["params"][:, :-1],
+        "observation": td["observation"][..., :2],
+        "action": td["action"][..., :1],
+        "mask": td["mask"].float(),
+    }
+    for key, bad in cases.items():
+        broken = td.clone()
+        broken.del_(key)
+        broken = TensorDict({**broken.to_dict(), key: bad}, batch_size=[])
+        with pytest.raises(ValueError, match=key):
+            loss_fn(broken)
+    with pytest.raises(KeyError, match="action"):
+        loss_fn(td.exclude("action"))
+    action_loss = ActionKLLoss(PolicyAutoencoder(SPEC.num_params, 2), SPEC)
+    with pytest.raises(ValueError, match="observation"):
+        action_loss(TensorDict(params=td["params"], observation=torch.zeros(3, 4, 2)))
+    with pytest.raises(ValueError, match="observation"):
+        action_loss(TensorDict(params=td["params"], observation=torch.zeros(2, 4, 3)))
+    with pytest.raises(ValueError, match="params"):
+        action_loss(TensorDict(params=td["params"][:, 1:], observation=torch.zeros(4, 3)))
