@@ -1,27 +1,10 @@
 """The paper's experiments run end to end on tiny configs (as TorchRL tests its sota scripts)."""
 
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def run_script(script: str, *overrides: str) -> str:
-    out = subprocess.run(
-        [sys.executable, str(ROOT / "sota-implementations" / script), *overrides],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert out.returncode == 0, out.stderr[-4000:]
-    return out.stdout
 
 
 @pytest.mark.parametrize("envs", ["[mountain_car]", "[reacher,hopper]"])
-def test_curation_tiny(tmp_path, envs):
+def test_curation_tiny(tmp_path, envs, run_python):
     overrides = [
         f"envs={envs}",
         "population.num_policies=200",
@@ -32,7 +15,7 @@ def test_curation_tiny(tmp_path, envs):
         f"paths.work_dir={tmp_path / 'work'}",
         f"paths.results_dir={tmp_path / 'results'}",
     ]
-    stdout = run_script("curation/curation.py", *overrides)
+    stdout = run_python("sota-implementations/curation/curation.py", *overrides)
     results = tmp_path / "results"
     table = (results / "q1_table.md").read_text()
     for env in envs.strip("[]").split(","):
@@ -41,5 +24,5 @@ def test_curation_tiny(tmp_path, envs):
     assert "OPC top-1% kept" in table
     assert "OPC scores (" in stdout and "APC scores (" in stdout
     # a rerun resumes from the cached store and scores instead of recomputing
-    again = run_script("curation/curation.py", *overrides)
+    again = run_python("sota-implementations/curation/curation.py", *overrides)
     assert "scores (" not in again

@@ -1,0 +1,21 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def run_python():
+    """Run a repository script (path relative to the repo root) as a user would; return stdout."""
+
+    def run(script: str, *args: str) -> str:
+        out = subprocess.run(
+            [sys.executable, str(ROOT / script), *args], capture_output=True, text=True, timeout=600
+        )
+        assert out.returncode == 0, out.stderr[-4000:]
+        return out.stdout
+
+    return run
