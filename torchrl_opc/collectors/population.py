@@ -19,6 +19,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
+from torchrl_opc._checks import check_positive_int
 from torchrl_opc.data.trajectory_store import TrajectoryStore
 from torchrl_opc.envs import check_env_name, check_task, make_env
 from torchrl_opc.modules.policy import PolicyPopulation
@@ -75,10 +76,10 @@ def rollout_population(
     td = env.reset()
     active = torch.arange(num_policies)
     acting = population
+    slots = torch.arange(num_slots)  # the slots of the acting policies
     dropped = DONE_KEYS if keep_reward else (*DONE_KEYS, ("next", "reward"))
     steps, alive = [], torch.ones(num_slots, dtype=torch.bool)
     for t in range(max_steps):
-        slots = (active[:, None] * per_policy + torch.arange(per_policy)).reshape(-1)
         action = action_spec.zero()
         with torch.no_grad():
             obs = td["observation"][slots].view(len(active), per_policy, -1)
@@ -94,6 +95,7 @@ def rollout_population(
         if still.sum() * 2 <= len(active):  # re-gather the acting policies when half have ended
             active = still.nonzero().squeeze(-1)
             acting = population[active]
+            slots = (active[:, None] * per_policy + torch.arange(per_policy)).reshape(-1)
         td = step_mdp(td, keep_other=False)
     data = torch.stack(steps, dim=1)
     data.masked_fill_(~data["mask"], 0)  # frozen steps after the end read as padding
@@ -172,14 +174,11 @@ class PolicyPopulationCollector(BaseCollector):
             raise TypeError(
                 f"population must be a PolicyPopulation, got {type(population).__name__}."
             )
-        for name, value in (
-            ("trajectories_per_policy", trajectories_per_policy),
-            ("downsample", downsample),
-            ("policies_per_chunk", 1 if policies_per_chunk is None else policies_per_chunk),
-        ):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}.")
-        if policies_per_chunk is None:
+        check_positive_int("trajectories_per_policy", trajectories_per_policy)
+        check_positive_int("downsample", downsample)
+        if policies_per_chunk is not None:
+            check_positive_int("policies_per_chunk", policies_per_chunk)
+        else:
             policies_per_chunk = max(1, 8192 // trajectories_per_policy)
         self.env_name = env_name
         self.task = task

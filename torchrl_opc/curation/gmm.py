@@ -34,6 +34,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_opc._checks import check_positive_int
+
 __all__ = ["fit_gmms", "gmm_log_prob", "gmm_sample"]
 
 Backend = Literal["torch", "sklearn"]
@@ -46,12 +48,6 @@ _EMPTY_PRIOR = 1e-10
 # Largest ridge tried when a covariance is not positive definite (x10 each try).
 _MAX_RIDGE_TRIES = 8
 _LLOYD_ITERATIONS = 10
-
-
-def _check_positive_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}.")
-    return value
 
 
 def _check_seed(seed: object) -> int:
@@ -194,7 +190,7 @@ def gmm_sample(
         torch.Size([4, 10, 2])
     """
     _check_gmms(gmms)
-    _check_positive_int("num_samples", num_samples)
+    check_positive_int("num_samples", num_samples)
     weights, means, prec = gmms["weights"], gmms["means"], gmms["precisions_cholesky"]
     num, k, d = means.shape
     offset = torch.rand(num, 1, generator=generator, dtype=weights.dtype)
@@ -546,10 +542,10 @@ def fit_gmms(
     mask = _check_states(states, mask)
     if not torch.isfinite(states[mask]).all():
         raise ValueError("states must be finite where mask is True.")
-    _check_positive_int("num_components", num_components)
-    _check_positive_int("max_iter", max_iter)
-    _check_positive_int("chunk_points", chunk_points)
-    _check_positive_int("n_jobs", n_jobs)
+    check_positive_int("num_components", num_components)
+    check_positive_int("max_iter", max_iter)
+    check_positive_int("chunk_points", chunk_points)
+    check_positive_int("n_jobs", n_jobs)
     _check_seed(seed)
     if covariance_type not in ("full", "diag"):
         raise ValueError(f"covariance_type must be 'full' or 'diag', got {covariance_type!r}.")

@@ -15,7 +15,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_opc.curation.gmm import _check_positive_int, _check_seed
+from torchrl_opc._checks import check_positive_int
+from torchrl_opc.curation.gmm import _check_seed
 from torchrl_opc.modules.policy import PolicyPopulation
 
 __all__ = ["DEFAULT_NUM_NEIGHBORS", "action_novelty", "knn_novelty", "sample_states"]
@@ -63,7 +64,7 @@ def knn_novelty(
         )
     if not torch.isfinite(features).all():
         raise ValueError("features must be finite.")
-    _check_positive_int("k", k)
+    check_positive_int("k", k)
     if k >= len(features):
         raise ValueError(f"k must be smaller than the {len(features)} policies, got {k}.")
     known = set(VALID_METRICS["brute"]) | set(VALID_METRICS["ball_tree"])
@@ -121,7 +122,7 @@ def action_novelty(
             f"states must have shape [B, {population.policy_spec.obs_dim}] with B >= 1, "
             f"got {list(states.shape)}."
         )
-    _check_positive_int("batch_size", batch_size)
+    check_positive_int("batch_size", batch_size)
     chunks = []
     with torch.no_grad():
         for start in range(0, len(population), batch_size):
@@ -164,7 +165,7 @@ def sample_states(
     """
     if not isinstance(trajectories, TensorDictBase):
         raise TypeError(f"trajectories must be a TensorDict, got {type(trajectories).__name__}.")
-    _check_positive_int("num_states", num_states)
+    check_positive_int("num_states", num_states)
     _check_seed(seed)
     obs, mask = trajectories.get(observation_key), trajectories.get(mask_key)
     if mask.dtype != torch.bool or mask.shape != obs.shape[:-1]:

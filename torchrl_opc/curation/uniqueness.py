@@ -15,11 +15,11 @@ import math
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_opc._checks import check_positive_int
 from torchrl_opc.curation.gmm import (
     Backend,
     CovarianceType,
     _check_gmms,
-    _check_positive_int,
     _check_seed,
     _child_seed,
     _log_density_coefficients,
@@ -152,9 +152,9 @@ def uniqueness_from_gmms(
         True
     """
     covariance_type = _check_gmms(gmms)
-    _check_positive_int("num_particles", num_particles)
-    _check_positive_int("entropy_particles", entropy_particles)
-    _check_positive_int("chunk_rows", chunk_rows)
+    check_positive_int("num_particles", num_particles)
+    check_positive_int("entropy_particles", entropy_particles)
+    check_positive_int("chunk_rows", chunk_rows)
     _check_seed(seed)
     if not isinstance(include_self, bool):
         raise TypeError(f"include_self must be a bool, got {type(include_self).__name__}.")
@@ -289,7 +289,7 @@ def occupancy_uniqueness(
             f"trajectories[{observation_key!r}] must be [M, n, T, d] and "
             f"trajectories[{mask_key!r}] [M, n, T], got {list(obs.shape)} and {list(mask.shape)}."
         )
-    _check_positive_int("stride", stride)
+    check_positive_int("stride", stride)
     gmms = fit_gmms(
         obs[:, :, ::stride],
         mask[:, :, ::stride],

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from torchrl.envs import EnvBase
 
+from torchrl_opc._checks import check_positive_int
 from torchrl_opc.envs.hopper import HopperEnv
 from torchrl_opc.envs.mountain_car import MountainCarEnv
 from torchrl_opc.envs.reacher import ReacherEnv
@@ -43,8 +44,7 @@ def make_env(
         torch.Size([8, 5, 1])
     """
     check_task(name, task)
-    if not isinstance(num_envs, int) or num_envs < 1:
-        raise ValueError(f"num_envs must be a positive int, got {num_envs!r}.")
+    check_positive_int("num_envs", num_envs)
     env = ENV_CLASSES[name](task, num_envs=num_envs)
     if seed is not None:
         env.set_seed(seed)

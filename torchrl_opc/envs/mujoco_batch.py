@@ -25,6 +25,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from torchrl_opc._checks import check_positive_int
+
 __all__ = ["BatchedMujocoEnv", "gymnasium_model"]
 
 RewardFn = Callable[[TensorDictBase], torch.Tensor]
@@ -153,8 +155,7 @@ class BatchedMujocoEnv(EnvBase):
                 f"Unknown {self.ENV_NAME} task {task!r}: expected None (reward-free) "
                 f"or one of {list(self.TASK_REWARDS)}."
             )
-        if not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}.")
+        check_positive_int("num_envs", num_envs)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task = task
         self.max_steps = self.MAX_STEPS

@@ -22,6 +22,8 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torch.distributions import Independent, Normal
 
+from torchrl_opc._checks import check_positive_int
+
 __all__ = ["PolicyMLP", "PolicyPopulation", "PolicySpec"]
 
 
@@ -239,8 +241,7 @@ class PolicyPopulation(TensorDictModuleBase):
             generator: random generator (same seed, same population).
             **kwargs: forwarded to the constructor.
         """
-        if not isinstance(num_policies, int) or num_policies < 1:
-            raise ValueError(f"num_policies must be a positive int, got {num_policies!r}.")
+        check_positive_int("num_policies", num_policies)
         if not high > low:
             raise ValueError(f"high must exceed low, got low={low}, high={high}.")
         params = torch.empty(num_policies, spec.num_params)

@@ -25,6 +25,7 @@ from torch import nn
 from torch.distributions import kl_divergence
 from torchrl.objectives import LossModule
 
+from torchrl_opc._checks import check_positive_int
 from torchrl_opc.modules.autoencoder import PolicyAutoencoder
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
 from torchrl_opc.objectives.functional import (
@@ -182,11 +183,9 @@ class OccupancyKLLoss(LossModule):
             raise TypeError(f"autoencoder must be an nn.Module, got {type(autoencoder).__name__}.")
         if not isinstance(policy_spec, PolicySpec):
             raise TypeError(f"policy_spec must be a PolicySpec, got {type(policy_spec).__name__}.")
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-            raise ValueError(f"k must be a positive int, got {k!r}.")
         self.autoencoder = autoencoder
         self.policy_spec = policy_spec
-        self.k = k
+        self.k = check_positive_int("k", k)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
