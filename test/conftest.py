@@ -3,8 +3,15 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def seeded_global_rng():
+    """Seed torch's global RNG per test: results must not depend on which tests ran before."""
+    torch.manual_seed(0)
 
 
 @pytest.fixture

@@ -201,8 +201,10 @@ def test_samples_follow_the_mixture(covariance_type):
     cov = random_covs(1, 3)[0]
     if covariance_type == "diag":
         cov = torch.diag(cov.diagonal())
-    x = torch.distributions.MultivariateNormal(torch.tensor([1.0, -2.0, 3.0]).double(), cov)
-    states = x.sample((1, 4000)).float()
+    # seeded draw from N(mean, cov): the global RNG made this test depend on test order
+    noise = torch.randn(1, 4000, 3, generator=gen(3), dtype=torch.float64)
+    mean = torch.tensor([1.0, -2.0, 3.0], dtype=torch.float64)
+    states = (mean + noise @ torch.linalg.cholesky(cov).mT).float()
     gmms = fit_gmms(states, num_components=1, covariance_type=covariance_type)
     samples = gmm_sample(gmms, 20_000, generator=g)[0]
     torch.testing.assert_close(samples.mean(0), states[0].double().mean(0), atol=0.05, rtol=0)
