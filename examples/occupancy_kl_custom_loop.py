@@ -7,6 +7,9 @@ optimiser. Each sampled mini-batch reuses one neighbour search for the ``I``
 inner steps, while the importance weights are recomputed at every step.
 
     python examples/occupancy_kl_custom_loop.py
+
+``torchrl_opc.trainers.CompressionTrainer`` is this loop with the paper's
+stopping rule, logging and checkpoints.
 """
 
 import argparse
@@ -76,7 +79,7 @@ def main() -> None:
     before = held_out_loss()
     for iteration in range(args.iterations):
         batch = buffer.sample()
-        batch.set_non_tensor("knn_indices", loss_fn.neighbors(batch))  # once per batch
+        batch = loss_fn.prepare(batch)  # the neighbour search, once per batch
         for _ in range(args.inner_steps):  # weights re-evaluated at every inner step
             out = loss_fn(batch)
             optimizer.zero_grad()

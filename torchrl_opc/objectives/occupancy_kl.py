@@ -87,10 +87,10 @@ class OccupancyKLLoss(LossModule):
 
     The neighbour search depends on the states only, not on the autoencoder, so
     in Alg. 1 it is done once per mini-batch and reused across the ``I`` inner
-    gradient steps: call :meth:`neighbors` once and store the result under the
-    ``"knn_indices"`` key of the input, with ``td.set_non_tensor(key, idx)`` (its
-    leading dimension is the number of valid states, not ``P``, so it cannot be
-    an ordinary entry of a ``[P]`` tensordict); without that entry, ``forward``
+    gradient steps: :meth:`prepare` stores :meth:`neighbors` under the
+    ``"knn_indices"`` key of the input as a non-tensor entry (its leading
+    dimension is the number of valid states, not ``P``, so it cannot be an
+    ordinary entry of a ``[P]`` tensordict); without that entry, ``forward``
     searches the neighbours itself on every call.
 
     Args:
@@ -138,7 +138,7 @@ class OccupancyKLLoss(LossModule):
         ... )
         >>> ae = PolicyAutoencoder(spec.num_params, latent_dim=2)
         >>> loss_fn = OccupancyKLLoss(ae, spec, k=5)
-        >>> _ = td.set_non_tensor("knn_indices", loss_fn.neighbors(td))  # once per batch
+        >>> td = loss_fn.prepare(td)  # neighbours, once per mini-batch
         >>> for _ in range(2):  # the I inner steps of Alg. 1
         ...     out = loss_fn(td)
         ...     out["loss_occupancy_kl"].backward()
@@ -245,6 +245,21 @@ class OccupancyKLLoss(LossModule):
         _, states, _, _, _ = self._trajectories(tensordict)
         return knn_indices(states, self.k)
 
+    def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Attach the neighbours of the batch's states, once per mini-batch (Alg. 1).
+
+        :class:`~torchrl_opc.trainers.CompressionTrainer` calls this before the
+        ``I`` inner steps of every mini-batch.
+
+        Args:
+            tensordict: the input of :meth:`forward`.
+
+        Returns:
+            The same tensordict, with :meth:`neighbors` under ``knn_indices``.
+        """
+        tensordict.set_non_tensor(self.tensor_keys.knn_indices, self.neighbors(tensordict))
+        return tensordict
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute ``KL(d_psi || d_psi_hat)`` on the mini-batch.
 
@@ -320,7 +335,13 @@ class ActionKLLoss(LossModule):
         * ``observation``: ``[P, B, obs_dim]``, the ``B`` states at which policy
           ``i`` and its reconstruction are compared, or ``[B, obs_dim]`` states
           shared by all policies (then the input's batch size must be ``[]``,
-          since a ``[B, obs_dim]`` entry does not fit a ``[P]`` batch).
+          since a ``[B, obs_dim]`` entry does not fit a ``[P]`` batch), or the
+          trajectory layout of :class:`OccupancyKLLoss`, ``[P, n, T, obs_dim]``
+          with ``mask``: then every policy is compared at all the valid states
+          of the mini-batch, pooled (the states its trajectories visited), so
+          both losses train on the same data.
+        * ``mask``: ``[P, n, T]`` bool valid steps, read only with the
+          trajectory layout.
 
     Output entries:
         * ``loss_action_kl``: the differentiable mean KL.
@@ -351,11 +372,14 @@ class ActionKLLoss(LossModule):
 
         Attributes:
             params: flat parameters of the original policies, ``[P, num_params]``.
-            observation: comparison states, ``[P, B, obs_dim]`` or ``[B, obs_dim]``.
+            observation: comparison states, ``[P, B, obs_dim]``, ``[B, obs_dim]``
+                or ``[P, n, T, obs_dim]`` trajectories.
+            mask: valid steps ``[P, n, T]`` of the trajectory layout.
         """
 
         params: NestedKey = "params"
         observation: NestedKey = "observation"
+        mask: NestedKey = "mask"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -390,11 +414,20 @@ class ActionKLLoss(LossModule):
         params = _get(tensordict, keys.params, "params")
         _check_params(params, keys.params, spec)
         obs = _get(tensordict, keys.observation, "observation")
+        if obs.ndim == 4 and obs.shape[0] == params.shape[0]:  # trajectory layout
+            mask = _get(tensordict, keys.mask, "mask")
+            if mask.shape != obs.shape[:3] or mask.dtype != torch.bool:
+                raise ValueError(
+                    f"{keys.mask!r} must be a bool tensor {list(obs.shape[:3])}, "
+                    f"got {mask.dtype} {list(mask.shape)}."
+                )
+            obs = obs[mask]  # [num_valid, obs_dim], shared by all policies
         shape_ok = obs.ndim == 2 or (obs.ndim == 3 and obs.shape[0] == params.shape[0])
         if not shape_ok or obs.shape[-1] != spec.obs_dim or obs.shape[-2] < 1:
             raise ValueError(
-                f"{keys.observation!r} must have shape [P={params.shape[0]}, B, {spec.obs_dim}] "
-                f"or [B, {spec.obs_dim}] with B >= 1, got {list(obs.shape)}."
+                f"{keys.observation!r} must have shape [P={params.shape[0]}, B, {spec.obs_dim}], "
+                f"[B, {spec.obs_dim}] with B >= 1 or [P, n, T, {spec.obs_dim}] with valid "
+                f"steps, got {list(obs.shape)}."
             )
         if not obs.is_floating_point():
             raise ValueError(f"{keys.observation!r} must be a float tensor, got {obs.dtype}.")

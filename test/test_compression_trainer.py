@@ -1,0 +1,160 @@
+"""Tests of Alg. 1: coverage rule, policy datasets, CompressionTrainer (train, log, resume)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torchrl.record.loggers import CSVLogger
+
+from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
+from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
+from torchrl_opc.trainers import CompressionTrainer, coverage_iterations, policy_dataset
+
+
+@pytest.mark.parametrize("num_policies,batch_size", [(2500, 5), (100, 5), (7, 3), (40, 39)])
+def test_coverage_iterations_is_the_smallest_sufficient(num_policies, batch_size) -> None:
+    n = coverage_iterations(num_policies, batch_size)
+    miss = 1 - batch_size / num_policies  # a given policy is not in one uniform batch
+    assert 1 - miss**n >= 0.99
+    assert 1 - miss ** (n - 1) < 0.99
+    # direct simulation: fraction of policies drawn after n batches of P distinct policies
+    gen = torch.Generator().manual_seed(0)
+    drawn = torch.zeros(200, num_policies, dtype=torch.bool)
+    for _ in range(n):
+        idx = torch.rand(200, num_policies, generator=gen).argsort(1)[:, :batch_size]
+        drawn.scatter_(1, idx, True)
+    assert drawn.float().mean() > 0.985
+
+
+def test_coverage_iterations_edge_and_bad_input() -> None:
+    assert coverage_iterations(5, 5) == 1
+    assert coverage_iterations(10, 1, coverage=0.5) == math.ceil(math.log(0.5) / math.log(0.9))
+    with pytest.raises(ValueError, match="batch_size must not exceed"):
+        coverage_iterations(4, 5)
+    with pytest.raises(ValueError, match="coverage"):
+        coverage_iterations(10, 2, coverage=1.0)
+    with pytest.raises(ValueError, match="num_policies"):
+        coverage_iterations(0, 1)
+
+
+@pytest.fixture(scope="module")
+def reacher_data(tmp_path_factory):
+    spec = PolicySpec.for_env("reacher")
+    pop = PolicyPopulation.uniform(spec, 40, generator=torch.Generator().manual_seed(1))
+    store = PolicyPopulationCollector(
+        "reacher",
+        pop,
+        trajectories_per_policy=3,
+        storage_dir=tmp_path_factory.mktemp("store"),
+        seed=1,
+        progress=False,
+    ).collect()
+    return spec, policy_dataset(pop.params, store)
+
+
+def test_policy_dataset_layout(reacher_data) -> None:
+    spec, data = reacher_data
+    assert data.batch_size == torch.Size([40])
+    assert data["params"].shape == (40, spec.num_params)
+    assert data["observation"].shape == (40, 3, 50, spec.obs_dim)
+    assert data["mask"].all()  # reacher never terminates early
+    with pytest.raises(ValueError, match="params must be"):
+        policy_dataset(data["params"][:5], _store_of(data))
+
+
+def _store_of(data):
+    class FakeStore:  # just enough of a TrajectoryStore for the shape check
+        def trajectories(self):
+            return data.select("observation", "action", "mask")
+
+    return FakeStore()
+
+
+def _trainer(spec, data, loss_cls=OccupancyKLLoss, **kwargs) -> CompressionTrainer:
+    torch.manual_seed(kwargs.pop("init_seed", 0))
+    ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
+    loss = loss_cls(ae, spec, k=10) if loss_cls is OccupancyKLLoss else loss_cls(ae, spec)
+    return CompressionTrainer(loss, data, progress=False, **kwargs)
+
+
+def _held_out_kl(trainer, held_out) -> float:
+    with torch.no_grad():
+        return trainer.loss_module(held_out.clone())["loss_occupancy_kl"].item()
+
+
+def test_training_brings_held_out_reconstructions_closer(reacher_data) -> None:
+    spec, data = reacher_data
+    train, held_out = data[:30], data[30:35].to_tensordict()
+    trainer = _trainer(spec, train, batch_size=5, inner_steps=5, iterations=30, lr=3e-3)
+    before = _held_out_kl(trainer, held_out)
+    history = trainer.train()
+    after = _held_out_kl(trainer, held_out)
+    assert history.batch_size == torch.Size([30])
+    assert after < 0.2 * before, (before, after)
+
+
+def test_action_kl_training_on_trajectory_layout(reacher_data) -> None:
+    spec, data = reacher_data
+    trainer = _trainer(spec, data, loss_cls=ActionKLLoss, batch_size=5, inner_steps=3, lr=3e-3)
+    assert trainer.iterations == coverage_iterations(40, 5)
+    history = trainer.train()
+    first, last = history["loss_action_kl"][:5].mean(), history["loss_action_kl"][-5:].mean()
+    assert last < 0.5 * first
+
+
+def test_resume_after_interruption_is_exact(reacher_data, tmp_path, monkeypatch) -> None:
+    spec, data = reacher_data
+    kwargs = dict(batch_size=5, inner_steps=2, iterations=6, seed=3)
+    straight = _trainer(spec, data, **kwargs)
+    straight.train()
+
+    path = tmp_path / "ckpt.pt"
+    crashing = _trainer(spec, data, checkpoint_path=path, checkpoint_interval=3, **kwargs)
+    step = crashing.step
+
+    def step_then_crash():
+        if crashing.iteration == 4:
+            raise KeyboardInterrupt
+        return step()
+
+    monkeypatch.setattr(crashing, "step", step_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        crashing.train()
+    assert torch.load(path, weights_only=False)["iteration"] == 3
+
+    resumed = _trainer(spec, data, checkpoint_path=path, init_seed=99, **kwargs)
+    history = resumed.train()
+    for key, value in straight.loss_module.state_dict().items():
+        torch.testing.assert_close(resumed.loss_module.state_dict()[key], value, rtol=0, atol=0)
+    assert (history == torch.stack(straight.history)).all()
+    assert not path.with_name(path.name + ".tmp").exists()
+
+
+def test_checkpoint_of_another_run_refused(reacher_data, tmp_path) -> None:
+    spec, data = reacher_data
+    path = tmp_path / "ckpt.pt"
+    _trainer(spec, data, iterations=2, inner_steps=1, checkpoint_path=path).train()
+    with pytest.raises(ValueError, match="iterations=2"):
+        _trainer(spec, data, iterations=3, inner_steps=1, checkpoint_path=path).train()
+
+
+def test_csv_logger_gets_the_loss(reacher_data, tmp_path) -> None:
+    spec, data = reacher_data
+    logger = CSVLogger(exp_name="ae", log_dir=str(tmp_path))
+    _trainer(spec, data, iterations=4, inner_steps=1, log_interval=2, logger=logger).train()
+    rows = (tmp_path / "ae" / "scalars" / "loss_occupancy_kl.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in rows] == ["2", "4"]
+
+
+def test_bad_arguments(reacher_data) -> None:
+    spec, data = reacher_data
+    with pytest.raises(TypeError, match="loss_module"):
+        CompressionTrainer(torch.nn.Linear(2, 2), data)
+    loss = OccupancyKLLoss(PolicyAutoencoder(spec.num_params, 2), spec)
+    with pytest.raises(TypeError, match="dataset"):
+        CompressionTrainer(loss, data["params"])
+    with pytest.raises(ValueError, match="inner_steps"):
+        CompressionTrainer(loss, data, inner_steps=0)

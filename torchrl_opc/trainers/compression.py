@@ -1,0 +1,311 @@
+"""Alg. 1 (App. D): training a policy autoencoder on mini-batches of policies.
+
+* :func:`coverage_iterations`: the paper's stopping rule, the number of
+  mini-batches after which every policy has been drawn with a given probability;
+* :func:`policy_dataset`: one TensorDict item per policy, its parameters and its
+  stored trajectories, the data both compression losses train on;
+* :class:`CompressionTrainer`: uniform mini-batches from a TorchRL replay buffer,
+  ``I`` inner gradient steps per batch, TorchRL logging, checkpoints that resume.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.objectives import LossModule
+from torchrl.record.loggers import Logger
+from tqdm.auto import tqdm
+
+from torchrl_opc._checks import check_positive_int
+from torchrl_opc.data.trajectory_store import TrajectoryStore
+
+__all__ = ["CompressionTrainer", "coverage_iterations", "policy_dataset"]
+
+
+def coverage_iterations(num_policies: int, batch_size: int, coverage: float = 0.99) -> int:
+    """Mini-batches after which each policy has been drawn with probability ``>= coverage``.
+
+    App. E: "the total number of training iterations is computed to ensure that
+    each policy in the dataset is sampled at least once with probability greater
+    than 0.99". A uniform mini-batch of ``P`` out of ``D`` policies holds a given
+    policy with probability ``P / D``, so after ``n`` batches it has been drawn
+    with probability ``1 - (1 - P / D)^n``; the smallest ``n`` reaching
+    ``coverage`` is ``ceil(log(1 - coverage) / log(1 - P / D))``.
+
+    Args:
+        num_policies: dataset size ``D``.
+        batch_size: policies per mini-batch ``P`` (at most ``D``).
+        coverage: the required probability, in ``(0, 1)``.
+
+    Returns:
+        The number of mini-batches (1 when ``P == D``).
+
+    Examples:
+        >>> from torchrl_opc.trainers import coverage_iterations
+        >>> coverage_iterations(2500, 5)  # the paper's 5 % of 50,000 policies, P = 5
+        2301
+        >>> 1 - (1 - 5 / 2500) ** 2301 >= 0.99 > 1 - (1 - 5 / 2500) ** 2300
+        True
+    """
+    check_positive_int("num_policies", num_policies)
+    check_positive_int("batch_size", batch_size)
+    if batch_size > num_policies:
+        raise ValueError(
+            f"batch_size must not exceed num_policies={num_policies}, got {batch_size}."
+        )
+    if not isinstance(coverage, float | int) or not 0 < coverage < 1:
+        raise ValueError(f"coverage must be a probability in (0, 1), got {coverage!r}.")
+    if batch_size == num_policies:
+        return 1
+    return math.ceil(math.log(1 - coverage) / math.log1p(-batch_size / num_policies))
+
+
+def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
+    """One item per policy: its flat parameters and its stored trajectories.
+
+    The trajectories stay in the store's memory map (no copy), so a Hopper
+    dataset of 2,500 policies with 20 trajectories of 1,000 steps costs no RAM
+    until a mini-batch reads it.
+
+    Args:
+        params: ``[M, num_params]`` parameters of the policies the store holds, in
+            the store's policy order.
+        store: a complete :class:`~torchrl_opc.data.TrajectoryStore`.
+
+    Returns:
+        A ``TensorDict`` of batch size ``[M]`` with ``params`` ``[M, num_params]``
+        and ``observation``, ``action``, ``mask`` ``[M, n, T, ...]``: the input
+        of :class:`~torchrl_opc.objectives.OccupancyKLLoss` and
+        :class:`~torchrl_opc.objectives.ActionKLLoss`.
+    """
+    steps = store.trajectories()  # [M, n, T]
+    if params.ndim != 2 or params.shape[0] != steps.shape[0]:
+        raise ValueError(
+            f"params must be [M={steps.shape[0]}, num_params] (the store's policies), "
+            f"got {list(params.shape)}."
+        )
+    return TensorDict(
+        params=params,
+        observation=steps["observation"],
+        action=steps["action"],
+        mask=steps["mask"],
+        batch_size=params.shape[:1],
+    )
+
+
+class CompressionTrainer:
+    """Latent behavior compression, Alg. 1 of the paper (App. D).
+
+    Each iteration draws a mini-batch of ``batch_size`` policies uniformly (with
+    replacement across iterations, by TorchRL's :class:`~torchrl.data.RandomSampler`
+    over a :class:`~torchrl.data.TensorStorage` that wraps the dataset without a
+    copy), lets the loss precompute what does not depend on the autoencoder
+    (``loss_module.prepare(batch)`` when the loss has it: the neighbour search
+    of :class:`~torchrl_opc.objectives.OccupancyKLLoss`), then runs
+    ``inner_steps`` gradient steps on that batch; the loss, and so the
+    importance weights, is re-evaluated at every step. Training stops after
+    ``iterations`` mini-batches, by default :func:`coverage_iterations` (the
+    paper's rule: every policy drawn with probability ``>= 0.99``).
+
+    The optimised quantity is the sum of the loss's ``loss_*`` entries, as in
+    TorchRL; the other entries are averaged over each logging window and
+    written to ``logger`` (any :class:`torchrl.record.loggers.Logger`: CSV, or
+    wandb offline) with the iteration as step.
+
+    With ``checkpoint_path``, the trainer writes the loss module, the
+    optimiser, the sampling generator and the iteration every
+    ``checkpoint_interval`` iterations and at the end (atomically: a temporary
+    file moved into place), and :meth:`train` starts from that file when it
+    exists, so an interrupted run resumes and ends with the same weights as an
+    uninterrupted one.
+
+    Args:
+        loss_module: a TorchRL loss whose input is a ``[P]`` mini-batch of
+            :func:`policy_dataset` (``OccupancyKLLoss`` or ``ActionKLLoss``).
+        dataset: ``[D]`` TensorDict, one item per policy.
+
+    Keyword Args:
+        optimizer: defaults to ``Adam(loss_module.parameters(), lr)``.
+        lr: learning rate of the default optimiser (the paper does not give it).
+        batch_size: ``P``, policies per mini-batch (paper: 5).
+        inner_steps: ``I``, gradient steps per mini-batch.
+        iterations: mini-batches to train on; ``None`` for :func:`coverage_iterations`.
+        coverage: the coverage probability of the default ``iterations``.
+        logger: a TorchRL logger, or ``None``.
+        log_interval: iterations per logged point.
+        checkpoint_path: checkpoint file, or ``None`` for none.
+        checkpoint_interval: iterations between checkpoints.
+        seed: seed of the mini-batch draws.
+        progress: show a tqdm progress bar.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
+        >>> from torchrl_opc.objectives import OccupancyKLLoss
+        >>> from torchrl_opc.trainers import CompressionTrainer
+        >>> _ = torch.manual_seed(0)
+        >>> spec = PolicySpec(obs_low=(-1.0, -1.0), obs_high=(1.0, 1.0), action_dim=1, hidden=(4,))
+        >>> D, n, T = 12, 2, 10
+        >>> data = TensorDict(
+        ...     params=torch.randn(D, spec.num_params),
+        ...     observation=torch.rand(D, n, T, 2) * 2 - 1,
+        ...     action=torch.rand(D, n, T, 1) * 2 - 1,
+        ...     mask=torch.ones(D, n, T, dtype=torch.bool),
+        ...     batch_size=[D],
+        ... )
+        >>> ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
+        >>> trainer = CompressionTrainer(
+        ...     OccupancyKLLoss(ae, spec, k=5), data, batch_size=3, inner_steps=2, progress=False
+        ... )
+        >>> trainer.iterations  # every policy drawn with probability >= 0.99
+        17
+        >>> history = trainer.train()
+        >>> history["loss_occupancy_kl"].shape
+        torch.Size([17])
+    """
+
+    def __init__(
+        self,
+        loss_module: LossModule,
+        dataset: TensorDictBase,
+        *,
+        optimizer: torch.optim.Optimizer | None = None,
+        lr: float = 1e-3,
+        batch_size: int = 5,
+        inner_steps: int = 10,
+        iterations: int | None = None,
+        coverage: float = 0.99,
+        logger: Logger | None = None,
+        log_interval: int = 10,
+        checkpoint_path: str | os.PathLike | None = None,
+        checkpoint_interval: int = 100,
+        seed: int = 0,
+        progress: bool = True,
+    ) -> None:
+        if not isinstance(loss_module, LossModule):
+            raise TypeError(
+                f"loss_module must be a torchrl LossModule, got {type(loss_module).__name__}."
+            )
+        if not isinstance(dataset, TensorDictBase) or dataset.batch_dims != 1:
+            raise TypeError(
+                "dataset must be a TensorDict with one batch dimension (one item per policy), "
+                f"got {type(dataset).__name__} {list(getattr(dataset, 'batch_size', []))}."
+            )
+        self.loss_module = loss_module
+        self.batch_size = check_positive_int("batch_size", batch_size)
+        self.inner_steps = check_positive_int("inner_steps", inner_steps)
+        self.iterations = (
+            coverage_iterations(len(dataset), batch_size, coverage)
+            if iterations is None
+            else check_positive_int("iterations", iterations)
+        )
+        self.optimizer = optimizer or torch.optim.Adam(loss_module.parameters(), lr=lr)
+        self.logger = logger
+        self.log_interval = check_positive_int("log_interval", log_interval)
+        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        self.checkpoint_interval = check_positive_int("checkpoint_interval", checkpoint_interval)
+        self.progress = progress
+        self.generator = torch.Generator().manual_seed(seed)
+        self.replay_buffer = TensorDictReplayBuffer(
+            storage=TensorStorage(dataset),
+            sampler=RandomSampler(),
+            batch_size=self.batch_size,
+            generator=self.generator,
+        )
+        self.iteration = 0
+        self.history: list[TensorDict] = []
+
+    def _prepare(self) -> Callable[[TensorDictBase], TensorDictBase]:
+        return getattr(self.loss_module, "prepare", lambda batch: batch)
+
+    def step(self) -> TensorDict:
+        """One iteration of Alg. 1: a mini-batch and ``inner_steps`` gradient steps.
+
+        Returns:
+            The detached loss outputs, averaged over the inner steps.
+        """
+        batch = self._prepare()(self.replay_buffer.sample())
+        outputs = []
+        for _ in range(self.inner_steps):
+            out = self.loss_module(batch)
+            loss = sum(value for key, value in out.items() if key.startswith("loss_"))
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            outputs.append(out.detach().float())
+        self.iteration += 1
+        return torch.stack(outputs).mean(0)
+
+    def train(self) -> TensorDict:
+        """Run (or resume) training until ``iterations`` mini-batches are done.
+
+        Returns:
+            ``[iterations]`` TensorDict of the per-iteration loss outputs.
+        """
+        if self.checkpoint_path is not None and self.checkpoint_path.exists():
+            self.load_state_dict(torch.load(self.checkpoint_path, weights_only=False))
+        window: list[TensorDict] = []
+        with tqdm(
+            total=self.iterations,
+            initial=self.iteration,
+            desc="compression",
+            disable=not self.progress,
+        ) as bar:
+            while self.iteration < self.iterations:
+                out = self.step()
+                self.history.append(out)
+                window.append(out)
+                bar.update()
+                if self.iteration % self.log_interval == 0 or self.iteration == self.iterations:
+                    mean = torch.stack(window).mean(0)
+                    window.clear()
+                    bar.set_postfix({key: f"{value.item():.4g}" for key, value in mean.items()})
+                    if self.logger is not None:
+                        for key, value in mean.items():
+                            self.logger.log_scalar(key, value.item(), step=self.iteration)
+                if self.checkpoint_path is not None and (
+                    self.iteration % self.checkpoint_interval == 0
+                    or self.iteration == self.iterations
+                ):
+                    self.save(self.checkpoint_path)
+        return torch.stack(self.history)
+
+    def state_dict(self) -> dict:
+        """Everything :meth:`train` needs to resume exactly."""
+        return {
+            "loss_module": self.loss_module.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "iteration": self.iteration,
+            "iterations": self.iterations,
+            "history": torch.stack(self.history) if self.history else None,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict`; refuses one of a run with other ``iterations``."""
+        if state["iterations"] != self.iterations:
+            raise ValueError(
+                f"the checkpoint is of a run with iterations={state['iterations']}, "
+                f"this trainer has iterations={self.iterations}."
+            )
+        self.loss_module.load_state_dict(state["loss_module"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.iteration = state["iteration"]
+        history = state["history"]
+        self.history = [] if history is None else list(history.unbind(0))
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write :meth:`state_dict` to ``path`` atomically."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)
