@@ -26,3 +26,43 @@ def test_curation_tiny(tmp_path, envs, run_python):
     # a rerun resumes from the cached store and scores instead of recomputing
     again = run_python("sota-implementations/curation/curation.py", *overrides)
     assert "scores (" not in again
+
+
+def test_compression_tiny(tmp_path, run_python):
+    curation = tmp_path / "curation"
+    run_python(
+        "sota-implementations/curation/curation.py",
+        "envs=[reacher]",
+        "population.num_policies=200",
+        "opc.reference=40",
+        "opc.num_particles=16",
+        "apc.num_states=20",
+        "apc.k=3",
+        f"paths.work_dir={curation}",
+        f"paths.results_dir={tmp_path / 'q1'}",
+    )
+    overrides = [
+        "envs=[reacher]",
+        "collector.trajectories_per_policy=2",
+        "train.k=5",
+        "train.inner_steps=2",
+        "+train.iterations_per_env.reacher=6",
+        "train.log_interval=3",
+        "grid.size=4",
+        "grid.trajectories_per_cell=1",
+        f"paths.curation_dir={curation}",
+        f"paths.work_dir={tmp_path / 'work'}",
+        f"paths.results_dir={tmp_path / 'results'}",
+    ]
+    stdout = run_python("sota-implementations/compression/compression.py", *overrides)
+    results = tmp_path / "results"
+    assert (results / "q2_reacher.png").stat().st_size > 10_000
+    table = (results / "q2_table.md").read_text()
+    for combo in ("| APC | action_kl |", "| OPC | occupancy_kl |", "| APC | occupancy_kl |"):
+        assert table.count(combo) == 4  # one row per reacher task
+    assert stdout.count("6 iterations x 2 steps") == 4
+    logged = tmp_path / "work" / "reacher" / "OPC_occupancy_kl" / "logs" / "OPC_occupancy_kl"
+    assert (logged / "scalars" / "loss_occupancy_kl.csv").read_text().startswith("3,")
+    # a rerun reads the cached grids instead of training again
+    again = run_python("sota-implementations/compression/compression.py", *overrides)
+    assert "iterations x" not in again

@@ -1,0 +1,96 @@
+"""Compression speed: one Alg. 1 iteration, neighbour search reused against redone per step.
+
+For reacher- and hopper-size mini-batches (P = 5 policies, 20 trajectories each,
+k = 30, the curated OPC policies of ``runs/curation`` when that folder exists,
+random policies otherwise), it times one iteration of
+:class:`~torchrl_opc.trainers.CompressionTrainer` (``prepare``: the neighbour
+search once, then ``I`` weighted gradient steps) against the plain way (every
+step searching the neighbours again), averaged over ``--batches`` different
+mini-batches, and extrapolates the paper-scale reacher training (2,500
+policies, coverage 0.99: 2,301 iterations).
+
+    python benchmarks/bench_compression.py
+    python benchmarks/bench_compression.py --inner-steps 10
+"""
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.curation import CuratedDataset
+from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
+from torchrl_opc.objectives import OccupancyKLLoss
+from torchrl_opc.trainers import CompressionTrainer, coverage_iterations, policy_dataset
+
+
+def benchmark_data(env_name: str, num_policies: int, seed: int = 0):
+    """Policies (curated when available) and 20 trajectories each, as a policy dataset."""
+    spec = PolicySpec.for_env(env_name)
+    curated = Path("runs/curation") / env_name / "curated_OPC"
+    if (curated / "meta.json").is_file():
+        population, source = CuratedDataset.load(curated).population(spec)[:num_policies], "curated"
+    else:
+        gen = torch.Generator().manual_seed(seed)
+        population, source = PolicyPopulation.uniform(spec, num_policies, generator=gen), "random"
+    store = PolicyPopulationCollector(
+        env_name,
+        population,
+        trajectories_per_policy=20,
+        storage_dir=tempfile.mkdtemp(prefix="bench_compression_"),
+        seed=seed,
+        progress=False,
+    ).collect()
+    return spec, policy_dataset(population.params, store).to_tensordict(), source
+
+
+def time_iterations(trainer: CompressionTrainer, reuse: bool, batches: int) -> float:
+    """Mean seconds per iteration; ``reuse=False`` drops ``prepare`` (search at every step)."""
+    loss = trainer.loss_module
+    prepare = loss.prepare
+    if not reuse:
+        loss.prepare = lambda batch: batch  # the forward then searches the neighbours itself
+    trainer.step()  # warm-up
+    start = time.perf_counter()
+    for _ in range(batches):
+        trainer.step()
+    elapsed = (time.perf_counter() - start) / batches
+    loss.prepare = prepare
+    return elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", nargs="+", default=["reacher", "hopper"])
+    parser.add_argument("--inner-steps", type=int, default=5)
+    parser.add_argument("--batches", type=int, default=20)
+    args = parser.parse_args()
+    paper_iterations = coverage_iterations(2500, 5)
+    for env_name in args.envs:
+        spec, data, source = benchmark_data(env_name, 5 * (args.batches + 1))
+        torch.manual_seed(0)
+        ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
+        trainer = CompressionTrainer(
+            OccupancyKLLoss(ae, spec, k=30),
+            data,
+            batch_size=5,
+            inner_steps=args.inner_steps,
+            iterations=paper_iterations,
+            progress=False,
+        )
+        particles = data["mask"].sum().item() / len(data) * 5
+        reused = time_iterations(trainer, reuse=True, batches=args.batches)
+        plain = time_iterations(trainer, reuse=False, batches=args.batches)
+        print(
+            f"{env_name} ({source} policies, ~{particles:,.0f} states per batch, "
+            f"I = {args.inner_steps}): {reused * 1e3:.0f} ms per iteration with the search "
+            f"reused, {plain * 1e3:.0f} ms searching at every step ({plain / reused:.2f}x); "
+            f"paper scale ({paper_iterations} iterations): {paper_iterations * reused / 60:.1f} min"
+        )
+
+
+if __name__ == "__main__":
+    main()
