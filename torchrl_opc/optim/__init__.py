@@ -1,0 +1,5 @@
+"""Latent behavior optimisation: PGPE (Sec. 3 eq. 4)."""
+
+from torchrl_opc.optim.pgpe import PGPE, fitness_shaping, pgpe_gradients
+
+__all__ = ["PGPE", "fitness_shaping", "pgpe_gradients"]

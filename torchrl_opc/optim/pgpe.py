@@ -1,0 +1,283 @@
+"""PGPE: policy gradients with parameter-based exploration (Sec. 3 eq. 4, App. E).
+
+* :func:`fitness_shaping`: centred ranks or z-scores of a population's fitnesses;
+* :func:`pgpe_gradients`: the symmetric-sampling estimate of eq. 4's gradient;
+* :class:`PGPE`: the ask/tell optimiser the paper runs in the latent space.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import nn
+
+from torchrl_opc._checks import check_positive_int
+
+__all__ = ["PGPE", "fitness_shaping", "pgpe_gradients"]
+
+FitnessShaping = Literal["centered_ranking", "normalize", "none"]
+FITNESS_SHAPINGS = ("centered_ranking", "normalize", "none")
+
+
+def fitness_shaping(fitness: torch.Tensor, method: FitnessShaping) -> torch.Tensor:
+    """Rescale the fitnesses of one population before the gradient estimate.
+
+    Args:
+        fitness: ``[popsize]`` raw fitnesses (higher is better).
+        method: ``"centered_ranking"`` (ranks mapped linearly onto ``[-0.5, 0.5]``,
+            ties broken by order, as in pgpelib and EvoTorch), ``"normalize"``
+            (zero mean, unit standard deviation; all zeros when the fitnesses are
+            equal) or ``"none"``.
+
+    Returns:
+        ``[popsize]`` shaped fitnesses.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.optim import fitness_shaping
+        >>> fitness_shaping(torch.tensor([3.0, -1.0, 10.0]), "centered_ranking").tolist()
+        [0.0, -0.5, 0.5]
+    """
+    if method == "centered_ranking":
+        ranks = torch.empty_like(fitness)
+        ranks[fitness.argsort()] = torch.arange(len(fitness), dtype=fitness.dtype)
+        return ranks / max(len(fitness) - 1, 1) - 0.5
+    if method == "normalize":
+        std = fitness.std()
+        centred = fitness - fitness.mean()
+        return centred / std if std > 0 else torch.zeros_like(fitness)
+    if method == "none":
+        return fitness
+    raise ValueError(f"fitness_shaping must be one of {FITNESS_SHAPINGS}, got {method!r}.")
+
+
+def pgpe_gradients(
+    noise: torch.Tensor,
+    fitness_plus: torch.Tensor,
+    fitness_minus: torch.Tensor,
+    stdev: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ascent directions of eq. 4 for ``(mu, sigma)`` from symmetric samples.
+
+    Eq. 4 estimates ``grad_phi J = E[grad_phi log nu_phi(z) R(z)]`` for the
+    hyper-policy ``nu = N(mu, diag sigma^2)``. With symmetric (antithetic)
+    samples ``z = mu +- eps`` (Sehnke et al. 2010, "Parameter-exploring policy
+    gradients", eqs. 8-9; pgpelib; EvoTorch), the per-pair estimates are
+
+    * centre: ``eps * (f+ - f-) / 2``,
+    * stdev: ``((f+ + f-) / 2 - b) * (eps^2 - sigma^2) / sigma``, with the
+      baseline ``b`` the mean fitness of the population,
+
+    averaged over the pairs (the ``sigma^2`` and ``sigma^3`` factors of the
+    exact log-density gradient are absorbed in the step sizes, as in the
+    references). The stdev estimate uses the pair's *mean* fitness: an estimate
+    built from ``f+ - f-`` times ``(eps^2 - 1)`` has zero expectation, which
+    turns ``sigma`` into a random walk.
+
+    Args:
+        noise: ``[pairs, dim]`` perturbations ``eps ~ N(0, sigma^2)``.
+        fitness_plus: ``[pairs]`` (shaped) fitnesses of ``mu + eps``.
+        fitness_minus: ``[pairs]`` (shaped) fitnesses of ``mu - eps``.
+        stdev: ``[dim]`` current ``sigma``.
+
+    Returns:
+        ``(grad_center [dim], grad_stdev [dim])``, directions of increasing fitness.
+    """
+    baseline = (fitness_plus.mean() + fitness_minus.mean()) / 2
+    grad_center = ((fitness_plus - fitness_minus) / 2) @ noise / len(noise)
+    pair_mean = (fitness_plus + fitness_minus) / 2 - baseline
+    grad_stdev = pair_mean @ ((noise**2 - stdev**2) / stdev) / len(noise)
+    return grad_center, grad_stdev
+
+
+class PGPE(nn.Module):
+    """PGPE with a Gaussian hyper-policy, symmetric sampling and Adam on the centre.
+
+    The optimiser of the paper's latent behavior optimisation (Sec. 3 eq. 4,
+    App. E): :meth:`ask` draws ``popsize`` solutions ``mu +- eps``,
+    ``eps ~ N(0, diag sigma^2)``; :meth:`tell` shapes their fitnesses, forms
+    :func:`pgpe_gradients`, and steps the centre with ``torch.optim.Adam``
+    (``betas=(0.1, 0.999)``: the paper lowers the first-moment decay "to prevent
+    overshooting high-reward regions") and the stdev with plain gradient ascent
+    (``torch.optim.SGD``), each with its own learning rate and an
+    :class:`~torch.optim.lr_scheduler.ExponentialLR` decay. A step may change
+    each ``sigma_d`` by at most ``max_stdev_change * sigma_d``, and ``sigma``
+    stays above ``min_stdev``.
+
+    ``center`` and ``stdev`` are ``nn.Parameter`` s: :meth:`surrogate_loss`
+    gives a scalar whose gradient is minus the ascent directions, so a TorchRL
+    ``LossModule`` or any ``torch.optim`` loop can drive them too.
+
+    Args:
+        dim: dimension of the search space (latent size ``k``, or the number of
+            policy parameters for P-PGPE).
+        popsize: solutions per generation, even (paper: 8).
+
+    Keyword Args:
+        center_init: initial centre, a float or ``[dim]`` tensor.
+        stdev_init: initial ``sigma``, a float or ``[dim]`` tensor.
+        center_lr: Adam learning rate of the centre.
+        stdev_lr: learning rate of the stdev.
+        betas: Adam betas of the centre.
+        lr_decay: ``gamma`` of the exponential decay of both learning rates,
+            applied after every :meth:`tell`.
+        max_stdev_change: cap on the relative stdev change per step.
+        min_stdev: floor of ``sigma``.
+        fitness_shaping: see :func:`fitness_shaping`.
+        seed: seed of the sampling generator.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.optim import PGPE
+        >>> pgpe = PGPE(2, 8, center_init=3.0, center_lr=0.1, stdev_lr=0.1, seed=0)
+        >>> for _ in range(300):  # maximise -||x - (1, -2)||^2
+        ...     x = pgpe.ask()
+        ...     pgpe.tell(-((x - torch.tensor([1.0, -2.0])) ** 2).sum(-1))
+        >>> torch.allclose(pgpe.center, torch.tensor([1.0, -2.0]), atol=0.1)
+        True
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        popsize: int,
+        *,
+        center_init: float | torch.Tensor = 0.0,
+        stdev_init: float | torch.Tensor = 1.0,
+        center_lr: float = 0.1,
+        stdev_lr: float = 0.1,
+        betas: tuple[float, float] = (0.1, 0.999),
+        lr_decay: float = 1.0,
+        max_stdev_change: float = 0.2,
+        min_stdev: float = 1e-6,
+        fitness_shaping: FitnessShaping = "centered_ranking",
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.dim = check_positive_int("dim", dim)
+        if check_positive_int("popsize", popsize) % 2:
+            raise ValueError(f"popsize must be even (symmetric sampling), got {popsize}.")
+        self.popsize = popsize
+        for name, value in (
+            ("center_lr", center_lr),
+            ("stdev_lr", stdev_lr),
+            ("max_stdev_change", max_stdev_change),
+            ("min_stdev", min_stdev),
+        ):
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value!r}.")
+        if not 0 < lr_decay <= 1:
+            raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}.")
+        if fitness_shaping not in FITNESS_SHAPINGS:
+            raise ValueError(
+                f"fitness_shaping must be one of {FITNESS_SHAPINGS}, got {fitness_shaping!r}."
+            )
+        self.fitness_shaping = fitness_shaping
+        self.max_stdev_change = max_stdev_change
+        self.min_stdev = min_stdev
+        self.center = nn.Parameter(self._vector("center_init", center_init))
+        stdev = self._vector("stdev_init", stdev_init)
+        if not (stdev > 0).all():
+            raise ValueError(f"stdev_init must be > 0, got {stdev_init!r}.")
+        self.stdev = nn.Parameter(stdev)
+        self.center_optimizer = torch.optim.Adam([self.center], lr=center_lr, betas=betas)
+        self.stdev_optimizer = torch.optim.SGD([self.stdev], lr=stdev_lr)
+        self.schedulers = [
+            torch.optim.lr_scheduler.ExponentialLR(opt, gamma=lr_decay)
+            for opt in (self.center_optimizer, self.stdev_optimizer)
+        ]
+        self.generator = torch.Generator().manual_seed(seed)
+        self.generation = 0
+        self._noise: torch.Tensor | None = None
+
+    def _vector(self, name: str, value: float | torch.Tensor) -> torch.Tensor:
+        vector = torch.as_tensor(value, dtype=torch.float32).clone()
+        if vector.ndim == 0:
+            vector = vector.expand(self.dim).clone()
+        if vector.shape != (self.dim,):
+            raise ValueError(f"{name} must be a float or a [{self.dim}] tensor, got {value!r}.")
+        return vector
+
+    def ask(self) -> torch.Tensor:
+        """The next population ``[popsize, dim]``: rows ``2i, 2i + 1`` are ``mu +- eps_i``.
+
+        Asking again before :meth:`tell` returns the same population.
+        """
+        if self._noise is None:
+            noise = torch.randn(self.popsize // 2, self.dim, generator=self.generator)
+            self._noise = noise * self.stdev.detach()
+        center = self.center.detach()
+        return torch.stack([center + self._noise, center - self._noise], dim=1).reshape(
+            self.popsize, self.dim
+        )
+
+    def surrogate_loss(self, fitness: torch.Tensor) -> torch.Tensor:
+        """A scalar whose gradient in ``(center, stdev)`` is minus the PGPE ascent directions.
+
+        Args:
+            fitness: ``[popsize]`` fitnesses of the last :meth:`ask`, in its order.
+        """
+        if self._noise is None:
+            raise RuntimeError("tell/surrogate_loss called before ask.")
+        fitness = torch.as_tensor(fitness, dtype=torch.float32)
+        if fitness.shape != (self.popsize,) or not torch.isfinite(fitness).all():
+            raise ValueError(
+                f"fitness must be {self.popsize} finite values, got {list(fitness.shape)} "
+                f"{fitness.tolist() if fitness.numel() <= 16 else ''}."
+            )
+        shaped = fitness_shaping(fitness, self.fitness_shaping).view(-1, 2)
+        grad_center, grad_stdev = pgpe_gradients(
+            self._noise, shaped[:, 0], shaped[:, 1], self.stdev.detach()
+        )
+        return -(grad_center @ self.center + grad_stdev @ self.stdev)
+
+    def tell(self, fitness: torch.Tensor) -> None:
+        """Update the centre and stdev from the fitnesses of the last :meth:`ask`.
+
+        Args:
+            fitness: ``[popsize]`` fitnesses (higher is better).
+        """
+        loss = self.surrogate_loss(fitness)
+        self.center_optimizer.zero_grad()
+        self.stdev_optimizer.zero_grad()
+        loss.backward()
+        self.step()
+
+    def step(self) -> None:
+        """Apply the gradients held by ``center`` and ``stdev`` (after :meth:`surrogate_loss`)."""
+        old_stdev = self.stdev.detach().clone()
+        self.center_optimizer.step()
+        self.stdev_optimizer.step()
+        with torch.no_grad():
+            allowed = old_stdev * self.max_stdev_change
+            stdev = self.stdev.clamp(old_stdev - allowed, old_stdev + allowed)
+            self.stdev.copy_(stdev.clamp_min(self.min_stdev))
+        for scheduler in self.schedulers:
+            scheduler.step()
+        self.generation += 1
+        self._noise = None
+
+    def state_dict(self, *args, **kwargs) -> dict:
+        """Centre, stdev, optimisers, schedulers, generator and pending noise."""
+        return {
+            "params": super().state_dict(*args, **kwargs),
+            "center_optimizer": self.center_optimizer.state_dict(),
+            "stdev_optimizer": self.stdev_optimizer.state_dict(),
+            "schedulers": [s.state_dict() for s in self.schedulers],
+            "generator": self.generator.get_state(),
+            "generation": self.generation,
+            "noise": self._noise,
+        }
+
+    def load_state_dict(self, state: dict, strict: bool = True, assign: bool = False):
+        """Restore a :meth:`state_dict` exactly (the next :meth:`ask` is the same)."""
+        out = super().load_state_dict(state["params"], strict=strict, assign=assign)
+        self.center_optimizer.load_state_dict(state["center_optimizer"])
+        self.stdev_optimizer.load_state_dict(state["stdev_optimizer"])
+        for scheduler, sched_state in zip(self.schedulers, state["schedulers"], strict=True):
+            scheduler.load_state_dict(sched_state)
+        self.generator.set_state(state["generator"])
+        self.generation = state["generation"]
+        self._noise = state["noise"]
+        return out
