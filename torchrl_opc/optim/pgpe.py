@@ -242,13 +242,20 @@ class PGPE(nn.Module):
         self.center_optimizer.zero_grad()
         self.stdev_optimizer.zero_grad()
         loss.backward()
-        self.step()
-
-    def step(self) -> None:
-        """Apply the gradients held by ``center`` and ``stdev`` (after :meth:`surrogate_loss`)."""
-        old_stdev = self.stdev.detach().clone()
         self.center_optimizer.step()
+        self.finish_generation()
+
+    def finish_generation(self) -> None:
+        """The rest of an update once the centre's optimiser has stepped.
+
+        Steps ``stdev`` along its gradient (from :meth:`surrogate_loss`) within
+        the relative cap and the floor, decays both learning rates and ends the
+        generation. :meth:`tell` calls it; a TorchRL ``Trainer`` whose optimiser
+        is :attr:`center_optimizer` calls it after each optimisation step.
+        """
+        old_stdev = self.stdev.detach().clone()
         self.stdev_optimizer.step()
+        self.stdev_optimizer.zero_grad()
         with torch.no_grad():
             allowed = old_stdev * self.max_stdev_change
             stdev = self.stdev.clamp(old_stdev - allowed, old_stdev + allowed)
@@ -258,10 +265,12 @@ class PGPE(nn.Module):
         self.generation += 1
         self._noise = None
 
-    def state_dict(self, *args, **kwargs) -> dict:
-        """Centre, stdev, optimisers, schedulers, generator and pending noise."""
+    def get_extra_state(self) -> dict:
+        """Optimisers, schedulers, generator, generation and pending noise.
+
+        ``state_dict`` holds them beside ``center`` and ``stdev``.
+        """
         return {
-            "params": super().state_dict(*args, **kwargs),
             "center_optimizer": self.center_optimizer.state_dict(),
             "stdev_optimizer": self.stdev_optimizer.state_dict(),
             "schedulers": [s.state_dict() for s in self.schedulers],
@@ -270,9 +279,11 @@ class PGPE(nn.Module):
             "noise": self._noise,
         }
 
-    def load_state_dict(self, state: dict, strict: bool = True, assign: bool = False):
-        """Restore a :meth:`state_dict` exactly (the next :meth:`ask` is the same)."""
-        out = super().load_state_dict(state["params"], strict=strict, assign=assign)
+    def set_extra_state(self, state: dict) -> None:
+        """Restore :meth:`get_extra_state` (``load_state_dict`` calls it).
+
+        After it, the next :meth:`ask` is the one the saved run would have made.
+        """
         self.center_optimizer.load_state_dict(state["center_optimizer"])
         self.stdev_optimizer.load_state_dict(state["stdev_optimizer"])
         for scheduler, sched_state in zip(self.schedulers, state["schedulers"], strict=True):
@@ -280,4 +291,3 @@ class PGPE(nn.Module):
         self.generator.set_state(state["generator"])
         self.generation = state["generation"]
         self._noise = state["noise"]
-        return out

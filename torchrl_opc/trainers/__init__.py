@@ -1,9 +1,27 @@
-"""Training loops: latent behavior compression (Alg. 1)."""
+"""Training loops: latent behavior compression (Alg. 1) and PGPE on TorchRL's Trainer."""
 
 from torchrl_opc.trainers.compression import (
     CompressionTrainer,
     coverage_iterations,
     policy_dataset,
 )
+from torchrl_opc.trainers.pgpe import (
+    PGPELoss,
+    PGPEPopulationHook,
+    PGPETrainer,
+    evaluate_latents,
+    first_episode_returns,
+    latent_warm_start,
+)
 
-__all__ = ["CompressionTrainer", "coverage_iterations", "policy_dataset"]
+__all__ = [
+    "CompressionTrainer",
+    "PGPELoss",
+    "PGPEPopulationHook",
+    "PGPETrainer",
+    "coverage_iterations",
+    "evaluate_latents",
+    "first_episode_returns",
+    "latent_warm_start",
+    "policy_dataset",
+]

@@ -1,0 +1,369 @@
+"""PGPE driven by TorchRL's :class:`~torchrl.trainers.Trainer` (Sec. 4 item 3, App. E).
+
+* :func:`first_episode_returns`: the return of each env slot's first episode
+  in a collected ``[slots, T]`` batch;
+* :class:`PGPELoss`: a ``LossModule`` whose surrogate loss has the PGPE update
+  as its gradient;
+* :class:`PGPEPopulationHook`: writes each new generation into the collector's
+  :class:`~torchrl_opc.modules.LatentDecoderActor`;
+* :class:`PGPETrainer`: the ``Trainer`` wiring them: one generation per
+  collected batch, one optimisation step per generation;
+* :func:`evaluate_latents`, :func:`latent_warm_start`: the paper's warm start.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.checkpoint import Checkpoint
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
+from torchrl.objectives import LossModule
+from torchrl.record.loggers import Logger
+from torchrl.trainers import Trainer, TrainerHookBase
+from torchrl.trainers.trainers import DefaultOptimizationStepper
+
+from torchrl_opc._checks import check_positive_int
+from torchrl_opc.modules.latent_actor import LatentDecoderActor
+from torchrl_opc.optim.pgpe import PGPE
+
+__all__ = [
+    "PGPELoss",
+    "PGPEPopulationHook",
+    "PGPETrainer",
+    "evaluate_latents",
+    "first_episode_returns",
+    "latent_warm_start",
+]
+
+
+def first_episode_returns(
+    batch: TensorDictBase,
+    reward_key: NestedKey = ("next", "reward"),
+    done_key: NestedKey = ("next", "done"),
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Return and length of the first episode of every env slot of a ``[slots, T]`` batch.
+
+    A step belongs to the first episode when no ``done`` precedes it; the step
+    that is ``done`` is included. Later (auto-reset) episodes are ignored.
+
+    Args:
+        batch: collected steps, batch size ``[slots, T]``.
+        reward_key: per-step rewards ``[slots, T, 1]``.
+        done_key: per-step done flags ``[slots, T, 1]``.
+
+    Returns:
+        ``(returns [slots], lengths [slots])``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.trainers import first_episode_returns
+        >>> done = torch.tensor([[0, 1, 0, 1], [0, 0, 0, 1]], dtype=torch.bool)[..., None]
+        >>> batch = TensorDict(
+        ...     {("next", "reward"): torch.ones(2, 4, 1), ("next", "done"): done}, batch_size=[2, 4]
+        ... )
+        >>> first_episode_returns(batch)
+        (tensor([2., 4.]), tensor([2, 4]))
+    """
+    if batch.batch_dims != 2:
+        raise ValueError(f"batch must have batch size [slots, T], got {list(batch.batch_size)}.")
+    done = batch.get(done_key).reshape(*batch.batch_size).to(torch.int64)
+    in_first = (done.cumsum(1) - done) == 0
+    reward = batch.get(reward_key).reshape(*batch.batch_size)
+    return (reward * in_first).sum(1), in_first.sum(1)
+
+
+class PGPELoss(LossModule):
+    """The PGPE update as a TorchRL loss: ``loss_pgpe``'s gradient is minus eq. 4's ascent step.
+
+    Reads a batch of ``popsize * episodes_per_solution`` env slots (slot ``j``
+    evaluates solution ``j // episodes_per_solution`` of the last ``pgpe.ask()``),
+    takes each solution's fitness as the mean return of its slots' first
+    episodes, and returns :meth:`PGPE.surrogate_loss` of it.
+
+    Args:
+        pgpe: the optimiser whose ``center`` and ``stdev`` this loss trains.
+
+    Keyword Args:
+        episodes_per_solution: env slots per solution.
+
+    Input keys (configurable with :meth:`set_keys`): ``reward`` and ``done``
+    (``("next", "reward")``, ``("next", "done")``).
+
+    Output entries: ``loss_pgpe``, and the detached diagnostics ``fitness_mean``,
+    ``fitness_max``, ``stdev_mean`` and ``episode_steps`` (env steps of the
+    evaluated episodes).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.optim import PGPE
+        >>> from torchrl_opc.trainers import PGPELoss
+        >>> pgpe = PGPE(2, 4, seed=0)
+        >>> _ = pgpe.ask()
+        >>> steps = {("next", "reward"): torch.randn(4, 5, 1)}
+        >>> steps["next", "done"] = torch.zeros(4, 5, 1, dtype=torch.bool)
+        >>> batch = TensorDict(steps, batch_size=[4, 5])
+        >>> out = PGPELoss(pgpe)(batch)
+        >>> out["loss_pgpe"].backward()
+        >>> pgpe.center.grad.shape, int(out["episode_steps"])
+        (torch.Size([2]), 20)
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable input keys.
+
+        Attributes:
+            reward: per-step rewards of the collected batch.
+            done: per-step done flags.
+        """
+
+        reward: NestedKey = ("next", "reward")
+        done: NestedKey = ("next", "done")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(self, pgpe: PGPE, *, episodes_per_solution: int = 1) -> None:
+        super().__init__()
+        if not isinstance(pgpe, PGPE):
+            raise TypeError(f"pgpe must be a PGPE, got {type(pgpe).__name__}.")
+        self.pgpe = pgpe
+        self.episodes_per_solution = check_positive_int(
+            "episodes_per_solution", episodes_per_solution
+        )
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """The surrogate loss of one generation's batch."""
+        slots = self.pgpe.popsize * self.episodes_per_solution
+        if tensordict.batch_dims != 2 or tensordict.shape[0] != slots:
+            raise ValueError(
+                f"the batch must be [popsize * episodes_per_solution = {slots}, T], "
+                f"got {list(tensordict.batch_size)}."
+            )
+        returns, lengths = first_episode_returns(
+            tensordict, self.tensor_keys.reward, self.tensor_keys.done
+        )
+        fitness = returns.view(self.pgpe.popsize, self.episodes_per_solution).mean(1)
+        return TensorDict(
+            {
+                "loss_pgpe": self.pgpe.surrogate_loss(fitness),
+                "fitness_mean": fitness.mean().detach(),
+                "fitness_max": fitness.max().detach(),
+                "stdev_mean": self.pgpe.stdev.detach().mean(),
+                "episode_steps": lengths.sum(),
+            },
+            batch_size=[],
+        )
+
+
+class PGPEPopulationHook(TrainerHookBase):
+    """Write the next generation ``pgpe.ask()`` into the actor, and seed its episodes.
+
+    Registered at ``setup`` and ``post_steps``: before every collection the
+    actor acts with the codes of the coming generation, and the collector's
+    env is seeded with ``seed + generation``, so a generation's episodes depend
+    only on the seed and the generation (what makes a resumed run exact).
+
+    Args:
+        pgpe: the optimiser.
+        actor: the collector's policy.
+        collector: the collector (its ``set_seed`` seeds the env).
+        seed: base seed of the episodes.
+    """
+
+    def __init__(
+        self, pgpe: PGPE, actor: LatentDecoderActor, collector: Collector, seed: int
+    ) -> None:
+        self.pgpe = pgpe
+        self.actor = actor
+        self.collector = collector
+        self.seed = seed
+
+    def __call__(self) -> None:
+        """Set the actor's codes to the coming generation and seed its episodes."""
+        self.actor.set_latent(self.pgpe.ask())
+        self.collector.set_seed(self.seed + self.pgpe.generation)
+
+    def state_dict(self) -> dict:
+        """Stateless: PGPE's state lives in the loss module."""
+        return {}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Nothing to restore (see :meth:`state_dict`)."""
+
+    def register(self, trainer: Trainer, name: str = "pgpe_population") -> None:
+        """Run at ``setup`` and ``post_steps`` of ``trainer``."""
+        trainer.register_op("setup", self)
+        trainer.register_op("post_steps", self)
+        trainer.register_module(name, self)
+
+
+class PGPETrainer(Trainer):
+    """PGPE in a latent (or parameter) space, driven by TorchRL's ``Trainer``.
+
+    Each collected batch is one generation: TorchRL's
+    :class:`~torchrl.collectors.Collector` runs ``actor`` (a
+    :class:`~torchrl_opc.modules.LatentDecoderActor` holding the generation's
+    ``popsize`` codes) in a batched env of ``popsize * episodes_per_solution``
+    slots for ``max_steps`` steps from a reset; :class:`PGPELoss` turns the
+    first-episode returns into the surrogate loss; the trainer's optimiser is
+    the PGPE centre's ``torch.optim.Adam``; a ``post_optim`` op
+    (:meth:`PGPE.finish_generation`) steps the stdev; :class:`PGPEPopulationHook`
+    writes the next generation into the actor.
+
+    Logging goes through the ``logger`` (CSV, or wandb offline) at every
+    generation: the loss outputs and ``env_steps`` (env steps of evaluated
+    episodes so far). With ``save_trainer_file`` the trainer is checkpointed by
+    :class:`torchrl.checkpoint.Checkpoint` every ``save_interval`` generations;
+    :meth:`load_from_file` then resumes it exactly.
+
+    Args:
+        pgpe: the optimiser (its ``dim`` is the actor's latent size).
+        actor: the policy of the collector.
+        env_fn: builds the batched env of ``popsize * episodes_per_solution`` slots.
+        generations: generations to run.
+        max_steps: steps per slot per generation (the env's horizon).
+
+    Keyword Args:
+        episodes_per_solution: env slots per solution.
+        logger: a TorchRL logger, or ``None``.
+        save_trainer_file: checkpoint path, or ``None``.
+        save_interval: generations between checkpoints.
+        seed: base seed of the episodes.
+        progress_bar: show TorchRL's tqdm bar.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.envs import make_env
+        >>> from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicySpec
+        >>> from torchrl_opc.optim import PGPE
+        >>> from torchrl_opc.trainers import PGPETrainer
+        >>> spec = PolicySpec.for_env("mountain_car")
+        >>> ae = PolicyAutoencoder(spec.num_params, latent_dim=2)
+        >>> pgpe = PGPE(2, 4, seed=0)
+        >>> trainer = PGPETrainer(
+        ...     pgpe,
+        ...     LatentDecoderActor(ae, spec),
+        ...     lambda: make_env("mountain_car", "standard", num_envs=4, seed=0),
+        ...     generations=2,
+        ...     max_steps=20,
+        ...     progress_bar=False,
+        ... )
+        >>> trainer.train()
+        >>> pgpe.generation
+        2
+    """
+
+    def __init__(
+        self,
+        pgpe: PGPE,
+        actor: LatentDecoderActor,
+        env_fn: Callable[[], EnvBase],
+        generations: int,
+        max_steps: int,
+        *,
+        episodes_per_solution: int = 1,
+        logger: Logger | None = None,
+        save_trainer_file: str | os.PathLike | None = None,
+        save_interval: int = 10,
+        seed: int = 0,
+        progress_bar: bool = True,
+    ) -> None:
+        if not isinstance(actor, LatentDecoderActor):
+            raise TypeError(f"actor must be a LatentDecoderActor, got {type(actor).__name__}.")
+        check_positive_int("generations", generations)
+        check_positive_int("max_steps", max_steps)
+        check_positive_int("save_interval", save_interval)
+        loss = PGPELoss(pgpe, episodes_per_solution=episodes_per_solution)
+        frames = pgpe.popsize * episodes_per_solution * max_steps
+        actor.set_latent(pgpe.ask())  # the collector builds its specs with a live policy
+        collector = Collector(
+            env_fn,
+            actor,
+            frames_per_batch=frames,
+            total_frames=generations * frames,
+            reset_at_each_iter=True,
+            auto_register_policy_transforms=False,
+        )
+        super().__init__(
+            collector=collector,
+            total_frames=generations * frames,
+            frame_skip=1,
+            optim_steps_per_batch=1,
+            loss_module=loss,
+            optimizer=pgpe.center_optimizer,
+            optimization_stepper=DefaultOptimizationStepper(),
+            logger=logger,
+            clip_grad_norm=False,
+            progress_bar=progress_bar,
+            save_trainer_file=save_trainer_file,
+            save_trainer_interval=save_interval * frames,
+            checkpoint=None if save_trainer_file is None else Checkpoint(),
+            log_interval=frames,
+        )
+        self.pgpe = pgpe
+        self.actor = actor
+        self.register_op("post_optim", pgpe.finish_generation)
+        PGPEPopulationHook(pgpe, actor, collector, seed).register(self)
+
+
+def evaluate_latents(
+    actor: LatentDecoderActor, env: EnvBase, latent: torch.Tensor, max_steps: int
+) -> torch.Tensor:
+    """First-episode return of each code ``[S, k]``, one episode each in an env of ``S`` slots.
+
+    Args:
+        actor: the actor (its codes are replaced by ``latent``).
+        env: a batched env with ``S`` slots (the rewards of the task to score).
+        latent: ``[S, k]`` codes.
+        max_steps: the env's horizon.
+
+    Returns:
+        ``[S]`` returns.
+    """
+    actor.set_latent(latent)
+    with torch.no_grad():
+        rollout = env.rollout(max_steps, actor, break_when_any_done=False)
+    return first_episode_returns(rollout)[0]
+
+
+def latent_warm_start(
+    actor: LatentDecoderActor,
+    env: EnvBase,
+    encoded: torch.Tensor,
+    max_steps: int,
+    *,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The paper's latent warm start (Sec. 4 item 3, App. E): the best of random codes.
+
+    Draws one code per env slot uniformly in the box the encoded dataset covers
+    (the paper uses 40, 56, 80 codes for k = 3, 5, 8), evaluates each for one
+    episode, and returns the best: PGPE then starts from it.
+
+    Args:
+        actor: the actor of the decoder.
+        env: a batched env; its number of slots is the number of codes.
+        encoded: ``[D, k]`` codes of the training dataset.
+        max_steps: the env's horizon.
+        generator: random generator of the draw.
+
+    Returns:
+        ``(best_code [k], codes [S, k], returns [S])``.
+    """
+    low, high = encoded.min(0).values, encoded.max(0).values
+    num_codes = env.batch_size.numel()
+    codes = low + (high - low) * torch.rand(num_codes, encoded.shape[1], generator=generator)
+    returns = evaluate_latents(actor, env, codes, max_steps)
+    return codes[returns.argmax()], codes, returns
