@@ -33,6 +33,7 @@ from torchrl_opc.modules.latent_actor import LatentDecoderActor
 from torchrl_opc.optim.pgpe import PGPE
 
 __all__ = [
+    "EpisodeStepsLog",
     "PGPELoss",
     "PGPEPopulationHook",
     "PGPETrainer",
@@ -209,6 +210,35 @@ class PGPEPopulationHook(TrainerHookBase):
         trainer.register_module(name, self)
 
 
+class EpisodeStepsLog(TrainerHookBase):
+    """Log ``env_steps``, the env steps of the evaluated (first) episodes so far.
+
+    The x-axis of the paper's learning curves (Fig. 3): steps taken after a
+    slot's first episode ended are collected but do not count.
+    """
+
+    def __init__(self) -> None:
+        self.env_steps = 0
+
+    def __call__(self, batch: TensorDictBase) -> dict:
+        """Add the batch's first-episode steps; returns the log entry."""
+        self.env_steps += int(first_episode_returns(batch)[1].sum())
+        return {"env_steps": self.env_steps, "log_pbar": True}
+
+    def state_dict(self) -> dict:
+        """The step count."""
+        return {"env_steps": self.env_steps}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Restore the step count."""
+        self.env_steps = int(state_dict["env_steps"])
+
+    def register(self, trainer: Trainer, name: str = "episode_steps_log") -> None:
+        """Run at ``pre_steps_log`` of ``trainer``."""
+        trainer.register_op("pre_steps_log", self)
+        trainer.register_module(name, self)
+
+
 class PGPETrainer(Trainer):
     """PGPE in a latent (or parameter) space, driven by TorchRL's ``Trainer``.
 
@@ -310,12 +340,14 @@ class PGPETrainer(Trainer):
             save_trainer_file=save_trainer_file,
             save_trainer_interval=save_interval * frames,
             checkpoint=None if save_trainer_file is None else Checkpoint(),
-            log_interval=frames,
+            log_interval=frames - 1,  # the Trainer logs when more than this many frames passed
         )
         self.pgpe = pgpe
         self.actor = actor
         self.register_op("post_optim", pgpe.finish_generation)
         PGPEPopulationHook(pgpe, actor, collector, seed).register(self)
+        self.episode_steps = EpisodeStepsLog()
+        self.episode_steps.register(self)
 
 
 def evaluate_latents(

@@ -1,0 +1,146 @@
+"""Tests of PGPE on TorchRL's Trainer: fitness from batches, surrogate gradient, exact resume."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.record.loggers import CSVLogger
+
+from torchrl_opc.envs import make_env
+from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicySpec
+from torchrl_opc.optim import PGPE, fitness_shaping, pgpe_gradients
+from torchrl_opc.trainers import (
+    PGPELoss,
+    PGPETrainer,
+    evaluate_latents,
+    first_episode_returns,
+    latent_warm_start,
+)
+
+SPEC = PolicySpec.for_env("mountain_car")
+
+
+def _batch(reward, done) -> TensorDict:
+    slots, steps = reward.shape
+    return TensorDict(
+        {("next", "reward"): reward[..., None], ("next", "done"): done[..., None]},
+        batch_size=[slots, steps],
+    )
+
+
+def test_first_episode_returns_matches_a_loop() -> None:
+    gen = torch.Generator().manual_seed(0)
+    reward = torch.randn(6, 30, generator=gen)
+    done = torch.rand(6, 30, generator=gen) < 0.1
+    returns, lengths = first_episode_returns(_batch(reward, done))
+    for slot in range(6):
+        total, length = 0.0, 0
+        for t in range(30):
+            total += reward[slot, t].item()
+            length += 1
+            if done[slot, t]:
+                break
+        assert returns[slot].item() == pytest.approx(total, abs=1e-5)
+        assert lengths[slot].item() == length
+
+
+def test_loss_gradient_is_minus_the_pgpe_step() -> None:
+    pgpe = PGPE(3, 4, seed=1)
+    pgpe.ask()
+    reward = torch.randn(8, 10)  # 4 solutions x 2 episodes each
+    out = PGPELoss(pgpe, episodes_per_solution=2)(_batch(reward, torch.zeros(8, 10, dtype=bool)))
+    out["loss_pgpe"].backward()
+    fitness = reward.sum(1).view(4, 2).mean(1)
+    shaped = fitness_shaping(fitness, "centered_ranking").view(-1, 2)
+    g_center, g_stdev = pgpe_gradients(pgpe._noise, shaped[:, 0], shaped[:, 1], pgpe.stdev.detach())
+    torch.testing.assert_close(pgpe.center.grad, -g_center)
+    torch.testing.assert_close(pgpe.stdev.grad, -g_stdev)
+    assert out["fitness_max"] == fitness.max()
+    with pytest.raises(ValueError, match="the batch must be"):
+        PGPELoss(pgpe)(_batch(reward, torch.zeros(8, 10, dtype=bool)))
+
+
+def _trainer(generations, path=None, pgpe_seed=0, logger=None, max_steps=30):
+    torch.manual_seed(0)
+    autoencoder = PolicyAutoencoder(SPEC.num_params, latent_dim=2)
+    pgpe = PGPE(2, 4, seed=pgpe_seed)
+    trainer = PGPETrainer(
+        pgpe,
+        LatentDecoderActor(autoencoder, SPEC),
+        lambda: make_env("mountain_car", "standard", num_envs=4, seed=0),
+        generations=generations,
+        max_steps=max_steps,
+        save_trainer_file=path,
+        save_interval=1,
+        logger=logger,
+        progress_bar=False,
+    )
+    return trainer, pgpe
+
+
+def test_trainer_matches_ask_tell_on_the_same_episodes() -> None:
+    trainer, pgpe = _trainer(3)
+    trainer.train()
+    # the same generations by hand: same seeds, same codes, same env seeding per generation
+    torch.manual_seed(0)
+    autoencoder = PolicyAutoencoder(SPEC.num_params, latent_dim=2)
+    manual = PGPE(2, 4, seed=0)
+    actor = LatentDecoderActor(autoencoder, SPEC)
+    env = make_env("mountain_car", "standard", num_envs=4, seed=0)
+    for generation in range(3):
+        env.set_seed(generation)
+        manual.tell(evaluate_latents(actor, env, manual.ask(), max_steps=30))
+    torch.testing.assert_close(pgpe.center, manual.center)
+    torch.testing.assert_close(pgpe.stdev, manual.stdev)
+
+
+def test_resume_after_interruption_is_exact(tmp_path) -> None:
+    straight, straight_pgpe = _trainer(4)
+    straight.train()
+
+    path = tmp_path / "ckpt"
+    crashing, crashing_pgpe = _trainer(4, path)
+
+    def crash():
+        if crashing_pgpe.generation == 3:
+            raise KeyboardInterrupt
+
+    crashing.register_op("post_steps", crash)
+    with pytest.raises(KeyboardInterrupt):
+        crashing.train()
+
+    resumed, resumed_pgpe = _trainer(4, path, pgpe_seed=77)
+    resumed.load_from_file(path)
+    assert resumed_pgpe.generation == 2  # the last checkpoint before the crash
+    resumed.train()
+    assert resumed_pgpe.generation == 4
+    assert torch.equal(resumed_pgpe.center, straight_pgpe.center)
+    assert torch.equal(resumed_pgpe.stdev, straight_pgpe.stdev)
+    assert resumed.episode_steps.env_steps == straight.episode_steps.env_steps == 4 * 120
+
+
+def test_logs_every_generation(tmp_path) -> None:
+    logger = CSVLogger(exp_name="pgpe", log_dir=str(tmp_path))
+    trainer, _ = _trainer(3, logger=logger)
+    trainer.train()
+    rows = (tmp_path / "pgpe" / "scalars" / "fitness_max.csv").read_text().splitlines()
+    assert len(rows) == 3
+    steps = (tmp_path / "pgpe" / "scalars" / "env_steps.csv").read_text().splitlines()
+    assert [int(float(row.split(",")[1])) for row in steps] == [120, 240, 360]  # 4 slots x 30
+
+
+def test_warm_start_returns_the_best_code() -> None:
+    autoencoder = PolicyAutoencoder(SPEC.num_params, latent_dim=3)
+    actor = LatentDecoderActor(autoencoder, SPEC)
+    encoded = torch.tensor([[-1.0, 0.0, 2.0], [1.0, 0.5, 3.0]])
+    env = make_env("mountain_car", "standard", num_envs=10, seed=0)
+    best, codes, returns = latent_warm_start(
+        actor, env, encoded, 40, generator=torch.Generator().manual_seed(0)
+    )
+    assert codes.shape == (10, 3) and returns.shape == (10,)
+    assert ((codes >= encoded.min(0).values) & (codes <= encoded.max(0).values)).all()
+    assert torch.equal(best, codes[returns.argmax()])
+    fresh_env = make_env("mountain_car", "standard", num_envs=10, seed=0)
+    again = evaluate_latents(actor, fresh_env, codes, 40)
+    torch.testing.assert_close(again, returns)
