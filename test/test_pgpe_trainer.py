@@ -90,7 +90,7 @@ def test_trainer_matches_ask_tell_on_the_same_episodes() -> None:
     env = make_env("mountain_car", "standard", num_envs=4, seed=0)
     for generation in range(3):
         env.set_seed(generation)
-        manual.tell(evaluate_latents(actor, env, manual.ask(), max_steps=30))
+        manual.tell(evaluate_latents(actor, env, manual.ask(), max_steps=30)[0])
     torch.testing.assert_close(pgpe.center, manual.center)
     torch.testing.assert_close(pgpe.stdev, manual.stdev)
 
@@ -135,12 +135,13 @@ def test_warm_start_returns_the_best_code() -> None:
     actor = LatentDecoderActor(autoencoder, SPEC)
     encoded = torch.tensor([[-1.0, 0.0, 2.0], [1.0, 0.5, 3.0]])
     env = make_env("mountain_car", "standard", num_envs=10, seed=0)
-    best, codes, returns = latent_warm_start(
+    best, codes, returns, steps = latent_warm_start(
         actor, env, encoded, 40, generator=torch.Generator().manual_seed(0)
     )
     assert codes.shape == (10, 3) and returns.shape == (10,)
     assert ((codes >= encoded.min(0).values) & (codes <= encoded.max(0).values)).all()
     assert torch.equal(best, codes[returns.argmax()])
     fresh_env = make_env("mountain_car", "standard", num_envs=10, seed=0)
-    again = evaluate_latents(actor, fresh_env, codes, 40)
+    again, lengths = evaluate_latents(actor, fresh_env, codes, 40)
     torch.testing.assert_close(again, returns)
+    assert steps == lengths.sum() == 400  # no random car reaches the goal in 40 steps

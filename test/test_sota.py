@@ -66,3 +66,31 @@ def test_compression_tiny(tmp_path, run_python):
     # a rerun reads the cached grids instead of training again
     again = run_python("sota-implementations/compression/compression.py", *overrides)
     assert "iterations x" not in again
+
+
+def test_pipeline_tiny_reaches_the_goal(tmp_path, run_python):
+    """Curate, compress, warm start + PGPE on mountain_car: PGPE keeps reaching the goal."""
+    import torch
+
+    overrides = [
+        "curation.num_policies=1000",
+        "compression.trajectories_per_policy=2",
+        "compression.iterations=40",
+        "optimisation.generations=10",
+        "optimisation.warm_start_codes=16",
+        f"paths.work_dir={tmp_path / 'work'}",
+        f"paths.results_dir={tmp_path / 'results'}",
+    ]
+    stdout = run_python("sota-implementations/pipeline/pipeline.py", *overrides)
+    assert "[1/3 curation] kept 50" in stdout and "[2/3 compression]" in stdout
+    assert "[3/3 optimisation] 10 generations" in stdout
+    assert (tmp_path / "results" / "pipeline_mountain_car_standard.png").stat().st_size > 10_000
+    result = torch.load(tmp_path / "work" / "pgpe_standard" / "result.pt", weights_only=False)
+    history = result["history"]
+    assert len(history) == 10
+    # the standard task pays +100 at the goal, minus the action cost: > 80 means every
+    # solution of the generation reached it
+    assert history[-1]["fitness_mean"] > 80
+    assert history[-1]["env_steps"] > result["warm_start_steps"] > 0
+    again = run_python("sota-implementations/pipeline/pipeline.py", *overrides)
+    assert "[3/3 optimisation] 10 generations" in again  # resumed from the saved result

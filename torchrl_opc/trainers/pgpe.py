@@ -352,8 +352,8 @@ class PGPETrainer(Trainer):
 
 def evaluate_latents(
     actor: LatentDecoderActor, env: EnvBase, latent: torch.Tensor, max_steps: int
-) -> torch.Tensor:
-    """First-episode return of each code ``[S, k]``, one episode each in an env of ``S`` slots.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """First-episode return and length of each code ``[S, k]``, in an env of ``S`` slots.
 
     Args:
         actor: the actor (its codes are replaced by ``latent``).
@@ -362,12 +362,12 @@ def evaluate_latents(
         max_steps: the env's horizon.
 
     Returns:
-        ``[S]`` returns.
+        ``(returns [S], lengths [S])``.
     """
     actor.set_latent(latent)
     with torch.no_grad():
         rollout = env.rollout(max_steps, actor, break_when_any_done=False)
-    return first_episode_returns(rollout)[0]
+    return first_episode_returns(rollout)
 
 
 def latent_warm_start(
@@ -377,7 +377,7 @@ def latent_warm_start(
     max_steps: int,
     *,
     generator: torch.Generator | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """The paper's latent warm start (Sec. 4 item 3, App. E): the best of random codes.
 
     Draws one code per env slot uniformly in the box the encoded dataset covers
@@ -392,10 +392,11 @@ def latent_warm_start(
         generator: random generator of the draw.
 
     Returns:
-        ``(best_code [k], codes [S, k], returns [S])``.
+        ``(best_code [k], codes [S, k], returns [S], env_steps)``, ``env_steps``
+        the steps of the evaluated episodes.
     """
     low, high = encoded.min(0).values, encoded.max(0).values
     num_codes = env.batch_size.numel()
     codes = low + (high - low) * torch.rand(num_codes, encoded.shape[1], generator=generator)
-    returns = evaluate_latents(actor, env, codes, max_steps)
-    return codes[returns.argmax()], codes, returns
+    returns, lengths = evaluate_latents(actor, env, codes, max_steps)
+    return codes[returns.argmax()], codes, returns, int(lengths.sum())

@@ -1,0 +1,44 @@
+# The three stages of OPC for one env and task, from one config (Sec. 4). The defaults
+# are the quickstart: mountain_car at a small scale, under 5 minutes on 2 CPU cores.
+env: mountain_car
+task: standard
+seed: 0
+
+curation:                    # stage 1 (paper: 50,000 policies, top 5 %)
+  num_policies: 5000
+  fraction: 0.05
+  score: OPC                 # or APC
+  stride: 10                 # temporal stride of the states the OPC score fits
+
+compression:                 # stage 2, Alg. 1 (paper: 20 trajectories, P = 5, k = 30)
+  loss: occupancy_kl         # or action_kl
+  latent_dim: 2
+  trajectories_per_policy: 5
+  downsample: 10             # temporal stride of the training states
+  batch_size: 5
+  inner_steps: 5
+  k: 30
+  lr: 0.001
+  iterations: null           # null: every policy drawn with probability >= 0.99
+
+optimisation:                # stage 3: warm start + PGPE (App. E, mountain_car warm start)
+  warm_start_codes: 40
+  generations: 25
+  popsize: 8
+  stdev_init: 0.1
+  center_lr: 0.01
+  stdev_lr: 0.05
+  lr_decay: 1.0
+
+logger:
+  backend: csv               # or wandb (offline: WANDB_MODE=offline)
+
+paths:
+  work_dir: runs/pipeline/${env}   # every stage resumes from here
+  results_dir: null                # the plot; null: results/ beside this script
+
+hydra:
+  run:
+    dir: ${paths.work_dir}/hydra/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

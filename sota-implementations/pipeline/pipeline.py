@@ -1,0 +1,132 @@
+"""OPC end to end for one env and task: curate, compress, warm start + PGPE (Sec. 4).
+
+    python sota-implementations/pipeline/pipeline.py                         # the quickstart
+    python sota-implementations/pipeline/pipeline.py env=reacher task=speed curation.stride=1
+
+Each stage prints what it did and resumes from ``paths.work_dir``; the learning
+curve goes to ``results/pipeline_{env}_{task}.png``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import matplotlib
+import torch
+from omegaconf import DictConfig
+from torchrl.record.loggers import get_logger
+
+from torchrl_opc.data import TrajectoryStore
+from torchrl_opc.pipeline import compress, curate, optimise
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def plot_curve(cfg: DictConfig, result: dict, dataset_best: float, path: Path) -> None:
+    """PGPE's best and mean return per generation against env steps."""
+    steps = [h["env_steps"] for h in result["history"]]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(steps, [h["fitness_max"] for h in result["history"]], label="best of generation")
+    ax.plot(steps, [h["fitness_mean"] for h in result["history"]], label="mean of generation")
+    if result["warm_start_returns"] is not None:
+        ax.scatter(
+            [result["warm_start_steps"]],
+            [result["warm_start_returns"].max()],
+            c="k",
+            label="warm start best",
+        )
+    ax.axhline(dataset_best, color="0.5", linestyle="--", label="best curated policy")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(f"return ({cfg.task})")
+    ax.set_title(f"{cfg.env}: warm start + PGPE in a k = {cfg.compression.latent_dim} latent space")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def logger_for(cfg: DictConfig, work_dir: Path, name: str):
+    """A TorchRL logger of the configured backend under ``work_dir/logs``."""
+    return get_logger(
+        cfg.logger.backend,
+        logger_name=str(work_dir / "logs"),
+        experiment_name=name,
+        wandb_kwargs={"offline": True, "project": "torchrl_opc"},
+    )
+
+
+@hydra.main(config_path=".", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    work_dir = Path(cfg.paths.work_dir)
+    results_dir = Path(cfg.paths.results_dir or Path(__file__).parent / "results")
+    results_dir.mkdir(parents=True, exist_ok=True)
+
+    start = time.perf_counter()
+    print(f"[1/3 curation] {cfg.curation.num_policies} random policies, {cfg.curation.score} score")
+    curated = curate(cfg.env, work_dir / "curation", seed=cfg.seed, **cfg.curation)
+    returns = TrajectoryStore.load(work_dir / "curation" / "trajectories").episode_returns(cfg.task)
+    all_returns, kept = returns.mean(-1), returns.mean(-1)[curated.policy_ids]
+    print(
+        f"[1/3 curation] kept {len(curated.policy_ids)}; {cfg.task} return: "
+        f"all {all_returns.mean():.1f} mean / {all_returns.max():.1f} best, "
+        f"kept {kept.mean():.1f} / {kept.max():.1f} ({time.perf_counter() - start:.0f} s)"
+    )
+
+    start = time.perf_counter()
+    print(f"[2/3 compression] {cfg.compression.loss}, latent size {cfg.compression.latent_dim}")
+    autoencoder, codes = compress(
+        cfg.env,
+        curated,
+        work_dir / "compression",
+        logger=logger_for(cfg, work_dir, "compression"),
+        seed=cfg.seed,
+        **cfg.compression,
+    )
+    box = torch.stack([codes["latent"].min(0).values, codes["latent"].max(0).values], 1)
+    print(
+        f"[2/3 compression] the curated policies encode into the box "
+        f"{[[round(v, 2) for v in row] for row in box.tolist()]} "
+        f"({time.perf_counter() - start:.0f} s)"
+    )
+
+    start = time.perf_counter()
+    print(f"[3/3 optimisation] warm start + PGPE on {cfg.task}")
+    result_file = work_dir / f"pgpe_{cfg.task}" / "result.pt"
+    if result_file.is_file():
+        result = torch.load(result_file, weights_only=False)
+    else:
+        result = optimise(
+            cfg.env,
+            cfg.task,
+            autoencoder,
+            codes["latent"],
+            logger=logger_for(cfg, work_dir, f"pgpe_{cfg.task}"),
+            save_trainer_file=work_dir / f"pgpe_{cfg.task}" / "trainer",
+            seed=cfg.seed,
+            **cfg.optimisation,
+        )
+        result_file.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(result, result_file.with_suffix(".tmp"))
+        result_file.with_suffix(".tmp").replace(result_file)
+    history = result["history"]
+    if result["warm_start_returns"] is not None:
+        print(
+            f"[3/3 optimisation] warm start: best of {len(result['warm_start_returns'])} codes "
+            f"{result['warm_start_returns'].max():.1f}"
+        )
+    best = max(h["fitness_max"] for h in history)
+    print(
+        f"[3/3 optimisation] {len(history)} generations, {history[-1]['env_steps']} env "
+        f"steps: last generation mean {history[-1]['fitness_mean']:.1f}, best ever "
+        f"{best:.1f} (best curated policy {kept.max():.1f}) ({time.perf_counter() - start:.0f} s)"
+    )
+    path = results_dir / f"pipeline_{cfg.env}_{cfg.task}.png"
+    plot_curve(cfg, result, kept.max().item(), path)
+    print(f"[3/3 optimisation] learning curve: {path}")
+
+
+if __name__ == "__main__":
+    main()
