@@ -94,3 +94,53 @@ def test_pipeline_tiny_reaches_the_goal(tmp_path, run_python):
     assert history[-1]["env_steps"] > result["warm_start_steps"] > 0
     again = run_python("sota-implementations/pipeline/pipeline.py", *overrides)
     assert "[3/3 optimisation] 10 generations" in again  # resumed from the saved result
+
+
+def test_optimisation_tiny(tmp_path, run_python):
+    """Q3 on the latent spaces of a tiny Q2 run: every method runs and lands in the table."""
+    curation, compression = tmp_path / "curation", tmp_path / "compression"
+    run_python(
+        "sota-implementations/curation/curation.py",
+        "envs=[mountain_car]",
+        "population.num_policies=200",
+        "opc.reference=40",
+        "opc.num_particles=16",
+        "apc.num_states=20",
+        "apc.k=3",
+        f"paths.work_dir={curation}",
+        f"paths.results_dir={tmp_path / 'q1'}",
+    )
+    run_python(
+        "sota-implementations/compression/compression.py",
+        "envs=[mountain_car]",
+        "collector.trajectories_per_policy=2",
+        "train.k=5",
+        "train.inner_steps=1",
+        "+train.iterations_per_env.mountain_car=3",
+        "grid.size=2",
+        "grid.trajectories_per_cell=1",
+        f"paths.curation_dir={curation}",
+        f"paths.work_dir={compression}",
+        f"paths.results_dir={tmp_path / 'q2'}",
+    )
+    overrides = [
+        "seeds=[0]",
+        "pgpe.generations=2",
+        "warm_start.codes=4",
+        "baselines.total_frames=64",
+        "baselines.init_random_frames=32",
+        "baselines.batch_size=16",
+        "baselines.eval_interval=1",
+        f"paths.curation_dir={curation}",
+        f"paths.compression_dir={compression}",
+        f"paths.work_dir={tmp_path / 'work'}",
+        f"paths.results_dir={tmp_path / 'results'}",
+    ]
+    stdout = run_python("sota-implementations/optimisation/optimisation.py", *overrides)
+    table = (tmp_path / "results" / "q3_mountain_car.md").read_text()
+    for method in ("WS-O-PGPE", "O-PGPE", "A-PGPE", "P-PGPE", "sac", "td3", "ddpg"):
+        assert f"| standard | {method} | 1 |" in table
+        assert f"{method} seed 0: final return" in stdout
+    assert (tmp_path / "results" / "q3_mountain_car_standard.png").stat().st_size > 10_000
+    again = run_python("sota-implementations/optimisation/optimisation.py", *overrides)
+    assert "seed 0: final return" not in again  # every run is cached

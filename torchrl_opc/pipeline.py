@@ -18,6 +18,7 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDict
+from torch import nn
 from torchrl.record.loggers import Logger
 
 from torchrl_opc.collectors import PolicyPopulationCollector
@@ -178,7 +179,7 @@ def compress(
 def optimise(
     env_name: str,
     task: str,
-    autoencoder: PolicyAutoencoder,
+    decoder: nn.Module,
     encoded: torch.Tensor,
     *,
     generations: int = 50,
@@ -202,8 +203,11 @@ def optimise(
     Args:
         env_name: the env.
         task: the downstream task.
-        autoencoder: the trained autoencoder of :func:`compress`.
-        encoded: ``[D, k]`` codes of its dataset (the warm start's box).
+        decoder: the trained autoencoder of :func:`compress` (its decoder is
+            used), or any module mapping codes to policy parameters
+            (``nn.Identity()`` searches the parameter space: P-PGPE).
+        encoded: ``[D, k]`` codes of its dataset: the warm start draws in
+            their box, and without a warm start PGPE starts at its centre.
         generations: PGPE generations (one episode per solution each).
         popsize: solutions per generation.
         warm_start_codes: codes of the warm start, or ``None`` to start at the
@@ -225,7 +229,7 @@ def optimise(
     """
     spec = PolicySpec.for_env(env_name)
     max_steps = ENV_CLASSES[env_name].MAX_STEPS
-    actor = LatentDecoderActor(autoencoder, spec)
+    actor = LatentDecoderActor(decoder, spec)
     warm_returns, start = None, (encoded.min(0).values + encoded.max(0).values) / 2
     warm_steps = 0
     if warm_start_codes:

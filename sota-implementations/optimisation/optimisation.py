@@ -1,0 +1,134 @@
+"""Q3 of the paper: does searching an occupancy-matched latent space solve tasks faster?
+
+Per task and seed (Sec. 5.3, Fig. 3, App. F.3): PGPE in the OPC latent space
+(O-PGPE), with the latent warm start (WS-O-PGPE), in the APC latent space
+(A-PGPE), in the raw parameter space (P-PGPE), and TorchRL's SAC / TD3 / DDPG
+with an actor of the compressed policy's shape. The latent spaces are the k = 2
+autoencoders the Q2 script trained (``sota-implementations/compression``).
+
+    python sota-implementations/compression/compression.py envs=[mountain_car]   # first
+    python sota-implementations/optimisation/optimisation.py
+    python sota-implementations/optimisation/optimisation.py methods=[O-PGPE,sac] seeds=[0]
+
+Every run writes its learning curve atomically under ``paths.work_dir`` and is
+skipped when rerun; the figure and the table cover every finished run.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig
+from torch import nn
+from torchrl.record.loggers import CSVLogger
+from utils import plot_task, summary_rows, write_tables
+
+from torchrl_opc.baselines import make_baseline_trainer
+from torchrl_opc.curation import CuratedDataset
+from torchrl_opc.data import TrajectoryStore
+from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
+from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
+from torchrl_opc.pipeline import optimise
+
+LOSSES = {"occupancy_kl": OccupancyKLLoss, "action_kl": ActionKLLoss}
+
+
+def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.Tensor]:
+    """The Q2 autoencoder of ``cfg.latents[which]`` and the codes of its dataset."""
+    latent = cfg.latents[which]
+    curated = CuratedDataset.load(
+        Path(cfg.paths.curation_dir) / cfg.env / f"curated_{latent.dataset}"
+    )
+    run_dir = Path(cfg.paths.compression_dir) / cfg.env / f"{latent.dataset}_{latent.loss}"
+    autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=cfg.latent_dim)
+    loss = LOSSES[latent.loss](autoencoder, PolicySpec.for_env(cfg.env))
+    loss.load_state_dict(torch.load(run_dir / "checkpoint.pt", weights_only=False)["loss_module"])
+    with torch.no_grad():
+        return autoencoder, autoencoder.encode(curated.params)
+
+
+def run_pgpe(cfg: DictConfig, method: str, task: str, seed: int) -> dict:
+    """One PGPE run; returns its curve (population mean return per generation)."""
+    warm = method.startswith("WS-")
+    space = method.removeprefix("WS-").split("-")[0]  # "O", "A" or "P"
+    if space == "P":
+        curated = CuratedDataset.load(Path(cfg.paths.curation_dir) / cfg.env / "curated_OPC")
+        decoder, encoded = nn.Identity(), curated.params  # search the parameters themselves
+    else:
+        decoder, encoded = load_latent(cfg, space)
+    hyper = dict(cfg.pgpe)
+    if warm:
+        hyper.update(
+            warm_start_codes=cfg.warm_start.codes,
+            stdev_init=cfg.warm_start.stdev_init,
+            center_lr=cfg.warm_start.center_lr,
+            stdev_lr=cfg.warm_start.stdev_lr,
+        )
+    else:
+        hyper["warm_start_codes"] = None
+    result = optimise(cfg.env, task, decoder, encoded, seed=seed, progress=False, **hyper)
+    history = result["history"]
+    return {
+        "env_steps": torch.tensor([h["env_steps"] for h in history], dtype=torch.float64),
+        "returns": torch.tensor([h["fitness_mean"] for h in history]),
+    }
+
+
+def run_baseline(cfg: DictConfig, method: str, task: str, seed: int, run_dir: Path) -> dict:
+    """One SAC / TD3 / DDPG run; returns its curve (deterministic evaluation returns)."""
+    logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
+    kwargs = {key: value for key, value in cfg.baselines.items() if key not in ("exploration_std",)}
+    if method in cfg.baselines.exploration_std:
+        kwargs["exploration_std"] = cfg.baselines.exploration_std[method]
+    trainer = make_baseline_trainer(
+        method, cfg.env, task, logger=logger, seed=seed, progress_bar=False, **kwargs
+    )
+    trainer.train()
+    rows = (run_dir / "logs" / "scalars" / "total_r_evaluation.csv").read_text().splitlines()
+    steps, returns = zip(*(map(float, row.split(",")) for row in rows), strict=True)
+    return {
+        "env_steps": torch.tensor(steps, dtype=torch.float64),
+        "returns": torch.tensor(returns),
+    }
+
+
+@hydra.main(config_path=".", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    results_dir = Path(cfg.paths.results_dir or Path(__file__).parent / "results")
+    results_dir.mkdir(parents=True, exist_ok=True)
+    work_dir = Path(cfg.paths.work_dir) / cfg.env
+    reference = TrajectoryStore.load(Path(cfg.paths.curation_dir) / cfg.env / "trajectories")
+    curated = CuratedDataset.load(Path(cfg.paths.curation_dir) / cfg.env / "curated_OPC")
+    rows = []
+    for task in cfg.tasks:
+        curves = {}
+        for method in cfg.methods:
+            for seed in cfg.seeds:
+                run_file = work_dir / task / f"{method}_seed{seed}.pt"
+                if not run_file.is_file():
+                    start = time.perf_counter()
+                    if method.endswith("PGPE"):
+                        curve = run_pgpe(cfg, method, task, seed)
+                    else:
+                        curve = run_baseline(cfg, method, task, seed, run_file.with_suffix(""))
+                    run_file.parent.mkdir(parents=True, exist_ok=True)
+                    torch.save(curve, run_file.with_suffix(".tmp"))
+                    run_file.with_suffix(".tmp").replace(run_file)
+                    print(
+                        f"[{cfg.env} {task}] {method} seed {seed}: final return "
+                        f"{curve['returns'][-1]:.1f} after {int(curve['env_steps'][-1])} env "
+                        f"steps ({time.perf_counter() - start:.0f} s)"
+                    )
+                curves.setdefault(method, []).append(torch.load(run_file, weights_only=False))
+        dataset_best = reference.episode_returns(task).mean(-1)[curated.policy_ids].max().item()
+        plot_task(cfg.env, task, curves, dataset_best, results_dir)
+        rows += summary_rows(cfg.env, task, curves, dataset_best)
+    write_tables(rows, results_dir, cfg.env)
+    print((results_dir / f"q3_{cfg.env}.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
