@@ -45,7 +45,13 @@ def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.T
     run_dir = Path(cfg.paths.compression_dir) / cfg.env / f"{latent.dataset}_{latent.loss}"
     autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=cfg.latent_dim)
     loss = LOSSES[latent.loss](autoencoder, PolicySpec.for_env(cfg.env))
-    loss.load_state_dict(torch.load(run_dir / "checkpoint.pt", weights_only=False)["loss_module"])
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    if checkpoint["iteration"] != checkpoint["iterations"]:
+        raise RuntimeError(
+            f"the compression run {run_dir} stopped at iteration {checkpoint['iteration']} of "
+            f"{checkpoint['iterations']}: finish it first (rerun compression.py)."
+        )
+    loss.load_state_dict(checkpoint["loss_module"])
     with torch.no_grad():
         return autoencoder, autoencoder.encode(curated.params)
 
