@@ -1,7 +1,7 @@
 """PGPE's own overhead per generation against a whole hopper generation.
 
 A generation of :class:`~torchrl_opc.trainers.PGPETrainer` on hopper (popsize 8,
-k = 8, one 1,000-step batch per generation through TorchRL's ``Collector``) is
+k = 8, one episode per solution through the ``GenerationCollector``) is
 timed end to end; PGPE's own work per generation (``ask``, the decode of the
 codes into policies by ``LatentDecoderActor.set_latent``, the surrogate loss,
 its backward and both optimiser steps) is timed on its own over many
@@ -40,7 +40,7 @@ def generation_time(spec: PolicySpec, latent_dim: int, popsize: int, generations
     trainer = PGPETrainer(
         PGPE(latent_dim, popsize, seed=0),
         actor,
-        lambda: make_env("hopper", "forward", num_envs=popsize, seed=0),
+        make_env("hopper", "forward", num_envs=popsize, seed=0),
         generations=generations,
         max_steps=1000,
         progress_bar=False,

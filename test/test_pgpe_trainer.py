@@ -7,49 +7,65 @@ import torch
 from tensordict import TensorDict
 from torchrl.record.loggers import CSVLogger
 
+from torchrl_opc.collectors import GenerationCollector
 from torchrl_opc.envs import make_env
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicySpec
 from torchrl_opc.optim import PGPE, fitness_shaping, pgpe_gradients
 from torchrl_opc.trainers import (
     PGPELoss,
     PGPETrainer,
+    episode_returns,
     evaluate_latents,
-    first_episode_returns,
     latent_warm_start,
 )
 
 SPEC = PolicySpec.for_env("mountain_car")
 
 
-def _batch(reward, done) -> TensorDict:
+def _batch(reward, mask) -> TensorDict:
     slots, steps = reward.shape
     return TensorDict(
-        {("next", "reward"): reward[..., None], ("next", "done"): done[..., None]},
-        batch_size=[slots, steps],
+        {("next", "reward"): reward[..., None], "mask": mask}, batch_size=[slots, steps]
     )
 
 
-def test_first_episode_returns_matches_a_loop() -> None:
+def test_episode_returns_sum_the_valid_steps() -> None:
     gen = torch.Generator().manual_seed(0)
     reward = torch.randn(6, 30, generator=gen)
-    done = torch.rand(6, 30, generator=gen) < 0.1
-    returns, lengths = first_episode_returns(_batch(reward, done))
+    lengths = torch.randint(1, 31, (6,), generator=gen)
+    mask = torch.arange(30) < lengths[:, None]
+    returns, counted = episode_returns(_batch(reward, mask))
     for slot in range(6):
-        total, length = 0.0, 0
-        for t in range(30):
-            total += reward[slot, t].item()
-            length += 1
-            if done[slot, t]:
-                break
-        assert returns[slot].item() == pytest.approx(total, abs=1e-5)
-        assert lengths[slot].item() == length
+        assert returns[slot].item() == pytest.approx(reward[slot, : lengths[slot]].sum().item())
+    assert torch.equal(counted, lengths)
+
+
+def test_generations_match_gymnasium_style_loops() -> None:
+    """A generation batch: each slot one episode from a reset, then frozen (zero-padded)."""
+    spec = SPEC
+    actor = LatentDecoderActor(PolicyAutoencoder(spec.num_params, 2), spec, torch.randn(3, 2))
+    collector = GenerationCollector(
+        make_env("mountain_car", "standard", num_envs=3, seed=0),
+        actor,
+        max_steps=999,
+        generations=1,
+    )
+    (batch,) = list(collector)
+    returns, lengths = episode_returns(batch)
+    env = make_env("mountain_car", "standard", num_envs=3, seed=0)
+    rollout = env.rollout(999, actor, break_when_any_done=False)
+    done = rollout["next", "done"].squeeze(-1).long()
+    first = (done.cumsum(1) - done) == 0  # steps of each slot's first episode
+    torch.testing.assert_close(returns, (rollout["next", "reward"].squeeze(-1) * first).sum(1))
+    assert torch.equal(lengths, first.sum(1))
+    assert len(collector) == 0 and collector.state_dict()["generation"] == 1
 
 
 def test_loss_gradient_is_minus_the_pgpe_step() -> None:
     pgpe = PGPE(3, 4, seed=1)
     pgpe.ask()
     reward = torch.randn(8, 10)  # 4 solutions x 2 episodes each
-    out = PGPELoss(pgpe, episodes_per_solution=2)(_batch(reward, torch.zeros(8, 10, dtype=bool)))
+    out = PGPELoss(pgpe, episodes_per_solution=2)(_batch(reward, torch.ones(8, 10, dtype=bool)))
     out["loss_pgpe"].backward()
     fitness = reward.sum(1).view(4, 2).mean(1)
     shaped = fitness_shaping(fitness, "centered_ranking").view(-1, 2)
@@ -58,7 +74,7 @@ def test_loss_gradient_is_minus_the_pgpe_step() -> None:
     torch.testing.assert_close(pgpe.stdev.grad, -g_stdev)
     assert out["fitness_max"] == fitness.max()
     with pytest.raises(ValueError, match="the batch must be"):
-        PGPELoss(pgpe)(_batch(reward, torch.zeros(8, 10, dtype=bool)))
+        PGPELoss(pgpe)(_batch(reward, torch.ones(8, 10, dtype=bool)))
 
 
 def _trainer(generations, path=None, pgpe_seed=0, logger=None, max_steps=30):
@@ -68,11 +84,10 @@ def _trainer(generations, path=None, pgpe_seed=0, logger=None, max_steps=30):
     trainer = PGPETrainer(
         pgpe,
         LatentDecoderActor(autoencoder, SPEC),
-        lambda: make_env("mountain_car", "standard", num_envs=4, seed=0),
+        make_env("mountain_car", "standard", num_envs=4, seed=0),
         generations=generations,
         max_steps=max_steps,
         save_trainer_file=path,
-        save_interval=1,
         logger=logger,
         progress_bar=False,
     )

@@ -36,7 +36,7 @@ from torchrl_opc.optim import PGPE
 from torchrl_opc.trainers import (
     CompressionTrainer,
     PGPETrainer,
-    first_episode_returns,
+    episode_returns,
     latent_warm_start,
     policy_dataset,
 )
@@ -250,7 +250,7 @@ def optimise(
     trainer = PGPETrainer(
         pgpe,
         actor,
-        lambda: make_env(env_name, task, num_envs=popsize, seed=seed),
+        make_env(env_name, task, num_envs=popsize, seed=seed),
         generations=generations,
         max_steps=max_steps,
         logger=logger,
@@ -261,7 +261,7 @@ def optimise(
     history = []
 
     def record(batch) -> None:
-        fitness = first_episode_returns(batch)[0]  # one episode per solution
+        fitness = episode_returns(batch)[0]  # one episode per solution
         history.append(
             {
                 "env_steps": warm_steps + trainer.episode_steps.env_steps,

@@ -1,5 +1,6 @@
 """Collectors: rolling out whole policy populations."""
 
+from torchrl_opc.collectors.generations import GenerationCollector
 from torchrl_opc.collectors.population import PolicyPopulationCollector, rollout_population
 
-__all__ = ["PolicyPopulationCollector", "rollout_population"]
+__all__ = ["GenerationCollector", "PolicyPopulationCollector", "rollout_population"]

@@ -9,8 +9,8 @@ from torchrl_opc.trainers.pgpe import (
     PGPELoss,
     PGPEPopulationHook,
     PGPETrainer,
+    episode_returns,
     evaluate_latents,
-    first_episode_returns,
     latent_warm_start,
 )
 
@@ -21,7 +21,7 @@ __all__ = [
     "PGPETrainer",
     "coverage_iterations",
     "evaluate_latents",
-    "first_episode_returns",
+    "episode_returns",
     "latent_warm_start",
     "policy_dataset",
 ]

@@ -1,7 +1,7 @@
 """PGPE driven by TorchRL's :class:`~torchrl.trainers.Trainer` (Sec. 4 item 3, App. E).
 
-* :func:`first_episode_returns`: the return of each env slot's first episode
-  in a collected ``[slots, T]`` batch;
+* :func:`episode_returns`: the return of each env slot's episode in a
+  generation batch;
 * :class:`PGPELoss`: a ``LossModule`` whose surrogate loss has the PGPE update
   as its gradient;
 * :class:`PGPEPopulationHook`: writes each new generation into the collector's
@@ -14,14 +14,12 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.checkpoint import Checkpoint
-from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
@@ -29,6 +27,7 @@ from torchrl.trainers import Trainer, TrainerHookBase
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
 from torchrl_opc._checks import check_positive_int
+from torchrl_opc.collectors import GenerationCollector, rollout_population
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
 from torchrl_opc.optim.pgpe import PGPE
 
@@ -37,26 +36,24 @@ __all__ = [
     "PGPELoss",
     "PGPEPopulationHook",
     "PGPETrainer",
+    "episode_returns",
     "evaluate_latents",
-    "first_episode_returns",
     "latent_warm_start",
 ]
 
 
-def first_episode_returns(
+def episode_returns(
     batch: TensorDictBase,
     reward_key: NestedKey = ("next", "reward"),
-    done_key: NestedKey = ("next", "done"),
+    mask_key: NestedKey = "mask",
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Return and length of the first episode of every env slot of a ``[slots, T]`` batch.
-
-    A step belongs to the first episode when no ``done`` precedes it; the step
-    that is ``done`` is included. Later (auto-reset) episodes are ignored.
+    """Return and length of each env slot's episode in a ``[slots, T]`` generation batch.
 
     Args:
-        batch: collected steps, batch size ``[slots, T]``.
+        batch: one episode per slot, as :class:`~torchrl_opc.collectors.GenerationCollector`
+            and :func:`~torchrl_opc.collectors.rollout_population` return it.
         reward_key: per-step rewards ``[slots, T, 1]``.
-        done_key: per-step done flags ``[slots, T, 1]``.
+        mask_key: valid steps ``[slots, T]``.
 
     Returns:
         ``(returns [slots], lengths [slots])``.
@@ -64,20 +61,19 @@ def first_episode_returns(
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl_opc.trainers import first_episode_returns
-        >>> done = torch.tensor([[0, 1, 0, 1], [0, 0, 0, 1]], dtype=torch.bool)[..., None]
+        >>> from torchrl_opc.trainers import episode_returns
+        >>> mask = torch.tensor([[1, 1, 0, 0], [1, 1, 1, 1]], dtype=torch.bool)
         >>> batch = TensorDict(
-        ...     {("next", "reward"): torch.ones(2, 4, 1), ("next", "done"): done}, batch_size=[2, 4]
+        ...     {("next", "reward"): torch.ones(2, 4, 1), "mask": mask}, batch_size=[2, 4]
         ... )
-        >>> first_episode_returns(batch)
+        >>> episode_returns(batch)
         (tensor([2., 4.]), tensor([2, 4]))
     """
     if batch.batch_dims != 2:
         raise ValueError(f"batch must have batch size [slots, T], got {list(batch.batch_size)}.")
-    done = batch.get(done_key).reshape(*batch.batch_size).to(torch.int64)
-    in_first = (done.cumsum(1) - done) == 0
+    mask = batch.get(mask_key)
     reward = batch.get(reward_key).reshape(*batch.batch_size)
-    return (reward * in_first).sum(1), in_first.sum(1)
+    return (reward * mask).sum(1), mask.sum(1)
 
 
 class PGPELoss(LossModule):
@@ -85,8 +81,8 @@ class PGPELoss(LossModule):
 
     Reads a batch of ``popsize * episodes_per_solution`` env slots (slot ``j``
     evaluates solution ``j // episodes_per_solution`` of the last ``pgpe.ask()``),
-    takes each solution's fitness as the mean return of its slots' first
-    episodes, and returns :meth:`PGPE.surrogate_loss` of it.
+    takes each solution's fitness as the mean return of its slots' episodes,
+    and returns :meth:`PGPE.surrogate_loss` of it.
 
     Args:
         pgpe: the optimiser whose ``center`` and ``stdev`` this loss trains.
@@ -94,8 +90,8 @@ class PGPELoss(LossModule):
     Keyword Args:
         episodes_per_solution: env slots per solution.
 
-    Input keys (configurable with :meth:`set_keys`): ``reward`` and ``done``
-    (``("next", "reward")``, ``("next", "done")``).
+    Input keys (configurable with :meth:`set_keys`): ``reward`` and ``mask``
+    (``("next", "reward")`` and the valid steps ``"mask"``).
 
     Output entries: ``loss_pgpe``, and the detached diagnostics ``fitness_mean``,
     ``fitness_max``, ``stdev_mean`` and ``episode_steps`` (env steps of the
@@ -108,9 +104,8 @@ class PGPELoss(LossModule):
         >>> from torchrl_opc.trainers import PGPELoss
         >>> pgpe = PGPE(2, 4, seed=0)
         >>> _ = pgpe.ask()
-        >>> steps = {("next", "reward"): torch.randn(4, 5, 1)}
-        >>> steps["next", "done"] = torch.zeros(4, 5, 1, dtype=torch.bool)
-        >>> batch = TensorDict(steps, batch_size=[4, 5])
+        >>> mask = torch.ones(4, 5, dtype=torch.bool)
+        >>> batch = TensorDict({("next", "reward"): torch.randn(4, 5, 1), "mask": mask}, [4, 5])
         >>> out = PGPELoss(pgpe)(batch)
         >>> out["loss_pgpe"].backward()
         >>> pgpe.center.grad.shape, int(out["episode_steps"])
@@ -123,11 +118,11 @@ class PGPELoss(LossModule):
 
         Attributes:
             reward: per-step rewards of the collected batch.
-            done: per-step done flags.
+            mask: valid steps of each slot's episode.
         """
 
         reward: NestedKey = ("next", "reward")
-        done: NestedKey = ("next", "done")
+        mask: NestedKey = "mask"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -152,8 +147,8 @@ class PGPELoss(LossModule):
                 f"the batch must be [popsize * episodes_per_solution = {slots}, T], "
                 f"got {list(tensordict.batch_size)}."
             )
-        returns, lengths = first_episode_returns(
-            tensordict, self.tensor_keys.reward, self.tensor_keys.done
+        returns, lengths = episode_returns(
+            tensordict, self.tensor_keys.reward, self.tensor_keys.mask
         )
         fitness = returns.view(self.pgpe.popsize, self.episodes_per_solution).mean(1)
         return TensorDict(
@@ -184,7 +179,7 @@ class PGPEPopulationHook(TrainerHookBase):
     """
 
     def __init__(
-        self, pgpe: PGPE, actor: LatentDecoderActor, collector: Collector, seed: int
+        self, pgpe: PGPE, actor: LatentDecoderActor, collector: GenerationCollector, seed: int
     ) -> None:
         self.pgpe = pgpe
         self.actor = actor
@@ -211,10 +206,9 @@ class PGPEPopulationHook(TrainerHookBase):
 
 
 class EpisodeStepsLog(TrainerHookBase):
-    """Log ``env_steps``, the env steps of the evaluated (first) episodes so far.
+    """Log ``env_steps``, the env steps of the evaluated episodes so far.
 
-    The x-axis of the paper's learning curves (Fig. 3): steps taken after a
-    slot's first episode ended are collected but do not count.
+    The x-axis of the paper's learning curves (Fig. 3).
     """
 
     def __init__(self) -> None:
@@ -222,7 +216,7 @@ class EpisodeStepsLog(TrainerHookBase):
 
     def __call__(self, batch: TensorDictBase) -> dict:
         """Add the batch's first-episode steps; returns the log entry."""
-        self.env_steps += int(first_episode_returns(batch)[1].sum())
+        self.env_steps += int(episode_returns(batch)[1].sum())
         return {"env_steps": self.env_steps, "log_pbar": True}
 
     def state_dict(self) -> dict:
@@ -242,36 +236,36 @@ class EpisodeStepsLog(TrainerHookBase):
 class PGPETrainer(Trainer):
     """PGPE in a latent (or parameter) space, driven by TorchRL's ``Trainer``.
 
-    Each collected batch is one generation: TorchRL's
-    :class:`~torchrl.collectors.Collector` runs ``actor`` (a
+    Each collected batch is one generation: the
+    :class:`~torchrl_opc.collectors.GenerationCollector` runs ``actor`` (a
     :class:`~torchrl_opc.modules.LatentDecoderActor` holding the generation's
-    ``popsize`` codes) in a batched env of ``popsize * episodes_per_solution``
-    slots for ``max_steps`` steps from a reset; :class:`PGPELoss` turns the
-    first-episode returns into the surrogate loss; the trainer's optimiser is
-    the PGPE centre's ``torch.optim.Adam``; a ``post_optim`` op
+    ``popsize`` codes) for one episode in each of the ``popsize *
+    episodes_per_solution`` slots of ``env``; :class:`PGPELoss` turns the
+    returns into the surrogate loss; the trainer's optimiser is the PGPE
+    centre's ``torch.optim.Adam``; a ``post_optim`` op
     (:meth:`PGPE.finish_generation`) steps the stdev; :class:`PGPEPopulationHook`
     writes the next generation into the actor.
 
     Logging goes through the ``logger`` (CSV, or wandb offline) at every
-    generation: the loss outputs and ``env_steps`` (env steps of evaluated
-    episodes so far). With ``save_trainer_file`` the trainer is checkpointed by
-    :class:`torchrl.checkpoint.Checkpoint` every ``save_interval`` generations;
-    :meth:`load_from_file` then resumes it exactly.
+    generation, with the valid env steps so far as step: the loss outputs and
+    ``env_steps`` (:class:`EpisodeStepsLog`). With ``save_trainer_file`` the
+    trainer is checkpointed by :class:`torchrl.checkpoint.Checkpoint` after
+    every generation; :meth:`load_from_file` then resumes it exactly.
 
     Args:
         pgpe: the optimiser (its ``dim`` is the actor's latent size).
         actor: the policy of the collector.
-        env_fn: builds the batched env of ``popsize * episodes_per_solution`` slots.
+        env: a batched env of ``popsize * episodes_per_solution`` slots.
         generations: generations to run.
-        max_steps: steps per slot per generation (the env's horizon).
+        max_steps: the env's episode limit.
 
     Keyword Args:
         episodes_per_solution: env slots per solution.
         logger: a TorchRL logger, or ``None``.
         save_trainer_file: checkpoint path, or ``None``.
-        save_interval: generations between checkpoints.
         seed: base seed of the episodes.
-        progress_bar: show TorchRL's tqdm bar.
+        progress_bar: show TorchRL's tqdm bar (in valid env steps, out of the
+            ``generations * slots * max_steps`` most a run can take).
 
     Examples:
         >>> import torch
@@ -285,50 +279,41 @@ class PGPETrainer(Trainer):
         >>> trainer = PGPETrainer(
         ...     pgpe,
         ...     LatentDecoderActor(ae, spec),
-        ...     lambda: make_env("mountain_car", "standard", num_envs=4, seed=0),
+        ...     make_env("mountain_car", "standard", num_envs=4),
         ...     generations=2,
         ...     max_steps=20,
         ...     progress_bar=False,
         ... )
         >>> trainer.train()
-        >>> pgpe.generation
-        2
+        >>> pgpe.generation, trainer.episode_steps.env_steps
+        (2, 160)
     """
 
     def __init__(
         self,
         pgpe: PGPE,
         actor: LatentDecoderActor,
-        env_fn: Callable[[], EnvBase],
+        env: EnvBase,
         generations: int,
         max_steps: int,
         *,
         episodes_per_solution: int = 1,
         logger: Logger | None = None,
         save_trainer_file: str | os.PathLike | None = None,
-        save_interval: int = 10,
         seed: int = 0,
         progress_bar: bool = True,
     ) -> None:
-        if not isinstance(actor, LatentDecoderActor):
-            raise TypeError(f"actor must be a LatentDecoderActor, got {type(actor).__name__}.")
-        check_positive_int("generations", generations)
-        check_positive_int("max_steps", max_steps)
-        check_positive_int("save_interval", save_interval)
         loss = PGPELoss(pgpe, episodes_per_solution=episodes_per_solution)
-        frames = pgpe.popsize * episodes_per_solution * max_steps
-        actor.set_latent(pgpe.ask())  # the collector builds its specs with a live policy
-        collector = Collector(
-            env_fn,
-            actor,
-            frames_per_batch=frames,
-            total_frames=generations * frames,
-            reset_at_each_iter=True,
-            auto_register_policy_transforms=False,
-        )
+        slots = pgpe.popsize * episodes_per_solution
+        if env.batch_size.numel() != slots:
+            raise ValueError(
+                f"env must have popsize * episodes_per_solution = {slots} slots, "
+                f"got batch size {list(env.batch_size)}."
+            )
+        collector = GenerationCollector(env, actor, max_steps=max_steps, generations=generations)
         super().__init__(
             collector=collector,
-            total_frames=generations * frames,
+            total_frames=generations * slots * max_steps,  # at most; counts valid steps
             frame_skip=1,
             optim_steps_per_batch=1,
             loss_module=loss,
@@ -338,9 +323,9 @@ class PGPETrainer(Trainer):
             clip_grad_norm=False,
             progress_bar=progress_bar,
             save_trainer_file=save_trainer_file,
-            save_trainer_interval=save_interval * frames,
+            save_trainer_interval=1,  # every generation
             checkpoint=None if save_trainer_file is None else Checkpoint(),
-            log_interval=frames - 1,  # the Trainer logs when more than this many frames passed
+            log_interval=0,  # every generation
         )
         self.pgpe = pgpe
         self.actor = actor
@@ -353,21 +338,19 @@ class PGPETrainer(Trainer):
 def evaluate_latents(
     actor: LatentDecoderActor, env: EnvBase, latent: torch.Tensor, max_steps: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """First-episode return and length of each code ``[S, k]``, in an env of ``S`` slots.
+    """Return and length of one episode of each code ``[S, k]``, in an env of ``S`` slots.
 
     Args:
         actor: the actor (its codes are replaced by ``latent``).
         env: a batched env with ``S`` slots (the rewards of the task to score).
         latent: ``[S, k]`` codes.
-        max_steps: the env's horizon.
+        max_steps: the env's episode limit.
 
     Returns:
         ``(returns [S], lengths [S])``.
     """
     actor.set_latent(latent)
-    with torch.no_grad():
-        rollout = env.rollout(max_steps, actor, break_when_any_done=False)
-    return first_episode_returns(rollout)
+    return episode_returns(rollout_population(env, actor.population, max_steps, keep_reward=True))
 
 
 def latent_warm_start(

@@ -1,0 +1,108 @@
+"""A TorchRL collector of population-based search: one episode per env slot per batch."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Iterator
+
+from tensordict import TensorDictBase
+from torchrl.collectors import BaseCollector
+from torchrl.envs import EnvBase
+
+from torchrl_opc._checks import check_positive_int
+from torchrl_opc.collectors.population import rollout_population
+from torchrl_opc.modules.latent_actor import LatentDecoderActor
+
+__all__ = ["GenerationCollector"]
+
+
+class GenerationCollector(BaseCollector):
+    """Each batch is one generation: every env slot runs one episode from a reset.
+
+    TorchRL's :class:`~torchrl.collectors.Collector` fills fixed-size batches and
+    resets ended episodes, so a generation of PGPE (one episode per solution)
+    would keep stepping slots whose episode is over; here
+    :func:`~torchrl_opc.collectors.rollout_population` stops a generation when
+    all its episodes have ended and stops evaluating the solutions whose slots
+    have all ended (random Hopper policies fall after a median of 9 steps). The
+    policy is the :class:`~torchrl_opc.modules.LatentDecoderActor` whose codes a
+    trainer hook replaces between batches; its actions are deterministic (the
+    paper deploys the mean action).
+
+    Batches are ``[slots, max_steps]`` TensorDicts with ``("next", "reward")``
+    and ``"mask"`` (valid steps, zero-padded after each episode), the mask
+    also under ``("collector", "mask")`` so that TorchRL's ``Trainer`` counts
+    the valid steps as frames.
+
+    Args:
+        env: a batched env whose ended slots stay frozen until reset (every env
+            of :func:`~torchrl_opc.envs.make_env`).
+        policy: the actor.
+
+    Keyword Args:
+        max_steps: the env's episode limit.
+        generations: batches to yield.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.collectors import GenerationCollector
+        >>> from torchrl_opc.envs import make_env
+        >>> from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicySpec
+        >>> spec = PolicySpec.for_env("hopper")
+        >>> ae = PolicyAutoencoder(spec.num_params, 3)
+        >>> actor = LatentDecoderActor(ae, spec, torch.zeros(4, 3))  # 4 codes
+        >>> env = make_env("hopper", "forward", num_envs=4, seed=0)
+        >>> collector = GenerationCollector(env, actor, max_steps=1000, generations=2)
+        >>> batches = list(collector)
+        >>> len(batches), batches[0].shape[0], bool(batches[0]["mask"][:, 0].all())
+        (2, 4, True)
+    """
+
+    def __init__(
+        self, env: EnvBase, policy: LatentDecoderActor, *, max_steps: int, generations: int
+    ) -> None:
+        super().__init__()
+        if not isinstance(env, EnvBase):
+            raise TypeError(f"env must be a torchrl EnvBase, got {type(env).__name__}.")
+        if not isinstance(policy, LatentDecoderActor):
+            raise TypeError(f"policy must be a LatentDecoderActor, got {type(policy).__name__}.")
+        self.env = env
+        self.policy = policy
+        self.max_steps = check_positive_int("max_steps", max_steps)
+        self.generations = check_positive_int("generations", generations)
+        self.generation = 0
+        self.init_random_frames = 0
+
+    def iterator(self) -> Iterator[TensorDictBase]:
+        """Yield the remaining generations."""
+        while self.generation < self.generations:
+            if self.policy.population is None:
+                raise RuntimeError("the policy has no codes: call policy.set_latent first.")
+            data = rollout_population(
+                self.env, self.policy.population, self.max_steps, keep_reward=True
+            )
+            data.set(("collector", "mask"), data["mask"])
+            self.generation += 1
+            yield data
+
+    def __len__(self) -> int:
+        """Generations left to collect."""
+        return self.generations - self.generation
+
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        """Seed the env's initial states (the next generation starts from them)."""
+        self.env.set_seed(seed)
+        return seed
+
+    def state_dict(self) -> OrderedDict:
+        """Generations collected so far."""
+        return OrderedDict(generation=self.generation)
+
+    def load_state_dict(self, state_dict: OrderedDict) -> None:
+        """Restore :meth:`state_dict`."""
+        self.generation = int(state_dict["generation"])
+
+    def shutdown(
+        self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True
+    ) -> None:
+        """Nothing to release: the env steps in this process."""
