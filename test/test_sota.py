@@ -2,16 +2,33 @@
 
 import pytest
 
+TINY_CURATION = [
+    "population.num_policies=200",
+    "opc.reference=40",
+    "opc.num_particles=16",
+    "apc.num_states=20",
+    "apc.k=3",
+]
+
+
+def tiny_curation(run_python, env: str, tmp_path):
+    """Q1 on 200 policies of ``env``; returns its work dir (the curated datasets)."""
+    work = tmp_path / "curation"
+    run_python(
+        "sota-implementations/curation/curation.py",
+        f"envs=[{env}]",
+        *TINY_CURATION,
+        f"paths.work_dir={work}",
+        f"paths.results_dir={tmp_path / 'q1'}",
+    )
+    return work
+
 
 @pytest.mark.parametrize("envs", ["[mountain_car]", "[reacher,hopper]"])
 def test_curation_tiny(tmp_path, envs, run_python):
     overrides = [
         f"envs={envs}",
-        "population.num_policies=200",
-        "opc.reference=40",
-        "opc.num_particles=16",
-        "apc.num_states=20",
-        "apc.k=3",
+        *TINY_CURATION,
         f"paths.work_dir={tmp_path / 'work'}",
         f"paths.results_dir={tmp_path / 'results'}",
     ]
@@ -29,18 +46,7 @@ def test_curation_tiny(tmp_path, envs, run_python):
 
 
 def test_compression_tiny(tmp_path, run_python):
-    curation = tmp_path / "curation"
-    run_python(
-        "sota-implementations/curation/curation.py",
-        "envs=[reacher]",
-        "population.num_policies=200",
-        "opc.reference=40",
-        "opc.num_particles=16",
-        "apc.num_states=20",
-        "apc.k=3",
-        f"paths.work_dir={curation}",
-        f"paths.results_dir={tmp_path / 'q1'}",
-    )
+    curation = tiny_curation(run_python, "reacher", tmp_path)
     overrides = [
         "envs=[reacher]",
         "collector.trajectories_per_policy=2",
@@ -98,18 +104,7 @@ def test_pipeline_tiny_reaches_the_goal(tmp_path, run_python):
 
 def test_optimisation_tiny(tmp_path, run_python):
     """Q3 on the latent spaces of a tiny Q2 run: every method runs and lands in the table."""
-    curation, compression = tmp_path / "curation", tmp_path / "compression"
-    run_python(
-        "sota-implementations/curation/curation.py",
-        "envs=[mountain_car]",
-        "population.num_policies=200",
-        "opc.reference=40",
-        "opc.num_particles=16",
-        "apc.num_states=20",
-        "apc.k=3",
-        f"paths.work_dir={curation}",
-        f"paths.results_dir={tmp_path / 'q1'}",
-    )
+    curation, compression = tiny_curation(run_python, "mountain_car", tmp_path), tmp_path / "comp"
     run_python(
         "sota-implementations/compression/compression.py",
         "envs=[mountain_car]",

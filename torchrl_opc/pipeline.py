@@ -41,7 +41,7 @@ from torchrl_opc.trainers import (
     policy_dataset,
 )
 
-__all__ = ["compress", "curate", "optimise"]
+__all__ = ["compress", "compression_loss", "curate", "optimise"]
 
 
 def curate(
@@ -96,6 +96,28 @@ def curate(
     curated = CuratedDataset.from_scores(population, scores, select_top(scores, fraction), score)
     curated.save(path)
     return curated
+
+
+def compression_loss(
+    name: Literal["occupancy_kl", "action_kl"],
+    autoencoder: PolicyAutoencoder,
+    spec: PolicySpec,
+    *,
+    k: int = 30,
+) -> OccupancyKLLoss | ActionKLLoss:
+    """The compression loss called ``name``: OPC's occupancy KL or APC's action KL.
+
+    Args:
+        name: ``"occupancy_kl"`` or ``"action_kl"``.
+        autoencoder: the autoencoder the loss trains.
+        spec: the policy architecture.
+        k: neighbours of the occupancy estimator.
+    """
+    if name == "occupancy_kl":
+        return OccupancyKLLoss(autoencoder, spec, k=k)
+    if name == "action_kl":
+        return ActionKLLoss(autoencoder, spec)
+    raise ValueError(f"loss must be 'occupancy_kl' or 'action_kl', got {name!r}.")
 
 
 def compress(
@@ -153,14 +175,8 @@ def compress(
     data = policy_dataset(curated.params, store)
     torch.manual_seed(seed)
     autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=latent_dim)
-    if loss == "occupancy_kl":
-        loss_module = OccupancyKLLoss(autoencoder, spec, k=k)
-    elif loss == "action_kl":
-        loss_module = ActionKLLoss(autoencoder, spec)
-    else:
-        raise ValueError(f"loss must be 'occupancy_kl' or 'action_kl', got {loss!r}.")
     CompressionTrainer(
-        loss_module,
+        compression_loss(loss, autoencoder, spec, k=k),
         data,
         lr=lr,
         batch_size=batch_size,

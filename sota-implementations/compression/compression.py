@@ -33,17 +33,8 @@ from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.envs import TASKS
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
-from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
+from torchrl_opc.pipeline import compression_loss
 from torchrl_opc.trainers import CompressionTrainer, policy_dataset
-
-
-def make_loss(name: str, autoencoder: PolicyAutoencoder, spec: PolicySpec, k: int):
-    """The APC (``action_kl``) or OPC (``occupancy_kl``) compression loss."""
-    if name == "occupancy_kl":
-        return OccupancyKLLoss(autoencoder, spec, k=k)
-    if name == "action_kl":
-        return ActionKLLoss(autoencoder, spec)
-    raise ValueError(f"losses must name action_kl or occupancy_kl, got {name!r}.")
 
 
 def train_autoencoder(
@@ -60,7 +51,7 @@ def train_autoencoder(
         wandb_kwargs=wandb_kwargs,
     )
     trainer = CompressionTrainer(
-        make_loss(loss_name, autoencoder, spec, cfg.train.k),
+        compression_loss(loss_name, autoencoder, spec, k=cfg.train.k),
         data,
         lr=cfg.train.lr,
         batch_size=cfg.train.batch_size,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
 import matplotlib
@@ -54,11 +55,10 @@ def summary_rows(env_name: str, results: dict) -> list[dict]:
 
 def write_tables(rows: list[dict], results_dir: Path) -> None:
     """The Q2 table as CSV and Markdown."""
-    columns = list(rows[0])
-    with open(results_dir / "q2_table.csv", "w") as file:
-        file.write(",".join(columns) + "\n")
-        for row in rows:
-            file.write(",".join(_fmt(row[c]) for c in columns) + "\n")
+    with open(results_dir / "q2_table.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows({key: _fmt(value) for key, value in row.items()} for row in rows)
     header = [
         "env",
         "task",

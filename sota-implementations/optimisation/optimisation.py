@@ -30,10 +30,7 @@ from torchrl_opc.baselines import make_baseline_trainer
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
-from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
-from torchrl_opc.pipeline import optimise
-
-LOSSES = {"occupancy_kl": OccupancyKLLoss, "action_kl": ActionKLLoss}
+from torchrl_opc.pipeline import compression_loss, optimise
 
 
 def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.Tensor]:
@@ -44,7 +41,7 @@ def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.T
     )
     run_dir = Path(cfg.paths.compression_dir) / cfg.env / f"{latent.dataset}_{latent.loss}"
     autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=cfg.latent_dim)
-    loss = LOSSES[latent.loss](autoencoder, PolicySpec.for_env(cfg.env))
+    loss = compression_loss(latent.loss, autoencoder, PolicySpec.for_env(cfg.env))
     checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     if checkpoint["iteration"] != checkpoint["iterations"]:
         raise RuntimeError(

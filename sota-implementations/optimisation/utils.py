@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
 import matplotlib
@@ -62,11 +63,10 @@ def summary_rows(env_name: str, task: str, curves: dict, dataset_best: float) ->
 
 def write_tables(rows: list[dict], results_dir: Path, env_name: str) -> None:
     """The Q3 table of one env as CSV and Markdown."""
-    columns = list(rows[0])
-    with open(results_dir / f"q3_{env_name}.csv", "w") as file:
-        file.write(",".join(columns) + "\n")
-        for row in rows:
-            file.write(",".join(_fmt(row[c]) for c in columns) + "\n")
+    with open(results_dir / f"q3_{env_name}.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows({key: _fmt(value) for key, value in row.items()} for row in rows)
     header = [
         "task",
         "method",
