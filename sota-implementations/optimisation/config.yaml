@@ -2,7 +2,6 @@
 # OPC and APC latent spaces (k = 2, the autoencoders of sota-implementations/compression),
 # with and without warm start, PGPE in the parameter space, and SAC / TD3 / DDPG.
 env: mountain_car
-tasks: [standard]
 seeds: [0, 1, 2]
 methods: [WS-O-PGPE, O-PGPE, A-PGPE, P-PGPE, sac, td3, ddpg]
 latent_dim: 2
@@ -11,27 +10,34 @@ latents:                     # method -> (curated dataset, compression loss) of 
   O: {dataset: OPC, loss: occupancy_kl}
   A: {dataset: APC, loss: action_kl}
 
-pgpe:                        # App. E, mountain_car standard
+tasks_per_env:               # the task(s) each env is optimised on (one each fits the budget)
+  mountain_car: [standard]
+  reacher: [speed]
+  hopper: [forward]
+
+pgpe:                        # App. E: learning rates per env; popsize 8
   generations: 30
   popsize: 8
-  stdev_init: 1.0
-  center_lr: 0.11
-  stdev_lr: 0.1
   lr_decay: 1.0
-warm_start:                  # App. E, warm start on mountain_car
+  per_env:
+    mountain_car: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}   # standard / left
+    reacher: {stdev_init: 1.0, center_lr: 0.1, stdev_lr: 0.05}
+    hopper: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}         # stdev lr not given
+warm_start:                  # App. E: 40 codes (k = 3; used for k = 2 too)
   codes: 40
-  stdev_init: 0.1
-  center_lr: 0.01
-  stdev_lr: 0.05
+  per_env:
+    mountain_car: {stdev_init: 0.1, center_lr: 0.01, stdev_lr: 0.05}
+    reacher: {stdev_init: 0.1, center_lr: 0.1, stdev_lr: 0.05}        # initial stdev not given
+    hopper: {stdev_init: 0.1, center_lr: 0.1, stdev_lr: 0.05}         # reacher's, as App. E says
 
-baselines:                   # App. E (APC's mountain_car settings) where given
+baselines:                   # App. E (APC's mountain_car / reacher settings) where given
   total_frames: 20000
   frames_per_batch: 32
   optim_steps_per_batch: 8   # App. E: 32 (update-to-data 1); 8 to fit the CPU budget
   init_random_frames: 1000
   batch_size: 256
   eval_interval: 10          # collections (320 env steps) between evaluations
-  exploration_std: {ddpg: 0.75, td3: 0.75}
+  exploration_std_per_env: {mountain_car: 0.75, reacher: 0.5, hopper: 0.1}   # TD3 / DDPG
 
 paths:
   curation_dir: runs/curation

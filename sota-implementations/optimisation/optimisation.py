@@ -62,16 +62,13 @@ def run_pgpe(cfg: DictConfig, method: str, task: str, seed: int) -> dict:
         decoder, encoded = nn.Identity(), curated.params  # search the parameters themselves
     else:
         decoder, encoded = load_latent(cfg, space)
-    hyper = dict(cfg.pgpe)
-    if warm:
-        hyper.update(
-            warm_start_codes=cfg.warm_start.codes,
-            stdev_init=cfg.warm_start.stdev_init,
-            center_lr=cfg.warm_start.center_lr,
-            stdev_lr=cfg.warm_start.stdev_lr,
-        )
-    else:
-        hyper["warm_start_codes"] = None
+    hyper = {
+        "generations": cfg.pgpe.generations,
+        "popsize": cfg.pgpe.popsize,
+        "lr_decay": cfg.pgpe.lr_decay,
+        **(cfg.warm_start.per_env[cfg.env] if warm else cfg.pgpe.per_env[cfg.env]),
+        "warm_start_codes": cfg.warm_start.codes if warm else None,
+    }
     result = optimise(cfg.env, task, decoder, encoded, seed=seed, progress=False, **hyper)
     history = result["history"]
     return {
@@ -106,7 +103,7 @@ def main(cfg: DictConfig) -> None:
     reference = TrajectoryStore.load(Path(cfg.paths.curation_dir) / cfg.env / "trajectories")
     curated = CuratedDataset.load(Path(cfg.paths.curation_dir) / cfg.env / "curated_OPC")
     rows = []
-    for task in cfg.tasks:
+    for task in cfg.tasks_per_env[cfg.env]:
         curves = {}
         for method in cfg.methods:
             for seed in cfg.seeds:
