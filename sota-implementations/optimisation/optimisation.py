@@ -80,9 +80,8 @@ def run_pgpe(cfg: DictConfig, method: str, task: str, seed: int) -> dict:
 def run_baseline(cfg: DictConfig, method: str, task: str, seed: int, run_dir: Path) -> dict:
     """One SAC / TD3 / DDPG run; returns its curve (deterministic evaluation returns)."""
     logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
-    kwargs = {key: value for key, value in cfg.baselines.items() if key not in ("exploration_std",)}
-    if method in cfg.baselines.exploration_std:
-        kwargs["exploration_std"] = cfg.baselines.exploration_std[method]
+    kwargs = {key: value for key, value in cfg.baselines.items() if not key.endswith("per_env")}
+    kwargs["exploration_std"] = cfg.baselines.exploration_std_per_env[cfg.env]  # TD3 / DDPG
     trainer = make_baseline_trainer(
         method, cfg.env, task, logger=logger, seed=seed, progress_bar=False, **kwargs
     )
