@@ -120,7 +120,7 @@ def test_optimisation_tiny(tmp_path, run_python):
     )
     overrides = [
         "seeds=[0]",
-        "pgpe.generations=2",
+        "pgpe.generations_per_env.mountain_car=2",
         "warm_start.codes=4",
         "baselines.total_frames=64",
         "baselines.init_random_frames=32",

@@ -16,7 +16,7 @@ tasks_per_env:               # the task(s) each env is optimised on (one each fi
   hopper: [forward]
 
 pgpe:                        # App. E: learning rates per env; popsize 8
-  generations: 30
+  generations_per_env: {mountain_car: 30, reacher: 100, hopper: 100}   # 8 episodes each
   popsize: 8
   lr_decay: 1.0
   per_env:

@@ -63,7 +63,7 @@ def run_pgpe(cfg: DictConfig, method: str, task: str, seed: int) -> dict:
     else:
         decoder, encoded = load_latent(cfg, space)
     hyper = {
-        "generations": cfg.pgpe.generations,
+        "generations": cfg.pgpe.generations_per_env[cfg.env],
         "popsize": cfg.pgpe.popsize,
         "lr_decay": cfg.pgpe.lr_decay,
         **(cfg.warm_start.per_env[cfg.env] if warm else cfg.pgpe.per_env[cfg.env]),
