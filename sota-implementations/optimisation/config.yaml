@@ -31,7 +31,7 @@ warm_start:                  # App. E: 40 codes (k = 3; used for k = 2 too)
     hopper: {stdev_init: 0.1, center_lr: 0.1, stdev_lr: 0.05}         # reacher's, as App. E says
 
 baselines:                   # App. E (APC's mountain_car / reacher settings) where given
-  total_frames: 20000
+  total_frames: 10000        # env steps of each baseline run (CPU budget)
   frames_per_batch: 32
   optim_steps_per_batch: 8   # App. E: 32 (update-to-data 1); 8 to fit the CPU budget
   init_random_frames: 1000
