@@ -5,6 +5,7 @@ env: mountain_car
 seeds: [0, 1, 2]
 methods: [WS-O-PGPE, O-PGPE, A-PGPE, P-PGPE, sac, td3, ddpg]
 latent_dim: 2
+report_only: false           # true: figure and table of the finished runs only
 
 latents:                     # method -> (curated dataset, compression loss) of the Q2 runs
   O: {dataset: OPC, loss: occupancy_kl}

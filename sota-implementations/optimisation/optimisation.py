@@ -11,11 +11,13 @@ autoencoders the Q2 script trained (``sota-implementations/compression``).
     python sota-implementations/optimisation/optimisation.py methods=[O-PGPE,sac] seeds=[0]
 
 Every run writes its learning curve atomically under ``paths.work_dir`` and is
-skipped when rerun; the figure and the table cover every finished run.
+skipped when rerun; the figure and the table cover every finished run
+(``report_only=true`` reports them without starting the missing ones).
 """
 
 from __future__ import annotations
 
+import shutil
 import time
 from pathlib import Path
 
@@ -78,7 +80,11 @@ def run_pgpe(cfg: DictConfig, method: str, task: str, seed: int) -> dict:
 
 
 def run_baseline(cfg: DictConfig, method: str, task: str, seed: int, run_dir: Path) -> dict:
-    """One SAC / TD3 / DDPG run; returns its curve (deterministic evaluation returns)."""
+    """One SAC / TD3 / DDPG run; returns its curve (deterministic evaluation returns).
+
+    A run is not resumable mid-way: an interrupted one starts again from scratch.
+    """
+    shutil.rmtree(run_dir, ignore_errors=True)  # the CSV logger appends to old files
     logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
     kwargs = {key: value for key, value in cfg.baselines.items() if not key.endswith("per_env")}
     kwargs["exploration_std"] = cfg.baselines.exploration_std_per_env[cfg.env]  # TD3 / DDPG
@@ -103,11 +109,13 @@ def main(cfg: DictConfig) -> None:
     curated = CuratedDataset.load(Path(cfg.paths.curation_dir) / cfg.env / "curated_OPC")
     rows = []
     for task in cfg.tasks_per_env[cfg.env]:
-        curves = {}
-        for method in cfg.methods:
-            for seed in cfg.seeds:
+        curves = {method: [] for method in cfg.methods}
+        for seed in cfg.seeds:  # seed-major: a stopped run has every method at some seeds
+            for method in cfg.methods:
                 run_file = work_dir / task / f"{method}_seed{seed}.pt"
                 if not run_file.is_file():
+                    if cfg.report_only:
+                        continue
                     start = time.perf_counter()
                     if method.endswith("PGPE"):
                         curve = run_pgpe(cfg, method, task, seed)
@@ -121,7 +129,8 @@ def main(cfg: DictConfig) -> None:
                         f"{curve['returns'][-1]:.1f} after {int(curve['env_steps'][-1])} env "
                         f"steps ({time.perf_counter() - start:.0f} s)"
                     )
-                curves.setdefault(method, []).append(torch.load(run_file, weights_only=False))
+                curves[method].append(torch.load(run_file, weights_only=False))
+        curves = {method: runs for method, runs in curves.items() if runs}
         dataset_best = reference.episode_returns(task).mean(-1)[curated.policy_ids].max().item()
         plot_task(cfg.env, task, curves, dataset_best, results_dir)
         rows += summary_rows(cfg.env, task, curves, dataset_best)
