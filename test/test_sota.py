@@ -139,10 +139,8 @@ def test_optimisation_tiny(tmp_path, run_python):
     assert (tmp_path / "results" / "q3_mountain_car_standard.png").stat().st_size > 10_000
     again = run_python("sota-implementations/optimisation/optimisation.py", *overrides)
     assert "seed 0: final return" not in again  # every run is cached
+    more_seeds = ["seeds=[0,1]" if o == "seeds=[0]" else o for o in overrides]
     report = run_python(
-        "sota-implementations/optimisation/optimisation.py",
-        *overrides,
-        "seeds=[0,1]",
-        "report_only=true",
+        "sota-implementations/optimisation/optimisation.py", *more_seeds, "report_only=true"
     )
-    assert "final return after" not in report and "| standard | sac | 1 |" in report
+    assert "seed 1:" not in report and "| standard | sac | 1 |" in report  # nothing new ran
