@@ -110,7 +110,7 @@ def plot_task(
     ax.set_xscale("log")
     ax.set_xlabel("env steps (log)")
     ax.set_ylabel(f"return ({task})")
-    ax.set_title(f"{env_name}, {task}: PGPE curves are the population mean per generation")
+    ax.set_title(f"{env_name}, {task} (PGPE: population mean per generation)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(results_dir / f"q3_{env_name}_{task}.png", dpi=110)
