@@ -158,3 +158,25 @@ def test_bad_arguments(reacher_data) -> None:
         CompressionTrainer(loss, data["params"])
     with pytest.raises(ValueError, match="inner_steps"):
         CompressionTrainer(loss, data, inner_steps=0)
+
+
+def test_same_seed_same_weights_with_two_threads(reacher_data) -> None:
+    spec, data = reacher_data
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        runs = []
+        for _ in range(2):  # 3,000 states x 30 neighbours: large enough for parallel kernels
+            torch.manual_seed(0)
+            ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
+            loss = OccupancyKLLoss(ae, spec, k=30)
+            trainer = CompressionTrainer(
+                loss, data, batch_size=20, inner_steps=3, iterations=4, seed=1, progress=False
+            )
+            trainer.train()
+            runs.append(trainer)
+    finally:
+        torch.set_num_threads(threads)
+    for key, value in runs[0].loss_module.state_dict().items():
+        assert torch.equal(runs[1].loss_module.state_dict()[key], value), key
+    assert not torch.are_deterministic_algorithms_enabled()  # the caller's setting is back

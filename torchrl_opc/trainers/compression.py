@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from collections.abc import Callable
@@ -97,6 +98,24 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
         mask=steps["mask"],
         batch_size=params.shape[:1],
     )
+
+
+@contextlib.contextmanager
+def _deterministic_algorithms():
+    """Run torch's deterministic kernels inside, restoring the caller's setting after.
+
+    With two CPU threads the accumulating backward of indexing with repeated
+    indices (the neighbour gathers of eq. 1) sums in a varying order, and runs
+    with the same seed drifted apart by ~1e-5 per step, which training
+    amplified; the deterministic kernels were not slower here.
+    """
+    enabled = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(enabled, warn_only=warn_only)
 
 
 class CompressionTrainer:
@@ -228,18 +247,22 @@ class CompressionTrainer:
     def step(self) -> TensorDict:
         """One iteration of Alg. 1: a mini-batch and ``inner_steps`` gradient steps.
 
+        Runs with torch's deterministic algorithms on, so that the same seed
+        gives the same weights whatever the number of threads.
+
         Returns:
             The detached loss outputs, averaged over the inner steps.
         """
         batch = self._prepare()(self.replay_buffer.sample())
         outputs = []
-        for _ in range(self.inner_steps):
-            out = self.loss_module(batch)
-            loss = sum(value for key, value in out.items() if key.startswith("loss_"))
-            self.optimizer.zero_grad()
-            loss.backward()
-            self.optimizer.step()
-            outputs.append(out.detach().float())
+        with _deterministic_algorithms():
+            for _ in range(self.inner_steps):
+                out = self.loss_module(batch)
+                loss = sum(value for key, value in out.items() if key.startswith("loss_"))
+                self.optimizer.zero_grad()
+                loss.backward()
+                self.optimizer.step()
+                outputs.append(out.detach().float())
         self.iteration += 1
         return torch.stack(outputs).mean(0)
 
