@@ -36,7 +36,6 @@ from torchrl_opc.optim import PGPE
 from torchrl_opc.trainers import (
     CompressionTrainer,
     PGPETrainer,
-    episode_returns,
     latent_warm_start,
     policy_dataset,
 )
@@ -277,7 +276,7 @@ def optimise(
     history = []
 
     def record(batch) -> None:
-        fitness = episode_returns(batch)[0]  # one episode per solution
+        fitness = trainer.loss_module.fitness(batch)[0]
         history.append(
             {
                 "env_steps": warm_steps + trainer.episode_steps.env_steps,

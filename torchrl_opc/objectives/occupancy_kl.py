@@ -45,6 +45,16 @@ def _get(tensordict: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
     return value
 
 
+def _get_mask(tensordict: TensorDictBase, key: NestedKey, shape: torch.Size) -> torch.Tensor:
+    """The valid-step mask of the trajectory layout, checked to be bool ``[P, n, T]``."""
+    mask = _get(tensordict, key, "mask")
+    if mask.shape != shape or mask.dtype != torch.bool:
+        raise ValueError(
+            f"{key!r} must be a bool tensor {list(shape)}, got {mask.dtype} {list(mask.shape)}."
+        )
+    return mask
+
+
 def _check_params(params: torch.Tensor, key: NestedKey, spec: PolicySpec) -> None:
     if params.ndim != 2 or params.shape[1] != spec.num_params or not params.is_floating_point():
         raise ValueError(
@@ -213,12 +223,7 @@ class OccupancyKLLoss(LossModule):
                 f"{keys.action!r} must be a float tensor "
                 f"{[*obs.shape[:3], spec.action_dim]}, got {action.dtype} {list(action.shape)}."
             )
-        mask = _get(tensordict, keys.mask, "mask")
-        if mask.shape != obs.shape[:3] or mask.dtype != torch.bool:
-            raise ValueError(
-                f"{keys.mask!r} must be a bool tensor {list(obs.shape[:3])}, "
-                f"got {mask.dtype} {list(mask.shape)}."
-            )
+        mask = _get_mask(tensordict, keys.mask, obs.shape[:3])
         num_traj = obs.shape[0] * obs.shape[1]
         flat_mask = mask.reshape(num_traj, -1)
         if not flat_mask.any():
@@ -415,13 +420,8 @@ class ActionKLLoss(LossModule):
         _check_params(params, keys.params, spec)
         obs = _get(tensordict, keys.observation, "observation")
         if obs.ndim == 4 and obs.shape[0] == params.shape[0]:  # trajectory layout
-            mask = _get(tensordict, keys.mask, "mask")
-            if mask.shape != obs.shape[:3] or mask.dtype != torch.bool:
-                raise ValueError(
-                    f"{keys.mask!r} must be a bool tensor {list(obs.shape[:3])}, "
-                    f"got {mask.dtype} {list(mask.shape)}."
-                )
-            obs = obs[mask]  # [num_valid, obs_dim], shared by all policies
+            # [num_valid, obs_dim]: the pooled valid states, shared by all policies
+            obs = obs[_get_mask(tensordict, keys.mask, obs.shape[:3])]
         shape_ok = obs.ndim == 2 or (obs.ndim == 3 and obs.shape[0] == params.shape[0])
         if not shape_ok or obs.shape[-1] != spec.obs_dim or obs.shape[-2] < 1:
             raise ValueError(

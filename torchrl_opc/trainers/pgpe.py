@@ -139,8 +139,8 @@ class PGPELoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """The surrogate loss of one generation's batch."""
+    def fitness(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each solution's fitness ``[popsize]`` and the batch's episode lengths ``[slots]``."""
         slots = self.pgpe.popsize * self.episodes_per_solution
         if tensordict.batch_dims != 2 or tensordict.shape[0] != slots:
             raise ValueError(
@@ -150,7 +150,11 @@ class PGPELoss(LossModule):
         returns, lengths = episode_returns(
             tensordict, self.tensor_keys.reward, self.tensor_keys.mask
         )
-        fitness = returns.view(self.pgpe.popsize, self.episodes_per_solution).mean(1)
+        return returns.view(self.pgpe.popsize, self.episodes_per_solution).mean(1), lengths
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """The surrogate loss of one generation's batch."""
+        fitness, lengths = self.fitness(tensordict)
         return TensorDict(
             {
                 "loss_pgpe": self.pgpe.surrogate_loss(fitness),
