@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-__all__ = ["check_positive_int"]
+import math
+import numbers
+import operator
+
+__all__ = ["MAX_SEED", "check_finite_float", "check_positive_int", "check_seed"]
+
+MAX_SEED = 2**63 - 1
+"""Largest seed accepted: seeds are non-negative int64 (what ``torch.Generator`` takes)."""
 
 
 def check_positive_int(name: str, value: object) -> int:
@@ -10,3 +17,45 @@ def check_positive_int(name: str, value: object) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be a positive int, got {value!r}.")
     return value
+
+
+def check_seed(name: str, value: object) -> int:
+    """Return ``value`` as an ``int`` if it is a seed in ``[0, 2**63 - 1]``, else raise.
+
+    Python and NumPy integers are accepted; bools, floats, strings and
+    out-of-range integers raise a ``ValueError`` naming ``name``.
+
+    Examples:
+        >>> from torchrl_opc._checks import check_seed
+        >>> check_seed("seed", 3)
+        3
+        >>> check_seed("seed", -1)
+        Traceback (most recent call last):
+        ...
+        ValueError: seed must be an int in [0, 2**63 - 1], got -1.
+    """
+    message = f"{name} must be an int in [0, 2**63 - 1], got {value!r}."
+    if isinstance(value, bool):
+        raise ValueError(message)
+    try:
+        seed = operator.index(value)
+    except TypeError:
+        raise ValueError(message) from None
+    if not 0 <= seed <= MAX_SEED:
+        raise ValueError(message)
+    return int(seed)
+
+
+def check_finite_float(name: str, value: object, *, positive: bool = False) -> float:
+    """Return ``value`` as a ``float`` if it is a finite real number (``> 0`` if ``positive``).
+
+    Bools, strings and other non-numbers raise a ``ValueError`` naming ``name``, as do NaN,
+    infinities and (with ``positive``) values ``<= 0``.
+    """
+    expected = "a finite number > 0" if positive else "a finite number"
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be {expected}, got {value!r}.")
+    number = float(value)
+    if not math.isfinite(number) or (positive and number <= 0):
+        raise ValueError(f"{name} must be {expected}, got {value!r}.")
+    return number

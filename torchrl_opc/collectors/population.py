@@ -19,8 +19,8 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from torchrl_opc._checks import check_positive_int
-from torchrl_opc.data.trajectory_store import TrajectoryStore
+from torchrl_opc._checks import check_positive_int, check_seed
+from torchrl_opc.data.trajectory_store import META_FILE, TrajectoryStore
 from torchrl_opc.envs import check_env_name, check_task, make_env
 from torchrl_opc.modules.policy import PolicyPopulation
 
@@ -114,7 +114,10 @@ class PolicyPopulationCollector(BaseCollector):
     actions as the paper rolls out (App. D). Each chunk is written to a
     :class:`~torchrl_opc.data.TrajectoryStore` as soon as it ends and committed
     atomically; rerunning an interrupted collection with the same arguments
-    skips the committed chunks, so nothing is lost, duplicated or missing.
+    skips the committed chunks, so nothing is lost, duplicated or missing (the
+    partial files of a chunk that was not committed are rewritten). One
+    collector at a time writes a store: iterating holds an advisory lock on
+    :attr:`storage_dir`, and a second collector there gets a ``RuntimeError``.
     The same seed gives bit-identical trajectories (each chunk's env is seeded
     from ``(seed, chunk index)`` only).
 
@@ -133,7 +136,7 @@ class PolicyPopulationCollector(BaseCollector):
             at most 8,192 env slots.
         storage_dir: directory of the store; a fresh temporary one if ``None``.
         downsample: temporal stride of the stored steps (1 keeps every step).
-        seed: seed of the initial states.
+        seed: seed of the initial states, an int in ``[0, 2**63 - 1]``.
         progress: show a ``tqdm`` bar.
 
     Examples:
@@ -186,11 +189,16 @@ class PolicyPopulationCollector(BaseCollector):
         self.trajectories_per_policy = trajectories_per_policy
         self.policies_per_chunk = min(policies_per_chunk, len(population))
         self.downsample = downsample
-        self.seed = seed
+        self.seed = check_seed("seed", seed)
         self.progress = progress
         if storage_dir is None:
             storage_dir = tempfile.mkdtemp(prefix="opc_trajectories_")
         self.storage_dir = Path(storage_dir)
+        if self.storage_dir.exists() and not self.storage_dir.is_dir():
+            raise ValueError(
+                f"storage_dir {str(self.storage_dir)!r} is a file, expected a directory "
+                "(or a path that does not exist yet)."
+            )
         self._store: TrajectoryStore | None = None
 
     @property
@@ -216,21 +224,30 @@ class PolicyPopulationCollector(BaseCollector):
     def store(self) -> TrajectoryStore:
         """The store in :attr:`storage_dir`, opened (and checked) or created on first use."""
         if self._store is None:
-            expected = self._expected_meta()
-            if (self.storage_dir / "meta.json").is_file():
-                store = TrajectoryStore.load(self.storage_dir)
-                found = {key: store.meta.get(key) for key in expected}
-                if found != expected:
-                    diff = {k: (found[k], v) for k, v in expected.items() if found[k] != v}
-                    raise ValueError(
-                        f"storage_dir {str(self.storage_dir)!r} holds a different collection; "
-                        f"(found, requested) per differing field: {diff}. Use another directory."
-                    )
+            if (self.storage_dir / META_FILE).is_file():
+                self._store = self._open_store()
             else:
-                store = TrajectoryStore(self.storage_dir, {**expected, "completed_chunks": []})
-                store.save_meta()
-            self._store = store
+                fresh = TrajectoryStore(self.storage_dir, self._expected_meta())
+                with fresh.writer_lock():  # another collector may have created it meanwhile
+                    if (self.storage_dir / META_FILE).is_file():
+                        self._store = self._open_store()
+                    else:
+                        fresh.save_meta()
+                        self._store = fresh
         return self._store
+
+    def _open_store(self) -> TrajectoryStore:
+        """Open the existing store in :attr:`storage_dir`, checking it is this collection."""
+        expected = self._expected_meta()
+        store = TrajectoryStore.load(self.storage_dir)
+        found = {key: store.meta.get(key) for key in expected}
+        if found != expected:
+            diff = {k: (found[k], v) for k, v in expected.items() if found[k] != v}
+            raise ValueError(
+                f"storage_dir {str(self.storage_dir)!r} holds a different collection; "
+                f"(found, requested) per differing field: {diff}. Use another directory."
+            )
+        return store
 
     def collect_chunk(self, chunk: int) -> TensorDictBase:
         """Roll out the policies of chunk ``chunk`` (does not write them)."""
@@ -253,8 +270,19 @@ class PolicyPopulationCollector(BaseCollector):
         return data.update(ids.expand(data.shape).clone())
 
     def iterator(self) -> Iterator[TensorDictBase]:
-        """Collect and store every chunk not yet committed, yielding each."""
-        store = self.store
+        """Collect and store every chunk not yet committed, yielding each.
+
+        Holds the store's writer lock throughout (released when the iteration
+        ends or is abandoned).
+
+        Raises:
+            RuntimeError: if another collector is writing the same :attr:`storage_dir`.
+        """
+        with self.store.writer_lock():
+            self._store = None  # reread under the lock: another writer may have committed
+            yield from self._collect_missing(self.store)
+
+    def _collect_missing(self, store: TrajectoryStore) -> Iterator[TensorDictBase]:
         todo = [c for c in range(self.num_chunks) if c not in store.meta["completed_chunks"]]
         n = self.trajectories_per_policy
         with tqdm(
@@ -289,8 +317,8 @@ class PolicyPopulationCollector(BaseCollector):
         """Set the seed of the initial states (before collecting); returns it."""
         if self._store is not None:
             raise RuntimeError("set_seed must be called before the collection starts.")
-        self.seed = seed
-        return seed
+        self.seed = check_seed("seed", seed)
+        return self.seed
 
     def state_dict(self) -> OrderedDict:
         """The seed and the committed chunks."""
