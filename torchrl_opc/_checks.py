@@ -6,7 +6,15 @@ import math
 import numbers
 import operator
 
-__all__ = ["MAX_SEED", "check_finite_float", "check_positive_int", "check_seed"]
+import torch
+
+__all__ = [
+    "MAX_SEED",
+    "check_finite_float",
+    "check_positive_int",
+    "check_seed",
+    "find_non_finite",
+]
 
 MAX_SEED = 2**63 - 1
 """Largest seed accepted: seeds are non-negative int64 (what ``torch.Generator`` takes)."""
@@ -59,3 +67,36 @@ def check_finite_float(name: str, value: object, *, positive: bool = False) -> f
     if not math.isfinite(number) or (positive and number <= 0):
         raise ValueError(f"{name} must be {expected}, got {value!r}.")
     return number
+
+
+def find_non_finite(value: object, path: str = "") -> str | None:
+    """The path of the first NaN or infinite float in a nested state, or ``None``.
+
+    Walks dicts, lists and tuples; checks Python floats and floating-point
+    tensors (a ``state_dict`` of modules, optimisers and schedulers).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc._checks import find_non_finite
+        >>> find_non_finite({"a": [1.0, torch.tensor([0.0, float("nan")])]})
+        "['a'][1]"
+        >>> find_non_finite({"a": 1.0}) is None
+        True
+    """
+    if isinstance(value, torch.Tensor):
+        if (value.is_floating_point() or value.is_complex()) and not torch.isfinite(value).all():
+            return path or "<root>"
+        return None
+    if isinstance(value, float):
+        return None if math.isfinite(value) else (path or "<root>")
+    if isinstance(value, dict):
+        items = value.items()
+    elif isinstance(value, (list, tuple)):
+        items = enumerate(value)
+    else:
+        return None
+    for key, item in items:
+        found = find_non_finite(item, f"{path}[{key!r}]")
+        if found is not None:
+            return found
+    return None

@@ -12,7 +12,12 @@ from typing import Literal
 import torch
 from torch import nn
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import (
+    check_finite_float,
+    check_positive_int,
+    check_seed,
+    find_non_finite,
+)
 
 __all__ = ["PGPE", "fitness_shaping", "pgpe_gradients"]
 
@@ -28,7 +33,8 @@ def fitness_shaping(fitness: torch.Tensor, method: FitnessShaping) -> torch.Tens
         method: ``"centered_ranking"`` (ranks mapped linearly onto ``[-0.5, 0.5]``,
             ties broken by order, as in pgpelib and EvoTorch), ``"normalize"``
             (zero mean, unit standard deviation; all zeros when the fitnesses are
-            equal) or ``"none"``.
+            equal; computed in float64 after dividing by the largest magnitude,
+            so huge finite fitnesses do not overflow) or ``"none"``.
 
     Returns:
         ``[popsize]`` shaped fitnesses.
@@ -44,9 +50,14 @@ def fitness_shaping(fitness: torch.Tensor, method: FitnessShaping) -> torch.Tens
         ranks[fitness.argsort()] = torch.arange(len(fitness), dtype=fitness.dtype)
         return ranks / max(len(fitness) - 1, 1) - 0.5
     if method == "normalize":
-        std = fitness.std()
-        centred = fitness - fitness.mean()
-        return centred / std if std > 0 else torch.zeros_like(fitness)
+        scaled = fitness.to(torch.float64)
+        magnitude = scaled.abs().max() if len(scaled) else scaled.new_zeros(())
+        if magnitude > 0:
+            scaled = scaled / magnitude  # z-scores are scale-free: this only avoids overflow
+        std = scaled.std()
+        centred = scaled - scaled.mean()
+        shaped = centred / std if std > 0 else torch.zeros_like(scaled)
+        return shaped.to(fitness.dtype)
     if method == "none":
         return fitness
     raise ValueError(f"fitness_shaping must be one of {FITNESS_SHAPINGS}, got {method!r}.")
@@ -115,17 +126,21 @@ class PGPE(nn.Module):
         popsize: solutions per generation, even (paper: 8).
 
     Keyword Args:
-        center_init: initial centre, a float or ``[dim]`` tensor.
-        stdev_init: initial ``sigma``, a float or ``[dim]`` tensor.
-        center_lr: Adam learning rate of the centre.
-        stdev_lr: learning rate of the stdev.
-        betas: Adam betas of the centre.
+        center_init: initial centre, a finite float or ``[dim]`` tensor.
+        stdev_init: initial ``sigma``, a finite float or ``[dim]`` tensor, ``> 0``.
+        center_lr: Adam learning rate of the centre, finite and ``> 0``.
+        stdev_lr: learning rate of the stdev, finite and ``> 0``.
+        betas: Adam betas of the centre, each in ``[0, 1)``.
         lr_decay: ``gamma`` of the exponential decay of both learning rates,
-            applied after every :meth:`tell`.
-        max_stdev_change: cap on the relative stdev change per step.
-        min_stdev: floor of ``sigma``.
+            applied after every :meth:`tell`, in ``(0, 1]``.
+        max_stdev_change: cap on the relative stdev change per step, finite and ``> 0``.
+        min_stdev: floor of ``sigma``, finite and ``> 0``.
         fitness_shaping: see :func:`fitness_shaping`.
-        seed: seed of the sampling generator.
+        seed: seed of the sampling generator, an int in ``[0, 2**63 - 1]``.
+
+    Raises:
+        ValueError: naming the argument, for any value outside these ranges
+            (NaN and infinities included).
 
     Examples:
         >>> import torch
@@ -159,16 +174,19 @@ class PGPE(nn.Module):
         if check_positive_int("popsize", popsize) % 2:
             raise ValueError(f"popsize must be even (symmetric sampling), got {popsize}.")
         self.popsize = popsize
-        for name, value in (
-            ("center_lr", center_lr),
-            ("stdev_lr", stdev_lr),
-            ("max_stdev_change", max_stdev_change),
-            ("min_stdev", min_stdev),
-        ):
-            if not value > 0:
-                raise ValueError(f"{name} must be > 0, got {value!r}.")
-        if not 0 < lr_decay <= 1:
+        center_lr = check_finite_float("center_lr", center_lr, positive=True)
+        stdev_lr = check_finite_float("stdev_lr", stdev_lr, positive=True)
+        max_stdev_change = check_finite_float("max_stdev_change", max_stdev_change, positive=True)
+        min_stdev = check_finite_float("min_stdev", min_stdev, positive=True)
+        if not 0 < check_finite_float("lr_decay", lr_decay) <= 1:
             raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}.")
+        if not isinstance(betas, (tuple, list)) or len(betas) != 2:
+            raise ValueError(f"betas must be a pair of floats in [0, 1), got {betas!r}.")
+        for index, beta in enumerate(betas):
+            if not 0 <= check_finite_float(f"betas[{index}]", beta) < 1:
+                raise ValueError(f"betas[{index}] must be in [0, 1), got {beta!r}.")
+        betas = (float(betas[0]), float(betas[1]))
+        seed = check_seed("seed", seed)
         if fitness_shaping not in FITNESS_SHAPINGS:
             raise ValueError(
                 f"fitness_shaping must be one of {FITNESS_SHAPINGS}, got {fitness_shaping!r}."
@@ -176,10 +194,13 @@ class PGPE(nn.Module):
         self.fitness_shaping = fitness_shaping
         self.max_stdev_change = max_stdev_change
         self.min_stdev = min_stdev
-        self.center = nn.Parameter(self._vector("center_init", center_init))
+        center = self._vector("center_init", center_init)
+        if not torch.isfinite(center).all():
+            raise ValueError(f"center_init must be finite, got {center_init!r}.")
+        self.center = nn.Parameter(center)
         stdev = self._vector("stdev_init", stdev_init)
-        if not (stdev > 0).all():
-            raise ValueError(f"stdev_init must be > 0, got {stdev_init!r}.")
+        if not (torch.isfinite(stdev).all() and (stdev > 0).all()):
+            raise ValueError(f"stdev_init must be finite and > 0, got {stdev_init!r}.")
         self.stdev = nn.Parameter(stdev)
         self.center_optimizer = torch.optim.Adam([self.center], lr=center_lr, betas=betas)
         self.stdev_optimizer = torch.optim.SGD([self.stdev], lr=stdev_lr)
@@ -192,7 +213,14 @@ class PGPE(nn.Module):
         self._noise: torch.Tensor | None = None
 
     def _vector(self, name: str, value: float | torch.Tensor) -> torch.Tensor:
-        vector = torch.as_tensor(value, dtype=torch.float32).clone()
+        if isinstance(value, (bool, str, bytes)):
+            raise ValueError(f"{name} must be a float or a [{self.dim}] tensor, got {value!r}.")
+        try:
+            vector = torch.as_tensor(value, dtype=torch.float32).clone()
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(
+                f"{name} must be a float or a [{self.dim}] tensor, got {value!r}."
+            ) from None
         if vector.ndim == 0:
             vector = vector.expand(self.dim).clone()
         if vector.shape != (self.dim,):
@@ -216,20 +244,41 @@ class PGPE(nn.Module):
         """A scalar whose gradient in ``(center, stdev)`` is minus the PGPE ascent directions.
 
         Args:
-            fitness: ``[popsize]`` fitnesses of the last :meth:`ask`, in its order.
+            fitness: ``[popsize]`` fitnesses of the last :meth:`ask`, in its order
+                (any finite values: they are shaped in float64).
+
+        Raises:
+            ValueError: if ``fitness`` is not ``popsize`` finite values, or (with
+                ``fitness_shaping="none"``) the raw fitnesses are so large that
+                the update overflows float32.
         """
         if self._noise is None:
             raise RuntimeError("tell/surrogate_loss called before ask.")
-        fitness = torch.as_tensor(fitness, dtype=torch.float32)
+        fitness = torch.as_tensor(fitness).detach().to("cpu", torch.float64)
         if fitness.shape != (self.popsize,) or not torch.isfinite(fitness).all():
             raise ValueError(
                 f"fitness must be {self.popsize} finite values, got {list(fitness.shape)} "
                 f"{fitness.tolist() if fitness.numel() <= 16 else ''}."
             )
         shaped = fitness_shaping(fitness, self.fitness_shaping).view(-1, 2)
-        grad_center, grad_stdev = pgpe_gradients(
-            self._noise, shaped[:, 0], shaped[:, 1], self.stdev.detach()
-        )
+        if self.fitness_shaping == "none":  # raw fitnesses: the estimate itself may not fit
+            grad_center, grad_stdev = pgpe_gradients(
+                self._noise.double(), shaped[:, 0], shaped[:, 1], self.stdev.detach().double()
+            )
+            # Adam squares the centre's gradient in float32
+            limit = torch.finfo(torch.float32).max ** 0.5
+            if not (grad_center.abs().max() < limit and grad_stdev.abs().max() < limit):
+                raise ValueError(
+                    f"fitness values up to {fitness.abs().max().item():.3g} make the "
+                    "fitness_shaping='none' update overflow float32: rescale them, or use "
+                    "fitness_shaping='centered_ranking' or 'normalize'."
+                )
+            grad_center, grad_stdev = grad_center.float(), grad_stdev.float()
+        else:
+            shaped = shaped.float()
+            grad_center, grad_stdev = pgpe_gradients(
+                self._noise, shaped[:, 0], shaped[:, 1], self.stdev.detach()
+            )
         return -(grad_center @ self.center + grad_stdev @ self.stdev)
 
     def tell(self, fitness: torch.Tensor) -> None:
@@ -279,11 +328,74 @@ class PGPE(nn.Module):
             "noise": self._noise,
         }
 
+    def _check_state(self, state_dict: dict, prefix: str = "") -> None:
+        """Refuse a state whose weights are not finite or do not fit this optimiser."""
+        for name, positive in (("center", False), ("stdev", True)):
+            value = state_dict.get(prefix + name)
+            if value is None:
+                continue
+            if (
+                not isinstance(value, torch.Tensor)
+                or value.shape != (self.dim,)
+                or not value.is_floating_point()
+                or not torch.isfinite(value).all()
+                or (positive and not (value > 0).all())
+            ):
+                shown = (
+                    f"{value.dtype} {list(value.shape)} {value.flatten()[:8].tolist()}"
+                    if isinstance(value, torch.Tensor)
+                    else type(value).__name__
+                )
+                raise ValueError(
+                    f"the state's {prefix}{name} must be a finite [{self.dim}] float tensor"
+                    f"{' > 0' if positive else ''}, got {shown}."
+                )
+        extra = state_dict.get(prefix + "_extra_state")
+        if extra is not None:
+            self._check_extra_state(extra, prefix)
+
+    def _check_extra_state(self, state: object, prefix: str = "") -> None:
+        where = f"the state's {prefix}_extra_state"
+        keys = ("center_optimizer", "stdev_optimizer", "schedulers", "generator", "generation")
+        if not isinstance(state, dict) or any(key not in state for key in keys):
+            raise ValueError(f"{where} must be a dict with entries {keys}, got {type(state)}.")
+        generation = state["generation"]
+        if isinstance(generation, bool) or not isinstance(generation, int) or generation < 0:
+            raise ValueError(f"{where}['generation'] must be an int >= 0, got {generation!r}.")
+        generator = state["generator"]
+        if not isinstance(generator, torch.Tensor) or generator.dtype != torch.uint8:
+            raise ValueError(f"{where}['generator'] must be a uint8 tensor (a generator state).")
+        noise = state.get("noise")
+        if noise is not None and (
+            not isinstance(noise, torch.Tensor) or noise.shape != (self.popsize // 2, self.dim)
+        ):
+            raise ValueError(
+                f"{where}['noise'] must be None or a [{self.popsize // 2}, {self.dim}] tensor."
+            )
+        if not isinstance(state["schedulers"], (list, tuple)) or len(state["schedulers"]) != 2:
+            raise ValueError(f"{where}['schedulers'] must hold two scheduler states.")
+        found = find_non_finite(state)
+        if found is not None:
+            raise ValueError(f"{where}{found} holds NaN or infinite values.")
+
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ) -> None:
+        """Check the state (finite weights, shapes) before anything is loaded from it."""
+        self._check_state(state_dict, prefix)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+
     def set_extra_state(self, state: dict) -> None:
         """Restore :meth:`get_extra_state` (``load_state_dict`` calls it).
 
         After it, the next :meth:`ask` is the one the saved run would have made.
+
+        Raises:
+            ValueError: if the state is malformed or holds NaN or infinite values.
         """
+        self._check_extra_state(state)
         self.center_optimizer.load_state_dict(state["center_optimizer"])
         self.stdev_optimizer.load_state_dict(state["stdev_optimizer"])
         for scheduler, sched_state in zip(self.schedulers, state["schedulers"], strict=True):
