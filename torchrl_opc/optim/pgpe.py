@@ -266,8 +266,8 @@ class PGPE(nn.Module):
                 self._noise.double(), shaped[:, 0], shaped[:, 1], self.stdev.detach().double()
             )
             # Adam squares the centre's gradient in float32
-            limit = torch.finfo(torch.float32).max ** 0.5
-            if not (grad_center.abs().max() < limit and grad_stdev.abs().max() < limit):
+            limit = torch.finfo(torch.float32).max
+            if not (grad_center.abs().max() < limit**0.5 and grad_stdev.abs().max() < limit):
                 raise ValueError(
                     f"fitness values up to {fitness.abs().max().item():.3g} make the "
                     "fitness_shaping='none' update overflow float32: rescale them, or use "
