@@ -13,20 +13,22 @@
 
 from __future__ import annotations
 
+import io
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.checkpoint import Checkpoint
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
 from torchrl.trainers import Trainer, TrainerHookBase
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import MAX_SEED, check_positive_int, check_seed, find_non_finite
+from torchrl_opc._io import safe_torch_load, sha256_bytes, torch_save_atomic
 from torchrl_opc.collectors import GenerationCollector, rollout_population
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
 from torchrl_opc.optim.pgpe import PGPE
@@ -40,6 +42,9 @@ __all__ = [
     "evaluate_latents",
     "latent_warm_start",
 ]
+
+CHECKPOINT_FORMAT = "torchrl_opc.PGPETrainer"
+CHECKPOINT_VERSION = 1
 
 
 def episode_returns(
@@ -253,8 +258,13 @@ class PGPETrainer(Trainer):
     Logging goes through the ``logger`` (CSV, or wandb offline) at every
     generation, with the valid env steps so far as step: the loss outputs and
     ``env_steps`` (:class:`EpisodeStepsLog`). With ``save_trainer_file`` the
-    trainer is checkpointed by :class:`torchrl.checkpoint.Checkpoint` after
-    every generation; :meth:`load_from_file` then resumes it exactly.
+    trainer's ``state_dict`` is checkpointed to that one file after every
+    generation (atomically: the previous checkpoint stays whole until the new
+    one replaces it); :meth:`load_from_file` then resumes it exactly. The file
+    holds tensors and plain values only, with its size and SHA-256: loading
+    reads it with ``torch.load(weights_only=True)``, checks both, and refuses
+    NaN or infinite weights. An existing ``save_trainer_file`` that is not such
+    a checkpoint is never overwritten.
 
     Args:
         pgpe: the optimiser (its ``dim`` is the actor's latent size).
@@ -266,8 +276,9 @@ class PGPETrainer(Trainer):
     Keyword Args:
         episodes_per_solution: env slots per solution.
         logger: a TorchRL logger, or ``None``.
-        save_trainer_file: checkpoint path, or ``None``.
-        seed: base seed of the episodes.
+        save_trainer_file: checkpoint file, or ``None``.
+        seed: base seed of the episodes (generation ``g`` is seeded ``seed + g``),
+            an int with ``seed + generations <= 2**63 - 1``.
         progress_bar: show TorchRL's tqdm bar (in valid env steps, out of the
             ``generations * slots * max_steps`` most a run can take).
 
@@ -307,6 +318,15 @@ class PGPETrainer(Trainer):
         seed: int = 0,
         progress_bar: bool = True,
     ) -> None:
+        seed = check_seed("seed", seed)
+        if seed + check_positive_int("generations", generations) > MAX_SEED:
+            raise ValueError(
+                f"seed + generations must be <= 2**63 - 1 (generation g is seeded seed + g), "
+                f"got seed={seed} and generations={generations}."
+            )
+        if save_trainer_file is not None:
+            save_trainer_file = Path(save_trainer_file)
+            self._check_checkpoint_target(save_trainer_file)
         loss = PGPELoss(pgpe, episodes_per_solution=episodes_per_solution)
         slots = pgpe.popsize * episodes_per_solution
         if env.batch_size.numel() != slots:
@@ -328,7 +348,6 @@ class PGPETrainer(Trainer):
             progress_bar=progress_bar,
             save_trainer_file=save_trainer_file,
             save_trainer_interval=1,  # every generation
-            checkpoint=None if save_trainer_file is None else Checkpoint(),
             log_interval=0,  # every generation
         )
         self.pgpe = pgpe
@@ -337,6 +356,119 @@ class PGPETrainer(Trainer):
         PGPEPopulationHook(pgpe, actor, collector, seed).register(self)
         self.episode_steps = EpisodeStepsLog()
         self.episode_steps.register(self)
+        self._written: tuple[int, int, int] | None = None  # (inode, size, mtime) we wrote
+
+    @staticmethod
+    def _read_checkpoint(path: Path) -> dict:
+        """The trainer state in checkpoint file ``path``, checked (size, SHA-256, finite)."""
+        if path.is_dir():
+            raise ValueError(
+                f"{str(path)!r} is a directory, not a PGPETrainer checkpoint file (a "
+                "torchrl.checkpoint directory of an older torchrl_opc is not read, because "
+                "loading it could run code): delete it to restart the run, or pass the file."
+            )
+        if not path.is_file():
+            raise ValueError(f"{str(path)!r} does not exist: there is no checkpoint to resume.")
+        record = safe_torch_load(path, "PGPETrainer checkpoint")
+
+        def damaged(problem: str) -> ValueError:
+            return ValueError(
+                f"{str(path)!r} {problem}: the checkpoint is damaged; delete it to restart "
+                "the run (or restore it from a backup)."
+            )
+
+        if not isinstance(record, dict) or record.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(
+                f"{str(path)!r} is not a PGPETrainer checkpoint (no {CHECKPOINT_FORMAT!r} record)."
+            )
+        if record.get("format_version") != CHECKPOINT_VERSION:
+            raise ValueError(
+                f"{str(path)!r} has format_version {record.get('format_version')!r}; this "
+                f"torchrl_opc reads version {CHECKPOINT_VERSION}."
+            )
+        payload = record.get("payload")
+        if not isinstance(payload, torch.Tensor) or payload.dtype != torch.uint8:
+            raise damaged("holds no state payload")
+        data = payload.numpy().tobytes()
+        if len(data) != record.get("size"):
+            raise damaged(f"holds a {len(data)}-byte state, expected {record.get('size')}")
+        if sha256_bytes(data) != record.get("sha256"):
+            raise damaged("holds a state that does not match its SHA-256")
+        state = safe_torch_load(data, "PGPETrainer state", name=str(path))
+        if not isinstance(state, dict):
+            raise damaged(f"holds a {type(state).__name__}, expected a state dict")
+        found = find_non_finite(state)
+        if found is not None:
+            raise damaged(f"holds NaN or infinite values at {found}")
+        return state
+
+    @classmethod
+    def _check_checkpoint_target(cls, path: Path) -> None:
+        """Refuse to overwrite ``path`` unless it is absent or a PGPETrainer checkpoint."""
+        if not (path.exists() or path.is_symlink()):
+            return
+        try:
+            if path.is_symlink() or not path.is_file():
+                raise ValueError(f"{str(path)!r} is not a regular file")
+            record = safe_torch_load(path, "PGPETrainer checkpoint")
+            if not isinstance(record, dict) or record.get("format") != CHECKPOINT_FORMAT:
+                raise ValueError(f"{str(path)!r} has no {CHECKPOINT_FORMAT!r} record")
+        except ValueError as error:
+            raise ValueError(
+                f"save_trainer_file {str(path)!r} exists and is not a PGPETrainer checkpoint "
+                f"({error}); refusing to overwrite it: choose another path."
+            ) from None
+
+    def _save_trainer(self) -> None:
+        """Write the trainer's ``state_dict`` to :attr:`save_trainer_file`, atomically."""
+        path = Path(self.save_trainer_file)
+        stat = path.stat() if path.is_file() else None
+        if stat is None or self._written != (stat.st_ino, stat.st_size, stat.st_mtime_ns):
+            self._check_checkpoint_target(path)
+        buffer = io.BytesIO()
+        torch.save(self.state_dict(), buffer)
+        data = buffer.getvalue()
+        record = {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "size": len(data),
+            "sha256": sha256_bytes(data),
+            "payload": torch.frombuffer(bytearray(data), dtype=torch.uint8),
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch_save_atomic(path, record)
+        stat = path.stat()
+        self._written = (stat.st_ino, stat.st_size, stat.st_mtime_ns)
+
+    def load_from_file(self, file: str | os.PathLike) -> PGPETrainer:
+        """Resume from a checkpoint written with ``save_trainer_file``.
+
+        Reads tensors and plain values only, checks the checkpoint's size,
+        SHA-256 and finite weights, and loads nothing unless all hold.
+
+        Raises:
+            ValueError: naming the file, if it is missing, not a PGPETrainer
+                checkpoint, damaged, or holds NaN or infinite weights.
+        """
+        path = Path(file)
+        state = self._read_checkpoint(path)
+        try:
+            self.pgpe._check_state(state["loss_module"], "pgpe.")
+            generation = state["collector"]["generation"]
+            counters = state["state"]
+        except (KeyError, TypeError):
+            raise ValueError(
+                f"{str(path)!r} does not hold a PGPETrainer state (loss_module, collector, "
+                "state): the checkpoint is damaged or of another trainer."
+            ) from None
+        except ValueError as error:
+            raise ValueError(f"{str(path)!r}: {error}") from None
+        if isinstance(generation, bool) or not isinstance(generation, int) or generation < 0:
+            raise ValueError(f"{str(path)!r} holds collector generation {generation!r}.")
+        if not isinstance(counters, dict):
+            raise ValueError(f"{str(path)!r} holds trainer counters {counters!r}.")
+        self.load_state_dict(state)
+        return self
 
 
 def evaluate_latents(
