@@ -9,6 +9,7 @@ import torch
 from torchrl.record.loggers import CSVLogger
 
 from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
 from torchrl_opc.trainers import CompressionTrainer, coverage_iterations, policy_dataset
@@ -80,20 +81,37 @@ def _trainer(spec, data, loss_cls=OccupancyKLLoss, **kwargs) -> CompressionTrain
     return CompressionTrainer(loss, data, progress=False, **kwargs)
 
 
-def _held_out_kl(trainer, held_out) -> float:
-    with torch.no_grad():
-        return trainer.loss_module(held_out.clone())["loss_occupancy_kl"].item()
+def _dataset(env_name: str, num_policies: int, trajectories: int, tmp_path):
+    spec = PolicySpec.for_env(env_name)
+    pop = PolicyPopulation.uniform(spec, num_policies, generator=torch.Generator().manual_seed(1))
+    store = PolicyPopulationCollector(
+        env_name,
+        pop,
+        trajectories_per_policy=trajectories,
+        storage_dir=tmp_path / env_name,
+        seed=1,
+        progress=False,
+    ).collect()
+    return spec, policy_dataset(pop.params, store)
 
 
-def test_training_brings_held_out_reconstructions_closer(reacher_data) -> None:
-    spec, data = reacher_data
-    train, held_out = data[:30], data[30:35].to_tensordict()
-    trainer = _trainer(spec, train, batch_size=5, inner_steps=5, iterations=30, lr=3e-3)
-    before = _held_out_kl(trainer, held_out)
-    history = trainer.train()
-    after = _held_out_kl(trainer, held_out)
-    assert history.batch_size == torch.Size([30])
-    assert after < 0.2 * before, (before, after)
+@pytest.mark.parametrize("env_name, stride", [("reacher", 1), ("mountain_car", 10)])
+def test_short_training_beats_the_untrained_autoencoder_in_rollouts(
+    env_name, stride, tmp_path
+) -> None:
+    """Judged by the rollout yardstick, not by the loss: trained < untrained."""
+    spec, data = _dataset(env_name, 40, 3, tmp_path)
+    yardstick = CompressionYardstick(env_name, data["params"], trajectories_per_policy=2)
+    torch.manual_seed(0)
+    autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
+    before = yardstick(autoencoder)
+    loss = OccupancyKLLoss(autoencoder, spec, k=10, particle_stride=stride)
+    trainer = CompressionTrainer(
+        loss, data, batch_size=5, inner_steps=5, iterations=30, lr=3e-3, progress=False
+    )
+    trainer.train()
+    after = yardstick(autoencoder)
+    assert after["kl_forward"] < before["kl_forward"] - 0.5, (before, after)
 
 
 def test_action_kl_training_on_trajectory_layout(reacher_data) -> None:
@@ -123,7 +141,7 @@ def test_resume_after_interruption_is_exact(reacher_data, tmp_path, monkeypatch)
     monkeypatch.setattr(crashing, "step", step_then_crash)
     with pytest.raises(KeyboardInterrupt):
         crashing.train()
-    assert torch.load(path, weights_only=False)["iteration"] == 3
+    assert torch.load(path, weights_only=True)["iteration"] == 3
 
     resumed = _trainer(spec, data, checkpoint_path=path, init_seed=99, **kwargs)
     history = resumed.train()
@@ -147,6 +165,50 @@ def test_csv_logger_gets_the_loss(reacher_data, tmp_path) -> None:
     _trainer(spec, data, iterations=4, inner_steps=1, log_interval=2, logger=logger).train()
     rows = (tmp_path / "ae" / "scalars" / "loss_occupancy_kl.csv").read_text().splitlines()
     assert [row.split(",")[0] for row in rows] == ["2", "4"]
+
+
+def test_diagnostics_logged_and_resumed(reacher_data, tmp_path) -> None:
+    """Held-out loss at each logged point, the yardstick every N iterations, both resumed."""
+    spec, data = reacher_data
+    held_out = data[35:40].to_tensordict()
+    yardstick = CompressionYardstick("reacher", data["params"][:6], trajectories_per_policy=1)
+    logger = CSVLogger(exp_name="ae", log_dir=str(tmp_path))
+    kwargs = dict(iterations=5, inner_steps=1, log_interval=2, eval_batch=held_out)
+    path = tmp_path / "ckpt.pt"
+    trainer = _trainer(
+        spec,
+        data[:35],
+        logger=logger,
+        yardstick=yardstick,
+        yardstick_interval=3,
+        checkpoint_path=path,
+        **kwargs,
+    )
+    trainer.train()
+    scalars = tmp_path / "ae" / "scalars"
+    for name in ("loss_occupancy_kl", "mean_action_error", "log_std_at_bound"):
+        rows = (scalars / f"eval/{name}.csv").read_text().splitlines()
+        assert [row.split(",")[0] for row in rows] == ["2", "4", "5"]
+    rows = (scalars / "yardstick/kl_forward.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in rows] == ["3", "5"]
+    assert (scalars / "yardstick/return_error/speed.csv").is_file()
+    assert [entry["iteration"] for entry in trainer.yardstick_history] == [3, 5]
+    expected = trainer.evaluate(held_out)
+    assert "eval_batch" not in held_out.keys() and "knn_indices" not in held_out.keys()
+    resumed = _trainer(
+        spec,
+        data[:35],
+        yardstick=yardstick,
+        yardstick_interval=3,
+        checkpoint_path=path,
+        init_seed=7,
+        **kwargs,
+    )
+    resumed.train()  # nothing left to do: the checkpoint is of the finished run
+    assert resumed.yardstick_history == trainer.yardstick_history
+    torch.testing.assert_close(resumed.evaluate(held_out), expected)
+    with pytest.raises(ValueError, match="yardstick_interval"):
+        _trainer(spec, data, yardstick=yardstick)
 
 
 def test_bad_arguments(reacher_data) -> None:

@@ -9,6 +9,7 @@ from torchrl_opc.objectives import (
     knn_indices,
     knn_kl_divergence,
     trajectory_log_weights,
+    two_sample_knn_kl_divergence,
 )
 
 # ---------------------------------------------------------------- references
@@ -301,3 +302,44 @@ def test_ess_bad_input():
         effective_sample_size(torch.zeros(()))
     with pytest.raises(ValueError, match="log_weights"):
         effective_sample_size(torch.zeros(3, 0))
+
+
+def _gaussian_kl(mean_p, std_p, mean_q, std_q) -> float:
+    """Closed-form KL between diagonal Gaussians."""
+    var_p, var_q = std_p**2, std_q**2
+    return float(
+        0.5 * (var_p / var_q + (mean_q - mean_p) ** 2 / var_q - 1 + torch.log(var_q / var_p)).sum()
+    )
+
+
+@pytest.mark.parametrize(
+    "dim, num_p, num_q, k, tol",
+    [(1, 20_000, 20_000, 1, 0.03), (2, 10_000, 5_000, 3, 0.05), (5, 20_000, 20_000, 5, 0.1)],
+)
+def test_two_sample_knn_kl_matches_gaussian_closed_form(dim, num_p, num_q, k, tol) -> None:
+    gen = torch.Generator().manual_seed(dim)
+    mean_p, std_p = torch.zeros(dim), torch.ones(dim)
+    mean_q = torch.linspace(0.2, 0.8, dim)
+    std_q = torch.linspace(0.8, 1.4, dim)
+    p = mean_p + std_p * torch.randn(num_p, dim, generator=gen, dtype=torch.float64)
+    q = mean_q + std_q * torch.randn(num_q, dim, generator=gen, dtype=torch.float64)
+    expected = _gaussian_kl(mean_p, std_p, mean_q, std_q)
+    assert two_sample_knn_kl_divergence(p, q, k).item() == pytest.approx(expected, abs=tol)
+    same = std_p * torch.randn(num_q, dim, generator=gen, dtype=torch.float64)
+    assert abs(two_sample_knn_kl_divergence(p, same, k).item()) < tol
+
+
+def test_two_sample_knn_kl_bad_input() -> None:
+    x = torch.randn(10, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="distance 0"):
+        two_sample_knn_kl_divergence(torch.cat([x, x[:1]]), x + 1.0)
+    with pytest.raises(ValueError, match="distance 0"):
+        two_sample_knn_kl_divergence(x, x.clone())
+    with pytest.raises(ValueError, match="dimension"):
+        two_sample_knn_kl_divergence(x, torch.randn(10, 3))
+    with pytest.raises(ValueError, match="finite"):
+        two_sample_knn_kl_divergence(x, torch.full((10, 2), float("nan")))
+    with pytest.raises(ValueError, match="k must be"):
+        two_sample_knn_kl_divergence(x, x + 1.0, k=10)
+    with pytest.raises(TypeError, match="samples_q"):
+        two_sample_knn_kl_divergence(x, x.numpy())

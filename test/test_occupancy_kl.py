@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -60,24 +62,41 @@ def make_batch(
 
 
 def direct_occupancy_kl(
-    autoencoder: nn.Module, spec: PolicySpec, td: TensorDict, k: int
+    autoencoder: nn.Module,
+    spec: PolicySpec,
+    td: TensorDict,
+    k: int,
+    action_std: str = "fixed",
+    bandwidth: float = 0.1,
+    particle_stride: int = 1,
 ) -> torch.Tensor:
-    """Eq. 1 computed trajectory by trajectory with the functional core."""
+    """Eq. 1 computed trajectory by trajectory, step by step, with the functional core."""
     params, obs, action, mask = td["params"], td["observation"], td["action"], td["mask"]
     recon = autoencoder(params)
     num_policies, num_traj = obs.shape[:2]
-    log_p, log_q, states, lengths = [], [], [], []
+
+    def log_lik(policy: torch.Tensor, s: torch.Tensor, a: torch.Tensor, std_of=None):
+        mean, log_std = PolicyPopulation(spec, policy[None]).distribution_params(s)
+        if action_std == "fixed":
+            log_std = torch.full_like(mean, math.log(bandwidth))
+        elif action_std == "original":
+            log_std = PolicyPopulation(spec, std_of[None]).distribution_params(s)[1]
+        dist = torch.distributions.Normal(mean[0], log_std[0].exp())
+        return dist.log_prob(a).sum()  # every valid step
+
+    log_p, log_q, particles, lengths = [], [], [], []
     for p in range(num_policies):
         for j in range(num_traj):
             s, a = obs[p, j][mask[p, j]], action[p, j][mask[p, j]]
-            log_p.append(PolicyPopulation(spec, params).log_prob(s, a).sum(-1))
-            log_q.append(PolicyPopulation(spec, recon).log_prob(s, a).sum(-1))
-            states.append(s)
-            lengths.append(len(s))
-    lam = trajectory_log_weights(torch.stack(log_q, 1), torch.stack(log_p, 1).detach())
-    particles = torch.cat(states)
+            log_p.append(torch.stack([log_lik(params[i], s, a, params[i]) for i in range(3)]))
+            log_q.append(torch.stack([log_lik(recon[i], s, a, params[i]) for i in range(3)]))
+            particles.append(spec.normalize(s[::particle_stride]))
+            lengths.append(len(particles[-1]))
+    lam = trajectory_log_weights(
+        torch.stack(log_q, 1).double(), torch.stack(log_p, 1).detach().double()
+    )
     lam = lam.repeat_interleave(torch.tensor(lengths))
-    return knn_kl_divergence(particles, lam, k=k)
+    return knn_kl_divergence(torch.cat(particles), lam, k=k).float()
 
 
 def test_set_keys_renamed_and_unknown() -> None:
@@ -110,14 +129,25 @@ def test_perfect_reconstruction_gives_zero() -> None:
     assert action_out["loss_action_kl"].item() == 0.0
 
 
-def test_matches_direct_computation() -> None:
+@pytest.mark.parametrize(
+    "action_std, bandwidth, stride",
+    [("fixed", 0.1, 1), ("fixed", 0.5, 3), ("original", 0.1, 1), ("policy", 0.1, 2)],
+)
+def test_matches_direct_computation(action_std: str, bandwidth: float, stride: int) -> None:
     torch.manual_seed(0)
-    td = make_batch(num_policies=3, num_traj=2, horizon=15)
-    ae = PolicyAutoencoder(SPEC.num_params, 2)
-    out = OccupancyKLLoss(ae, SPEC, k=7)(td)
-    torch.testing.assert_close(out["loss_occupancy_kl"], direct_occupancy_kl(ae, SPEC, td, 7))
+    spec = PolicySpec(
+        obs_low=(-1.0, -2.0, 0.0), obs_high=(1.0, 6.0, 0.5), action_dim=2, hidden=(8,)
+    )
+    td = make_batch(spec, num_policies=3, num_traj=2, horizon=15)
+    ae = PolicyAutoencoder(spec.num_params, 2)
+    kwargs = {"action_std": action_std, "bandwidth": bandwidth, "particle_stride": stride}
+    out = OccupancyKLLoss(ae, spec, k=7, **kwargs)(td)
+    expected = direct_occupancy_kl(ae, spec, td, 7, **kwargs)
+    torch.testing.assert_close(out["loss_occupancy_kl"], expected, rtol=1e-4, atol=1e-4)
     assert out["loss_occupancy_kl"].item() > 0
     assert not out["effective_sample_size"].requires_grad
+    lengths = td["mask"].sum(-1)
+    assert out["num_particles"].item() == int(((lengths + stride - 1) // stride).sum())
 
 
 def test_action_kl_matches_direct_computation() -> None:
@@ -151,10 +181,14 @@ def test_precomputed_neighbors_same_loss() -> None:
     computed = loss_fn(td)["loss_occupancy_kl"]
     nbrs = loss_fn.neighbors(td)
     assert nbrs.shape == (int(td["mask"].sum()), 5)
-    torch.testing.assert_close(nbrs, knn_indices(td["observation"][td["mask"]], 5))
+    normalized = SPEC.normalize(td["observation"][td["mask"]])  # the policies' normaliser
+    torch.testing.assert_close(nbrs, knn_indices(normalized, 5))
     td.set_non_tensor("knn_indices", nbrs)
     torch.testing.assert_close(loss_fn(td)["loss_occupancy_kl"], computed)
-    flat = TensorDict(td.exclude("knn_indices").to_dict(), batch_size=[])
+    prepared = loss_fn.prepare(td.clone())
+    assert prepared["behavior_log_prob"].shape == (3, 6)
+    torch.testing.assert_close(loss_fn(prepared)["loss_occupancy_kl"], computed)
+    flat = TensorDict(td.exclude("knn_indices", "behavior_log_prob").to_dict(), batch_size=[])
     flat["knn_indices"] = nbrs  # a plain entry works when the input is unbatched
     torch.testing.assert_close(loss_fn(flat)["loss_occupancy_kl"], computed)
     with pytest.raises(ValueError, match="knn_indices"):
@@ -222,3 +256,114 @@ def test_bad_shapes_raise() -> None:
         action_loss(TensorDict(params=td["params"], observation=torch.zeros(2, 4, 3)))
     with pytest.raises(ValueError, match="params"):
         action_loss(TensorDict(params=td["params"][:, 1:], observation=torch.zeros(4, 3)))
+
+
+class Fixed(nn.Module):
+    """A "reconstruction" that returns given parameters (and owns a parameter)."""
+
+    def __init__(self, params: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("params", params)
+        self.unused = nn.Parameter(torch.zeros(()))
+
+    def forward(self, params: torch.Tensor) -> torch.Tensor:
+        return self.params + 0 * self.unused
+
+
+def test_permuted_reconstruction_matches_the_mixture() -> None:
+    td = make_batch(num_policies=3, num_traj=2, horizon=12)
+    loss_fn = OccupancyKLLoss(Fixed(td["params"].roll(1, dims=0)), SPEC, k=5)
+    assert loss_fn(td)["loss_occupancy_kl"].item() == pytest.approx(0.0, abs=1e-6)
+
+
+def _heads(spec: PolicySpec) -> tuple[slice, slice]:
+    """Slices of the mean head and of the log-std head in the flat parameter vector."""
+    (out, inp), _ = spec.layer_shapes[-2:]
+    size = out * inp + out
+    std = slice(spec.num_params - size, spec.num_params)
+    return slice(std.start - size, std.start), std
+
+
+def _reconstructions(params: torch.Tensor, spec: PolicySpec) -> dict[tuple[str, str], torch.Tensor]:
+    """Exact / zero / another policy's mean actions, each with several log-std patterns.
+
+    "other": one policy from outside the batch for everyone; "collapsed": the
+    batch's first policy for everyone. (A permutation of the batch would match
+    the *mixture* occupancy exactly, and rightly score 0: OPC's objective is the
+    mixture, not each policy, eq. 6.)
+    """
+    mean_head, std_head = _heads(spec)
+    zero = params.clone()
+    zero[:, mean_head] = 0
+    outside = torch.empty(spec.num_params).uniform_(-2.5, 2.5, generator=torch.Generator())
+    behaviours = {
+        "exact": params,
+        "zero": zero,
+        "other": outside.expand_as(params),
+        "collapsed": params[:1].expand_as(params),
+    }
+    out = {}
+    for name, theta in behaviours.items():
+        for std_name, bias in (("own", None), ("max", 50.0), ("min", -50.0)):
+            recon = theta.clone()
+            if bias is not None:  # log-std head: weights 0, bias saturating the squashing
+                recon[:, std_head] = 0
+                recon[:, std_head.stop - spec.action_dim :] = bias
+            out[name, std_name] = recon
+    return out
+
+
+def test_default_loss_is_behaviour_sensitive() -> None:
+    """Exact mean actions beat zero actions and other policies' actions, whatever the stds."""
+    spec = PolicySpec.for_env("reacher")
+    td = make_batch(spec, num_policies=4, num_traj=3, horizon=50, low=-2.5, high=2.5, seed=3)
+    losses = {
+        key: OccupancyKLLoss(Fixed(recon), spec, k=10)(td)["loss_occupancy_kl"].item()
+        for key, recon in _reconstructions(td["params"], spec).items()
+    }
+    worst_exact = max(v for (name, _), v in losses.items() if name == "exact")
+    best_other = min(v for (name, _), v in losses.items() if name != "exact")
+    assert worst_exact < best_other, losses
+    assert worst_exact == 0.0  # the fixed kernel ignores the reconstructed stds
+
+
+def test_paper_literal_likelihood_can_be_gamed() -> None:
+    """With each policy's own std, zero actions at the top std beat a near-exact reconstruction.
+
+    The failure that made the fixed kernel the default (the compression issue's table).
+    """
+    spec = PolicySpec.for_env("reacher")
+    td = make_batch(spec, num_policies=4, num_traj=3, horizon=50, low=-2.5, high=2.5, seed=3)
+    params = td["params"]
+    near = params + 0.1 * torch.randn(params.shape, generator=torch.Generator().manual_seed(0))
+    gamed = _reconstructions(params, spec)["zero", "max"]
+
+    def loss(recon: torch.Tensor, action_std: str) -> float:
+        loss_fn = OccupancyKLLoss(Fixed(recon), spec, k=10, action_std=action_std)
+        return loss_fn(td)["loss_occupancy_kl"].item()
+
+    assert loss(gamed, "policy") < loss(near, "policy")
+    assert loss(near, "fixed") < loss(gamed, "fixed")
+
+
+def test_diagnostics() -> None:
+    spec = PolicySpec.for_env("reacher")
+    td = make_batch(spec, num_policies=3, num_traj=2, horizon=20, low=-2.5, high=2.5)
+    recon = _reconstructions(td["params"], spec)
+    exact = OccupancyKLLoss(Fixed(recon["exact", "max"]), spec, k=5)(td)
+    assert exact["mean_action_error"].item() < 1e-6
+    assert exact["log_std_at_bound"].item() == 1.0
+    zero = OccupancyKLLoss(Fixed(recon["zero", "own"]), spec, k=5)(td)
+    actions = td["action"][td["mask"]]
+    torch.testing.assert_close(zero["mean_action_error"], actions.pow(2).mean().sqrt())
+
+
+def test_bad_options_raise() -> None:
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    with pytest.raises(ValueError, match="action_std"):
+        OccupancyKLLoss(ae, SPEC, action_std="learned")
+    for bad in (0.0, -1.0, float("nan"), float("inf"), "0.1"):
+        with pytest.raises(ValueError, match="bandwidth"):
+            OccupancyKLLoss(ae, SPEC, bandwidth=bad)
+    with pytest.raises(ValueError, match="particle_stride"):
+        OccupancyKLLoss(ae, SPEC, particle_stride=0)

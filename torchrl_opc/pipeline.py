@@ -31,7 +31,7 @@ from torchrl_opc.curation import (
 )
 from torchrl_opc.envs import ENV_CLASSES, make_env
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
-from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
+from torchrl_opc.objectives import DEFAULT_BANDWIDTH, ActionKLLoss, OccupancyKLLoss
 from torchrl_opc.optim import PGPE
 from torchrl_opc.trainers import (
     CompressionTrainer,
@@ -101,8 +101,7 @@ def compression_loss(
     name: Literal["occupancy_kl", "action_kl"],
     autoencoder: PolicyAutoencoder,
     spec: PolicySpec,
-    *,
-    k: int = 30,
+    **occupancy_kwargs,
 ) -> OccupancyKLLoss | ActionKLLoss:
     """The compression loss called ``name``: OPC's occupancy KL or APC's action KL.
 
@@ -110,10 +109,12 @@ def compression_loss(
         name: ``"occupancy_kl"`` or ``"action_kl"``.
         autoencoder: the autoencoder the loss trains.
         spec: the policy architecture.
-        k: neighbours of the occupancy estimator.
+        **occupancy_kwargs: keyword arguments of :class:`OccupancyKLLoss`
+            (``k``, ``action_std``, ``bandwidth``, ``particle_stride``); ignored
+            by the action loss.
     """
     if name == "occupancy_kl":
-        return OccupancyKLLoss(autoencoder, spec, k=k)
+        return OccupancyKLLoss(autoencoder, spec, **occupancy_kwargs)
     if name == "action_kl":
         return ActionKLLoss(autoencoder, spec)
     raise ValueError(f"loss must be 'occupancy_kl' or 'action_kl', got {name!r}.")
@@ -127,10 +128,12 @@ def compress(
     loss: Literal["occupancy_kl", "action_kl"] = "occupancy_kl",
     latent_dim: int = 2,
     trajectories_per_policy: int = 20,
-    downsample: int = 1,
     batch_size: int = 5,
     inner_steps: int = 5,
     k: int = 30,
+    action_std: str = "fixed",
+    bandwidth: float = DEFAULT_BANDWIDTH,
+    particle_stride: int = 1,
     lr: float = 1e-3,
     iterations: int | None = None,
     logger: Logger | None = None,
@@ -145,11 +148,14 @@ def compress(
         work_dir: trajectory store and checkpoint (training resumes from it).
         loss: ``"occupancy_kl"`` (OPC) or ``"action_kl"`` (APC).
         latent_dim: ``k``.
-        trajectories_per_policy: paper: 20.
-        downsample: temporal stride of the stored training states.
+        trajectories_per_policy: paper: 20. Every step is stored: the
+            trajectory likelihoods of the occupancy loss sum over all of them.
         batch_size: ``P`` (paper: 5).
         inner_steps: ``I``.
         k: neighbours of the estimator (paper: 30).
+        action_std: the likelihood of :class:`OccupancyKLLoss`.
+        bandwidth: its kernel std with ``action_std="fixed"``.
+        particle_stride: every ``particle_stride``-th valid state is a particle.
         lr: Adam learning rate.
         iterations: ``None`` for the coverage rule.
         logger: a TorchRL logger.
@@ -166,7 +172,6 @@ def compress(
         env_name,
         curated.population(spec),
         trajectories_per_policy=trajectories_per_policy,
-        downsample=downsample,
         storage_dir=work_dir / "trajectories",
         seed=seed,
         progress=progress,
@@ -175,7 +180,15 @@ def compress(
     torch.manual_seed(seed)
     autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=latent_dim)
     CompressionTrainer(
-        compression_loss(loss, autoencoder, spec, k=k),
+        compression_loss(
+            loss,
+            autoencoder,
+            spec,
+            k=k,
+            action_std=action_std,
+            bandwidth=bandwidth,
+            particle_stride=particle_stride,
+        ),
         data,
         lr=lr,
         batch_size=batch_size,

@@ -14,10 +14,12 @@ compression:                 # stage 2, Alg. 1 (paper: 20 trajectories, P = 5, k
   loss: occupancy_kl         # or action_kl
   latent_dim: 2
   trajectories_per_policy: 5
-  downsample: 10             # temporal stride of the training states
   batch_size: 5
   inner_steps: 5
   k: 30
+  action_std: fixed          # the loss's likelihood: one kernel std (see OccupancyKLLoss)
+  bandwidth: 0.1             # that std, in action units
+  particle_stride: 10        # every 10th state is a particle; likelihoods use every step
   lr: 0.001
   iterations: null           # null: every policy drawn with probability >= 0.99
 

@@ -2,11 +2,16 @@
 
 * :func:`trajectory_log_weights`: the unnormalised log importance weight of each
   trajectory, ``lambda_j = LSE_i l'_{i,j} - LSE_i l_{i,j}`` (App. C);
+* :func:`gaussian_log_likelihood`: ``log pi(a | s)`` of a diagonal Gaussian policy,
+  the per-step term of the trajectory log-likelihoods (App. C);
 * :func:`knn_indices`: the ``k`` nearest particles of every particle, itself
   included, found once with a k-d tree and reusable across gradient steps;
 * :func:`knn_kl_divergence`: the importance sampling k-NN estimator of
   ``KL(f || f')`` (eq. 1, Ajgl & Simandl, 2011), differentiable in the log weights;
-* :func:`effective_sample_size`: ``1 / sum_j w_j^2`` of the self-normalised weights.
+* :func:`effective_sample_size`: ``1 / sum_j w_j^2`` of the self-normalised weights;
+* :func:`two_sample_knn_kl_divergence`: the two-sample k-NN estimator of
+  ``KL(p || q)`` from samples of both (Wang, Kulkarni & Verdu, 2009), free of
+  importance weights: the yardstick compression is judged by on rollouts.
 
 Everything stays in log space until the very end (App. C), so per-trajectory
 log-likelihoods in the thousands (1,000-step Hopper trajectories) neither
@@ -15,14 +20,18 @@ underflow nor overflow.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
 __all__ = [
     "effective_sample_size",
+    "gaussian_log_likelihood",
     "knn_indices",
     "knn_kl_divergence",
     "trajectory_log_weights",
+    "two_sample_knn_kl_divergence",
 ]
 
 
@@ -108,6 +117,33 @@ def trajectory_log_weights(
             f"got {log_prob_target.device} and {log_prob_behavior.device}."
         )
     return torch.logsumexp(log_prob_target, dim=0) - torch.logsumexp(log_prob_behavior, dim=0)
+
+
+def gaussian_log_likelihood(
+    action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
+) -> torch.Tensor:
+    """Log-density of ``action`` under diagonal Gaussians, summed over the last dimension.
+
+    ``log pi(a | s) = sum_d [-(a_d - mu_d)^2 / (2 sigma_d^2) - log sigma_d - log(2 pi) / 2]``,
+    the per-step term of the trajectory log-likelihoods ``l_{i,j}`` of App. C.
+
+    Args:
+        action: ``[..., A]`` actions (broadcast against ``mean``).
+        mean: ``[..., A]`` means.
+        log_std: ``[..., A]`` log standard deviations (broadcast against ``mean``).
+
+    Returns:
+        ``[...]`` log-densities, differentiable in every input.
+
+    Examples:
+        >>> import math, torch
+        >>> from torchrl_opc.objectives import gaussian_log_likelihood
+        >>> lp = gaussian_log_likelihood(torch.zeros(1), torch.zeros(1), torch.zeros(1))
+        >>> round(lp.item(), 4) == round(-0.5 * math.log(2 * math.pi), 4)
+        True
+    """
+    z = (action - mean) * torch.exp(-log_std)
+    return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
 def knn_indices(particles: torch.Tensor, k: int, *, workers: int = -1) -> torch.Tensor:
@@ -309,3 +345,79 @@ def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
         )
     shifted = log_weights - log_weights.detach().amax(dim=-1, keepdim=True)
     return torch.exp(2 * torch.logsumexp(shifted, dim=-1) - torch.logsumexp(2 * shifted, dim=-1))
+
+
+def two_sample_knn_kl_divergence(
+    samples_p: torch.Tensor, samples_q: torch.Tensor, k: int = 1, *, workers: int = -1
+) -> torch.Tensor:
+    """Two-sample k-NN estimator of ``KL(p || q)`` (Wang, Kulkarni & Verdu, 2009, eq. 5).
+
+    With ``n`` samples ``x_i ~ p`` and ``m`` samples ``y_j ~ q`` in ``R^d``, let
+    ``rho_k(i)`` be the distance from ``x_i`` to its ``k``-th nearest neighbour
+    among the other ``x``'s and ``nu_k(i)`` the distance to its ``k``-th nearest
+    neighbour among the ``y``'s; then
+
+    ``D = d / n * sum_i ln(nu_k(i) / rho_k(i)) + ln(m / (n - 1))``
+
+    is a consistent estimate of ``KL(p || q)``. Unlike eq. 1 it needs samples of
+    both distributions and no density ratio, so it measures what rollouts of two
+    policy populations actually visit. The estimator assumes continuous
+    densities: an exactly repeated sample (a neighbour at distance 0) has no
+    finite log ratio and is refused, so smooth samples with ties first
+    (:func:`~torchrl_opc.evaluation.occupancy_divergences` adds a small
+    Gaussian jitter). Neighbours are found in float64 with
+    :class:`scipy.spatial.cKDTree`.
+
+    Args:
+        samples_p: ``[n, d]`` samples of ``p`` (``n > k``).
+        samples_q: ``[m, d]`` samples of ``q`` (``m >= k``).
+        k: the neighbour rank.
+        workers: parallel workers of the tree queries (``-1``: all cores).
+
+    Returns:
+        A float64 scalar tensor.
+
+    Raises:
+        TypeError: if a sample set is not a tensor or ``k`` not an int.
+        ValueError: if the sample sets are not finite float ``[*, d]`` matrices
+            of the same ``d``, ``k`` is out of range, or a ``k``-th neighbour
+            lies at distance 0 (repeated samples).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.objectives import two_sample_knn_kl_divergence
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> p = torch.randn(20_000, 1, generator=gen)
+        >>> q = torch.randn(20_000, 1, generator=gen) * 2  # KL = ln 2 + 1/8 - 1/2 = 0.318
+        >>> round(two_sample_knn_kl_divergence(p, q, k=5).item(), 2)
+        0.32
+    """
+    from scipy.spatial import cKDTree
+
+    for name, value in (("samples_p", samples_p), ("samples_q", samples_q)):
+        _check_float_tensor(name, value, 2, "[num_samples, d]")
+        if not torch.isfinite(value).all():
+            raise ValueError(f"{name} must be finite.")
+    if samples_p.shape[1] != samples_q.shape[1] or samples_p.shape[1] < 1:
+        raise ValueError(
+            "samples_p and samples_q must have the same dimension d >= 1, "
+            f"got {list(samples_p.shape)} and {list(samples_q.shape)}."
+        )
+    num_p, num_q = samples_p.shape[0], samples_q.shape[0]
+    _check_k(k, max(num_p - 1, 0))
+    _check_k(k, num_q)
+    x = samples_p.detach().cpu().to(torch.float64).numpy()
+    y = samples_q.detach().cpu().to(torch.float64).numpy()
+    rho = cKDTree(x).query(x, k=[k + 1], workers=workers)[0][:, 0]  # itself first
+    nu = cKDTree(y).query(x, k=[k], workers=workers)[0][:, 0]
+    for name, dist in (("samples_p", rho), ("samples_q", nu)):
+        if not (dist > 0).all():
+            raise ValueError(
+                f"{int((dist <= 0).sum())} samples of samples_p have their {k}-th neighbour in "
+                f"{name} at distance 0 (repeated samples): the estimator needs continuous "
+                "samples; jitter them or raise k."
+            )
+    log_ratio = np.log(nu) - np.log(rho)
+    dim = x.shape[1]
+    value = dim * log_ratio.mean() + np.log(num_q / (num_p - 1))
+    return torch.tensor(value, dtype=torch.float64)

@@ -16,7 +16,9 @@ other entries are detached diagnostics.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase, is_non_tensor
@@ -30,12 +32,24 @@ from torchrl_opc.modules.autoencoder import PolicyAutoencoder
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
 from torchrl_opc.objectives.functional import (
     effective_sample_size,
+    gaussian_log_likelihood,
     knn_indices,
     knn_kl_divergence,
     trajectory_log_weights,
 )
 
-__all__ = ["ActionKLLoss", "OccupancyKLLoss"]
+__all__ = ["ACTION_STD_CHOICES", "DEFAULT_BANDWIDTH", "ActionKLLoss", "OccupancyKLLoss"]
+
+
+class _Trajectories(NamedTuple):
+    """The valid steps of a ``[P, n, T]`` batch, flattened over trajectories and time."""
+
+    params: torch.Tensor  # [P, num_params]
+    states: torch.Tensor  # [S, obs_dim], S valid steps, trajectory-major
+    actions: torch.Tensor  # [S, action_dim]
+    traj_ids: torch.Tensor  # [S] trajectory of each step, in [0, N)
+    is_particle: torch.Tensor  # [S] bool, the steps kept as particles
+    num_traj: int  # N = P * n
 
 
 def _get(tensordict: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
@@ -75,33 +89,67 @@ def _reconstruct(autoencoder: nn.Module, params: torch.Tensor) -> torch.Tensor:
     return recon
 
 
+ACTION_STD_CHOICES = ("fixed", "original", "policy")
+"""The likelihoods :class:`OccupancyKLLoss` can score trajectories with (``action_std``)."""
+
+DEFAULT_BANDWIDTH = 0.1
+"""Default kernel std of ``action_std="fixed"``, in the policies' action units (``[-1, 1]``)."""
+
+
 class OccupancyKLLoss(LossModule):
     """OPC's mixture-occupancy loss ``KL(d_psi || d_psi_hat)`` (Sec. 4 item 2, eq. 1, Alg. 1).
 
     For a mini-batch of ``P`` original policies ``psi`` with ``n`` trajectories
     each (``N = P * n`` trajectories in all), the reconstructions are
     ``psi_hat = autoencoder(psi)``. Every trajectory ``tau_j`` is scored by every
-    policy: ``l_{i,j} = sum_t mask * log pi_{psi_i}(a_t | s_t)`` (original
-    policies, no gradient) and ``l'_{i,j}`` the same under ``psi_hat_i`` (with
-    gradient into the autoencoder), both ``[P, N]``. The trajectory log weights
-    ``lambda = trajectory_log_weights(l', l)`` (App. C) are given to every valid
-    state of their trajectory, and ``knn_kl_divergence`` over the valid states
-    (the particles) gives the estimate of eq. 1. With a perfect reconstruction
-    all weights are equal and the loss is exactly 0.
+    policy: ``l_{i,j} = sum_t log pi_{psi_i}(a_t | s_t)`` over *all* its valid
+    steps (original policies, no gradient) and ``l'_{i,j}`` the same under
+    ``psi_hat_i`` (with gradient into the autoencoder), both ``[P, N]``. The
+    trajectory log weights ``lambda = trajectory_log_weights(l', l)`` (App. C)
+    are given to every particle of their trajectory, and ``knn_kl_divergence``
+    over the particles gives the estimate of eq. 1. The particles are the valid
+    states, every ``particle_stride``-th step of each trajectory, in the
+    policies' normalised units (the fixed-bound normaliser: raw reacher or
+    hopper neighbours would be dominated by joint velocities). With a perfect
+    reconstruction all weights are equal and the loss is exactly 0.
 
-    The trajectories are collected with the deterministic (mean) actions of the
-    original policies, but scored with the *stochastic* Gaussian likelihood of
-    the policies (App. D, "Practical Implementation of Policy Stochasticity"):
-    the variance heads act as a smoothing kernel so that every density ratio is
-    finite, at the price of a bias in the importance sampling estimator.
+    **The likelihood** (``action_std``). The trajectories are collected with the
+    deterministic (mean) actions of the original policies and scored with a
+    Gaussian likelihood around each policy's mean action (App. D, "Practical
+    Implementation of Policy Stochasticity"); the paper does not say which
+    standard deviation. Three choices:
 
-    The neighbour search depends on the states only, not on the autoencoder, so
-    in Alg. 1 it is done once per mini-batch and reused across the ``I`` inner
-    gradient steps: :meth:`prepare` stores :meth:`neighbors` under the
-    ``"knn_indices"`` key of the input as a non-tensor entry (its leading
-    dimension is the number of valid states, not ``P``, so it cannot be an
-    ordinary entry of a ``[P]`` tensordict); without that entry, ``forward``
-    searches the neighbours itself on every call.
+    * ``"fixed"`` (default): one kernel std, ``bandwidth``, for originals and
+      reconstructions alike. The weights then depend on the reconstructed mean
+      actions only, and the loss cannot be lowered by reshaping the
+      reconstructed action distributions.
+    * ``"original"``: the original policy's state-dependent std reused for its
+      reconstruction (``l'`` uses ``psi_i``'s std with ``psi_hat_i``'s mean).
+    * ``"policy"`` (paper-literal): each policy's own state-dependent std.
+      This one can be gamed: pushing the reconstructed log-stds to their upper
+      bound makes every ``l'`` nearly constant, and the loss no longer depends
+      on what the reconstructions do (measured on reacher: exact, zero and
+      another policy's mean actions all scored 165.6 with log-std +2, while the
+      exact means + 0.05 with the original stds scored 646).
+
+    How the default was chosen, with the rollout yardstick
+    (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs:
+    see ``sota-implementations/compression/README.md``.
+
+    The neighbour search and the original policies' likelihoods depend on the
+    batch only, not on the autoencoder, so in Alg. 1 they are computed once per
+    mini-batch and reused across the ``I`` inner gradient steps: :meth:`prepare`
+    stores the neighbours under the ``"knn_indices"`` key of the input as a
+    non-tensor entry (its leading dimension is the number of particles, not
+    ``P``) and the ``[P, N]`` original log-likelihoods under
+    ``"behavior_log_prob"``; without them, ``forward`` computes both itself.
+
+    What a healthy run logs: ``loss_occupancy_kl`` falling over the iterations
+    (it is noisy at ``P = 5``), ``mean_action_error`` falling, and
+    ``effective_sample_size`` rising from ~1 towards ``N`` as the
+    reconstructions learn the batch. With ``"policy"``, a
+    ``log_std_at_bound`` near 1 with a flat ``mean_action_error`` is the gamed
+    plateau described above.
 
     Args:
         autoencoder: the policy autoencoder ``g o f``; any ``nn.Module`` mapping
@@ -110,7 +158,13 @@ class OccupancyKLLoss(LossModule):
 
     Keyword Args:
         k: neighbours per particle, itself included (the paper uses 30). Must
-            not exceed the number of valid states of a batch.
+            not exceed the number of particles of a batch.
+        action_std: ``"fixed"``, ``"original"`` or ``"policy"`` (above).
+        bandwidth: the kernel std of ``"fixed"``, in action units (the
+            actions lie in ``[-1, 1]``).
+        particle_stride: keep every ``particle_stride``-th valid step of each
+            trajectory as a particle (``t = 0, s, 2s, ...``); the likelihoods
+            always sum over every valid step.
 
     Input keys (configurable with :meth:`set_keys`; input batch size ``[P]``):
         * ``params``: ``[P, num_params]`` flat parameters of the original policies.
@@ -119,16 +173,22 @@ class OccupancyKLLoss(LossModule):
         * ``action``: ``[P, n, T, action_dim]`` actions ``a_t`` taken in them.
         * ``mask``: ``[P, n, T]`` bool, ``True`` on valid (non-padded) steps; the
           padded steps are never evaluated, so they may hold anything.
-        * ``knn_indices`` (optional): ``[num_valid, k]`` int64 neighbour indices of
-          the valid states, in the order of ``observation[mask]``, from
-          :meth:`neighbors`, stored as a non-tensor entry (or as a plain entry
-          of an input whose batch size is ``[]``).
+        * ``knn_indices`` (optional): ``[num_particles, k]`` int64 neighbour
+          indices of the particles, from :meth:`neighbors`, stored as a
+          non-tensor entry (or as a plain entry of an input whose batch size
+          is ``[]``).
+        * ``behavior_log_prob`` (optional): ``[P, N]`` log-likelihoods
+          ``l_{i,j}`` from :meth:`behavior_log_prob`.
 
     Output entries:
         * ``loss_occupancy_kl``: the differentiable estimate of eq. 1.
         * ``effective_sample_size``: ``1 / sum_j w_j^2`` of the ``N`` trajectory
           weights (detached).
-        * ``num_particles``: the number of valid states (detached).
+        * ``num_particles``: the number of particles (detached).
+        * ``mean_action_error``: root mean square of ``mean_hat_i(s_t) - a_t``
+          over the valid steps of each reconstruction's own policy (detached).
+        * ``log_std_at_bound``: the fraction of those steps' reconstructed
+          log-stds within 1 % of the log-std range of a bound (detached).
 
     Examples:
         >>> import torch
@@ -147,15 +207,16 @@ class OccupancyKLLoss(LossModule):
         ...     batch_size=[P],
         ... )
         >>> ae = PolicyAutoencoder(spec.num_params, latent_dim=2)
-        >>> loss_fn = OccupancyKLLoss(ae, spec, k=5)
-        >>> td = loss_fn.prepare(td)  # neighbours, once per mini-batch
+        >>> loss_fn = OccupancyKLLoss(ae, spec, k=5, particle_stride=2)
+        >>> td = loss_fn.prepare(td)  # neighbours and original likelihoods, once per batch
         >>> for _ in range(2):  # the I inner steps of Alg. 1
         ...     out = loss_fn(td)
         ...     out["loss_occupancy_kl"].backward()
-        >>> sorted(out.keys())
-        ['effective_sample_size', 'loss_occupancy_kl', 'num_particles']
-        >>> out["num_particles"].item()
-        60
+        >>> sorted(out.keys())  # doctest: +NORMALIZE_WHITESPACE
+        ['effective_sample_size', 'log_std_at_bound', 'loss_occupancy_kl',
+         'mean_action_error', 'num_particles']
+        >>> out["num_particles"].item()  # 6 trajectories x 5 of their 10 steps
+        30
         >>> bool(torch.isfinite(out["loss_occupancy_kl"]))
         True
     """
@@ -169,7 +230,8 @@ class OccupancyKLLoss(LossModule):
             observation: states of the trajectories, ``[P, n, T, obs_dim]``.
             action: actions of the trajectories, ``[P, n, T, action_dim]``.
             mask: valid steps, ``[P, n, T]`` bool.
-            knn_indices: optional precomputed neighbours, ``[num_valid, k]`` int64.
+            knn_indices: optional precomputed neighbours, ``[num_particles, k]`` int64.
+            behavior_log_prob: optional precomputed ``[P, N]`` original log-likelihoods.
         """
 
         params: NestedKey = "params"
@@ -177,6 +239,7 @@ class OccupancyKLLoss(LossModule):
         action: NestedKey = "action"
         mask: NestedKey = "mask"
         knn_indices: NestedKey = "knn_indices"
+        behavior_log_prob: NestedKey = "behavior_log_prob"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -187,23 +250,38 @@ class OccupancyKLLoss(LossModule):
         policy_spec: PolicySpec,
         *,
         k: int = 30,
+        action_std: str = "fixed",
+        bandwidth: float = DEFAULT_BANDWIDTH,
+        particle_stride: int = 1,
     ) -> None:
         super().__init__()
         if not isinstance(autoencoder, nn.Module):
             raise TypeError(f"autoencoder must be an nn.Module, got {type(autoencoder).__name__}.")
         if not isinstance(policy_spec, PolicySpec):
             raise TypeError(f"policy_spec must be a PolicySpec, got {type(policy_spec).__name__}.")
+        if action_std not in ACTION_STD_CHOICES:
+            raise ValueError(
+                f"action_std must be one of {list(ACTION_STD_CHOICES)}, got {action_std!r}."
+            )
+        if (
+            isinstance(bandwidth, bool)
+            or not isinstance(bandwidth, float | int)
+            or not math.isfinite(bandwidth)
+            or bandwidth <= 0
+        ):
+            raise ValueError(f"bandwidth must be a finite float > 0, got {bandwidth!r}.")
         self.autoencoder = autoencoder
         self.policy_spec = policy_spec
         self.k = check_positive_int("k", k)
+        self.action_std = action_std
+        self.bandwidth = float(bandwidth)
+        self.particle_stride = check_positive_int("particle_stride", particle_stride)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
-    def _trajectories(
-        self, tensordict: TensorDictBase
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
-        """Validated ``params``, valid states, valid actions, their trajectory ids, and ``N``."""
+    def _trajectories(self, tensordict: TensorDictBase) -> _Trajectories:
+        """Validated ``params`` and the valid steps of the batch, flattened."""
         keys = self.tensor_keys
         spec = self.policy_spec
         params = _get(tensordict, keys.params, "params")
@@ -229,29 +307,69 @@ class OccupancyKLLoss(LossModule):
         if not flat_mask.any():
             raise ValueError(f"{keys.mask!r} marks no valid step.")
         traj_ids = torch.arange(num_traj, device=mask.device)[:, None].expand_as(flat_mask)
-        traj_ids = traj_ids[flat_mask]
-        states = obs.reshape(num_traj, -1, spec.obs_dim)[flat_mask]
-        actions = action.reshape(num_traj, -1, spec.action_dim)[flat_mask]
-        return params, states, actions, traj_ids, num_traj
+        time = torch.arange(flat_mask.shape[1], device=mask.device).expand_as(flat_mask)
+        return _Trajectories(
+            params=params,
+            states=obs.reshape(num_traj, -1, spec.obs_dim)[flat_mask],
+            actions=action.reshape(num_traj, -1, spec.action_dim)[flat_mask],
+            traj_ids=traj_ids[flat_mask],
+            is_particle=(time[flat_mask] % self.particle_stride) == 0,
+            num_traj=num_traj,
+        )
+
+    def _particles(self, data: _Trajectories) -> torch.Tensor:
+        """The particles: every ``particle_stride``-th valid state, normalised."""
+        return self.policy_spec.normalize(data.states[data.is_particle])
 
     def neighbors(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The ``k`` nearest valid states of every valid state, for reuse across steps.
+        """The ``k`` nearest particles of every particle, for reuse across steps.
 
-        Store the result under the ``knn_indices`` key of the input with
-        ``td.set_non_tensor``: the states do not change across the ``I`` inner
-        steps of Alg. 1, so neither do their neighbours.
+        The states do not change across the ``I`` inner steps of Alg. 1, so
+        neither do their neighbours (:meth:`prepare` stores them).
 
         Args:
             tensordict: the input of :meth:`forward` (``knn_indices`` not needed).
 
         Returns:
-            ``[num_valid, k]`` int64 indices into ``observation[mask]``.
+            ``[num_particles, k]`` int64 indices into the particles (the valid
+            states of ``observation[mask]`` at the particle stride, in order).
         """
-        _, states, _, _, _ = self._trajectories(tensordict)
-        return knn_indices(states, self.k)
+        return knn_indices(self._particles(self._trajectories(tensordict)), self.k)
+
+    def _log_likelihoods(
+        self,
+        data: _Trajectories,
+        mean: torch.Tensor,
+        log_std: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """``[P, N]`` trajectory log-likelihoods from per-step means ``[P, S, A]``."""
+        if log_std is None:  # the fixed kernel
+            log_std = mean.new_tensor(math.log(self.bandwidth)).expand_as(mean)
+        step = gaussian_log_likelihood(data.actions.to(mean.dtype), mean, log_std)  # [P, S]
+        out = step.new_zeros(step.shape[0], data.num_traj, dtype=torch.float64)
+        return out.index_add(1, data.traj_ids, step.to(torch.float64))  # sum over each trajectory
+
+    def _behavior(self, data: _Trajectories) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The original policies' means, log-stds (``[P, S, A]``) and ``l`` (``[P, N]``)."""
+        with torch.no_grad():
+            population = PolicyPopulation(self.policy_spec, data.params.detach())
+            mean, log_std = population.distribution_params(data.states)
+            kernel = None if self.action_std == "fixed" else log_std
+            return mean, log_std, self._log_likelihoods(data, mean, kernel)
+
+    def behavior_log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``[P, N]`` log-likelihoods ``l_{i,j}`` of the trajectories under the originals.
+
+        Args:
+            tensordict: the input of :meth:`forward`.
+
+        Returns:
+            float64 ``[P, N]``, trajectories ordered policy-major as in the input.
+        """
+        return self._behavior(self._trajectories(tensordict))[2]
 
     def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Attach the neighbours of the batch's states, once per mini-batch (Alg. 1).
+        """Attach what does not depend on the autoencoder, once per mini-batch (Alg. 1).
 
         :class:`~torchrl_opc.trainers.CompressionTrainer` calls this before the
         ``I`` inner steps of every mini-batch.
@@ -260,10 +378,32 @@ class OccupancyKLLoss(LossModule):
             tensordict: the input of :meth:`forward`.
 
         Returns:
-            The same tensordict, with :meth:`neighbors` under ``knn_indices``.
+            The same tensordict, with :meth:`neighbors` under ``knn_indices``
+            and, unless ``action_std="original"`` (which needs the original
+            stds at every step), :meth:`behavior_log_prob` under
+            ``behavior_log_prob``.
         """
-        tensordict.set_non_tensor(self.tensor_keys.knn_indices, self.neighbors(tensordict))
+        data = self._trajectories(tensordict)
+        tensordict.set_non_tensor(
+            self.tensor_keys.knn_indices, knn_indices(self._particles(data), self.k)
+        )
+        if self.action_std != "original":
+            tensordict.set(self.tensor_keys.behavior_log_prob, self._behavior(data)[2])
         return tensordict
+
+    def _cached(self, tensordict: TensorDictBase, key: NestedKey, shape: tuple[int, ...], dtype):
+        value = tensordict.get(key, None)
+        if is_non_tensor(value):
+            value = tensordict.get_non_tensor(key)
+        if value is None:
+            return None
+        if not isinstance(value, torch.Tensor) or value.shape != shape or value.dtype != dtype:
+            raise ValueError(
+                f"{key!r} must be a {dtype} tensor {list(shape)}, "
+                f"got {getattr(value, 'dtype', type(value))} "
+                f"{list(getattr(value, 'shape', []))}: recompute it with prepare()."
+            )
+        return value
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute ``KL(d_psi || d_psi_hat)`` on the mini-batch.
@@ -272,50 +412,51 @@ class OccupancyKLLoss(LossModule):
             tensordict: input with batch size ``[P]`` and the keys above.
 
         Returns:
-            A ``TensorDict(batch_size=[])`` with ``loss_occupancy_kl``,
-            ``effective_sample_size`` and ``num_particles``.
+            A ``TensorDict(batch_size=[])`` with the output entries above.
 
         Raises:
             KeyError: if a required key is missing.
             ValueError: if an entry has the wrong shape or dtype (the message names
-                the key), or ``k`` exceeds the number of valid states.
+                the key), or ``k`` exceeds the number of particles.
         """
-        params, states, actions, traj_ids, num_traj = self._trajectories(tensordict)
-        neighbors = tensordict.get(self.tensor_keys.knn_indices, None)
-        if is_non_tensor(neighbors):
-            neighbors = tensordict.get_non_tensor(self.tensor_keys.knn_indices)
+        keys = self.tensor_keys
+        data = self._trajectories(tensordict)
+        num_policies = data.params.shape[0]
+        num_particles = int(data.is_particle.sum())
+        neighbors = self._cached(tensordict, keys.knn_indices, (num_particles, self.k), torch.int64)
         if neighbors is None:
-            neighbors = knn_indices(states, self.k)
-        elif (
-            not isinstance(neighbors, torch.Tensor)
-            or neighbors.ndim != 2
-            or neighbors.shape != (states.shape[0], self.k)
-            or neighbors.dtype != torch.int64
-        ):
-            raise ValueError(
-                f"{self.tensor_keys.knn_indices!r} must be an int64 tensor "
-                f"[{states.shape[0]}, {self.k}] (num_valid, k), "
-                f"got {getattr(neighbors, 'dtype', type(neighbors))} "
-                f"{list(getattr(neighbors, 'shape', []))}."
-            )
-        recon = _reconstruct(self.autoencoder, params)
-        num_policies = params.shape[0]
-
-        def trajectory_log_likelihoods(policy_params: torch.Tensor) -> torch.Tensor:
-            step = PolicyPopulation(self.policy_spec, policy_params).log_prob(states, actions)
-            out = step.new_zeros(num_policies, num_traj)
-            return out.index_add(1, traj_ids, step)  # [P, N]: sum over each trajectory's steps
-
-        with torch.no_grad():
-            log_prob_behavior = trajectory_log_likelihoods(params.detach())
-        log_prob_target = trajectory_log_likelihoods(recon).to(log_prob_behavior.dtype)
+            neighbors = knn_indices(self._particles(data), self.k)
+        log_prob_behavior = self._cached(
+            tensordict, keys.behavior_log_prob, (num_policies, data.num_traj), torch.float64
+        )
+        behavior_log_std = None
+        if log_prob_behavior is None or self.action_std == "original":
+            _, behavior_log_std, log_prob_behavior = self._behavior(data)
+        recon = _reconstruct(self.autoencoder, data.params)
+        mean, log_std = PolicyPopulation(self.policy_spec, recon).distribution_params(data.states)
+        kernel = {"fixed": None, "original": behavior_log_std, "policy": log_std}[self.action_std]
+        log_prob_target = self._log_likelihoods(data, mean, kernel)
         log_weights = trajectory_log_weights(log_prob_target, log_prob_behavior)  # [N]
-        loss = knn_kl_divergence(None, log_weights[traj_ids], neighbors=neighbors)
+        particle_traj = data.traj_ids[data.is_particle]
+        loss = knn_kl_divergence(None, log_weights[particle_traj], neighbors=neighbors)
+        with torch.no_grad():
+            # each reconstruction on the valid steps of its own policy's trajectories
+            own = data.traj_ids // (data.num_traj // num_policies)
+            steps = torch.arange(len(own), device=own.device)
+            own_error = mean[own, steps] - data.actions.to(mean.dtype)
+            own_log_std = log_std[own, steps]
+            spec = self.policy_spec
+            margin = 0.01 * (spec.log_std_max - spec.log_std_min)
+            at_bound = (own_log_std <= spec.log_std_min + margin) | (
+                own_log_std >= spec.log_std_max - margin
+            )
         return TensorDict(
             {
-                "loss_occupancy_kl": loss,
+                "loss_occupancy_kl": loss.to(recon.dtype),
                 "effective_sample_size": effective_sample_size(log_weights.detach()),
-                "num_particles": torch.tensor(states.shape[0]),
+                "num_particles": torch.tensor(num_particles),
+                "mean_action_error": own_error.pow(2).mean().sqrt(),
+                "log_std_at_bound": at_bound.float().mean(),
             },
             batch_size=[],
         )

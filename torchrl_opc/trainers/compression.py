@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torch import nn
 from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
@@ -100,6 +101,16 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
     )
 
 
+def _flatten(values: TensorDictBase, prefix: str | None = None) -> dict[str, float]:
+    """Scalars of a (nested) ``TensorDict`` as ``{"prefix/key/subkey": float}``."""
+    flat = values.flatten_keys("/")
+    return {
+        (f"{prefix}/{key}" if prefix else key): float(value)
+        for key, value in flat.items()
+        if value.numel() == 1
+    }
+
+
 @contextlib.contextmanager
 def _deterministic_algorithms():
     """Run torch's deterministic kernels inside, restoring the caller's setting after.
@@ -137,6 +148,15 @@ class CompressionTrainer:
     written to ``logger`` (any :class:`torchrl.record.loggers.Logger`: CSV, or
     wandb offline) with the iteration as step.
 
+    Diagnostics: with ``eval_batch`` (a fixed held-out mini-batch, e.g. policies
+    not in ``dataset``), every logged point adds the loss outputs on it
+    (``eval/...``, no gradient); with ``yardstick`` (a callable of the
+    autoencoder, e.g. :class:`~torchrl_opc.evaluation.CompressionYardstick`),
+    every ``yardstick_interval`` iterations add its rollout results
+    (``yardstick/...``: the occupancy KLs of the reconstructed policies'
+    rollouts, and their return errors), kept in :attr:`yardstick_history`.
+    Compression is judged by the yardstick, not by the loss value.
+
     With ``checkpoint_path``, the trainer writes the loss module, the
     optimiser, the sampling generator and the iteration every
     ``checkpoint_interval`` iterations and at the end (atomically: a temporary
@@ -162,6 +182,11 @@ class CompressionTrainer:
         checkpoint_interval: iterations between checkpoints.
         seed: seed of the mini-batch draws.
         progress: show a tqdm progress bar.
+        eval_batch: a held-out ``[P']`` mini-batch of the dataset's layout, or ``None``.
+        yardstick: a callable mapping the autoencoder to a ``TensorDict`` of
+            scalars (:class:`~torchrl_opc.evaluation.CompressionYardstick`), or ``None``.
+        yardstick_interval: iterations between two yardstick evaluations (and
+            one at the end); required with ``yardstick``.
 
     Examples:
         >>> import torch
@@ -207,6 +232,9 @@ class CompressionTrainer:
         checkpoint_interval: int = 100,
         seed: int = 0,
         progress: bool = True,
+        eval_batch: TensorDictBase | None = None,
+        yardstick: Callable[[nn.Module], TensorDictBase] | None = None,
+        yardstick_interval: int | None = None,
     ) -> None:
         if not isinstance(loss_module, LossModule):
             raise TypeError(
@@ -238,8 +266,17 @@ class CompressionTrainer:
             batch_size=self.batch_size,
             generator=self.generator,
         )
+        self.eval_batch = None if eval_batch is None else self._prepare()(eval_batch.clone())
+        if yardstick is not None and not callable(yardstick):
+            raise TypeError(f"yardstick must be callable, got {type(yardstick).__name__}.")
+        if yardstick is not None:
+            check_positive_int("yardstick_interval", yardstick_interval)
+        self.yardstick = yardstick
+        self.yardstick_interval = yardstick_interval
         self.iteration = 0
         self.history: list[TensorDict] = []
+        self.yardstick_history: list[dict] = []
+        """``{"iteration": i, **scalars}`` of every yardstick evaluation."""
 
     def _prepare(self) -> Callable[[TensorDictBase], TensorDictBase]:
         return getattr(self.loss_module, "prepare", lambda batch: batch)
@@ -273,7 +310,7 @@ class CompressionTrainer:
             ``[iterations]`` TensorDict of the per-iteration loss outputs.
         """
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
-            self.load_state_dict(torch.load(self.checkpoint_path, weights_only=False))
+            self.load_state_dict(torch.load(self.checkpoint_path, weights_only=True))
         window: list[TensorDict] = []
         with tqdm(
             total=self.iterations,
@@ -286,19 +323,37 @@ class CompressionTrainer:
                 self.history.append(out)
                 window.append(out)
                 bar.update()
-                if self.iteration % self.log_interval == 0 or self.iteration == self.iterations:
+                last = self.iteration == self.iterations
+                if self.iteration % self.log_interval == 0 or last:
                     mean = torch.stack(window).mean(0)
                     window.clear()
                     bar.set_postfix({key: f"{value.item():.4g}" for key, value in mean.items()})
-                    if self.logger is not None:
-                        for key, value in mean.items():
-                            self.logger.log_scalar(key, value.item(), step=self.iteration)
+                    scalars = _flatten(mean)
+                    if self.eval_batch is not None:
+                        scalars.update(_flatten(self.evaluate(self.eval_batch), "eval"))
+                    self._log(scalars)
+                if self.yardstick is not None and (
+                    self.iteration % self.yardstick_interval == 0 or last
+                ):
+                    scalars = _flatten(self.yardstick(self.loss_module.autoencoder), "yardstick")
+                    self.yardstick_history.append({"iteration": self.iteration, **scalars})
+                    self._log(scalars)
                 if self.checkpoint_path is not None and (
                     self.iteration % self.checkpoint_interval == 0
                     or self.iteration == self.iterations
                 ):
                     self.save(self.checkpoint_path)
         return torch.stack(self.history)
+
+    def evaluate(self, batch: TensorDictBase) -> TensorDict:
+        """The loss outputs on ``batch`` without gradient (e.g. a held-out mini-batch)."""
+        with torch.no_grad():
+            return self.loss_module(batch).detach().float()
+
+    def _log(self, scalars: dict[str, float]) -> None:
+        if self.logger is not None:
+            for key, value in scalars.items():
+                self.logger.log_scalar(key, value, step=self.iteration)
 
     def state_dict(self) -> dict:
         """Everything :meth:`train` needs to resume exactly."""
@@ -308,7 +363,8 @@ class CompressionTrainer:
             "generator": self.generator.get_state(),
             "iteration": self.iteration,
             "iterations": self.iterations,
-            "history": torch.stack(self.history) if self.history else None,
+            "history": torch.stack(self.history).to_dict() if self.history else None,
+            "yardstick_history": self.yardstick_history,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -323,7 +379,12 @@ class CompressionTrainer:
         self.generator.set_state(state["generator"])
         self.iteration = state["iteration"]
         history = state["history"]
-        self.history = [] if history is None else list(history.unbind(0))
+        self.history = (
+            []
+            if history is None
+            else list(TensorDict(history, batch_size=[len(next(iter(history.values())))]).unbind(0))
+        )
+        self.yardstick_history = list(state.get("yardstick_history", []))
 
     def save(self, path: str | os.PathLike) -> None:
         """Write :meth:`state_dict` to ``path`` atomically."""

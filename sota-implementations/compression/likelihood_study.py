@@ -1,0 +1,201 @@
+"""Which likelihood should OccupancyKLLoss score trajectories with? Judged by rollouts.
+
+For each env: curate the top 5 % of ``--num-policies`` random policies by the
+OPC score, collect ``--trajectories`` deterministic episodes of each, train an
+autoencoder (latent size 2, Alg. 1) with every candidate loss for
+``--iterations`` mini-batches, and judge each by the rollout yardstick
+(:func:`torchrl_opc.evaluation.compression_yardstick`) on a seeded subset of the
+dataset: the mixture-occupancy KL in both directions, the mean per-policy KL
+and the mean absolute return error over the env's tasks. Three references
+bracket the numbers: the untrained autoencoder, a reconstruction whose mean
+actions are all zero, and the dataset's mean policy given to everyone.
+
+    python sota-implementations/compression/likelihood_study.py
+    python sota-implementations/compression/likelihood_study.py --envs reacher --iterations 50
+
+Everything is cached under ``--work-dir`` (rerunning skips finished variants);
+the table is printed, and written to ``--results`` only when that is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.envs import TASKS
+from torchrl_opc.evaluation import compression_yardstick
+from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
+from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
+from torchrl_opc.pipeline import curate
+from torchrl_opc.trainers import CompressionTrainer, policy_dataset
+
+PARTICLE_STRIDE = {"mountain_car": 10, "reacher": 1, "hopper": 2}
+CURATION_STRIDE = {"mountain_car": 10, "reacher": 1, "hopper": 2}
+VARIANTS = {
+    "action_kl": {},
+    "policy": {"action_std": "policy"},
+    "original": {"action_std": "original"},
+    "fixed_0.05": {"action_std": "fixed", "bandwidth": 0.05},
+    "fixed_0.1": {"action_std": "fixed", "bandwidth": 0.1},
+    "fixed_0.3": {"action_std": "fixed", "bandwidth": 0.3},
+    "fixed_1.0": {"action_std": "fixed", "bandwidth": 1.0},
+}
+
+
+def zero_means(params: torch.Tensor, spec: PolicySpec) -> torch.Tensor:
+    """The same policies with their mean head zeroed: every mean action is 0."""
+    out = params.clone()
+    (mean_out, mean_in), (std_out, std_in) = spec.layer_shapes[-2:]
+    head = mean_out * mean_in + mean_out
+    start = spec.num_params - (std_out * std_in + std_out) - head
+    out[:, start : start + head] = 0
+    return out
+
+
+def train(env_name, variant, data, spec, args, run_dir: Path) -> PolicyAutoencoder:
+    torch.manual_seed(args.seed)
+    autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
+    if variant == "action_kl":
+        loss = ActionKLLoss(autoencoder, spec)
+    else:
+        loss = OccupancyKLLoss(
+            autoencoder,
+            spec,
+            k=args.k,
+            particle_stride=PARTICLE_STRIDE[env_name],
+            **VARIANTS[variant],
+        )
+    CompressionTrainer(
+        loss,
+        data,
+        lr=args.lr,
+        batch_size=5,
+        inner_steps=args.inner_steps,
+        iterations=args.iterations,
+        checkpoint_path=run_dir / "checkpoint.pt",
+        seed=args.seed,
+        progress=False,
+    ).train()
+    return autoencoder
+
+
+def summarize(env_name: str, out) -> dict:
+    return {
+        "kl_forward": out["kl_forward"].item(),
+        "kl_reverse": out["kl_reverse"].item(),
+        "kl_per_policy": out["kl_per_policy"].item(),
+        "return_error": {task: out["return_error", task].item() for task in TASKS[env_name]},
+    }
+
+
+def run_env(env_name: str, args) -> dict:
+    work = Path(args.work_dir) / env_name
+    spec = PolicySpec.for_env(env_name)
+    curated = curate(
+        env_name,
+        work / "curation",
+        num_policies=args.num_policies,
+        stride=CURATION_STRIDE[env_name],
+        seed=args.seed,
+        progress=False,
+    )
+    store = PolicyPopulationCollector(
+        env_name,
+        curated.population(spec),
+        trajectories_per_policy=args.trajectories,
+        storage_dir=work / "trajectories",
+        seed=args.seed,
+        progress=False,
+    ).collect()
+    data = policy_dataset(curated.params, store)
+    subset = torch.randperm(len(curated.params), generator=torch.Generator().manual_seed(1))
+    evaluation = curated.params[subset[: args.eval_policies]]
+
+    def yardstick(reconstructed: torch.Tensor) -> dict:
+        out = compression_yardstick(
+            env_name, evaluation, reconstructed, trajectories_per_policy=3, seed=args.seed + 1
+        )
+        return summarize(env_name, out)
+
+    results = {}
+    cache = work / "results.json"
+    if cache.is_file():
+        results = json.loads(cache.read_text())
+    torch.manual_seed(args.seed)
+    untrained = PolicyAutoencoder.from_dataset(curated.params, latent_dim=2)
+    references = {
+        "untrained": lambda: untrained(evaluation).detach(),
+        "zero_means": lambda: zero_means(evaluation, spec),
+        "dataset_mean": lambda: curated.params.mean(0).expand_as(evaluation).clone(),
+    }
+    for name, make in references.items():
+        if name not in results:
+            results[name] = yardstick(make())
+    for variant in args.variants:
+        if variant in results:
+            continue
+        start = time.perf_counter()
+        autoencoder = train(env_name, variant, data, spec, args, work / variant)
+        seconds = time.perf_counter() - start
+        with torch.no_grad():
+            results[variant] = {**yardstick(autoencoder(evaluation)), "train_seconds": seconds}
+        print(f"[{env_name}] {variant}: {results[variant]}", flush=True)
+        cache.write_text(json.dumps(results, indent=1))
+    cache.write_text(json.dumps(results, indent=1))
+    return results
+
+
+def table(all_results: dict, args) -> str:
+    lines = [
+        f"Scale: top 5 % of {args.num_policies} random policies (OPC score), "
+        f"{args.trajectories} trajectories each, {args.iterations} mini-batches of 5 x "
+        f"{args.inner_steps} inner steps, k = {args.k}, Adam {args.lr}, latent size 2, seed "
+        f"{args.seed}; yardstick on {args.eval_policies} dataset policies x 3 trajectories.",
+        "",
+        "| env | reconstruction | KL fwd | KL rev | KL per policy | mean return error "
+        "(mean over tasks) | train s |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for env_name, results in all_results.items():
+        for name, row in results.items():
+            error = sum(row["return_error"].values()) / len(row["return_error"])
+            seconds = f"{row['train_seconds']:.0f}" if "train_seconds" in row else ""
+            lines.append(
+                f"| {env_name} | {name} | {row['kl_forward']:.3g} | {row['kl_reverse']:.3g} | "
+                f"{row['kl_per_policy']:.3g} | {error:.3g} | {seconds} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", nargs="+", default=["reacher", "mountain_car", "hopper"])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--num-policies", type=int, default=5000)
+    parser.add_argument("--trajectories", type=int, default=10)
+    parser.add_argument("--iterations", type=int, default=400)
+    parser.add_argument("--inner-steps", type=int, default=5)
+    parser.add_argument("--k", type=int, default=30)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--eval-policies", type=int, default=60)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--work-dir", default="runs/likelihood_study")
+    parser.add_argument("--results", default=None, help="write the table here (a .md file)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    all_results = {env_name: run_env(env_name, args) for env_name in args.envs}
+    text = table(all_results, args)
+    print(text)
+    if args.results:
+        Path(args.results).write_text(text)
+
+
+if __name__ == "__main__":
+    main()

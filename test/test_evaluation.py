@@ -1,0 +1,88 @@
+"""Tests of the rollout yardstick (``torchrl_opc.evaluation``)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchrl_opc.envs import TASKS
+from torchrl_opc.evaluation import (
+    CompressionYardstick,
+    compression_yardstick,
+    occupancy_divergences,
+    rollout_policies,
+)
+from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
+
+
+def _params(env_name: str, num: int, seed: int = 0) -> torch.Tensor:
+    spec = PolicySpec.for_env(env_name)
+    return PolicyPopulation.uniform(spec, num, generator=torch.Generator().manual_seed(seed)).params
+
+
+def test_rollouts_share_initial_states_and_match_the_policies() -> None:
+    a, b = _params("hopper", 4, seed=0), _params("hopper", 4, seed=1)
+    first = rollout_policies("hopper", a, trajectories_per_policy=3, seed=5)
+    again = rollout_policies("hopper", a, trajectories_per_policy=3, seed=5)
+    other = rollout_policies("hopper", b, trajectories_per_policy=3, seed=5)
+    assert first.batch_size == (4, 3, 1000)
+    assert (first == again).all()
+    torch.testing.assert_close(first["observation"][:, :, 0], other["observation"][:, :, 0])
+    assert not torch.equal(first["observation"][0, 0, 0], first["observation"][0, 1, 0])
+    # every valid action is the policy's mean action at that state
+    spec = PolicySpec.for_env("hopper")
+    mask = first["mask"][1]
+    mean = PolicyPopulation(spec, a[1:2]).mean_action(first["observation"][1][mask])[0]
+    torch.testing.assert_close(first["action"][1][mask], mean)
+
+
+def test_rollouts_in_groups(monkeypatch) -> None:
+    monkeypatch.setattr("torchrl_opc.evaluation.MAX_SLOTS", 4)  # 2 policies per env
+    a, b = _params("reacher", 5, seed=0), _params("reacher", 5, seed=1)
+    first = rollout_policies("reacher", a, trajectories_per_policy=2, seed=0)
+    other = rollout_policies("reacher", b, trajectories_per_policy=2, seed=0)
+    assert first.batch_size == (5, 2, 50) and bool(first["mask"].all())
+    torch.testing.assert_close(first["observation"][:, :, 0], other["observation"][:, :, 0])
+    assert not torch.equal(first["observation"][0, :, 0], first["observation"][2, :, 0])
+
+
+def test_yardstick_identity_vs_other_behaviour() -> None:
+    params = _params("reacher", 20)
+    exact = compression_yardstick("reacher", params, params, trajectories_per_policy=3)
+    for task in TASKS["reacher"]:
+        assert exact["return_error", task].item() == 0.0
+        assert exact["return_original", task] == exact["return_reconstructed", task]
+    assert abs(exact["kl_forward"].item()) < 1.0
+    other = compression_yardstick("reacher", params, _params("reacher", 20, seed=1))
+    assert other["kl_forward"].item() > exact["kl_forward"].item() + 1.0
+    assert other["kl_reverse"].item() > exact["kl_reverse"].item() + 1.0
+    assert other["kl_per_policy"].item() > exact["kl_per_policy"].item() + 1.0
+    assert sum(other["return_error", task].item() for task in TASKS["reacher"]) > 0
+
+
+def test_occupancy_divergences_grow_with_the_shift() -> None:
+    spec = PolicySpec.for_env("mountain_car")
+    rollouts = rollout_policies("mountain_car", _params("mountain_car", 8), seed=0)
+    shifted = rollouts.clone()
+    values = []
+    for shift in (0.0, 0.05, 0.2):
+        shifted["observation"] = rollouts["observation"] + torch.tensor([shift, 0.0])
+        values.append(occupancy_divergences(rollouts, shifted, spec)["kl_forward"].item())
+    assert values[0] < values[1] < values[2]
+    with pytest.raises(ValueError, match="same policies"):
+        occupancy_divergences(rollouts, rollouts[:3], spec)
+    with pytest.raises(ValueError, match="jitter"):
+        occupancy_divergences(rollouts, rollouts, spec, jitter=0.0)
+
+
+def test_yardstick_callable_and_bad_input() -> None:
+    params = _params("mountain_car", 5)
+    yardstick = CompressionYardstick("mountain_car", params, trajectories_per_policy=1)
+    out = yardstick(PolicyAutoencoder.from_dataset(params, latent_dim=2))
+    assert torch.isfinite(out["kl_forward"]) and out["return_error"].batch_size == ()
+    with pytest.raises(ValueError, match="reconstructed"):
+        compression_yardstick("mountain_car", params, params[:2])
+    with pytest.raises(ValueError, match="params"):
+        rollout_policies("mountain_car", params[0])
+    with pytest.raises(ValueError, match="trajectories_per_policy"):
+        rollout_policies("mountain_car", params, trajectories_per_policy=0)

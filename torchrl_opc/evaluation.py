@@ -1,0 +1,305 @@
+"""The rollout yardstick of compression: what the reconstructed policies actually do.
+
+A compression loss can be lowered without reproducing behaviour (the importance
+weights of eq. 1 score likelihoods, not visits), so every compression result is
+judged here by rollouts, with no importance weight involved:
+
+* :func:`rollout_policies`: deterministic episodes of a population, in memory,
+  with initial states that depend on the seed and the population's size only
+  (so two populations of the same size start from the same states);
+* :func:`occupancy_divergences`: the mixture-occupancy KL in both directions and
+  the mean per-policy occupancy KL between two sets of rollouts, by the
+  two-sample k-NN estimator (:func:`~torchrl_opc.objectives.two_sample_knn_kl_divergence`);
+* :func:`compression_yardstick`: rolls out original policies and their
+  reconstructions from the same initial states and reports those divergences
+  and the returns of both on every task of the env;
+* :class:`CompressionYardstick`: the same on a fixed evaluation subset, as a
+  callable of the autoencoder (what :class:`~torchrl_opc.trainers.CompressionTrainer`
+  logs every ``yardstick_interval`` iterations).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from torchrl_opc._checks import check_positive_int
+from torchrl_opc.collectors.population import rollout_population
+from torchrl_opc.envs import ENV_CLASSES, TASKS, make_env, task_reward
+from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
+from torchrl_opc.objectives.functional import two_sample_knn_kl_divergence
+
+__all__ = [
+    "CompressionYardstick",
+    "compression_yardstick",
+    "occupancy_divergences",
+    "rollout_policies",
+]
+
+MAX_SLOTS = 4096
+"""Env slots stepped together by :func:`rollout_policies`."""
+
+
+def rollout_policies(
+    env_name: str, params: torch.Tensor, *, trajectories_per_policy: int = 5, seed: int = 0
+) -> TensorDictBase:
+    """Deterministic (mean-action) episodes of every policy of ``params``.
+
+    Policies are rolled out ``MAX_SLOTS`` env slots at a time; the env of the
+    ``c``-th group is seeded from ``(seed, c)``, so the initial states depend on
+    the seed and the population's size only: two populations of the same size
+    rolled out with the same seed start every trajectory from the same state.
+
+    Args:
+        env_name: the env.
+        params: ``[M, num_params]`` flat policy parameters.
+        trajectories_per_policy: episodes per policy.
+        seed: seed of the initial states.
+
+    Returns:
+        ``[M, trajectories_per_policy, T]`` reward-free steps with ``"mask"``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.evaluation import rollout_policies
+        >>> from torchrl_opc.modules import PolicyPopulation, PolicySpec
+        >>> spec = PolicySpec.for_env("reacher")
+        >>> pop = PolicyPopulation.uniform(spec, 3, generator=torch.Generator().manual_seed(0))
+        >>> rollout_policies("reacher", pop.params, trajectories_per_policy=2).batch_size
+        torch.Size([3, 2, 50])
+    """
+    spec = PolicySpec.for_env(env_name)
+    n = check_positive_int("trajectories_per_policy", trajectories_per_policy)
+    if not isinstance(params, torch.Tensor) or params.ndim != 2 or not len(params):
+        raise ValueError(
+            f"params must be a [M >= 1, {spec.num_params}] tensor, "
+            f"got {type(params).__name__} {list(getattr(params, 'shape', []))}."
+        )
+    population = PolicyPopulation(spec, params.detach())
+    per_group = max(1, MAX_SLOTS // n)
+    max_steps = ENV_CLASSES[env_name].MAX_STEPS
+    groups = []
+    for group, first in enumerate(range(0, len(population), per_group)):
+        policies = population[first : first + per_group]
+        env_seed = int(np.random.SeedSequence([seed, group]).generate_state(1)[0])
+        env = make_env(env_name, num_envs=len(policies) * n, seed=env_seed)
+        groups.append(rollout_population(env, policies, max_steps))
+    return torch.cat(groups).view(len(population), n, -1)
+
+
+def _subsample(states: torch.Tensor, max_particles: int, generator: torch.Generator):
+    if len(states) <= max_particles:
+        return states
+    return states[torch.randperm(len(states), generator=generator)[:max_particles]]
+
+
+def occupancy_divergences(
+    original: TensorDictBase,
+    reconstructed: TensorDictBase,
+    spec: PolicySpec,
+    *,
+    k: int = 5,
+    jitter: float = 0.01,
+    max_particles: int = 20_000,
+    seed: int = 0,
+) -> TensorDict:
+    """Occupancy KLs between two sets of rollouts, estimated from their states alone.
+
+    The states are taken in the policies' normalised units (the bounds map to
+    ``[-1, 1]``). Deterministic rollouts repeat states exactly (the shared
+    initial states, saturated actions, cars at rest), which the k-NN estimator
+    cannot take, so both sets are smoothed by an independent isotropic Gaussian
+    jitter of std ``jitter``: the estimates are of KLs between the occupancies
+    convolved with that kernel (never above the unsmoothed KL). With coupled
+    rollouts (the same initial states) a near-perfect reconstruction's
+    estimate can fall slightly below 0: compare values, do not read them as
+    exact nats.
+
+    Args:
+        original: ``[M, n, T]`` rollouts of the original policies (with ``"mask"``).
+        reconstructed: ``[M, n', T']`` rollouts of their reconstructions, same ``M``.
+        spec: the policies' architecture (its normaliser).
+        k: neighbour rank of the estimator (per policy it is capped by the
+            number of states there are).
+        jitter: std of the smoothing, in normalised state units.
+        max_particles: states per set (a uniform subsample) for the mixture KLs.
+        seed: seed of the jitter and the subsample.
+
+    Returns:
+        A ``TensorDict(batch_size=[])`` with ``kl_forward``
+        (``KL(d_original || d_reconstructed)`` of the mixtures), ``kl_reverse``
+        and ``kl_per_policy`` (the mean over policies of
+        ``KL(d_theta_i || d_theta_hat_i)``), float64.
+    """
+    if original.shape[0] != reconstructed.shape[0]:
+        raise ValueError(
+            "original and reconstructed must hold the same policies, "
+            f"got {original.shape[0]} and {reconstructed.shape[0]}."
+        )
+    if not isinstance(jitter, float | int) or not jitter > 0:
+        raise ValueError(f"jitter must be a float > 0, got {jitter!r}.")
+    check_positive_int("max_particles", max_particles)
+    generator = torch.Generator().manual_seed(seed)
+
+    def states(rollouts: TensorDictBase) -> list[torch.Tensor]:
+        out = []
+        for policy in rollouts.unbind(0):
+            obs = spec.normalize(policy["observation"][policy["mask"]].to(torch.float64))
+            noise = torch.randn(obs.shape, generator=generator, dtype=torch.float64)
+            out.append(obs + jitter * noise)
+        return out
+
+    per_p, per_q = states(original), states(reconstructed)
+    p = _subsample(torch.cat(per_p), max_particles, generator)
+    q = _subsample(torch.cat(per_q), max_particles, generator)
+    per_policy = []
+    for x, y in zip(per_p, per_q, strict=True):
+        rank = min(k, len(x) - 1, len(y))
+        if rank >= 1:
+            per_policy.append(two_sample_knn_kl_divergence(x, y, rank))
+    return TensorDict(
+        kl_forward=two_sample_knn_kl_divergence(p, q, min(k, len(p) - 1, len(q))),
+        kl_reverse=two_sample_knn_kl_divergence(q, p, min(k, len(q) - 1, len(p))),
+        kl_per_policy=torch.stack(per_policy).mean() if per_policy else torch.tensor(math.nan),
+        batch_size=[],
+    )
+
+
+def _task_returns(env_name: str, rollouts: TensorDictBase) -> TensorDict:
+    """``[M]`` mean return per policy on every task of the env."""
+    returns = {}
+    for task in TASKS[env_name]:
+        reward = task_reward(env_name, task, rollouts).squeeze(-1)
+        returns[task] = (reward * rollouts["mask"]).sum(-1).mean(-1)
+    return TensorDict(returns, batch_size=rollouts.shape[:1])
+
+
+def compression_yardstick(
+    env_name: str,
+    original: torch.Tensor,
+    reconstructed: torch.Tensor,
+    *,
+    trajectories_per_policy: int = 5,
+    seed: int = 0,
+    k: int = 5,
+    jitter: float = 0.01,
+    max_particles: int = 20_000,
+) -> TensorDict:
+    """Judge a reconstruction by rollouts: occupancy KLs and task returns.
+
+    The original policies and their reconstructions are rolled out with their
+    deterministic actions from the same initial states
+    (:func:`rollout_policies` with one seed), and compared by
+    :func:`occupancy_divergences` and by their returns on every task of the env.
+
+    Args:
+        env_name: the env.
+        original: ``[M, num_params]`` parameters of the original policies.
+        reconstructed: ``[M, num_params]`` their reconstructions (e.g.
+            ``autoencoder(original)``).
+        trajectories_per_policy: episodes per policy.
+        seed: seed of the initial states and of the estimator's jitter.
+        k: see :func:`occupancy_divergences`.
+        jitter: see :func:`occupancy_divergences`.
+        max_particles: see :func:`occupancy_divergences`.
+
+    Returns:
+        A ``TensorDict(batch_size=[])``: ``kl_forward``, ``kl_reverse``,
+        ``kl_per_policy`` (lower is better), and per task ``("return_original",
+        task)`` and ``("return_reconstructed", task)`` (means over policies) and
+        ``("return_error", task)``, the mean over policies of
+        ``|R(theta_i) - R(theta_hat_i)|``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.evaluation import compression_yardstick
+        >>> from torchrl_opc.modules import PolicyPopulation, PolicySpec
+        >>> spec = PolicySpec.for_env("reacher")
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> params = PolicyPopulation.uniform(spec, 8, generator=gen).params
+        >>> exact = compression_yardstick("reacher", params, params, trajectories_per_policy=2)
+        >>> exact["return_error", "speed"].item()  # the same policies from the same states
+        0.0
+        >>> zero = params.clone()
+        >>> zero[:, :-66] = 0  # every weight but the log-std head's: other behaviour
+        >>> worse = compression_yardstick("reacher", params, zero, trajectories_per_policy=2)
+        >>> bool(worse["kl_forward"] > exact["kl_forward"] + 1)
+        True
+    """
+    spec = PolicySpec.for_env(env_name)
+    if not isinstance(reconstructed, torch.Tensor) or reconstructed.shape != original.shape:
+        raise ValueError(
+            f"reconstructed must be a tensor of the shape of original {list(original.shape)}, "
+            f"got {list(getattr(reconstructed, 'shape', []))}."
+        )
+    kwargs = {"trajectories_per_policy": trajectories_per_policy, "seed": seed}
+    rollouts_p = rollout_policies(env_name, original, **kwargs)
+    rollouts_q = rollout_policies(env_name, reconstructed, **kwargs)
+    out = occupancy_divergences(
+        rollouts_p, rollouts_q, spec, k=k, jitter=jitter, max_particles=max_particles, seed=seed
+    )
+    returns_p, returns_q = _task_returns(env_name, rollouts_p), _task_returns(env_name, rollouts_q)
+    out["return_original"] = returns_p.to(torch.float64).mean(0)
+    out["return_reconstructed"] = returns_q.to(torch.float64).mean(0)
+    out["return_error"] = (returns_p - returns_q).abs().to(torch.float64).mean(0)
+    return out
+
+
+class CompressionYardstick:
+    """:func:`compression_yardstick` of an autoencoder on a fixed set of policies.
+
+    Args:
+        env_name: the env.
+        params: ``[M, num_params]`` the evaluation policies (e.g. a seeded
+            subset of the dataset, or held-out policies).
+
+    Keyword Args:
+        trajectories_per_policy: episodes per policy.
+        seed: seed of the initial states and the estimator's jitter.
+        **kwargs: forwarded to :func:`compression_yardstick`.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.evaluation import CompressionYardstick
+        >>> from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
+        >>> spec = PolicySpec.for_env("mountain_car")
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> params = PolicyPopulation.uniform(spec, 6, generator=gen).params
+        >>> yardstick = CompressionYardstick("mountain_car", params, trajectories_per_policy=1)
+        >>> out = yardstick(PolicyAutoencoder.from_dataset(params, latent_dim=2))
+        >>> sorted(out.keys())  # doctest: +NORMALIZE_WHITESPACE
+        ['kl_forward', 'kl_per_policy', 'kl_reverse', 'return_error', 'return_original',
+         'return_reconstructed']
+    """
+
+    def __init__(
+        self,
+        env_name: str,
+        params: torch.Tensor,
+        *,
+        trajectories_per_policy: int = 5,
+        seed: int = 0,
+        **kwargs,
+    ) -> None:
+        self.env_name = env_name
+        self.params = params.detach()
+        self.trajectories_per_policy = trajectories_per_policy
+        self.seed = seed
+        self.kwargs = kwargs
+
+    def __call__(self, autoencoder: nn.Module) -> TensorDict:
+        """The yardstick of ``autoencoder``'s reconstructions of the evaluation policies."""
+        with torch.no_grad():
+            reconstructed = autoencoder(self.params)
+        return compression_yardstick(
+            self.env_name,
+            self.params,
+            reconstructed,
+            trajectories_per_policy=self.trajectories_per_policy,
+            seed=self.seed,
+            **self.kwargs,
+        )
