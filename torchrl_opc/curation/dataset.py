@@ -49,10 +49,10 @@ def _check_ids(ids: object, num_policies: int) -> torch.Tensor:
         raise ValueError(
             f"ids must be integer policy indices, got {type(ids).__name__} {ids!r}."
         ) from None
-    if tensor.dtype == torch.bool or tensor.is_floating_point() or tensor.is_complex():
-        raise ValueError(f"ids must be integer policy indices, got dtype {tensor.dtype}: {ids!r}.")
     if tensor.ndim != 1 or not len(tensor):
         raise ValueError(f"ids must be a non-empty 1-D sequence, got shape {list(tensor.shape)}.")
+    if tensor.dtype == torch.bool or tensor.is_floating_point() or tensor.is_complex():
+        raise ValueError(f"ids must be integer policy indices, got dtype {tensor.dtype}: {ids!r}.")
     tensor = tensor.to(torch.long)
     bad = tensor[(tensor < 0) | (tensor >= num_policies)]
     if len(bad):
