@@ -504,7 +504,7 @@ def test_curated_dataset_round_trip_and_bad_scores(tmp_path):
     data = CuratedDataset.from_scores(pop, scores, select_top(scores, 0.1), name="OPC")
     assert data.policy_ids.tolist() == [0, 1, 2]
     data.save(tmp_path / "curated")
-    data.save(tmp_path / "curated")  # overwriting replaces the whole directory
+    data.save(tmp_path / "curated")  # saving over its own dataset replaces it
     loaded = CuratedDataset.load(tmp_path / "curated")
     assert torch.equal(loaded.params, pop.params[:3]) and loaded.name == "OPC"
     assert torch.equal(loaded.scores, scores[:3])
