@@ -1,16 +1,18 @@
 """Compression speed: one Alg. 1 iteration, neighbour search reused against redone per step.
 
-For reacher- and hopper-size mini-batches (P = 5 policies, 20 trajectories each,
-k = 30, the curated OPC policies of ``runs/curation`` when that folder exists,
-random policies otherwise), it times one iteration of
-:class:`~torchrl_opc.trainers.CompressionTrainer` (``prepare``: the neighbour
-search once, then ``I`` weighted gradient steps) against the plain way (every
-step searching the neighbours again), averaged over ``--batches`` different
-mini-batches, and extrapolates the paper-scale reacher training (2,500
-policies, coverage 0.99: 2,301 iterations).
+For reacher-, mountain_car- and hopper-size mini-batches (P = 5 policies, 20
+full-length trajectories each, k = 30, the default fixed-kernel likelihood,
+mountain_car particles every 10th state, the curated OPC policies of
+``runs/curation`` when that folder exists, random policies otherwise), it times
+one iteration of :class:`~torchrl_opc.trainers.CompressionTrainer`
+(``prepare``: the neighbour search and the original policies' likelihoods once,
+then ``I`` weighted gradient steps) against the plain way (every step
+searching the neighbours and scoring the originals again), averaged over
+``--batches`` different mini-batches, and extrapolates the paper-scale training
+(2,500 policies, coverage 0.99: 2,301 iterations).
 
     python benchmarks/bench_compression.py
-    python benchmarks/bench_compression.py --inner-steps 10
+    python benchmarks/bench_compression.py --inner-steps 10 --action-std policy
 """
 
 import argparse
@@ -25,6 +27,8 @@ from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import OccupancyKLLoss
 from torchrl_opc.trainers import CompressionTrainer, coverage_iterations, policy_dataset
+
+PARTICLE_STRIDE = {"mountain_car": 10}  # as sota-implementations/compression/config.yaml
 
 
 def benchmark_data(env_name: str, num_policies: int, seed: int = 0):
@@ -48,11 +52,11 @@ def benchmark_data(env_name: str, num_policies: int, seed: int = 0):
 
 
 def time_iterations(trainer: CompressionTrainer, reuse: bool, batches: int) -> float:
-    """Mean seconds per iteration; ``reuse=False`` drops ``prepare`` (search at every step)."""
+    """Mean seconds per iteration; ``reuse=False`` drops ``prepare`` (all redone per step)."""
     loss = trainer.loss_module
     prepare = loss.prepare
     if not reuse:
-        loss.prepare = lambda batch: batch  # the forward then searches the neighbours itself
+        loss.prepare = lambda batch: batch  # the forward then does it all itself
     trainer.step()  # warm-up
     start = time.perf_counter()
     for _ in range(batches):
@@ -64,8 +68,9 @@ def time_iterations(trainer: CompressionTrainer, reuse: bool, batches: int) -> f
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--envs", nargs="+", default=["reacher", "hopper"])
+    parser.add_argument("--envs", nargs="+", default=["reacher", "mountain_car", "hopper"])
     parser.add_argument("--inner-steps", type=int, default=5)
+    parser.add_argument("--action-std", default="fixed", choices=["fixed", "original", "policy"])
     parser.add_argument("--batches", type=int, default=20)
     args = parser.parse_args()
     paper_iterations = coverage_iterations(2500, 5)
@@ -74,20 +79,27 @@ def main() -> None:
         torch.manual_seed(0)
         ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
         trainer = CompressionTrainer(
-            OccupancyKLLoss(ae, spec, k=30),
+            OccupancyKLLoss(
+                ae,
+                spec,
+                k=30,
+                action_std=args.action_std,
+                particle_stride=PARTICLE_STRIDE.get(env_name, 1),
+            ),
             data,
             batch_size=5,
             inner_steps=args.inner_steps,
             iterations=paper_iterations,
             progress=False,
         )
-        particles = data["mask"].sum().item() / len(data) * 5
+        states = data["mask"].sum().item() / len(data) * 5
         reused = time_iterations(trainer, reuse=True, batches=args.batches)
         plain = time_iterations(trainer, reuse=False, batches=args.batches)
         print(
-            f"{env_name} ({source} policies, ~{particles:,.0f} states per batch, "
-            f"I = {args.inner_steps}): {reused * 1e3:.0f} ms per iteration with the search "
-            f"reused, {plain * 1e3:.0f} ms searching at every step ({plain / reused:.2f}x); "
+            f"{env_name} ({source} policies, ~{states:,.0f} states per batch, "
+            f"I = {args.inner_steps}, {args.action_std}): {reused * 1e3:.0f} ms per iteration "
+            f"with prepare, {plain * 1e3:.0f} ms redoing it at every step "
+            f"({plain / reused:.2f}x); "
             f"paper scale ({paper_iterations} iterations): {paper_iterations * reused / 60:.1f} min"
         )
 

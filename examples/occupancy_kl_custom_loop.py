@@ -1,85 +1,87 @@
-"""Compose ``OccupancyKLLoss`` into a plain custom TorchRL loop.
+"""Compose ``OccupancyKLLoss`` into a plain custom TorchRL loop, and judge it by rollouts.
 
 The compression stage of the paper (Sec. 4 item 2, App. D, Alg. 1) in a few
-lines: a replay buffer of policies (their parameters and their stored
-trajectories), a ``PolicyAutoencoder``, the occupancy loss and a ``torch.optim``
-optimiser. Each sampled mini-batch reuses one neighbour search for the ``I``
-inner steps, while the importance weights are recomputed at every step.
+lines: a TorchRL replay buffer of policies (their parameters and their stored
+trajectories, ``torchrl_opc.trainers.policy_dataset``), a ``PolicyAutoencoder``,
+the occupancy loss and a ``torch.optim`` optimiser. Each sampled mini-batch
+reuses one neighbour search (``loss_fn.prepare``) for the ``I`` inner steps,
+while the importance weights are recomputed at every step.
+
+The loss value is not the verdict: the reconstructions are rolled out from the
+same initial states as the originals (``torchrl_opc.evaluation``), and their
+occupancy KL is compared before and after training.
 
     python examples/occupancy_kl_custom_loop.py
 
+What a healthy run prints: the loss noisy but falling (~1,200 -> ~1,000), the
+ESS of the 20 trajectory weights small (1-3), and the rollout ``KL fwd`` far
+below the untrained autoencoder's (~10 -> ~2.4). The mean action error (each
+reconstruction against its own original) need not fall: OPC matches the
+*mixture* occupancy of a batch, not each policy. With the paper-literal
+likelihood (``--action-std policy``), the reconstructed log-stds drift to a
+bound and the loss stops depending on what the reconstructions do.
+
 ``torchrl_opc.trainers.CompressionTrainer`` is this loop with the paper's
-stopping rule, logging and checkpoints.
+stopping rule, logging, diagnostics and checkpoints. For bit-identical reruns
+with more than one torch thread, run the loop under
+``torch.use_deterministic_algorithms(True)`` (the trainer does).
 """
 
 import argparse
 import tempfile
 
 import torch
-from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import OccupancyKLLoss
-
-
-def policy_dataset(env_name: str, num_policies: int, trajectories: int, seed: int) -> TensorDict:
-    """Random policies and their trajectories, one TensorDict item per policy."""
-    spec = PolicySpec.for_env(env_name)
-    population = PolicyPopulation.uniform(
-        spec, num_policies, generator=torch.Generator().manual_seed(seed)
-    )
-    store = PolicyPopulationCollector(
-        env_name,
-        population,
-        trajectories_per_policy=trajectories,
-        storage_dir=tempfile.mkdtemp(prefix="opc_tutorial_"),
-        seed=seed,
-        progress=False,
-    ).collect()
-    steps = store.trajectories()  # [M, n, T]
-    return TensorDict(
-        params=population.params,
-        observation=steps["observation"],
-        action=steps["action"],
-        mask=steps["mask"],
-        batch_size=[num_policies],
-    )
+from torchrl_opc.trainers import policy_dataset
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="reacher")
     parser.add_argument("--num-policies", type=int, default=60)
-    parser.add_argument("--iterations", type=int, default=30)
+    parser.add_argument("--iterations", type=int, default=40)
     parser.add_argument("--inner-steps", type=int, default=5)  # I of Alg. 1
+    parser.add_argument("--action-std", default="fixed", choices=["fixed", "original", "policy"])
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.manual_seed(args.seed)
-
-    data = policy_dataset(args.env, args.num_policies, trajectories=4, seed=args.seed)
-    train, held_out = data[: args.num_policies - 10], data[args.num_policies - 10 :]
-
-    # 1. a TorchRL replay buffer of policies: batches of P = 5, sampled uniformly
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(len(train)), batch_size=5)
-    buffer.extend(train)
-
-    # 2. the autoencoder (standardised with the training policies' statistics) and the loss
     spec = PolicySpec.for_env(args.env)
-    autoencoder = PolicyAutoencoder.from_dataset(train["params"], latent_dim=2)
-    loss_fn = OccupancyKLLoss(autoencoder, spec, k=10)
-    optimizer = torch.optim.Adam(loss_fn.parameters(), lr=1e-3)
 
-    def held_out_loss() -> float:
-        batch = held_out[:5].clone()
-        with torch.no_grad():
-            return loss_fn(batch)["loss_occupancy_kl"].item()
+    # 1. random policies and 4 deterministic trajectories each (a store in a temp dir)
+    population = PolicyPopulation.uniform(
+        spec, args.num_policies, generator=torch.Generator().manual_seed(args.seed)
+    )
+    with tempfile.TemporaryDirectory(prefix="opc_tutorial_") as storage_dir:
+        store = PolicyPopulationCollector(
+            args.env,
+            population,
+            trajectories_per_policy=4,
+            storage_dir=storage_dir,
+            seed=args.seed,
+            progress=False,
+        ).collect()
+        data = policy_dataset(population.params, store).to_tensordict()  # into RAM
 
-    before = held_out_loss()
+    # 2. a TorchRL replay buffer of policies: batches of P = 5, sampled uniformly
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=5)
+    buffer.extend(data)
+
+    # 3. the autoencoder (standardised with the policies' statistics) and the loss (k = 30)
+    autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
+    loss_fn = OccupancyKLLoss(autoencoder, spec, k=30, action_std=args.action_std)
+    optimizer = torch.optim.Adam(loss_fn.parameters(), lr=3e-3)
+
+    # 4. the yardstick: rollouts of 20 of the policies and of their reconstructions
+    yardstick = CompressionYardstick(args.env, data["params"][:20], trajectories_per_policy=2)
+    before = yardstick(autoencoder)["kl_forward"].item()
+
     for iteration in range(args.iterations):
-        batch = buffer.sample()
-        batch = loss_fn.prepare(batch)  # the neighbour search, once per batch
+        batch = loss_fn.prepare(buffer.sample())  # neighbours and original likelihoods, once
         for _ in range(args.inner_steps):  # weights re-evaluated at every inner step
             out = loss_fn(batch)
             optimizer.zero_grad()
@@ -87,11 +89,15 @@ def main() -> None:
             optimizer.step()
         if iteration % 10 == 0:
             print(
-                f"iteration {iteration:3d}  loss {out['loss_occupancy_kl'].item():.4f}  "
-                f"ESS {out['effective_sample_size'].item():.1f}"
+                f"iteration {iteration:3d}  loss {out['loss_occupancy_kl'].item():9.3f}  "
+                f"ESS {out['effective_sample_size'].item():5.1f}  "
+                f"mean action error {out['mean_action_error'].item():.3f}  "
+                f"log-std at bound {out['log_std_at_bound'].item():.2f}"
             )
-    after = held_out_loss()
-    print(f"held-out occupancy KL: {before:.4f} before training, {after:.4f} after")
+    after = yardstick(autoencoder)["kl_forward"].item()
+    print(
+        f"rollout KL fwd (originals || reconstructions): {before:.3f} untrained, {after:.3f} after"
+    )
 
 
 if __name__ == "__main__":

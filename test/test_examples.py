@@ -12,11 +12,10 @@ def test_collect_population_summarises_every_task(run_python):
         assert re.search(rf"^{task}\s", stdout, re.M), stdout
 
 
-def test_occupancy_kl_custom_loop_reduces_held_out_loss(run_python):
-    stdout = run_python("examples/occupancy_kl_custom_loop.py", "--iterations", "20")
-    match = re.search(
-        r"held-out occupancy KL: ([\d.e+-]+) before training, ([\d.e+-]+) after", stdout
-    )
+def test_occupancy_kl_custom_loop_beats_the_untrained_autoencoder(run_python):
+    stdout = run_python("examples/occupancy_kl_custom_loop.py", "--iterations", "30")
+    match = re.search(r"KL fwd .*: ([\d.e+-]+) untrained, ([\d.e+-]+) after", stdout)
     assert match, stdout
     before, after = map(float, match.groups())
-    assert after < before
+    assert after < before - 0.5, stdout
+    assert "mean action error" in stdout and "log-std at bound" in stdout

@@ -45,31 +45,58 @@ def test_curation_tiny(tmp_path, envs, run_python):
     assert "scores (" not in again
 
 
+TINY_COMPRESSION = [
+    "collector.trajectories_per_policy=2",
+    "train.k=5",
+    "train.inner_steps=2",
+    "train.log_interval=3",
+    "yardstick.policies=6",
+    "yardstick.trajectories_per_policy=1",
+    "grid.size=4",
+    "grid.trajectories_per_cell=1",
+]
+
+
+def _digests(folder) -> dict:
+    import hashlib
+
+    files = (path for path in folder.rglob("*") if path.is_file())
+    return {str(path): hashlib.sha256(path.read_bytes()).hexdigest() for path in files}
+
+
 def test_compression_tiny(tmp_path, run_python):
+    from pathlib import Path
+
     curation = tiny_curation(run_python, "reacher", tmp_path)
+    committed = Path(__file__).resolve().parents[1] / "sota-implementations/compression/results"
+    before = _digests(committed)
     overrides = [
         "envs=[reacher]",
-        "collector.trajectories_per_policy=2",
-        "train.k=5",
-        "train.inner_steps=2",
+        "seeds=[888,999]",
+        *TINY_COMPRESSION,
         "+train.iterations_per_env.reacher=6",
-        "train.log_interval=3",
-        "grid.size=4",
-        "grid.trajectories_per_cell=1",
         f"paths.curation_dir={curation}",
         f"paths.work_dir={tmp_path / 'work'}",
-        f"paths.results_dir={tmp_path / 'results'}",
     ]
     stdout = run_python("sota-implementations/compression/compression.py", *overrides)
-    results = tmp_path / "results"
-    assert (results / "q2_reacher.png").stat().st_size > 10_000
+    assert _digests(committed) == before  # a non-default run never writes over results/
+    results = tmp_path / "work" / "results"
+    for seed in (888, 999):
+        for box in ("minmax", "quantile"):
+            assert (results / f"q2_reacher_seed{seed}_{box}.png").stat().st_size > 10_000
     table = (results / "q2_table.md").read_text()
-    for combo in ("| APC | action_kl |", "| OPC | occupancy_kl |", "| APC | occupancy_kl |"):
-        assert table.count(combo) == 4  # one row per reacher task
-    assert stdout.count("6 iterations x 2 steps") == 4
-    logged = tmp_path / "work" / "reacher" / "OPC_occupancy_kl" / "logs" / "OPC_occupancy_kl"
-    assert (logged / "scalars" / "loss_occupancy_kl.csv").read_text().startswith("3,")
-    # a rerun reads the cached grids instead of training again
+    for combo in ("| APC | action_kl | 888 |", "| OPC | occupancy_kl | 999 |"):
+        assert table.count(combo) == 8  # one row per reacher task and box
+    ruler = (results / "q2_yardstick.md").read_text()
+    for name in ("untrained autoencoder", "zero mean actions", "dataset mean policy"):
+        assert ruler.count(f"| {name} |") == 2  # one per dataset
+    assert ruler.count("| occupancy KL (OPC) |") == 4
+    assert stdout.count("6 iterations x 2 steps") == 8
+    logged = tmp_path / "work" / "reacher" / "OPC_occupancy_kl_seed888" / "logs"
+    scalars = logged / "OPC_occupancy_kl_seed888" / "scalars"
+    assert (scalars / "loss_occupancy_kl.csv").read_text().startswith("3,")
+    assert (scalars / "mean_action_error.csv").is_file()
+    # a rerun reads the cached results instead of training again
     again = run_python("sota-implementations/compression/compression.py", *overrides)
     assert "iterations x" not in again
 
@@ -108,12 +135,9 @@ def test_optimisation_tiny(tmp_path, run_python):
     run_python(
         "sota-implementations/compression/compression.py",
         "envs=[mountain_car]",
-        "collector.trajectories_per_policy=2",
-        "train.k=5",
-        "train.inner_steps=1",
+        "seeds=[888]",
+        *TINY_COMPRESSION,
         "+train.iterations_per_env.mountain_car=3",
-        "grid.size=2",
-        "grid.trajectories_per_cell=1",
         f"paths.curation_dir={curation}",
         f"paths.work_dir={compression}",
         f"paths.results_dir={tmp_path / 'q2'}",

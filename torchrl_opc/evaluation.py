@@ -10,6 +10,7 @@ judged here by rollouts, with no importance weight involved:
 * :func:`occupancy_divergences`: the mixture-occupancy KL in both directions and
   the mean per-policy occupancy KL between two sets of rollouts, by the
   two-sample k-NN estimator (:func:`~torchrl_opc.objectives.two_sample_knn_kl_divergence`);
+* :func:`task_returns`: every policy's mean return on every task of the env;
 * :func:`compression_yardstick`: rolls out original policies and their
   reconstructions from the same initial states and reports those divergences
   and the returns of both on every task of the env;
@@ -38,6 +39,7 @@ __all__ = [
     "compression_yardstick",
     "occupancy_divergences",
     "rollout_policies",
+    "task_returns",
 ]
 
 MAX_SLOTS = 4096
@@ -169,8 +171,18 @@ def occupancy_divergences(
     )
 
 
-def _task_returns(env_name: str, rollouts: TensorDictBase) -> TensorDict:
-    """``[M]`` mean return per policy on every task of the env."""
+def task_returns(env_name: str, rollouts: TensorDictBase) -> TensorDict:
+    """The mean return of every policy on every task of the env.
+
+    Args:
+        env_name: the env.
+        rollouts: ``[M, n, T]`` reward-free steps with ``"mask"`` (e.g. from
+            :func:`rollout_policies`).
+
+    Returns:
+        A ``TensorDict`` of batch size ``[M]``, one ``[M]`` entry per task: the
+        return averaged over each policy's ``n`` episodes.
+    """
     returns = {}
     for task in TASKS[env_name]:
         reward = task_reward(env_name, task, rollouts).squeeze(-1)
@@ -242,7 +254,7 @@ def compression_yardstick(
     out = occupancy_divergences(
         rollouts_p, rollouts_q, spec, k=k, jitter=jitter, max_particles=max_particles, seed=seed
     )
-    returns_p, returns_q = _task_returns(env_name, rollouts_p), _task_returns(env_name, rollouts_q)
+    returns_p, returns_q = task_returns(env_name, rollouts_p), task_returns(env_name, rollouts_q)
     out["return_original"] = returns_p.to(torch.float64).mean(0)
     out["return_reconstructed"] = returns_q.to(torch.float64).mean(0)
     out["return_error"] = (returns_p - returns_q).abs().to(torch.float64).mean(0)

@@ -2,19 +2,29 @@
 
 Per env (Sec. 5.2, Fig. 2, App. F.2): for each curated dataset of the Q1 script
 (top 5 % by the APC novelty and by the OPC uniqueness), collect 20 trajectories
-per policy, train a ``PolicyAutoencoder`` with latent size 2 by Alg. 1 with the
-APC loss (``ActionKLLoss``) and with the OPC loss (``OccupancyKLLoss``), decode a
-uniform grid over the latent box the encoded dataset covers, and evaluate every
-decoded policy on every task of the env.
+per policy, and for each seed (888, 999) train a ``PolicyAutoencoder`` with
+latent size 2 by Alg. 1 with the APC loss (``ActionKLLoss``) and with the OPC
+loss (``OccupancyKLLoss``). Each latent space is judged by
+
+* the rollout yardstick (:func:`torchrl_opc.evaluation.compression_yardstick`):
+  a seeded subset of the dataset and its reconstructions rolled out from the
+  same initial states, their occupancy KLs and return errors, beside three
+  references (the untrained autoencoder, zero mean actions, the dataset's mean
+  policy for everyone);
+* latent maps: a uniform grid over the min-max box and over the 1-99 %
+  quantile box of the encoded dataset, every decoded policy rolled out on every
+  task of the env.
 
     python sota-implementations/curation/curation.py          # first: the curated datasets
     python sota-implementations/compression/compression.py    # paper scale
-    python sota-implementations/compression/compression.py envs=[reacher] scores=[OPC]
+    python sota-implementations/compression/compression.py scores=[OPC] torch_threads=1
 
 Every stage is resumable: trajectory stores resume by chunk, training from its
-checkpoint, and finished grids are cached under ``paths.work_dir``; a run over
-a subset of combinations (e.g. one score per process) adds to the same cache,
-and the figures and table cover every combination of the config.
+checkpoint, and finished evaluations are cached under ``paths.work_dir``; a run
+over a subset (e.g. one score per process) adds to the same cache. Tables and
+figures go to ``results/`` beside this script only for the committed
+configuration (no overrides but ``paths.*`` and ``torch_threads``); any other
+run writes them to ``<work_dir>/results`` unless ``paths.results_dir`` is set.
 """
 
 from __future__ import annotations
@@ -24,34 +34,59 @@ from pathlib import Path
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 from torchrl.record.loggers import get_logger
-from utils import latent_grid, plot_env, summary_rows, write_tables
+from utils import latent_grid, plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
+from torchrl_opc._io import safe_torch_load, torch_save_atomic
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.envs import TASKS
-from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
+from torchrl_opc.evaluation import compression_yardstick, rollout_policies, task_returns
+from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.pipeline import compression_loss
 from torchrl_opc.trainers import CompressionTrainer, policy_dataset
 
+NEUTRAL_OVERRIDES = ("paths.", "torch_threads")
+
+
+def _yardstick(cfg: DictConfig, env_name: str, original, reconstructed) -> dict:
+    out = compression_yardstick(
+        env_name,
+        original,
+        reconstructed,
+        trajectories_per_policy=cfg.yardstick.trajectories_per_policy,
+        seed=cfg.yardstick.seed,
+    )
+    return out.to_dict()
+
 
 def train_autoencoder(
-    cfg: DictConfig, env_name: str, loss_name: str, data, spec: PolicySpec, run_dir: Path
+    cfg: DictConfig, env_name: str, loss_name: str, data, seed: int, run_dir: Path
 ) -> PolicyAutoencoder:
     """Alg. 1 on one curated dataset; resumes from ``run_dir/checkpoint.pt``."""
-    torch.manual_seed(cfg.seed)
+    spec = PolicySpec.for_env(env_name)
+    torch.manual_seed(seed)
     autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=cfg.train.latent_dim)
-    wandb_kwargs = {"offline": True, "project": "torchrl_opc"}
     logger = get_logger(
         cfg.logger.backend,
         logger_name=str(run_dir / "logs"),
         experiment_name=run_dir.name,
-        wandb_kwargs=wandb_kwargs,
+        wandb_kwargs={"offline": True, "project": "torchrl_opc"},
+    )
+    loss = compression_loss(
+        loss_name,
+        autoencoder,
+        spec,
+        k=cfg.train.k,
+        action_std=cfg.train.action_std,
+        bandwidth=cfg.train.bandwidth,
+        particle_stride=cfg.train.particle_stride_per_env.get(env_name, 1),
     )
     trainer = CompressionTrainer(
-        compression_loss(loss_name, autoencoder, spec, k=cfg.train.k),
+        loss,
         data,
         lr=cfg.train.lr,
         batch_size=cfg.train.batch_size,
@@ -62,7 +97,7 @@ def train_autoencoder(
         log_interval=cfg.train.log_interval,
         checkpoint_path=run_dir / "checkpoint.pt",
         checkpoint_interval=cfg.train.checkpoint_interval,
-        seed=cfg.seed,
+        seed=seed,
     )
     start = time.perf_counter()
     history = trainer.train()
@@ -76,85 +111,118 @@ def train_autoencoder(
     return autoencoder
 
 
-def evaluate_grid(
-    cfg: DictConfig, env_name: str, autoencoder: PolicyAutoencoder, params, run_dir: Path
-) -> dict:
-    """Decode the latent grid, roll every decoded policy out, return per-task grids."""
-    spec = PolicySpec.for_env(env_name)
+def evaluate_grids(cfg: DictConfig, env_name: str, autoencoder, params) -> dict:
+    """Decode the latent grids of both boxes, roll every decoded policy out, per-task returns."""
     with torch.no_grad():
         encoded = autoencoder.encode(params)
-        codes, box = latent_grid(encoded, cfg.grid.size)
-        decoded = autoencoder.decode(codes)
-    store = PolicyPopulationCollector(
-        env_name,
-        PolicyPopulation(spec, decoded),
-        trajectories_per_policy=cfg.grid.trajectories_per_cell,
-        storage_dir=run_dir / "grid_trajectories",
-        seed=cfg.seed,
-        progress=False,
-    ).collect()
+    out = {"encoded": encoded, "boxes": {}, "returns": {}}
     size = cfg.grid.size
-    returns = {
-        task: store.episode_returns(task).mean(-1).reshape(size, size) for task in TASKS[env_name]
-    }
-    return {"encoded": encoded, "box": box, "returns": returns}
+    for box_name, quantiles in (("minmax", (0.0, 1.0)), ("quantile", tuple(cfg.grid.quantiles))):
+        codes, box = latent_grid(encoded, size, quantiles)
+        with torch.no_grad():
+            decoded = autoencoder.decode(codes)
+        rollouts = rollout_policies(
+            env_name, decoded, trajectories_per_policy=cfg.grid.trajectories_per_cell, seed=cfg.seed
+        )
+        out["boxes"][box_name] = box
+        returns = task_returns(env_name, rollouts)
+        out["returns"][box_name] = {
+            task: returns[task].reshape(size, size) for task in TASKS[env_name]
+        }
+    return out
 
 
-def run_env(cfg: DictConfig, env_name: str, work_dir: Path) -> dict:
-    """All configured combinations of one env; returns the grids and dataset returns."""
+def run_env(cfg: DictConfig, env_name: str, work_dir: Path) -> tuple[dict, dict]:
+    """All configured combinations of one env: latent-space results and the references."""
     spec = PolicySpec.for_env(env_name)
     curation_dir = Path(cfg.paths.curation_dir) / env_name
     reference = TrajectoryStore.load(curation_dir / "trajectories")  # Q1's one trajectory each
-    results = {}
+    results, references = {}, {}
     for score in cfg.scores:
         curated = CuratedDataset.load(curation_dir / f"curated_{score}")
         dataset_returns = {
             task: reference.episode_returns(task)[curated.policy_ids].mean(-1)
             for task in TASKS[env_name]
         }
+        subset = torch.randperm(
+            len(curated.params), generator=torch.Generator().manual_seed(cfg.yardstick.seed)
+        )[: cfg.yardstick.policies]
+        evaluation = curated.params[subset]
+        ref_file = work_dir / f"{score}_references.pt"
+        if not ref_file.is_file():
+            ref_file.parent.mkdir(parents=True, exist_ok=True)
+            torch.manual_seed(cfg.seeds[0])
+            untrained = PolicyAutoencoder.from_dataset(curated.params, cfg.train.latent_dim)
+            with torch.no_grad():
+                candidates = {
+                    "untrained autoencoder": untrained(evaluation),
+                    "zero mean actions": zero_means(evaluation, spec),
+                    "dataset mean policy": curated.params.mean(0).expand_as(evaluation).clone(),
+                }
+            refs = {k: _yardstick(cfg, env_name, evaluation, v) for k, v in candidates.items()}
+            torch_save_atomic(ref_file, refs)
+        references[score] = safe_torch_load(ref_file, "Q2 references")
         data = None
-        for loss_name in cfg.losses:
-            run_dir = work_dir / f"{score}_{loss_name}"
-            grid_file = run_dir / "grid.pt"
-            if not grid_file.is_file():
-                if data is None:
+        for seed in cfg.seeds:
+            for loss_name in cfg.losses:
+                run_dir = work_dir / f"{score}_{loss_name}_seed{seed}"
+                result_file = run_dir / "result.pt"
+                if not result_file.is_file():
+                    if data is None:
+                        start = time.perf_counter()
+                        store = PolicyPopulationCollector(
+                            env_name,
+                            curated.population(spec),
+                            trajectories_per_policy=cfg.collector.trajectories_per_policy,
+                            storage_dir=work_dir / f"trajectories_{score}",
+                            seed=cfg.seed,
+                        ).collect()
+                        data = policy_dataset(curated.params, store)
+                        print(
+                            f"[{env_name}] {score}: {len(store)} trajectories "
+                            f"({time.perf_counter() - start:.0f} s)"
+                        )
+                    autoencoder = train_autoencoder(cfg, env_name, loss_name, data, seed, run_dir)
                     start = time.perf_counter()
-                    store = PolicyPopulationCollector(
-                        env_name,
-                        curated.population(spec),
-                        trajectories_per_policy=cfg.collector.trajectories_per_policy,
-                        downsample=cfg.collector.downsample_per_env.get(env_name, 1),
-                        storage_dir=work_dir / f"trajectories_{score}",
-                        seed=cfg.seed,
-                    ).collect()
-                    data = policy_dataset(curated.params, store)
-                    print(
-                        f"[{env_name}] {score}: {len(store)} trajectories "
-                        f"({time.perf_counter() - start:.0f} s)"
-                    )
-                autoencoder = train_autoencoder(cfg, env_name, loss_name, data, spec, run_dir)
-                grid = evaluate_grid(cfg, env_name, autoencoder, curated.params, run_dir)
-                tmp = grid_file.with_suffix(".tmp")
-                torch.save(grid, tmp)
-                tmp.replace(grid_file)
-            grid = torch.load(grid_file, weights_only=False)
-            results[(score, loss_name)] = {**grid, "dataset_returns": dataset_returns}
-    return results
+                    with torch.no_grad():
+                        reconstructed = autoencoder(evaluation)
+                    result = {
+                        **evaluate_grids(cfg, env_name, autoencoder, curated.params),
+                        "yardstick": _yardstick(cfg, env_name, evaluation, reconstructed),
+                    }
+                    torch_save_atomic(result_file, result)
+                    print(f"[{run_dir.name}] evaluated ({time.perf_counter() - start:.0f} s)")
+                result = safe_torch_load(result_file, "Q2 result")
+                results[(score, loss_name, seed)] = {**result, "dataset_returns": dataset_returns}
+    return results, references
+
+
+def _results_dir(cfg: DictConfig) -> Path:
+    if cfg.paths.results_dir:
+        return Path(cfg.paths.results_dir)
+    overrides = HydraConfig.get().overrides.task
+    if all(o.lstrip("+~").startswith(NEUTRAL_OVERRIDES) for o in overrides):
+        return Path(__file__).parent / "results"
+    return Path(cfg.paths.work_dir) / "results"  # a non-default run never touches results/
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    results_dir = Path(cfg.paths.results_dir or Path(__file__).parent / "results")
+    results_dir = _results_dir(cfg)
     results_dir.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows, ruler = [], []
     for env_name in cfg.envs:
-        results = run_env(cfg, env_name, Path(cfg.paths.work_dir) / env_name)
-        plot_env(env_name, results, results_dir)
+        results, references = run_env(cfg, env_name, Path(cfg.paths.work_dir) / env_name)
+        for seed in cfg.seeds:
+            for box in ("minmax", "quantile"):
+                plot_env(env_name, results, seed, box, results_dir)
         rows += summary_rows(env_name, results)
-    write_tables(rows, results_dir)
-    print((results_dir / "q2_table.md").read_text())
+        ruler += yardstick_rows(env_name, results, references)
+    write_tables(rows, ruler, results_dir)
+    print((results_dir / "q2_yardstick.md").read_text())
+    print(f"tables and figures in {results_dir}")
 
 
 if __name__ == "__main__":

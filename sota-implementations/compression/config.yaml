@@ -1,14 +1,15 @@
 # Q2 of the paper (Sec. 5.2, Fig. 2, App. F.2): latent spaces of size 2 trained on the
-# APC- and OPC-curated datasets with the APC (action KL) and OPC (occupancy KL) losses.
+# APC- and OPC-curated datasets with the APC (action KL) and OPC (occupancy KL) losses,
+# judged by rollouts of the reconstructed policies (the yardstick) and by latent grids.
 envs: [reacher, mountain_car, hopper]
-seed: 0
-torch_threads: null         # e.g. 1 when running one process per score side by side
+seed: 0                      # the data: Q1's curation and the trajectory collection
+seeds: [888, 999]            # App. E: the ablation's latent spaces (initialisation, batches)
+torch_threads: null          # e.g. 1 when running one process per score side by side
 scores: [APC, OPC]           # curated datasets of sota-implementations/curation
 losses: [action_kl, occupancy_kl]
 
 collector:
-  trajectories_per_policy: 20          # App. E
-  downsample_per_env: {mountain_car: 10}   # temporal stride of the training states (CPU budget)
+  trajectories_per_policy: 20          # App. E; every step is stored
 
 train:                       # Alg. 1, App. E
   latent_dim: 2
@@ -16,14 +17,23 @@ train:                       # Alg. 1, App. E
   inner_steps: 5             # I (the paper does not give it)
   k: 30
   lr: 0.001                  # Adam (the paper does not give it)
+  action_std: fixed          # OccupancyKLLoss likelihood: fixed | original | policy (paper-literal)
+  bandwidth: 0.1             # its kernel std with action_std=fixed, in action units
+  particle_stride_per_env: {mountain_car: 10}   # particles: every s-th valid state (default 1)
   coverage: 0.99             # iterations: every policy drawn with probability >= 0.99
   iterations_per_env: {}     # e.g. +train.iterations_per_env.hopper=1000 caps the coverage rule
   log_interval: 20
   checkpoint_interval: 100
 
-grid:                        # decoded latent grid over the box of the encoded dataset
+yardstick:                   # rollouts of originals and reconstructions from the same states
+  policies: 250              # a seeded subset of the curated dataset
+  trajectories_per_policy: 5
+  seed: 1
+
+grid:                        # decoded latent grids over boxes of the encoded dataset
   size: 21
   trajectories_per_cell: 5
+  quantiles: [0.01, 0.99]    # the quantile box; the min-max box is always evaluated too
 
 logger:
   backend: csv               # or wandb (offline: WANDB_MODE=offline)

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import torch
+from utils import zero_means
 
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.envs import TASKS
@@ -45,16 +46,6 @@ VARIANTS = {
     "fixed_0.3": {"action_std": "fixed", "bandwidth": 0.3},
     "fixed_1.0": {"action_std": "fixed", "bandwidth": 1.0},
 }
-
-
-def zero_means(params: torch.Tensor, spec: PolicySpec) -> torch.Tensor:
-    """The same policies with their mean head zeroed: every mean action is 0."""
-    out = params.clone()
-    (mean_out, mean_in), (std_out, std_in) = spec.layer_shapes[-2:]
-    head = mean_out * mean_in + mean_out
-    start = spec.num_params - (std_out * std_in + std_out) - head
-    out[:, start : start + head] = 0
-    return out
 
 
 def train(env_name, variant, data, spec, args, run_dir: Path) -> PolicyAutoencoder:

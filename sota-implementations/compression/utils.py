@@ -1,4 +1,4 @@
-"""Helpers of the Q2 compression experiment: the latent grid, figures and tables."""
+"""Helpers of the Q2 compression experiment: references, latent grids, figures and tables."""
 
 from __future__ import annotations
 
@@ -11,11 +11,28 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
+from torchrl_opc.modules import PolicySpec  # noqa: E402
+
 LOSS_NAMES = {"action_kl": "action KL (APC)", "occupancy_kl": "occupancy KL (OPC)"}
+BOX_NAMES = {"minmax": "min-max box", "quantile": "1-99 % quantile box"}
 
 
-def latent_grid(encoded: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """A uniform ``size x size`` grid over the box of the encoded codes ``[D, 2]``.
+def zero_means(params: torch.Tensor, spec: PolicySpec) -> torch.Tensor:
+    """The same policies with their mean head zeroed: every mean action is 0."""
+    out = params.clone()
+    (mean_out, mean_in), (std_out, std_in) = spec.layer_shapes[-2:]
+    head = mean_out * mean_in + mean_out
+    start = spec.num_params - (std_out * std_in + std_out) - head
+    out[:, start : start + head] = 0
+    return out
+
+
+def latent_grid(
+    encoded: torch.Tensor, size: int, quantiles: tuple[float, float] = (0.0, 1.0)
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A uniform ``size x size`` grid over a box of the encoded codes ``[D, 2]``.
+
+    The box spans the ``quantiles`` of each coordinate (``(0, 1)``: min to max).
 
     Returns:
         ``[size * size, 2]`` codes (row-major: the first latent coordinate is the
@@ -23,90 +40,138 @@ def latent_grid(encoded: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.T
     """
     if encoded.ndim != 2 or encoded.shape[1] != 2:
         raise ValueError(f"the grid needs 2-dim codes [D, 2], got {list(encoded.shape)}.")
-    box = torch.stack([encoded.min(0).values, encoded.max(0).values], dim=1)
+    box = torch.quantile(encoded.double(), torch.tensor(quantiles, dtype=torch.float64), dim=0)
+    box = box.T.to(encoded.dtype)  # [2 coordinates, (low, high)]
     axes = [torch.linspace(low, high, size) for low, high in box.tolist()]
     codes = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 2)
     return codes, box
 
 
 def summary_rows(env_name: str, results: dict) -> list[dict]:
-    """Per combination and task: the dataset's median and best, the grid's best and mean,
-    and the fraction of grid cells beating the dataset's median."""
+    """Per combination, seed, box and task: the dataset's median and best, the grid's best
+    and mean, and the fraction of grid cells beating the dataset's median."""
     rows = []
-    for (score, loss_name), result in results.items():
-        for task, grid in result["returns"].items():
-            dataset = result["dataset_returns"][task]
-            median = dataset.median().item()
-            rows.append(
-                {
-                    "env": env_name,
-                    "dataset": score,
-                    "loss": loss_name,
-                    "task": task,
-                    "dataset_median": median,
-                    "dataset_best": dataset.max().item(),
-                    "grid_best": grid.max().item(),
-                    "grid_mean": grid.mean().item(),
-                    "grid_above_median": (grid > median).float().mean().item(),
-                }
-            )
+    for (score, loss_name, seed), result in results.items():
+        for box, grids in result["returns"].items():
+            for task, grid in grids.items():
+                dataset = result["dataset_returns"][task]
+                median = dataset.median().item()
+                rows.append(
+                    {
+                        "env": env_name,
+                        "dataset": score,
+                        "loss": loss_name,
+                        "seed": seed,
+                        "box": box,
+                        "task": task,
+                        "dataset_median": median,
+                        "dataset_best": dataset.max().item(),
+                        "grid_best": grid.max().item(),
+                        "grid_mean": grid.mean().item(),
+                        "grid_above_median": (grid > median).float().mean().item(),
+                    }
+                )
     return rows
 
 
-def write_tables(rows: list[dict], results_dir: Path) -> None:
-    """The Q2 table as CSV and Markdown."""
-    with open(results_dir / "q2_table.csv", "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+def yardstick_rows(env_name: str, results: dict, references: dict) -> list[dict]:
+    """The yardstick of every latent space, and of the references of its dataset."""
+    rows = []
+
+    def row(score: str, name: str, seed, values: dict) -> dict:
+        errors = values["return_error"]
+        return {
+            "env": env_name,
+            "dataset": score,
+            "reconstruction": name,
+            "seed": seed,
+            "kl_forward": float(values["kl_forward"]),
+            "kl_reverse": float(values["kl_reverse"]),
+            "kl_per_policy": float(values["kl_per_policy"]),
+            **{f"return_error_{task}": float(value) for task, value in errors.items()},
+        }
+
+    for score, refs in references.items():
+        for name, values in refs.items():
+            rows.append(row(score, name, "", values))
+    for (score, loss_name, seed), result in results.items():
+        rows.append(row(score, LOSS_NAMES[loss_name], seed, result["yardstick"]))
+    return rows
+
+
+def _write_csv(rows: list[dict], path: Path) -> None:
+    fields = list(dict.fromkeys(key for row in rows for key in row))
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=fields, restval="")
         writer.writeheader()
         writer.writerows({key: _fmt(value) for key, value in row.items()} for row in rows)
-    header = [
-        "env",
-        "task",
-        "dataset",
-        "loss",
-        "dataset median",
-        "dataset best",
-        "grid best",
-        "grid mean",
-        "cells > median",
-    ]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for row in sorted(rows, key=lambda r: (r["env"], r["task"], r["dataset"], r["loss"])):
-        cells = [row["env"], row["task"], row["dataset"], row["loss"]]
+
+
+def _markdown(header: list[str], lines: list[list[str]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(cells) + " |" for cells in lines]
+    return "\n".join(out) + "\n"
+
+
+def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path) -> None:
+    """The Q2 grid table and the yardstick table, each as CSV and Markdown."""
+    _write_csv(rows, results_dir / "q2_table.csv")
+    _write_csv(ruler, results_dir / "q2_yardstick.csv")
+    header = ["env", "task", "box", "dataset", "loss", "seed", "dataset median", "dataset best"]
+    header += ["grid best", "grid mean", "cells > median"]
+    order = ("env", "task", "box", "dataset", "loss", "seed")
+    lines = []
+    for row in sorted(rows, key=lambda r: tuple(str(r[c]) for c in order)):
+        cells = [str(row[c]) for c in order]
         cells += [
             _fmt(row[c]) for c in ("dataset_median", "dataset_best", "grid_best", "grid_mean")
         ]
         cells.append(f"{row['grid_above_median']:.0%}")
-        lines.append("| " + " | ".join(cells) + " |")
-    (results_dir / "q2_table.md").write_text("\n".join(lines) + "\n")
+        lines.append(cells)
+    (results_dir / "q2_table.md").write_text(_markdown(header, lines))
+    header = ["env", "dataset", "reconstruction", "seed", "KL fwd", "KL rev", "KL per policy"]
+    header += ["mean return error per task"]
+    lines = []
+    for row in ruler:
+        errors = ", ".join(
+            f"{key.removeprefix('return_error_')} {_fmt(value)}"
+            for key, value in row.items()
+            if key.startswith("return_error_")
+        )
+        cells = [row["env"], row["dataset"], row["reconstruction"], str(row["seed"])]
+        cells += [_fmt(row[c]) for c in ("kl_forward", "kl_reverse", "kl_per_policy")]
+        lines.append([*cells, errors])
+    (results_dir / "q2_yardstick.md").write_text(_markdown(header, lines))
 
 
 def _fmt(value) -> str:
     return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
-def plot_env(env_name: str, results: dict, results_dir: Path) -> None:
-    """Fig. 2 / App. F.2 for one env: latent maps coloured by return, one row per combination.
+def plot_env(env_name: str, results: dict, seed: int, box: str, results_dir: Path) -> None:
+    """Fig. 2 / App. F.2 for one env, seed and box: latent maps coloured by return.
 
-    The colour scale of a task is shared by all combinations; the black dots are
-    the encoded dataset.
+    One row per (dataset, loss), one column per task; the colour scale of a task
+    is shared by all rows; the black dots are the encoded dataset.
     """
-    combos = list(results)
-    tasks = list(results[combos[0]]["returns"])
+    combos = [combo for combo in results if combo[2] == seed]
+    if not combos:
+        return
+    tasks = list(results[combos[0]]["returns"][box])
     fig, axes = plt.subplots(
         len(combos), len(tasks), figsize=(3.2 * len(tasks), 3 * len(combos)), squeeze=False
     )
     for col, task in enumerate(tasks):
-        low = min(results[c]["returns"][task].min().item() for c in combos)
-        high = max(results[c]["returns"][task].max().item() for c in combos)
+        low = min(results[c]["returns"][box][task].min().item() for c in combos)
+        high = max(results[c]["returns"][box][task].max().item() for c in combos)
         for row, combo in enumerate(combos):
             result = results[combo]
             ax = axes[row, col]
-            box = result["box"]
+            extent = result["boxes"][box]
             image = ax.imshow(
-                result["returns"][task].T.numpy(),  # rows: second coordinate
+                result["returns"][box][task].T.numpy(),  # rows: second coordinate
                 origin="lower",
-                extent=(*box[0].tolist(), *box[1].tolist()),
+                extent=(*extent[0].tolist(), *extent[1].tolist()),
                 aspect="auto",
                 vmin=low,
                 vmax=high,
@@ -114,10 +179,17 @@ def plot_env(env_name: str, results: dict, results_dir: Path) -> None:
             )
             codes = result["encoded"]
             ax.scatter(codes[:, 0], codes[:, 1], s=1, c="k", alpha=0.15, linewidths=0)
+            ax.set_xlim(*extent[0].tolist())
+            ax.set_ylim(*extent[1].tolist())
             ax.set_title(f"{combo[0]} data, {LOSS_NAMES[combo[1]]}\n{task}", fontsize=8)
+            ax.set_xlabel("latent 1", fontsize=7)
+            ax.set_ylabel("latent 2", fontsize=7)
             ax.tick_params(labelsize=6)
-            fig.colorbar(image, ax=ax, fraction=0.046)
-    fig.suptitle(f"{env_name}: latent maps (k = 2) coloured by return")
+            fig.colorbar(image, ax=ax, fraction=0.046, label="return")
+    fig.suptitle(
+        f"{env_name}: latent maps (latent_dim = 2, seed {seed}, {BOX_NAMES[box]}) "
+        "coloured by return"
+    )
     fig.tight_layout()
-    fig.savefig(results_dir / f"q2_{env_name}.png", dpi=110)
+    fig.savefig(results_dir / f"q2_{env_name}_seed{seed}_{box}.png", dpi=110)
     plt.close(fig)

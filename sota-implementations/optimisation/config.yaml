@@ -7,9 +7,9 @@ methods: [WS-O-PGPE, O-PGPE, A-PGPE, P-PGPE, sac, td3, ddpg]
 latent_dim: 2
 report_only: false           # true: figure and table of the finished runs only
 
-latents:                     # method -> (curated dataset, compression loss) of the Q2 runs
-  O: {dataset: OPC, loss: occupancy_kl}
-  A: {dataset: APC, loss: action_kl}
+latents:                     # method -> (curated dataset, compression loss, seed) of the Q2 runs
+  O: {dataset: OPC, loss: occupancy_kl, seed: 888}
+  A: {dataset: APC, loss: action_kl, seed: 888}
 
 tasks_per_env:               # the task(s) each env is optimised on (one each fits the budget)
   mountain_car: [standard]

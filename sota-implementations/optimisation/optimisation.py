@@ -41,10 +41,14 @@ def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.T
     curated = CuratedDataset.load(
         Path(cfg.paths.curation_dir) / cfg.env / f"curated_{latent.dataset}"
     )
-    run_dir = Path(cfg.paths.compression_dir) / cfg.env / f"{latent.dataset}_{latent.loss}"
+    run_dir = (
+        Path(cfg.paths.compression_dir)
+        / cfg.env
+        / f"{latent.dataset}_{latent.loss}_seed{latent.seed}"
+    )
     autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=cfg.latent_dim)
     loss = compression_loss(latent.loss, autoencoder, PolicySpec.for_env(cfg.env))
-    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     if checkpoint["iteration"] != checkpoint["iterations"]:
         raise RuntimeError(
             f"the compression run {run_dir} stopped at iteration {checkpoint['iteration']} of "

@@ -144,12 +144,15 @@ class OccupancyKLLoss(LossModule):
     ``P``) and the ``[P, N]`` original log-likelihoods under
     ``"behavior_log_prob"``; without them, ``forward`` computes both itself.
 
-    What a healthy run logs: ``loss_occupancy_kl`` falling over the iterations
-    (it is noisy at ``P = 5``), ``mean_action_error`` falling, and
-    ``effective_sample_size`` rising from ~1 towards ``N`` as the
-    reconstructions learn the batch. With ``"policy"``, a
-    ``log_std_at_bound`` near 1 with a flat ``mean_action_error`` is the gamed
-    plateau described above.
+    What a healthy run logs (reacher, 60 random policies, ``examples/``): the
+    loss noisy but falling (1,200 -> 1,000 in 30 mini-batches), the
+    effective sample size small (1-3 of the batch's 20 trajectories), and the
+    rollout yardstick's ``kl_forward`` well below the untrained autoencoder's
+    (10.3 -> 2.4). ``mean_action_error`` compares each reconstruction with its
+    own original; the mixture objective (eq. 6) does not ask for that, so it
+    need not fall (it does with :class:`ActionKLLoss`). With ``"policy"``, a
+    ``log_std_at_bound`` near 1 and a loss that stops depending on the actions
+    is the gamed plateau described above.
 
     Args:
         autoencoder: the policy autoencoder ``g o f``; any ``nn.Module`` mapping

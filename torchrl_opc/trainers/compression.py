@@ -25,6 +25,7 @@ from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
 from torchrl_opc._checks import check_positive_int
+from torchrl_opc._io import safe_torch_load, torch_save_atomic
 from torchrl_opc.data.trajectory_store import TrajectoryStore
 
 __all__ = ["CompressionTrainer", "coverage_iterations", "policy_dataset"]
@@ -310,7 +311,9 @@ class CompressionTrainer:
             ``[iterations]`` TensorDict of the per-iteration loss outputs.
         """
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
-            self.load_state_dict(torch.load(self.checkpoint_path, weights_only=True))
+            self.load_state_dict(
+                safe_torch_load(self.checkpoint_path, "compression trainer checkpoint")
+            )
         window: list[TensorDict] = []
         with tqdm(
             total=self.iterations,
@@ -390,6 +393,4 @@ class CompressionTrainer:
         """Write :meth:`state_dict` to ``path`` atomically."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, path)
+        torch_save_atomic(path, self.state_dict())
