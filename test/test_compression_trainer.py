@@ -242,3 +242,18 @@ def test_same_seed_same_weights_with_two_threads(reacher_data) -> None:
     for key, value in runs[0].loss_module.state_dict().items():
         assert torch.equal(runs[1].loss_module.state_dict()[key], value), key
     assert not torch.are_deterministic_algorithms_enabled()  # the caller's setting is back
+
+
+def test_mini_batches_hold_distinct_policies(reacher_data) -> None:
+    """Distinct policies in every batch, uniform over the dataset, batch_size <= D."""
+    spec, data = reacher_data
+    trainer = _trainer(spec, data[:8], batch_size=5, iterations=1)
+    counts = torch.zeros(8)
+    for _ in range(400):
+        ids = trainer.replay_buffer.sample()["params"][:, 0]
+        assert len(set(ids.tolist())) == 5
+        counts += (data[:8]["params"][:, 0][:, None] == ids[None]).any(1).float()
+    # each policy is in a batch with probability 5 / 8
+    torch.testing.assert_close(counts / 400, torch.full((8,), 5 / 8), atol=0.08, rtol=0)
+    with pytest.raises(ValueError, match="batch_size must not exceed"):
+        _trainer(spec, data[:4], batch_size=5, iterations=3)

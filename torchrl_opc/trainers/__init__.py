@@ -2,6 +2,7 @@
 
 from torchrl_opc.trainers.compression import (
     CompressionTrainer,
+    DistinctRandomSampler,
     coverage_iterations,
     policy_dataset,
 )
@@ -16,6 +17,7 @@ from torchrl_opc.trainers.pgpe import (
 
 __all__ = [
     "CompressionTrainer",
+    "DistinctRandomSampler",
     "PGPELoss",
     "PGPEPopulationHook",
     "PGPETrainer",

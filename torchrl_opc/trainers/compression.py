@@ -28,7 +28,7 @@ from torchrl_opc._checks import check_positive_int
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
 from torchrl_opc.data.trajectory_store import TrajectoryStore
 
-__all__ = ["CompressionTrainer", "coverage_iterations", "policy_dataset"]
+__all__ = ["CompressionTrainer", "DistinctRandomSampler", "coverage_iterations", "policy_dataset"]
 
 
 def coverage_iterations(num_policies: int, batch_size: int, coverage: float = 0.99) -> int:
@@ -67,6 +67,38 @@ def coverage_iterations(num_policies: int, batch_size: int, coverage: float = 0.
     if batch_size == num_policies:
         return 1
     return math.ceil(math.log(1 - coverage) / math.log1p(-batch_size / num_policies))
+
+
+class DistinctRandomSampler(RandomSampler):
+    """Uniform mini-batches of *distinct* items, drawn independently batch after batch.
+
+    Each batch is a uniformly random subset of ``batch_size`` of the storage's
+    items (``torch.randperm``, with the replay buffer's generator), as Alg. 1
+    samples ``P`` policies: no policy twice in one batch, and batches
+    independent of each other, so :func:`coverage_iterations` holds as stated.
+    (TorchRL's ``RandomSampler`` draws with replacement inside a batch, and its
+    ``SamplerWithoutReplacement`` walks through epochs.)
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
+        >>> from torchrl_opc.trainers.compression import DistinctRandomSampler
+        >>> rb = ReplayBuffer(
+        ...     storage=LazyTensorStorage(6), sampler=DistinctRandomSampler(), batch_size=6
+        ... )
+        >>> _ = rb.extend(torch.arange(6))
+        >>> sorted(rb.sample().tolist())
+        [0, 1, 2, 3, 4, 5]
+    """
+
+    def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        """``batch_size`` distinct indices, uniformly at random."""
+        if batch_size > len(storage):
+            raise ValueError(
+                f"batch_size ({batch_size}) must not exceed the {len(storage)} stored items."
+            )
+        generator = getattr(storage, "_rng", None)
+        return torch.randperm(len(storage), generator=generator)[:batch_size], {}
 
 
 def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
@@ -133,10 +165,11 @@ def _deterministic_algorithms():
 class CompressionTrainer:
     """Latent behavior compression, Alg. 1 of the paper (App. D).
 
-    Each iteration draws a mini-batch of ``batch_size`` policies uniformly (with
-    replacement across iterations, by TorchRL's :class:`~torchrl.data.RandomSampler`
-    over a :class:`~torchrl.data.TensorStorage` that wraps the dataset without a
-    copy), lets the loss precompute what does not depend on the autoencoder
+    Each iteration draws a mini-batch of ``batch_size`` distinct policies
+    uniformly, independently of the other iterations (a TorchRL replay buffer
+    with :class:`DistinctRandomSampler` over a :class:`~torchrl.data.TensorStorage`
+    that wraps the dataset without a copy), lets the loss precompute what does
+    not depend on the autoencoder
     (``loss_module.prepare(batch)`` when the loss has it: the neighbour search
     of :class:`~torchrl_opc.objectives.OccupancyKLLoss`), then runs
     ``inner_steps`` gradient steps on that batch; the loss, and so the
@@ -248,6 +281,11 @@ class CompressionTrainer:
             )
         self.loss_module = loss_module
         self.batch_size = check_positive_int("batch_size", batch_size)
+        if batch_size > len(dataset):
+            raise ValueError(
+                f"batch_size must not exceed the dataset's {len(dataset)} policies, "
+                f"got {batch_size}."
+            )
         self.inner_steps = check_positive_int("inner_steps", inner_steps)
         self.iterations = (
             coverage_iterations(len(dataset), batch_size, coverage)
@@ -263,7 +301,7 @@ class CompressionTrainer:
         self.generator = torch.Generator().manual_seed(seed)
         self.replay_buffer = TensorDictReplayBuffer(
             storage=TensorStorage(dataset),
-            sampler=RandomSampler(),
+            sampler=DistinctRandomSampler(),
             batch_size=self.batch_size,
             generator=self.generator,
         )
