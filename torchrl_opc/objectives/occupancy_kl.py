@@ -77,6 +77,31 @@ def _check_params(params: torch.Tensor, key: NestedKey, spec: PolicySpec) -> Non
         )
     if params.shape[0] < 1:
         raise ValueError(f"{key!r} must hold at least one policy, got {list(params.shape)}.")
+    finite = torch.isfinite(params).all(-1)
+    if not finite.all():
+        first = int((~finite).nonzero()[0, 0])
+        raise ValueError(
+            f"{key!r} must be finite, got NaN or infinite parameters in "
+            f"{int((~finite).sum())} of {params.shape[0]} policies (first: policy {first})."
+        )
+
+
+def _check_finite_steps(values: torch.Tensor, key: NestedKey, mask: torch.Tensor | None) -> None:
+    """Refuse NaN or infinite ``values`` ``[..., d]`` at the valid steps ``mask`` ``[...]``.
+
+    Padded steps (``mask`` ``False``) are never evaluated and may hold anything.
+    ``mask=None`` checks every step.
+    """
+    bad = ~torch.isfinite(values).all(-1)
+    if mask is not None:
+        bad &= mask
+    if bad.any():
+        where = [int(i) for i in bad.nonzero()[0]]
+        raise ValueError(
+            f"{key!r} must be finite at the valid steps, got NaN or infinite values at "
+            f"{int(bad.sum())} of them (first at index {where} of {list(bad.shape)}); "
+            "padded steps (mask False) may hold anything."
+        )
 
 
 def _reconstruct(autoencoder: nn.Module, params: torch.Tensor) -> torch.Tensor:
@@ -305,6 +330,8 @@ class OccupancyKLLoss(LossModule):
                 f"{[*obs.shape[:3], spec.action_dim]}, got {action.dtype} {list(action.shape)}."
             )
         mask = _get_mask(tensordict, keys.mask, obs.shape[:3])
+        _check_finite_steps(obs, keys.observation, mask)
+        _check_finite_steps(action, keys.action, mask)
         num_traj = obs.shape[0] * obs.shape[1]
         flat_mask = mask.reshape(num_traj, -1)
         if not flat_mask.any():
@@ -575,6 +602,7 @@ class ActionKLLoss(LossModule):
             )
         if not obs.is_floating_point():
             raise ValueError(f"{keys.observation!r} must be a float tensor, got {obs.dtype}.")
+        _check_finite_steps(obs, keys.observation, None)  # the valid states only, if masked
         recon = _reconstruct(self.autoencoder, params)
         with torch.no_grad():
             original = PolicyPopulation(spec, params.detach()).distribution(obs)

@@ -11,8 +11,11 @@
 from __future__ import annotations
 
 import contextlib
+import copy
+import hashlib
 import math
 import os
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -24,11 +27,28 @@ from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import check_positive_int, find_non_finite
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
 from torchrl_opc.data.trajectory_store import TrajectoryStore
 
 __all__ = ["CompressionTrainer", "DistinctRandomSampler", "coverage_iterations", "policy_dataset"]
+
+_LOSS_HYPERPARAMETERS = ("k", "action_std", "bandwidth", "particle_stride")
+"""Attributes of a loss module recorded in a checkpoint's fingerprint, where present."""
+
+
+def _params_sha1(params: torch.Tensor) -> str:
+    """SHA-1 of float32 CPU ``params``: the ``population_sha1`` a collector records."""
+    return hashlib.sha1(
+        params.detach().to("cpu", torch.float32).contiguous().numpy().tobytes()
+    ).hexdigest()
+
+
+def _params_sha256(params: torch.Tensor) -> str:
+    """SHA-256 of float32 CPU ``params`` (the dataset digest of a checkpoint's fingerprint)."""
+    return hashlib.sha256(
+        params.detach().to("cpu", torch.float32).contiguous().numpy().tobytes()
+    ).hexdigest()
 
 
 def coverage_iterations(num_policies: int, batch_size: int, coverage: float = 0.99) -> int:
@@ -108,6 +128,13 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
     dataset of 2,500 policies with 20 trajectories of 1,000 steps costs no RAM
     until a mini-batch reads it.
 
+    ``params`` is checked against what the store's ``meta.json`` records of
+    the population it was collected with (``num_policies``, ``num_params`` and
+    ``population_sha1``, the SHA-1 of the float32 parameters): the parameters of
+    another population, the same policies in another order, or too few or too
+    many are refused, since each trajectory would be paired with the wrong
+    policy.
+
     Args:
         params: ``[M, num_params]`` parameters of the policies the store holds, in
             the store's policy order.
@@ -118,12 +145,53 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
         and ``observation``, ``action``, ``mask`` ``[M, n, T, ...]``: the input
         of :class:`~torchrl_opc.objectives.OccupancyKLLoss` and
         :class:`~torchrl_opc.objectives.ActionKLLoss`.
+
+    Raises:
+        ValueError: if ``params`` is not a finite float ``[M, num_params]``
+            tensor of the store's population, in its order (the message says
+            what differs).
     """
+    if not isinstance(params, torch.Tensor) or not params.is_floating_point():
+        raise ValueError(
+            "params must be a float tensor [M, num_params] (the store's policies), got "
+            f"{getattr(params, 'dtype', type(params).__name__)}."
+        )
+    meta = getattr(store, "meta", None)
+    meta = meta if isinstance(meta, dict) else {}
+    where = f"the store in {str(store.path)!r}" if hasattr(store, "path") else "the store"
+    expected_count = meta.get("num_policies")
+    if params.ndim == 2 and isinstance(expected_count, int) and params.shape[0] != expected_count:
+        raise ValueError(
+            f"params must be [M={expected_count}, num_params] (the store's policies): "
+            f"{where} was collected with {expected_count} policies, got params of "
+            f"{params.shape[0]} ({list(params.shape)})."
+        )
+    expected_params = meta.get("num_params")
+    if params.ndim == 2 and isinstance(expected_params, int) and params.shape[1] != expected_params:
+        raise ValueError(
+            f"params must be [M, num_params={expected_params}]: {where} was collected with "
+            f"policies of {expected_params} parameters, got {params.shape[1]} "
+            f"({list(params.shape)}): the params of another architecture or env."
+        )
     steps = store.trajectories()  # [M, n, T]
     if params.ndim != 2 or params.shape[0] != steps.shape[0]:
         raise ValueError(
             f"params must be [M={steps.shape[0]}, num_params] (the store's policies), "
             f"got {list(params.shape)}."
+        )
+    expected_digest = meta.get("population_sha1")
+    if expected_digest is not None and _params_sha1(params) != expected_digest:
+        raise ValueError(
+            f"params are not the policies {where} was collected with (population_sha1 "
+            f"{expected_digest}, got {_params_sha1(params)} for these {params.shape[0]} "
+            "policies): they are another population, or the same policies in another order; "
+            "pass the population the store was collected with, in its order."
+        )
+    finite = torch.isfinite(params).all(-1)
+    if not finite.all():
+        raise ValueError(
+            "params must be finite, got NaN or infinite parameters in policy "
+            f"{int((~finite).nonzero()[0, 0])}."
         )
     return TensorDict(
         params=params,
@@ -132,6 +200,17 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
         mask=steps["mask"],
         batch_size=params.shape[:1],
     )
+
+
+def _differences(found: object, expected: object, prefix: str = "") -> list[tuple]:
+    """``(field, found, expected)`` of every differing leaf of two nested dicts."""
+    if isinstance(found, dict) and isinstance(expected, dict):
+        out = []
+        for key in sorted(set(found) | set(expected), key=str):
+            name = f"{prefix}.{key}" if prefix else str(key)
+            out += _differences(found.get(key), expected.get(key), name)
+        return out
+    return [] if found == expected else [(prefix or "<root>", found, expected)]
 
 
 def _flatten(values: TensorDictBase, prefix: str | None = None) -> dict[str, float]:
@@ -287,11 +366,24 @@ class CompressionTrainer:
                 f"got {batch_size}."
             )
         self.inner_steps = check_positive_int("inner_steps", inner_steps)
+        # 1 - coverage must be a float strictly between 0 and 1, else the rule is 0 or log(0)
+        if (
+            isinstance(coverage, bool)
+            or not isinstance(coverage, float)
+            or not 0 < coverage < 1
+            or not 0.0 < 1.0 - coverage < 1.0
+        ):
+            raise ValueError(
+                "coverage must be a float probability in (0, 1) with 1 - coverage "
+                f"representable in (0, 1) (about 1.2e-16 to 1 - 1.2e-16), got {coverage!r}."
+            )
         self.iterations = (
             coverage_iterations(len(dataset), batch_size, coverage)
             if iterations is None
             else check_positive_int("iterations", iterations)
         )
+        if self.iterations < 1:  # pragma: no cover - excluded by the coverage check
+            raise ValueError(f"coverage={coverage!r} gives {self.iterations} iterations.")
         self.optimizer = optimizer or torch.optim.Adam(loss_module.parameters(), lr=lr)
         self.logger = logger
         self.log_interval = check_positive_int("log_interval", log_interval)
@@ -316,6 +408,51 @@ class CompressionTrainer:
         self.history: list[TensorDict] = []
         self.yardstick_history: list[dict] = []
         """``{"iteration": i, **scalars}`` of every yardstick evaluation."""
+        self._fingerprint = self._make_fingerprint(dataset, seed)
+        self._checkpoint_iteration: int | None = None  # of the last checkpoint written or read
+
+    def _make_fingerprint(self, dataset: TensorDictBase, seed: int) -> dict:
+        """What determines this run's weights, recorded in (and checked against) checkpoints.
+
+        The loss class and its hyperparameters (``k``, ``action_std``,
+        ``bandwidth``, ``particle_stride`` where present), the mini-batch
+        schedule, the optimiser and its learning rates, the seed, the dataset
+        (size, per-item shapes and the SHA-256 of its parameters) and the
+        autoencoder's latent size and ``state_dict`` shapes. Plain values only.
+        """
+        loss = self.loss_module
+        params_key = getattr(getattr(loss, "tensor_keys", None), "params", "params")
+        params = dataset.get(params_key, None)
+        autoencoder = getattr(loss, "autoencoder", None)
+        return {
+            "loss": type(loss).__name__,
+            "loss_hyperparameters": {
+                name: getattr(loss, name)
+                for name in _LOSS_HYPERPARAMETERS
+                if isinstance(getattr(loss, name, None), int | float | str)
+            },
+            "batch_size": self.batch_size,
+            "inner_steps": self.inner_steps,
+            "iterations": self.iterations,
+            "optimizer": type(self.optimizer).__name__,
+            "lr": [float(group["lr"]) for group in self.optimizer.param_groups],
+            "seed": int(seed),
+            "dataset_size": len(dataset),
+            "dataset_shapes": {
+                "/".join(key) if isinstance(key, tuple) else key: list(value.shape[1:])
+                for key, value in dataset.items(include_nested=True, leaves_only=True)
+                if isinstance(value, torch.Tensor)
+            },
+            "dataset_params_sha256": (
+                _params_sha256(params) if isinstance(params, torch.Tensor) else None
+            ),
+            "latent_dim": getattr(autoencoder, "latent_dim", None),
+            "state_shapes": {key: list(value.shape) for key, value in loss.state_dict().items()},
+        }
+
+    def fingerprint(self) -> dict:
+        """The run's fingerprint (see ``_make_fingerprint``), stored in every checkpoint."""
+        return copy.deepcopy(self._fingerprint)
 
     def _prepare(self) -> Callable[[TensorDictBase], TensorDictBase]:
         return getattr(self.loss_module, "prepare", lambda batch: batch)
@@ -328,30 +465,72 @@ class CompressionTrainer:
 
         Returns:
             The detached loss outputs, averaged over the inner steps.
+
+        Raises:
+            RuntimeError: at the first NaN or infinite loss (before its gradient
+                step) or NaN or infinite parameter after a gradient step, naming
+                the iteration; the iteration is not counted, and the last
+                checkpoint, written before, is kept.
         """
         batch = self._prepare()(self.replay_buffer.sample())
         outputs = []
         with _deterministic_algorithms():
-            for _ in range(self.inner_steps):
+            for inner in range(self.inner_steps):
                 out = self.loss_module(batch)
                 loss = sum(value for key, value in out.items() if key.startswith("loss_"))
+                if not torch.isfinite(loss).all():
+                    terms = {k: v.item() for k, v in out.items() if k.startswith("loss_")}
+                    self._diverged(inner, f"the loss is not finite ({terms})")
                 self.optimizer.zero_grad()
                 loss.backward()
                 self.optimizer.step()
+                found = find_non_finite(dict(self.loss_module.named_parameters()))
+                if found is not None:
+                    self._diverged(inner, f"the gradient step made parameter {found} non-finite")
                 outputs.append(out.detach().float())
         self.iteration += 1
         return torch.stack(outputs).mean(0)
 
+    def _diverged(self, inner: int, problem: str) -> None:
+        """Raise the ``RuntimeError`` of a non-finite loss or parameter in :meth:`step`."""
+        if self.checkpoint_path is None:
+            kept = "no checkpoint_path was given, so there is no checkpoint to resume from"
+        elif self._checkpoint_iteration is None:
+            kept = f"no checkpoint was written yet ({str(self.checkpoint_path)!r} is untouched)"
+        else:
+            kept = (
+                f"the last checkpoint, {str(self.checkpoint_path)!r} of iteration "
+                f"{self._checkpoint_iteration}, is kept as it was"
+            )
+        raise RuntimeError(
+            f"training stopped at iteration {self.iteration + 1} of {self.iterations} (inner "
+            f"step {inner + 1} of {self.inner_steps}): {problem}; {kept}. Check the dataset "
+            "for extreme values, or lower the learning rate, then train again."
+        )
+
     def train(self) -> TensorDict:
         """Run (or resume) training until ``iterations`` mini-batches are done.
 
+        A checkpoint at :attr:`checkpoint_path` is read first (tensors and plain
+        values only) and refused, before anything is loaded, unless its
+        fingerprint is this run's (see :meth:`load_state_dict`). If a step
+        fails (e.g. a non-finite loss, :meth:`step`), nothing more is saved: the
+        last checkpoint stays as it was.
+
         Returns:
             ``[iterations]`` TensorDict of the per-iteration loss outputs.
+
+        Raises:
+            ValueError: naming the checkpoint file, if it is of another run.
+            RuntimeError: if the loss or the parameters become non-finite.
         """
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
-            self.load_state_dict(
-                safe_torch_load(self.checkpoint_path, "compression trainer checkpoint")
-            )
+            state = safe_torch_load(self.checkpoint_path, "compression trainer checkpoint")
+            try:
+                self.load_state_dict(state)
+            except ValueError as error:
+                raise ValueError(f"{str(self.checkpoint_path)!r}: {error}") from None
+            self._checkpoint_iteration = self.iteration
         window: list[TensorDict] = []
         with tqdm(
             total=self.iterations,
@@ -384,6 +563,7 @@ class CompressionTrainer:
                     or self.iteration == self.iterations
                 ):
                     self.save(self.checkpoint_path)
+                    self._checkpoint_iteration = self.iteration
         return torch.stack(self.history)
 
     def evaluate(self, batch: TensorDictBase) -> TensorDict:
@@ -406,14 +586,62 @@ class CompressionTrainer:
             "iterations": self.iterations,
             "history": torch.stack(self.history).to_dict() if self.history else None,
             "yardstick_history": self.yardstick_history,
+            "fingerprint": self.fingerprint(),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore a :meth:`state_dict`; refuses one of a run with other ``iterations``."""
-        if state["iterations"] != self.iterations:
+        """Restore a :meth:`state_dict`; refuses one of another run before loading anything.
+
+        The state's fingerprint (loss and hyperparameters, batch size, inner
+        steps, iterations, optimiser and learning rates, seed, dataset size,
+        shapes and parameter digest, latent size and weight shapes) must equal
+        this trainer's; a state without one (written by an older torchrl_opc) is
+        accepted only with this trainer's ``iterations`` and weight shapes.
+        NaN or infinite values are refused too.
+
+        Raises:
+            ValueError: listing each differing field (the checkpoint's value and
+                this trainer's), or naming the non-finite entry.
+        """
+        if not isinstance(state, dict) or not {"loss_module", "optimizer", "generator"} <= set(
+            state
+        ):
             raise ValueError(
-                f"the checkpoint is of a run with iterations={state['iterations']}, "
-                f"this trainer has iterations={self.iterations}."
+                "the checkpoint is not a CompressionTrainer state (expected a dict with "
+                f"loss_module, optimizer, generator, iteration), got {type(state).__name__} "
+                f"with {sorted(state) if isinstance(state, dict) else 'no keys'}."
+            )
+        found = state.get("fingerprint")
+        expected = self.fingerprint()
+        if found is None:  # an older checkpoint: check what it holds
+            shapes = {
+                key: list(value.shape)
+                for key, value in state["loss_module"].items()
+                if isinstance(value, torch.Tensor)
+            }
+            found = {"iterations": state.get("iterations"), "state_shapes": shapes}
+            expected = {key: expected[key] for key in found}
+            if found == expected:
+                warnings.warn(
+                    "the compression checkpoint has no fingerprint (an older torchrl_opc "
+                    "wrote it): only its iterations and weight shapes could be checked.",
+                    stacklevel=2,
+                )
+        if found != expected:
+            diff = _differences(found, expected)
+            raise ValueError(
+                "the checkpoint is of another run: "
+                + "; ".join(
+                    f"{key}={a!r} in the checkpoint, {key}={b!r} here" for key, a, b in diff
+                )
+                + ". Nothing was loaded: use another checkpoint_path, or delete the file to "
+                "train this run from the start."
+            )
+        where = find_non_finite({k: state[k] for k in ("loss_module", "optimizer")})
+        if where is not None:
+            raise ValueError(
+                f"the checkpoint holds NaN or infinite values at {where}; nothing was loaded: "
+                "delete it to train from the start."
             )
         self.loss_module.load_state_dict(state["loss_module"])
         self.optimizer.load_state_dict(state["optimizer"])
