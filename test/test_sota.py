@@ -118,7 +118,7 @@ def test_pipeline_tiny_reaches_the_goal(tmp_path, run_python):
     assert "[1/3 curation] kept 50" in stdout and "[2/3 compression]" in stdout
     assert "[3/3 optimisation] 10 generations" in stdout
     assert (tmp_path / "results" / "pipeline_mountain_car_standard.png").stat().st_size > 10_000
-    result = torch.load(tmp_path / "work" / "pgpe_standard" / "result.pt", weights_only=False)
+    result = torch.load(tmp_path / "work" / "pgpe_standard" / "result.pt", weights_only=True)
     history = result["history"]
     assert len(history) == 10
     # the standard task pays +100 at the goal, minus the action cost: > 80 means every

@@ -4,23 +4,63 @@
   top fraction (Sec. 4 item 1);
 * :func:`compress`: trajectories of the curated policies and an autoencoder
   trained by Alg. 1 (Sec. 4 item 2);
-* :func:`optimise`: latent warm start and PGPE on a task (Sec. 4 item 3).
+* :func:`optimise`: latent warm start and PGPE on a task (Sec. 4 item 3);
+* :func:`check_pipeline`: the cheap checks of all three, before any of them runs.
 
 The sota driver ``sota-implementations/pipeline/`` (the README's main command)
 calls them in turn; each takes plain arguments, so a script of one's own can
 call any of them.
+
+**Caches are never stale.** Every stage checks its arguments before any
+expensive work, then writes a *fingerprint* beside what it caches: a JSON file
+of the arguments that determine its output and of the digests of its inputs
+(the population, the curated dataset's parameters, the decoder's weights, the
+codes). A later call reuses (or resumes) the cache only if its fingerprint is
+the same; otherwise it raises a ``ValueError`` listing every differing field
+(found and requested). ``overwrite=True`` replaces such a cache instead,
+removing only the files the stage itself wrote (a directory also holding a
+file of the user's is refused, and nothing is removed).
+
+Where each stage keeps them:
+
+* :func:`curate`: ``work_dir/curated_{score}.fingerprint.json`` beside the
+  dataset ``curated_{score}/`` and the trajectory store ``trajectories/`` (a
+  store of another population, replaced with ``overwrite=True``, takes the
+  datasets curated from it along);
+* :func:`compress`: ``work_dir/compression.fingerprint.json`` beside
+  ``trajectories/`` and ``checkpoint.pt`` (whose own fingerprint
+  :class:`~torchrl_opc.trainers.CompressionTrainer` checks too);
+* :func:`optimise` (with ``save_trainer_file``):
+  ``{save_trainer_file}.fingerprint.json`` beside the trainer checkpoint and
+  the finished run's result ``{save_trainer_file}.result.pt``.
 """
 
 from __future__ import annotations
 
+import hashlib
+import re
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from tensordict import TensorDict
 from torch import nn
 from torchrl.record.loggers import Logger
 
+from torchrl_opc._checks import (
+    MAX_SEED,
+    check_finite_float,
+    check_positive_int,
+    check_seed,
+)
+from torchrl_opc._io import (
+    DirectoryLock,
+    read_json,
+    safe_torch_load,
+    torch_save_atomic,
+    write_json_atomic,
+)
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import (
     CuratedDataset,
@@ -29,9 +69,15 @@ from torchrl_opc.curation import (
     sample_states,
     select_top,
 )
-from torchrl_opc.envs import ENV_CLASSES, make_env
+from torchrl_opc.data import trajectory_store
+from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
-from torchrl_opc.objectives import DEFAULT_BANDWIDTH, ActionKLLoss, OccupancyKLLoss
+from torchrl_opc.objectives import (
+    ACTION_STD_CHOICES,
+    DEFAULT_BANDWIDTH,
+    ActionKLLoss,
+    OccupancyKLLoss,
+)
 from torchrl_opc.optim import PGPE
 from torchrl_opc.trainers import (
     CompressionTrainer,
@@ -39,8 +85,389 @@ from torchrl_opc.trainers import (
     latent_warm_start,
     policy_dataset,
 )
+from torchrl_opc.trainers.compression import _differences
 
-__all__ = ["compress", "compression_loss", "curate", "optimise"]
+__all__ = ["check_pipeline", "compress", "compression_loss", "curate", "optimise"]
+
+FINGERPRINT_VERSION = 1
+"""Version of the stage fingerprints' layout (a change makes old caches differ)."""
+
+SCORES = ("OPC", "APC")
+LOSSES = ("occupancy_kl", "action_kl")
+_TMP_FILE = re.compile(r"\.[^/]+\.tmp")  # a temporary file of torchrl_opc._io.atomic_write
+
+
+# ---------------------------------------------------------------- fingerprints
+
+
+def _tensor_digest(tensor: torch.Tensor) -> str:
+    """SHA-256 of a tensor's CPU bytes (its dtype and shape are recorded beside)."""
+    return hashlib.sha256(tensor.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
+
+
+def _module_digest(module: nn.Module) -> str:
+    """SHA-256 of a module's ``state_dict``: names, dtypes, shapes and bytes."""
+    digest = hashlib.sha256()
+    for name, value in sorted(module.state_dict().items()):
+        digest.update(f"{name}|{value.dtype}|{list(value.shape)}|".encode())
+        digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _read_fingerprint(path: Path) -> dict | None:
+    """The fingerprint in ``path``, ``None`` if there is none."""
+    if not (path.exists() or path.is_symlink()):
+        return None
+    if not path.is_file():
+        raise ValueError(f"{str(path)!r} is not a file: it cannot be a stage fingerprint.")
+    found = read_json(path, "pipeline stage fingerprint")
+    if not isinstance(found, dict):
+        raise ValueError(
+            f"{str(path)!r} (a pipeline stage fingerprint) holds a {type(found).__name__}, "
+            "expected a JSON object: it is damaged; pass overwrite=True or use another work_dir."
+        )
+    return found
+
+
+def _fingerprint_problem(path: Path, expected: dict, has_outputs: bool) -> str | None:
+    """Why the cache beside fingerprint ``path`` may not be used, or ``None`` if it may.
+
+    It may if its fingerprint is ``expected``, or if there is neither a
+    fingerprint nor anything cached (a fresh start).
+    """
+    try:
+        found = _read_fingerprint(path)
+    except ValueError as error:
+        return str(error)
+    if found is None:
+        if not has_outputs:
+            return None
+        return (
+            f"it has no fingerprint {str(path)!r} (an older torchrl_opc or another program "
+            "wrote it), so which arguments it is of is unknown"
+        )
+    if found == expected:
+        return None
+    fields = "; ".join(
+        f"{key}: found {a!r}, requested {b!r}" for key, a, b in _differences(found, expected)
+    )
+    return f"it was made with other arguments (fingerprint {str(path)!r}: {fields})"
+
+
+def _stale(what: str, problem: str) -> ValueError:
+    return ValueError(
+        f"{what}: {problem}. Use another work_dir, or pass overwrite=True to replace it "
+        "(only the files this stage wrote are removed)."
+    )
+
+
+# ---------------------------------------------------------------- removing own files
+
+
+def _remove_tree(path: Path, own: set[str], what: str) -> Callable[[], None]:
+    """Check that directory ``path`` holds only the files ``own``; return its removal.
+
+    Leftover temporary files of atomic writes count as own. Nothing is removed
+    by the check; the returned callable removes the files, then the emptied
+    directories.
+
+    Raises:
+        ValueError: naming the other files (nothing is removed).
+    """
+    if not path.is_dir() or path.is_symlink():
+        raise ValueError(
+            f"{str(path)!r} ({what}) is not a directory; refusing to remove it: "
+            "move it away, or use another work_dir."
+        )
+    files = sorted(p.relative_to(path).as_posix() for p in path.rglob("*") if not p.is_dir())
+    foreign = [f for f in files if f not in own and not _TMP_FILE.fullmatch(f.split("/")[-1])]
+    if foreign:
+        raise ValueError(
+            f"{str(path)!r} ({what}) also holds files torchrl_opc did not write there "
+            f"({foreign[:8]}); refusing to remove it: move them away, or use another work_dir."
+        )
+
+    def remove() -> None:
+        for name in files:
+            (path / name).unlink(missing_ok=True)
+        for directory in sorted((p for p in path.rglob("*") if p.is_dir()), reverse=True):
+            directory.rmdir()
+        path.rmdir()
+
+    return remove
+
+
+def _store_removal(path: Path) -> Callable[[], None]:
+    """The removal of the trajectory store ``path`` (its own files only), checked now."""
+    meta = None
+    if (path / trajectory_store.META_FILE).is_file():
+        try:
+            meta = read_json(path / trajectory_store.META_FILE, "trajectory store's metadata")
+        except ValueError:
+            meta = None
+    if not isinstance(meta, dict) or meta.get("format") != trajectory_store.FORMAT:
+        raise ValueError(
+            f"{str(path)!r} is not a trajectory store written by this torchrl_opc (no "
+            f"{trajectory_store.FORMAT!r} {trajectory_store.META_FILE}); refusing to remove "
+            "it: move it away, or use another work_dir."
+        )
+    storage = meta.get("storage") if isinstance(meta.get("storage"), dict) else {}
+    own = {trajectory_store.META_FILE, trajectory_store.LOCK_FILE}
+    for entry in storage.get("keys", []):
+        if isinstance(entry, dict) and isinstance(entry.get("key"), list):
+            key = [str(part) for part in entry["key"]]
+            own.add(f"{trajectory_store.STORAGE_DIR}/{trajectory_store._file_of(key)}")
+    remove = _remove_tree(path, own, "a trajectory store")
+
+    def locked_remove() -> None:
+        with DirectoryLock(path, "removing a stale trajectory store", trajectory_store.LOCK_FILE):
+            remove()
+
+    return locked_remove
+
+
+def _dataset_removal(path: Path) -> Callable[[], None]:
+    """The removal of the curated dataset ``path`` (its own files only), checked now."""
+    CuratedDataset._check_replaceable(path)  # refuses anything but a dataset alone
+    return _remove_tree(path, {"meta.json", "tensors.pt"}, "a curated dataset")
+
+
+def _file_removal(path: Path, what: str, is_own: Callable[[Path], bool]) -> Callable[[], None]:
+    """The removal of file ``path`` if ``is_own`` recognises it, checked now."""
+    if path.is_symlink() or not path.is_file() or not is_own(path):
+        raise ValueError(
+            f"{str(path)!r} is not {what} written by torchrl_opc; refusing to remove it: "
+            "move it away, or use another work_dir."
+        )
+    return lambda: path.unlink(missing_ok=True)
+
+
+def _loads_as(path: Path, keys: set[str]) -> bool:
+    """Whether ``path`` reads weights-only as a dict holding ``keys``."""
+    try:
+        data = safe_torch_load(path, "cached file")
+    except ValueError:
+        return False
+    return isinstance(data, dict) and keys <= set(data)
+
+
+def _is_fingerprint(path: Path) -> bool:
+    """Whether ``path`` is a stage fingerprint (a JSON object with a ``"stage"``)."""
+    try:
+        found = read_json(path, "pipeline stage fingerprint")
+    except ValueError:
+        return False
+    return isinstance(found, dict) and "stage" in found
+
+
+def _store_differences(collector: PolicyPopulationCollector) -> list[tuple]:
+    """``(field, found, requested)`` where an existing store is not ``collector``'s collection."""
+    meta_file = collector.storage_dir / trajectory_store.META_FILE
+    if not meta_file.is_file():
+        return []
+    meta = read_json(meta_file, "trajectory store's metadata")
+    expected = collector._expected_meta()
+    found = {key: meta.get(key) for key in expected} if isinstance(meta, dict) else {}
+    return _differences(found, expected)
+
+
+def _store_problem(collector: PolicyPopulationCollector, diff: list[tuple]) -> str:
+    fields = "; ".join(f"{key}: found {a!r}, requested {b!r}" for key, a, b in diff)
+    return f"it holds another collection ({fields})"
+
+
+def _work_dir(work_dir: str | Path, name: str = "work_dir") -> Path:
+    path = Path(work_dir)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{name} {str(path)!r} is a file, expected a directory (or a new path).")
+    return path
+
+
+# ---------------------------------------------------------------- cheap argument checks
+
+
+def _curate_arguments(
+    env_name: str,
+    *,
+    num_policies: int = 50_000,
+    fraction: float = 0.05,
+    score: str = "OPC",
+    stride: int = 1,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Check :func:`curate`'s arguments; return those that determine its output."""
+    check_env_name(env_name)
+    check_positive_int("num_policies", num_policies)
+    fraction = check_finite_float("fraction", fraction)
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction!r}.")
+    if score not in SCORES:
+        raise ValueError(f"score must be 'OPC' or 'APC', got {score!r}.")
+    check_positive_int("stride", stride)
+    arguments = {
+        "env_name": env_name,
+        "num_policies": num_policies,
+        "fraction": fraction,
+        "score": score,
+        "seed": check_seed("seed", seed),
+    }
+    if score == "OPC":  # the APC score does not use the stride
+        arguments["stride"] = stride
+    return arguments
+
+
+def _compress_arguments(
+    env_name: str,
+    *,
+    loss: str = "occupancy_kl",
+    latent_dim: int = 2,
+    trajectories_per_policy: int = 20,
+    batch_size: int = 5,
+    inner_steps: int = 5,
+    k: int = 30,
+    action_std: str = "fixed",
+    bandwidth: float = DEFAULT_BANDWIDTH,
+    particle_stride: int = 1,
+    lr: float = 1e-3,
+    iterations: int | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Check :func:`compress`'s arguments; return those that determine its output."""
+    spec = PolicySpec.for_env(check_env_name(env_name))
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be 'occupancy_kl' or 'action_kl', got {loss!r}.")
+    check_positive_int("latent_dim", latent_dim)
+    if latent_dim > spec.num_params:
+        raise ValueError(
+            f"latent_dim must be at most the {spec.num_params} parameters of a {env_name} "
+            f"policy, got {latent_dim}."
+        )
+    arguments = {
+        "env_name": env_name,
+        "loss": loss,
+        "latent_dim": latent_dim,
+        "trajectories_per_policy": check_positive_int(
+            "trajectories_per_policy", trajectories_per_policy
+        ),
+        "batch_size": check_positive_int("batch_size", batch_size),
+        "inner_steps": check_positive_int("inner_steps", inner_steps),
+        "lr": check_finite_float("lr", lr, positive=True),
+        "iterations": None if iterations is None else check_positive_int("iterations", iterations),
+        "seed": check_seed("seed", seed),
+    }
+    check_positive_int("k", k)
+    if action_std not in ACTION_STD_CHOICES:
+        raise ValueError(
+            f"action_std must be one of {list(ACTION_STD_CHOICES)}, got {action_std!r}."
+        )
+    bandwidth = check_finite_float("bandwidth", bandwidth, positive=True)
+    check_positive_int("particle_stride", particle_stride)
+    if loss == "occupancy_kl":  # the action loss does not use them
+        arguments.update(
+            k=k, action_std=action_std, bandwidth=bandwidth, particle_stride=particle_stride
+        )
+    return arguments
+
+
+def _optimise_arguments(
+    env_name: str,
+    task: str,
+    dim: int,
+    *,
+    generations: int = 50,
+    popsize: int = 8,
+    warm_start_codes: int | None = 40,
+    stdev_init: float = 0.1,
+    center_lr: float = 0.01,
+    stdev_lr: float = 0.05,
+    lr_decay: float = 1.0,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Check :func:`optimise`'s arguments; return those that determine its output."""
+    check_task(check_env_name(env_name), task)
+    if task is None:
+        raise ValueError(
+            f"task must be a task of env {env_name!r} (PGPE needs a reward), got None."
+        )
+    seed = check_seed("seed", seed)
+    if seed + check_positive_int("generations", generations) > MAX_SEED:
+        raise ValueError(
+            f"seed + generations must be <= 2**63 - 1, got seed={seed} and "
+            f"generations={generations}."
+        )
+    if warm_start_codes is not None and (
+        isinstance(warm_start_codes, bool)
+        or not isinstance(warm_start_codes, int)
+        or warm_start_codes < 0
+    ):
+        raise ValueError(f"warm_start_codes must be None or an int >= 0, got {warm_start_codes!r}.")
+    # PGPE's own checks of the hyperparameters, on a throwaway instance (cheap)
+    PGPE(
+        dim,
+        popsize,
+        stdev_init=stdev_init,
+        center_lr=center_lr,
+        stdev_lr=stdev_lr,
+        lr_decay=lr_decay,
+        seed=seed,
+    )
+    return {
+        "env_name": env_name,
+        "task": task,
+        "generations": generations,
+        "popsize": popsize,
+        "warm_start_codes": warm_start_codes or None,
+        "stdev_init": float(stdev_init),
+        "center_lr": float(center_lr),
+        "stdev_lr": float(stdev_lr),
+        "lr_decay": float(lr_decay),
+        "seed": seed,
+    }
+
+
+def check_pipeline(
+    env_name: str,
+    task: str,
+    *,
+    seed: int = 0,
+    curation: Mapping[str, Any] | None = None,
+    compression: Mapping[str, Any] | None = None,
+    optimisation: Mapping[str, Any] | None = None,
+    work_dir: str | Path | None = None,
+) -> None:
+    """Run the cheap checks of all three stages at once, before any expensive work.
+
+    A driver calls this first, so that a bad task or loss name is reported in
+    a second, not after the collection of the first stage.
+
+    Args:
+        env_name: the env.
+        task: the task of :func:`optimise`.
+        seed: the seed every stage gets.
+        curation: keyword arguments of :func:`curate` (its checked ones, and
+            ``progress`` / ``overwrite``, which are ignored here).
+        compression: keyword arguments of :func:`compress` (likewise;
+            ``logger`` is ignored).
+        optimisation: keyword arguments of :func:`optimise` (likewise).
+        work_dir: the driver's work directory (must not be a file).
+
+    Raises:
+        ValueError: naming the first bad argument.
+    """
+    ignored = {"progress", "overwrite", "logger", "save_trainer_file"}
+
+    def kwargs(values: Mapping[str, Any] | None) -> dict[str, Any]:
+        return {k: v for k, v in dict(values or {}).items() if k not in ignored}
+
+    check_task(check_env_name(env_name), task)
+    _curate_arguments(env_name, seed=seed, **kwargs(curation))
+    latent_dim = _compress_arguments(env_name, seed=seed, **kwargs(compression))["latent_dim"]
+    _optimise_arguments(env_name, task, latent_dim, seed=seed, **kwargs(optimisation))
+    if work_dir is not None:
+        _work_dir(work_dir)
+
+
+# ---------------------------------------------------------------- the stages
 
 
 def curate(
@@ -53,13 +480,19 @@ def curate(
     stride: int = 1,
     seed: int = 0,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> CuratedDataset:
     """Stage 1: the top ``fraction`` of ``num_policies`` random policies by ``score``.
 
+    The arguments are checked first. The fingerprint
+    ``work_dir/curated_{score}.fingerprint.json`` records the arguments and
+    the collection (its population's SHA-1); a finished dataset of the same
+    fingerprint is loaded instead of recomputed, an interrupted collection of
+    it resumes.
+
     Args:
         env_name: the env.
-        work_dir: the trajectory store and the curated dataset go here; a
-            finished dataset is loaded instead of recomputed.
+        work_dir: the trajectory store and the curated dataset go here.
         num_policies: random policies drawn (paper: 50,000).
         fraction: the kept fraction (paper: 5 %).
         score: ``"OPC"`` (:func:`~torchrl_opc.curation.occupancy_uniqueness`) or
@@ -67,31 +500,80 @@ def curate(
         stride: temporal downsampling of the states the OPC score fits.
         seed: seed of the population, the collection and the score.
         progress: progress bars.
+        overwrite: replace a dataset (and a trajectory store) of other
+            arguments in ``work_dir`` instead of raising; a store of another
+            population takes along the datasets curated from it. Only files
+            this stage wrote are removed.
 
     Returns:
         The curated dataset.
+
+    Raises:
+        ValueError: on a bad argument (before any work), or if ``work_dir``
+            holds a dataset or a store of other arguments (listing the
+            differing fields) and ``overwrite`` is false.
     """
-    work_dir = Path(work_dir)
+    arguments = _curate_arguments(
+        env_name,
+        num_policies=num_policies,
+        fraction=fraction,
+        score=score,
+        stride=stride,
+        seed=seed,
+    )
+    work_dir = _work_dir(work_dir)
     path = work_dir / f"curated_{score}"
-    if (path / "meta.json").is_file():
-        return CuratedDataset.load(path)
+    fingerprint_file = work_dir / f"curated_{score}.fingerprint.json"
     population = PolicyPopulation.uniform(
         PolicySpec.for_env(env_name), num_policies, generator=torch.Generator().manual_seed(seed)
     )
-    store = PolicyPopulationCollector(
+    collector = PolicyPopulationCollector(
         env_name,
         population,
         storage_dir=work_dir / "trajectories",
         seed=seed,
         progress=progress,
-    ).collect()
+    )
+    expected = {
+        "stage": "curate",
+        "version": FINGERPRINT_VERSION,
+        **arguments,
+        "trajectories": collector._expected_meta(),
+    }
+    problem = _fingerprint_problem(fingerprint_file, expected, path.exists())
+    store_diff = _store_differences(collector)
+    if not overwrite:
+        if problem is not None:
+            raise _stale(f"the curated {score} dataset in {str(work_dir)!r}", problem)
+        if store_diff:
+            raise _stale(
+                f"the trajectory store {str(collector.storage_dir)!r}",
+                _store_problem(collector, store_diff)
+                + " (the datasets curated from it are removed with it)",
+            )
+    removals = []
+    if problem is not None or store_diff:
+        scores = SCORES if store_diff else (score,)  # a replaced store takes its datasets
+        for name in scores:
+            if (work_dir / f"curated_{name}").exists():
+                removals.append(_dataset_removal(work_dir / f"curated_{name}"))
+            own = work_dir / f"curated_{name}.fingerprint.json"
+            if own.exists() or own.is_symlink():
+                removals.append(_file_removal(own, "a stage fingerprint", _is_fingerprint))
+        if store_diff:
+            removals.append(_store_removal(collector.storage_dir))
+    for remove in removals:  # every removal was checked before the first runs
+        remove()
+    if problem is None and not store_diff and path.is_dir():
+        return CuratedDataset.load(path)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(fingerprint_file, expected)
+    store = collector.collect()
     trajectories = store.trajectories()
     if score == "OPC":
         scores = occupancy_uniqueness(trajectories, stride=stride, seed=seed)["score"]
-    elif score == "APC":
-        scores = action_novelty(population, sample_states(trajectories, 100, seed=seed))
     else:
-        raise ValueError(f"score must be 'OPC' or 'APC', got {score!r}.")
+        scores = action_novelty(population, sample_states(trajectories, 100, seed=seed))
     curated = CuratedDataset.from_scores(population, scores, select_top(scores, fraction), score)
     curated.save(path)
     return curated
@@ -139,8 +621,17 @@ def compress(
     logger: Logger | None = None,
     seed: int = 0,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> tuple[PolicyAutoencoder, TensorDict]:
     """Stage 2: collect trajectories of the curated policies and train an autoencoder (Alg. 1).
+
+    The arguments are checked first. The fingerprint
+    ``work_dir/compression.fingerprint.json`` records them and the curated
+    dataset (name, size, SHA-256 of its parameters); with the same
+    fingerprint, the collection and the training resume from ``work_dir`` (a
+    finished training is loaded, not rerun). The autoencoder is initialised
+    and trained under a forked global RNG seeded with ``seed``: the caller's
+    RNG is left as it was, and the same seed gives the same weights.
 
     Args:
         env_name: the env.
@@ -161,44 +652,123 @@ def compress(
         logger: a TorchRL logger.
         seed: seed of the collection, the initialisation and the batches.
         progress: progress bars.
+        overwrite: replace a checkpoint (and a trajectory store) of other
+            arguments in ``work_dir`` instead of raising; only files this
+            stage wrote are removed.
 
     Returns:
         The trained autoencoder and the ``[D, k]`` codes of the dataset (under
         ``"latent"``, with the policies' ``"params"``).
+
+    Raises:
+        ValueError: on a bad argument (before any work), or if ``work_dir``
+            holds a compression of other arguments (listing the differing
+            fields) and ``overwrite`` is false.
     """
-    work_dir = Path(work_dir)
+    arguments = _compress_arguments(
+        env_name,
+        loss=loss,
+        latent_dim=latent_dim,
+        trajectories_per_policy=trajectories_per_policy,
+        batch_size=batch_size,
+        inner_steps=inner_steps,
+        k=k,
+        action_std=action_std,
+        bandwidth=bandwidth,
+        particle_stride=particle_stride,
+        lr=lr,
+        iterations=iterations,
+        seed=seed,
+    )
     spec = PolicySpec.for_env(env_name)
-    store = PolicyPopulationCollector(
+    if not isinstance(curated, CuratedDataset):
+        raise TypeError(f"curated must be a CuratedDataset, got {type(curated).__name__}.")
+    if curated.params.ndim != 2 or curated.params.shape[1] != spec.num_params:
+        raise ValueError(
+            f"curated holds policies of {list(curated.params.shape[1:])} parameters, but a "
+            f"{env_name} policy has {spec.num_params}: it was curated on another env."
+        )
+    if batch_size > len(curated.params):
+        raise ValueError(
+            f"batch_size must not exceed the curated dataset's {len(curated.params)} policies, "
+            f"got {batch_size}."
+        )
+    work_dir = _work_dir(work_dir)
+    checkpoint = work_dir / "checkpoint.pt"
+    fingerprint_file = work_dir / "compression.fingerprint.json"
+    collector = PolicyPopulationCollector(
         env_name,
         curated.population(spec),
         trajectories_per_policy=trajectories_per_policy,
         storage_dir=work_dir / "trajectories",
         seed=seed,
         progress=progress,
-    ).collect()
+    )
+    expected = {
+        "stage": "compress",
+        "version": FINGERPRINT_VERSION,
+        **arguments,
+        "curated": {
+            "name": curated.name,
+            "size": len(curated.params),
+            "params_sha256": _tensor_digest(curated.params.to(torch.float32)),
+        },
+        "trajectories": collector._expected_meta(),
+    }
+    has_outputs = checkpoint.exists() or collector.storage_dir.exists()
+    problem = _fingerprint_problem(fingerprint_file, expected, has_outputs)
+    store_diff = _store_differences(collector)
+    if not overwrite:
+        if problem is not None:
+            raise _stale(f"the compression in {str(work_dir)!r}", problem)
+        if store_diff:
+            raise _stale(
+                f"the trajectory store {str(collector.storage_dir)!r}",
+                _store_problem(collector, store_diff),
+            )
+    if problem is not None or store_diff:
+        removals = []
+        if checkpoint.exists() or checkpoint.is_symlink():
+            removals.append(
+                _file_removal(
+                    checkpoint,
+                    "a CompressionTrainer checkpoint",
+                    lambda p: _loads_as(p, {"loss_module", "optimizer", "generator"}),
+                )
+            )
+        if fingerprint_file.exists() or fingerprint_file.is_symlink():
+            removals.append(_file_removal(fingerprint_file, "a stage fingerprint", _is_fingerprint))
+        if store_diff:
+            removals.append(_store_removal(collector.storage_dir))
+        for remove in removals:  # every removal was checked before the first runs
+            remove()
+    work_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(fingerprint_file, expected)
+    store = collector.collect()
     data = policy_dataset(curated.params, store)
-    torch.manual_seed(seed)
-    autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=latent_dim)
-    CompressionTrainer(
-        compression_loss(
-            loss,
-            autoencoder,
-            spec,
-            k=k,
-            action_std=action_std,
-            bandwidth=bandwidth,
-            particle_stride=particle_stride,
-        ),
-        data,
-        lr=lr,
-        batch_size=batch_size,
-        inner_steps=inner_steps,
-        iterations=iterations,
-        logger=logger,
-        checkpoint_path=work_dir / "checkpoint.pt",
-        seed=seed,
-        progress=progress,
-    ).train()
+    with torch.random.fork_rng(devices=[]):  # the caller's global RNG is left as it was
+        torch.manual_seed(seed)
+        autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=latent_dim)
+        CompressionTrainer(
+            compression_loss(
+                loss,
+                autoencoder,
+                spec,
+                k=k,
+                action_std=action_std,
+                bandwidth=bandwidth,
+                particle_stride=particle_stride,
+            ),
+            data,
+            lr=lr,
+            batch_size=batch_size,
+            inner_steps=inner_steps,
+            iterations=iterations,
+            logger=logger,
+            checkpoint_path=checkpoint,
+            seed=seed,
+            progress=progress,
+        ).train()
     with torch.no_grad():
         latent = autoencoder.encode(curated.params)
     return autoencoder, TensorDict(params=curated.params, latent=latent, batch_size=[len(latent)])
@@ -221,12 +791,20 @@ def optimise(
     save_trainer_file: str | Path | None = None,
     seed: int = 0,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> dict:
     """Stage 3: latent warm start, then PGPE on ``task`` with TorchRL's Trainer.
 
     The defaults are the paper's warm-start PGPE settings for mountain_car
     (App. E): centre learning rate 0.01, initial stdev 0.1, stdev learning
     rate 0.05, population 8.
+
+    The arguments are checked first (the task, PGPE's hyperparameters, the
+    codes). With ``save_trainer_file``, the fingerprint
+    ``{save_trainer_file}.fingerprint.json`` records them and the digests of
+    the decoder's weights and of the codes; with the same fingerprint, an
+    interrupted run resumes from the checkpoint and a finished one returns its
+    result, saved to ``{save_trainer_file}.result.pt``, without running again.
 
     Args:
         env_name: the env.
@@ -248,13 +826,87 @@ def optimise(
         save_trainer_file: checkpoint of the PGPE trainer.
         seed: seed of the warm start, PGPE and the episodes.
         progress: progress bars.
+        overwrite: replace a checkpoint and result of other arguments at
+            ``save_trainer_file`` instead of raising; only files this stage
+            wrote are removed.
 
     Returns:
         ``{"warm_start_returns": [S] or None, "warm_start_steps": int, "start": [k],
         "history": list of dicts}``, one history entry per generation run by
-        this call, with ``env_steps`` (warm start included), ``fitness_mean``,
-        ``fitness_max`` and the centre after the update.
+        this call (by the finished run, for a saved result), with
+        ``env_steps`` (warm start included), ``fitness_mean``, ``fitness_max``
+        and the centre after the update.
+
+    Raises:
+        ValueError: on a bad argument (before any episode), or if
+            ``save_trainer_file`` is of a run with other arguments (listing
+            the differing fields) and ``overwrite`` is false.
     """
+    if not isinstance(decoder, nn.Module):
+        raise TypeError(f"decoder must be an nn.Module, got {type(decoder).__name__}.")
+    if (
+        not isinstance(encoded, torch.Tensor)
+        or encoded.ndim != 2
+        or not encoded.is_floating_point()
+        or min(encoded.shape) < 1
+    ):
+        raise ValueError(
+            "encoded must be a float tensor [D, k] with D, k >= 1, got "
+            f"{getattr(encoded, 'dtype', type(encoded).__name__)} "
+            f"{list(getattr(encoded, 'shape', []))}."
+        )
+    if not torch.isfinite(encoded).all():
+        raise ValueError("encoded must be finite, got NaN or infinite codes.")
+    arguments = _optimise_arguments(
+        env_name,
+        task,
+        encoded.shape[1],
+        generations=generations,
+        popsize=popsize,
+        warm_start_codes=warm_start_codes,
+        stdev_init=stdev_init,
+        center_lr=center_lr,
+        stdev_lr=stdev_lr,
+        lr_decay=lr_decay,
+        seed=seed,
+    )
+    result_file = None
+    if save_trainer_file is not None:
+        save_trainer_file = Path(save_trainer_file)
+        PGPETrainer._check_checkpoint_target(save_trainer_file)  # refuses a user's file
+        result_file = save_trainer_file.with_name(save_trainer_file.name + ".result.pt")
+        fingerprint_file = save_trainer_file.with_name(save_trainer_file.name + ".fingerprint.json")
+        expected = {
+            "stage": "optimise",
+            "version": FINGERPRINT_VERSION,
+            **arguments,
+            "decoder": {"class": type(decoder).__name__, "sha256": _module_digest(decoder)},
+            "encoded": {
+                "shape": list(encoded.shape),
+                "dtype": str(encoded.dtype),
+                "sha256": _tensor_digest(encoded),
+            },
+        }
+        has_outputs = save_trainer_file.exists() or result_file.exists()
+        problem = _fingerprint_problem(fingerprint_file, expected, has_outputs)
+        if problem is not None:
+            if not overwrite:
+                raise _stale(f"the PGPE run {str(save_trainer_file)!r}", problem)
+            removals = [
+                _file_removal(path, what, is_own)
+                for path, what, is_own in (
+                    (save_trainer_file, "a PGPETrainer checkpoint", lambda p: True),  # checked
+                    (result_file, "a PGPE result", lambda p: _loads_as(p, {"history"})),
+                    (fingerprint_file, "a stage fingerprint", _is_fingerprint),
+                )
+                if path.exists() or path.is_symlink()
+            ]
+            for remove in removals:  # every removal was checked before the first runs
+                remove()
+        elif result_file.is_file():
+            return safe_torch_load(result_file, "PGPE result")
+        save_trainer_file.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(fingerprint_file, expected)
     spec = PolicySpec.for_env(env_name)
     max_steps = ENV_CLASSES[env_name].MAX_STEPS
     actor = LatentDecoderActor(decoder, spec)
@@ -300,12 +952,15 @@ def optimise(
         )
 
     trainer.register_op("post_steps_log", record)
-    if save_trainer_file is not None and Path(save_trainer_file).exists():
+    if save_trainer_file is not None and save_trainer_file.exists():
         trainer.load_from_file(save_trainer_file)
     trainer.train()
-    return {
+    result = {
         "warm_start_returns": warm_returns,
         "warm_start_steps": warm_steps,
         "start": start,
         "history": history,
     }
+    if result_file is not None:
+        torch_save_atomic(result_file, result)
+    return result

@@ -28,6 +28,7 @@ from torch import nn
 from torchrl.record.loggers import CSVLogger
 from utils import plot_task, summary_rows, write_tables
 
+from torchrl_opc._io import safe_torch_load
 from torchrl_opc.baselines import make_baseline_trainer
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
@@ -133,7 +134,7 @@ def main(cfg: DictConfig) -> None:
                         f"{curve['returns'][-1]:.1f} after {int(curve['env_steps'][-1])} env "
                         f"steps ({time.perf_counter() - start:.0f} s)"
                     )
-                curves[method].append(torch.load(run_file, weights_only=False))
+                curves[method].append(safe_torch_load(run_file, "Q3 learning curve"))
         curves = {method: runs for method, runs in curves.items() if runs}
         dataset_best = reference.episode_returns(task).mean(-1)[curated.policy_ids].max().item()
         plot_task(cfg.env, task, curves, dataset_best, results_dir)

@@ -4,7 +4,11 @@
     python sota-implementations/pipeline/pipeline.py env=reacher task=speed curation.stride=1
 
 Each stage prints what it did and resumes from ``paths.work_dir``; the learning
-curve goes to ``results/pipeline_{env}_{task}.png``.
+curve goes to ``results/pipeline_{env}_{task}.png``. Every argument is checked
+before the first stage starts. A stage whose cache in ``paths.work_dir`` was
+made with other arguments stops with the differing fields: choose another
+``paths.work_dir``, or add ``+overwrite=true`` to replace those caches (only the
+files the stages wrote are removed).
 """
 
 from __future__ import annotations
@@ -18,8 +22,9 @@ import torch
 from omegaconf import DictConfig
 from torchrl.record.loggers import get_logger
 
+from torchrl_opc._io import safe_torch_load, torch_save_atomic
 from torchrl_opc.data import TrajectoryStore
-from torchrl_opc.pipeline import compress, curate, optimise
+from torchrl_opc.pipeline import check_pipeline, compress, curate, optimise
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -62,11 +67,25 @@ def logger_for(cfg: DictConfig, work_dir: Path, name: str):
 def main(cfg: DictConfig) -> None:
     work_dir = Path(cfg.paths.work_dir)
     results_dir = Path(cfg.paths.results_dir or Path(__file__).parent / "results")
+    overwrite = bool(cfg.get("overwrite", False))
+    check_pipeline(  # every cheap check before the first expensive step
+        cfg.env,
+        cfg.task,
+        seed=cfg.seed,
+        curation=cfg.curation,
+        compression=cfg.compression,
+        optimisation=cfg.optimisation,
+        work_dir=work_dir,
+    )
+    if results_dir.exists() and not results_dir.is_dir():
+        raise ValueError(f"paths.results_dir {str(results_dir)!r} is a file, expected a directory.")
     results_dir.mkdir(parents=True, exist_ok=True)
 
     start = time.perf_counter()
     print(f"[1/3 curation] {cfg.curation.num_policies} random policies, {cfg.curation.score} score")
-    curated = curate(cfg.env, work_dir / "curation", seed=cfg.seed, **cfg.curation)
+    curated = curate(
+        cfg.env, work_dir / "curation", seed=cfg.seed, overwrite=overwrite, **cfg.curation
+    )
     returns = TrajectoryStore.load(work_dir / "curation" / "trajectories").episode_returns(cfg.task)
     all_returns, kept = returns.mean(-1), returns.mean(-1)[curated.policy_ids]
     print(
@@ -83,6 +102,7 @@ def main(cfg: DictConfig) -> None:
         work_dir / "compression",
         logger=logger_for(cfg, work_dir, "compression"),
         seed=cfg.seed,
+        overwrite=overwrite,
         **cfg.compression,
     )
     box = torch.stack([codes["latent"].min(0).values, codes["latent"].max(0).values], 1)
@@ -94,23 +114,21 @@ def main(cfg: DictConfig) -> None:
 
     start = time.perf_counter()
     print(f"[3/3 optimisation] warm start + PGPE on {cfg.task}")
-    result_file = work_dir / f"pgpe_{cfg.task}" / "result.pt"
-    if result_file.is_file():
-        result = torch.load(result_file, weights_only=False)
-    else:
-        result = optimise(
-            cfg.env,
-            cfg.task,
-            autoencoder,
-            codes["latent"],
-            logger=logger_for(cfg, work_dir, f"pgpe_{cfg.task}"),
-            save_trainer_file=work_dir / f"pgpe_{cfg.task}" / "trainer",
-            seed=cfg.seed,
-            **cfg.optimisation,
-        )
-        result_file.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(result, result_file.with_suffix(".tmp"))
-        result_file.with_suffix(".tmp").replace(result_file)
+    # a finished run of the same fingerprint returns its saved result without running
+    result = optimise(
+        cfg.env,
+        cfg.task,
+        autoencoder,
+        codes["latent"],
+        logger=logger_for(cfg, work_dir, f"pgpe_{cfg.task}"),
+        save_trainer_file=work_dir / f"pgpe_{cfg.task}" / "trainer",
+        seed=cfg.seed,
+        overwrite=overwrite,
+        **cfg.optimisation,
+    )
+    result_file = work_dir / f"pgpe_{cfg.task}" / "result.pt"  # a copy for the user
+    torch_save_atomic(result_file, result)
+    result = safe_torch_load(result_file, "pipeline result")  # plain containers only
     history = result["history"]
     if result["warm_start_returns"] is not None:
         print(
