@@ -82,7 +82,7 @@ def direct_occupancy_kl(
         elif action_std == "original":
             log_std = PolicyPopulation(spec, std_of[None]).distribution_params(s)[1]
         dist = torch.distributions.Normal(mean[0], log_std[0].exp())
-        return dist.log_prob(a).sum()  # every valid step
+        return dist.log_prob(a).double().sum()  # every valid step, summed in float64
 
     log_p, log_q, particles, lengths = [], [], [], []
     for p in range(num_policies):
@@ -367,3 +367,26 @@ def test_bad_options_raise() -> None:
             OccupancyKLLoss(ae, SPEC, bandwidth=bad)
     with pytest.raises(ValueError, match="particle_stride"):
         OccupancyKLLoss(ae, SPEC, particle_stride=0)
+
+
+@pytest.mark.parametrize("action_std", ["fixed", "original", "policy"])
+def test_gradient_equals_the_full_computation(action_std: str) -> None:
+    """Pairs scored without autograd (zero posterior weight) change neither value nor gradient."""
+    spec = PolicySpec.for_env("reacher")
+    td = make_batch(spec, num_policies=3, num_traj=2, horizon=60, low=-2.5, high=2.5, seed=4)
+    grads = []
+    for compute in ("loss", "direct"):
+        torch.manual_seed(0)
+        ae = PolicyAutoencoder.from_dataset(td["params"], 2)
+        if compute == "loss":
+            value = OccupancyKLLoss(ae, spec, k=7, action_std=action_std)(td)["loss_occupancy_kl"]
+        else:
+            value = direct_occupancy_kl(ae, spec, td, 7, action_std=action_std)
+        value.backward()
+        grads.append((value.detach(), [p.grad.clone() for p in ae.parameters()]))
+    (value, loss_grads), (expected, direct_grads) = grads
+    torch.testing.assert_close(value, expected, rtol=1e-4, atol=1e-4)
+    scale = max(g.abs().max().item() for g in direct_grads)  # float32 steps: relative atol
+    for got, want in zip(loss_grads, direct_grads, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-6 * scale)
+    assert any(g.abs().sum() > 0 for g in loss_grads)

@@ -153,9 +153,12 @@ class PolicyMLP(nn.Module):
 
 
 def _batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """``x [M, B, in] @ weight[M, out, in]^T + bias [M, 1, out]`` for every policy at once."""
-    # einsum beat baddbmm on strided weight views by ~1.3x for 50k policies on 2 cores.
-    return torch.einsum("moi,mbi->mbo", weight, x) + bias
+    """``x [M, B, in] @ weight[M, out, in]^T + bias [M, 1, out]`` for every policy at once.
+
+    The bias is added in place to the fresh product (so is the ELU after it in
+    :meth:`PolicyPopulation._features`); see ``benchmarks/README.md`` for the timings.
+    """
+    return torch.einsum("moi,mbi->mbo", weight, x).add_(bias)
 
 
 class PolicyPopulation(TensorDictModuleBase):
@@ -296,7 +299,7 @@ class PolicyPopulation(TensorDictModuleBase):
         if x.ndim == 2:
             x = x.expand(len(self), *x.shape)
         for weight, bias in self._layers()[:-2]:
-            x = nn.functional.elu(_batched_linear(x, weight, bias))
+            x = nn.functional.elu(_batched_linear(x, weight, bias), inplace=True)
         return x
 
     def distribution_params(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -387,6 +387,46 @@ class OccupancyKLLoss(LossModule):
             kernel = None if self.action_std == "fixed" else log_std
             return mean, log_std, self._log_likelihoods(data, mean, kernel)
 
+    def _kernel(
+        self, log_std: torch.Tensor, behavior_log_std: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        """The log-std the reconstructions are scored with (``None``: the fixed kernel)."""
+        return {"fixed": None, "original": behavior_log_std, "policy": log_std}[self.action_std]
+
+    def _target(
+        self, data: _Trajectories, recon: torch.Tensor, behavior_log_std: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``l'`` (``[P, N]``, differentiable) and the reconstructions' means and log-stds.
+
+        Every reconstruction scores every trajectory, but ``lambda_j =
+        LSE_i l'_{i,j} - ...`` passes to ``l'_{i,j}`` the gradient weight
+        ``softmax_i(l'_{i,j})``, which is exactly 0 in float64 for all but a few
+        ``i`` once trajectories are long (likelihood gaps of hundreds of nats). So
+        all pairs are scored without autograd first, and only the pairs with a
+        non-zero weight are scored again with it: the value and the gradient are
+        those of the full computation (tested), at a fraction of its cost.
+        """
+        spec = self.policy_spec
+        with torch.no_grad():
+            mean, log_std = PolicyPopulation(spec, recon).distribution_params(data.states)
+            full = self._log_likelihoods(data, mean, self._kernel(log_std, behavior_log_std))
+            weighted = torch.softmax(full, dim=0) > 0  # [P, N]: the pairs that get a gradient
+        rows = []
+        for i in range(len(recon)):
+            steps = weighted[i][data.traj_ids]  # [S]: the steps of those trajectories
+            subset = data._replace(
+                states=data.states[steps],
+                actions=data.actions[steps],
+                traj_ids=data.traj_ids[steps],
+            )
+            sub_mean, sub_log_std = PolicyPopulation(spec, recon[i : i + 1]).distribution_params(
+                subset.states
+            )
+            original = None if behavior_log_std is None else behavior_log_std[i : i + 1, steps]
+            scored = self._log_likelihoods(subset, sub_mean, self._kernel(sub_log_std, original))
+            rows.append(torch.where(weighted[i], scored[0], full[i]))
+        return torch.stack(rows), mean, log_std
+
     def behavior_log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``[P, N]`` log-likelihoods ``l_{i,j}`` of the trajectories under the originals.
 
@@ -463,9 +503,7 @@ class OccupancyKLLoss(LossModule):
         if log_prob_behavior is None or self.action_std == "original":
             _, behavior_log_std, log_prob_behavior = self._behavior(data)
         recon = _reconstruct(self.autoencoder, data.params)
-        mean, log_std = PolicyPopulation(self.policy_spec, recon).distribution_params(data.states)
-        kernel = {"fixed": None, "original": behavior_log_std, "policy": log_std}[self.action_std]
-        log_prob_target = self._log_likelihoods(data, mean, kernel)
+        log_prob_target, mean, log_std = self._target(data, recon, behavior_log_std)
         log_weights = trajectory_log_weights(log_prob_target, log_prob_behavior)  # [N]
         particle_traj = data.traj_ids[data.is_particle]
         loss = knn_kl_divergence(None, log_weights[particle_traj], neighbors=neighbors)
