@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
 
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
 from torchrl_opc.pipeline import compression_loss, curate
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_compression_loss_by_name() -> None:
@@ -32,3 +39,39 @@ def test_curate_apc_keeps_the_top_fraction(tmp_path) -> None:
     assert curated.scores.min() >= curated.all_scores.sort(descending=True).values[3]
     again = curate("reacher", tmp_path, num_policies=40, fraction=0.1, score="APC", progress=False)
     assert again.policy_ids.tolist() == curated.policy_ids.tolist()  # loaded, not recomputed
+
+
+def _run_driver(*overrides: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "sota-implementations/pipeline/pipeline.py"), *overrides],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+def test_driver_rejects_a_bad_task_before_collecting(tmp_path) -> None:
+    start = time.perf_counter()
+    out = _run_driver("task=flying", f"paths.work_dir={tmp_path / 'work'}")
+    assert out.returncode != 0
+    assert "Unknown task 'flying'" in out.stderr
+    assert time.perf_counter() - start < 60  # imports only, no collection
+    assert not (tmp_path / "work" / "curation").exists()
+
+
+def test_driver_refuses_a_stale_curation(tmp_path) -> None:
+    work = tmp_path / "work"
+    kwargs = dict(num_policies=40, fraction=0.05, score="OPC", stride=10, progress=False)
+    curate("reacher", work / "curation", **kwargs)
+    out = _run_driver(
+        "env=reacher",
+        "task=speed",
+        "curation.num_policies=48",
+        f"paths.work_dir={work}",
+        f"paths.results_dir={tmp_path / 'results'}",
+    )
+    assert out.returncode != 0
+    assert "num_policies: found 40, requested 48" in out.stderr
+    assert "+overwrite=true" in out.stderr
+    assert "[2/3 compression]" not in out.stdout
+    assert not (work / "compression").exists()

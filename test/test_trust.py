@@ -620,3 +620,363 @@ def test_garbage_metadata_and_file_paths_are_named(tmp_path):
     with pytest.raises(ValueError, match="is a file"):
         TrajectoryStore.load(a_file)
     assert a_file.read_text() == "data"
+
+
+# ---------------------------------------------------------------- 9. caches are never stale
+
+
+def _tree(root):
+    """Relative paths of every file under ``root``."""
+    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+
+
+def test_curate_cache_is_fingerprinted(tmp_path):
+    from torchrl_opc.pipeline import curate
+
+    work = tmp_path / "work"
+    args = dict(num_policies=20, fraction=0.25, score="APC", progress=False)
+    first = curate(ENV, work, **args)
+    assert (work / "curated_APC.fingerprint.json").is_file()
+    again = curate(ENV, work, **args)
+    assert again.policy_ids.tolist() == first.policy_ids.tolist()
+    for change, field in (
+        (dict(fraction=0.5), "fraction: found 0.25, requested 0.5"),
+        (dict(num_policies=24), "num_policies: found 20, requested 24"),
+        (dict(seed=3), "seed: found 0, requested 3"),
+    ):
+        with pytest.raises(ValueError, match=f"{field}.*overwrite=True"):
+            curate(ENV, work, **{**args, **change})
+    with pytest.raises(ValueError, match="env_name: found 'reacher', requested 'mountain_car'"):
+        curate("mountain_car", work, **args)
+    # overwrite: the dataset is replaced, the (same) store kept, the user's file untouched
+    (work / "notes.txt").write_text("mine")
+    store_meta = (work / "trajectories" / "meta.json").read_bytes()
+    half = curate(ENV, work, **{**args, "fraction": 0.5}, overwrite=True)
+    assert len(half.policy_ids) == 10
+    assert (work / "trajectories" / "meta.json").read_bytes() == store_meta
+    # another population: the store goes too, and the datasets curated from it
+    bigger = curate(ENV, work, **{**args, "num_policies": 24}, overwrite=True)
+    assert len(bigger.all_scores) == 24
+    assert json.loads((work / "trajectories" / "meta.json").read_text())["num_policies"] == 24
+    assert (work / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in work.iterdir()) == [
+        "curated_APC",
+        "curated_APC.fingerprint.json",
+        "notes.txt",
+        "trajectories",
+    ]
+    # a user's file inside the store: overwriting refuses, and removes nothing
+    (work / "trajectories" / "mine.txt").write_text("mine")
+    before = _tree(work)
+    with pytest.raises(ValueError, match=r"mine\.txt.*refusing to remove"):
+        curate(ENV, work, **args, overwrite=True)
+    assert _tree(work) == before
+    assert len(curate(ENV, work, **{**args, "num_policies": 24}).all_scores) == 24
+
+
+def _curated(ids=(0, 2, 3, 5, 6, 7)):
+    pop = population(8)
+    return CuratedDataset.from_scores(pop, torch.zeros(8), list(ids), "OPC")
+
+
+def test_compress_cache_is_fingerprinted(tmp_path):
+    from torchrl_opc.pipeline import compress
+
+    work = tmp_path / "work"
+    args = dict(
+        loss="action_kl",
+        latent_dim=2,
+        trajectories_per_policy=1,
+        batch_size=2,
+        inner_steps=1,
+        iterations=2,
+        progress=False,
+    )
+    curated = _curated()
+    rng = torch.random.get_rng_state()
+    autoencoder, codes = compress(ENV, curated, work, **args)
+    assert torch.equal(torch.random.get_rng_state(), rng)  # the global RNG is left alone
+    again, again_codes = compress(ENV, curated, work, **args)
+    assert torch.equal(again_codes["latent"], codes["latent"])  # reused: same weights
+    for change, field in (
+        (dict(lr=1e-2), "lr: found 0.001, requested 0.01"),
+        (dict(loss="occupancy_kl", k=2), "loss: found 'action_kl', requested 'occupancy_kl'"),
+        (dict(batch_size=3), "batch_size: found 2, requested 3"),
+        (dict(latent_dim=3), "latent_dim: found 2, requested 3"),
+    ):
+        with pytest.raises(ValueError, match=f"{field}.*overwrite=True"):
+            compress(ENV, curated, work, **{**args, **change})
+    with pytest.raises(ValueError, match=r"curated\.params_sha256: found"):
+        compress(ENV, _curated((1, 2, 3, 4, 5, 6)), work, **args)
+    (work / "notes.txt").write_text("mine")
+    retrained, _ = compress(ENV, curated, work, **{**args, "lr": 1e-2}, overwrite=True)
+    checkpoint = torch.load(work / "checkpoint.pt", weights_only=True)
+    assert checkpoint["fingerprint"]["lr"] == [1e-2]
+    assert (work / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in work.iterdir()) == [
+        "checkpoint.pt",
+        "compression.fingerprint.json",
+        "notes.txt",
+        "trajectories",
+    ]
+    # a file of the user's at the checkpoint path is never removed
+    (work / "checkpoint.pt").write_text("my notes")
+    with pytest.raises(ValueError, match=r"checkpoint\.pt.*refusing to remove"):
+        compress(ENV, curated, work, **args, overwrite=True)
+    assert (work / "checkpoint.pt").read_text() == "my notes"
+
+
+def test_optimise_cache_is_fingerprinted(tmp_path, monkeypatch):
+    from torchrl_opc import pipeline
+
+    spec = PolicySpec.for_env(ENV)
+    decoder = PolicyAutoencoder(spec.num_params, latent_dim=2)
+    encoded = torch.rand(6, 2, generator=torch.Generator().manual_seed(0))
+    path = tmp_path / "pgpe" / "trainer"
+    args = dict(generations=2, popsize=4, warm_start_codes=None, save_trainer_file=path)
+    first = pipeline.optimise(ENV, "speed", decoder, encoded, progress=False, **args)
+    assert len(first["history"]) == 2
+    train = PGPETrainer.train
+    monkeypatch.setattr(PGPETrainer, "train", lambda self: pytest.fail("ran again"))
+    again = pipeline.optimise(ENV, "speed", decoder, encoded, progress=False, **args)
+    assert [h["fitness_mean"] for h in again["history"]] == [
+        h["fitness_mean"] for h in first["history"]
+    ]
+    with pytest.raises(ValueError, match="task: found 'speed', requested 'radial'"):
+        pipeline.optimise(ENV, "radial", decoder, encoded, progress=False, **args)
+    with pytest.raises(ValueError, match=r"encoded\.sha256"):
+        pipeline.optimise(ENV, "speed", decoder, encoded + 1, progress=False, **args)
+    with pytest.raises(ValueError, match="generations: found 2, requested 3"):
+        pipeline.optimise(
+            ENV, "speed", decoder, encoded, progress=False, **{**args, "generations": 3}
+        )
+    monkeypatch.setattr(PGPETrainer, "train", train)
+    (path.parent / "notes.txt").write_text("mine")
+    other = pipeline.optimise(
+        ENV, "radial", decoder, encoded, progress=False, **args, overwrite=True
+    )
+    assert len(other["history"]) == 2
+    assert (path.parent / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in path.parent.iterdir()) == [
+        "notes.txt",
+        "trainer",
+        "trainer.fingerprint.json",
+        "trainer.result.pt",
+    ]
+
+
+def _compression_data(reference):
+    from torchrl_opc.trainers import policy_dataset
+
+    return policy_dataset(population().params, TrajectoryStore.load(reference[0]))
+
+
+def _compression_trainer(data, loss="occupancy", latent_dim=2, **kwargs):
+    from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
+    from torchrl_opc.trainers import CompressionTrainer
+
+    spec = PolicySpec.for_env(ENV)
+    ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=latent_dim)
+    module = (
+        OccupancyKLLoss(ae, spec, k=kwargs.pop("k", 5))
+        if loss == "occupancy"
+        else ActionKLLoss(ae, spec)
+    )
+    kwargs = {"batch_size": 2, "inner_steps": 1, "iterations": 2, "progress": False, **kwargs}
+    return CompressionTrainer(module, data, **kwargs)
+
+
+def test_compression_checkpoint_of_another_run_is_refused_before_loading(tmp_path, reference):
+    data = _compression_data(reference)
+    path = tmp_path / "checkpoint.pt"
+    _compression_trainer(data, checkpoint_path=path).train()
+    for kwargs, field in (
+        (dict(loss="action"), "loss='OccupancyKLLoss' in the checkpoint, loss='ActionKLLoss'"),
+        (dict(k=6), r"loss_hyperparameters\.k=5 in the checkpoint, loss_hyperparameters\.k=6"),
+        (dict(lr=1e-2), r"lr=\[0\.001\] in the checkpoint, lr=\[0\.01\] here"),
+        (dict(batch_size=3), "batch_size=2 in the checkpoint, batch_size=3 here"),
+        (dict(inner_steps=2), "inner_steps=1 in the checkpoint"),
+        (dict(iterations=3), "iterations=2 in the checkpoint"),
+        (dict(latent_dim=3), "latent_dim=2 in the checkpoint, latent_dim=3 here"),
+        (dict(seed=4), "seed=0 in the checkpoint"),
+    ):
+        trainer = _compression_trainer(data, checkpoint_path=path, **kwargs)
+        weights = {k: v.clone() for k, v in trainer.loss_module.state_dict().items()}
+        with pytest.raises(ValueError, match=f"checkpoint.pt.*{field}") as error:
+            trainer.train()
+        assert "size mismatch" not in str(error.value)
+        assert all(torch.equal(v, weights[k]) for k, v in trainer.loss_module.state_dict().items())
+        assert trainer.iteration == 0
+    other = data[:4].to_tensordict()
+    other["params"] = other["params"] + 1
+    with pytest.raises(
+        ValueError, match="dataset_params_sha256=.*dataset_size=5 in the checkpoint"
+    ):
+        _compression_trainer(other, checkpoint_path=path).train()
+
+
+def _loss_input(bad_key=None, where="valid"):
+    spec = PolicySpec.for_env(ENV)
+    P, n, T = 3, 2, 6
+    generator = torch.Generator().manual_seed(0)
+    td = {
+        "params": PolicyPopulation.uniform(spec, P, generator=generator).params,
+        "observation": torch.rand(P, n, T, spec.obs_dim, generator=generator) * 2 - 1,
+        "action": torch.rand(P, n, T, spec.action_dim, generator=generator) * 2 - 1,
+        "mask": torch.ones(P, n, T, dtype=torch.bool),
+    }
+    td["mask"][:, :, -2:] = False
+    if bad_key is not None:
+        index = (1, 0, 2) if where == "valid" else (1, 0, T - 1)
+        td[bad_key][index if bad_key != "params" else 1] = float("nan")
+    from tensordict import TensorDict
+
+    return spec, TensorDict(td, batch_size=[P])
+
+
+@pytest.mark.parametrize("bad_key", ["params", "observation", "action"])
+def test_losses_refuse_non_finite_inputs(bad_key):
+    from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
+
+    spec, td = _loss_input(bad_key)
+    ae = PolicyAutoencoder(spec.num_params, latent_dim=2)
+    with pytest.raises(ValueError, match=f"'{bad_key}' must be finite"):
+        OccupancyKLLoss(ae, spec, k=3)(td)
+    if bad_key != "action":  # the action loss reads no actions
+        with pytest.raises(ValueError, match=f"'{bad_key}' must be finite"):
+            ActionKLLoss(ae, spec)(td)
+        if bad_key == "observation":  # the [P, B, obs_dim] layout: every state is valid
+            flat = td.select("params").clone()
+            flat["observation"] = td["observation"][:, 0]
+            with pytest.raises(ValueError, match="'observation' must be finite"):
+                ActionKLLoss(ae, spec)(flat)
+    if bad_key != "params":  # NaN at a padded step is never read
+        spec, td = _loss_input(bad_key, where="padded")
+        assert torch.isfinite(OccupancyKLLoss(ae, spec, k=3)(td)["loss_occupancy_kl"])
+        assert torch.isfinite(ActionKLLoss(ae, spec)(td)["loss_action_kl"])
+
+
+def test_non_finite_loss_stops_training_and_keeps_the_checkpoint(tmp_path, reference):
+    data = _compression_data(reference)
+    path = tmp_path / "checkpoint.pt"
+    trainer = _compression_trainer(data, iterations=5, checkpoint_path=path, checkpoint_interval=2)
+    forward = trainer.loss_module.forward
+
+    def nan_at_iteration_3(td):
+        out = forward(td)
+        if trainer.iteration == 2:
+            out["loss_occupancy_kl"] = out["loss_occupancy_kl"] * float("nan")
+        return out
+
+    trainer.loss_module.forward = nan_at_iteration_3
+    with pytest.raises(
+        RuntimeError, match=r"iteration 3 of 5.*loss is not finite.*of iteration 2, is kept"
+    ):
+        trainer.train()
+    saved = path.read_bytes()
+    assert torch.load(path, weights_only=True)["iteration"] == 2
+    assert trainer.iteration == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+    # a gradient step that makes a weight non-finite stops it too; still nothing saved
+    resumed = _compression_trainer(data, iterations=5, checkpoint_path=path, checkpoint_interval=2)
+    step = resumed.optimizer.step
+
+    def poisoned_step(*args, **kwargs):
+        step(*args, **kwargs)
+        with torch.no_grad():
+            next(resumed.loss_module.parameters()).fill_(float("inf"))
+
+    resumed.optimizer.step = poisoned_step
+    with pytest.raises(
+        RuntimeError, match=r"iteration 3 of 5.*non-finite.*of iteration 2, is kept"
+    ):
+        resumed.train()
+    assert path.read_bytes() == saved
+
+
+@pytest.mark.parametrize(
+    "coverage", [1e-300, 1e-17, 0.0, 1.0, 1.5, -0.5, float("nan"), float("inf"), "0.9", True, 1]
+)
+@pytest.mark.parametrize("iterations", [None, 3])
+def test_bad_coverage_is_refused(coverage, iterations, reference):
+    data = _compression_data(reference)
+    with pytest.raises(ValueError, match="coverage must be a float probability"):
+        _compression_trainer(data, coverage=coverage, iterations=iterations)
+
+
+def test_policy_dataset_checks_the_population(reference):
+    from torchrl_opc.trainers import policy_dataset
+
+    store = TrajectoryStore.load(reference[0])
+    params = population().params
+    assert policy_dataset(params, store).batch_size == torch.Size([5])
+    with pytest.raises(
+        ValueError, match="another population, or the same policies in another order"
+    ):
+        policy_dataset(params.flip(0), store)
+    with pytest.raises(ValueError, match="not the policies"):
+        policy_dataset(population(seed=1).params, store)
+    with pytest.raises(ValueError, match="collected with 5 policies, got params of 4"):
+        policy_dataset(params[:4], store)
+    with pytest.raises(ValueError, match=f"num_params={params.shape[1]}"):
+        policy_dataset(params[:, :-1], store)
+
+
+def test_pipeline_checks_arguments_before_collecting(tmp_path, monkeypatch):
+    from torchrl_opc import pipeline
+
+    def never(*args, **kwargs):
+        pytest.fail("an expensive step ran before the arguments were checked")
+
+    monkeypatch.setattr(PolicyPopulationCollector, "collect", never)
+    monkeypatch.setattr(pipeline, "latent_warm_start", never)
+    monkeypatch.setattr(pipeline, "PGPETrainer", type("Never", (), {"__init__": never}))
+    work = tmp_path / "work"
+    for kwargs, match in (
+        (dict(score="novelty"), "score must be 'OPC' or 'APC'"),
+        (dict(fraction=0.0), "fraction must be in"),
+        (dict(fraction=float("nan")), "fraction must be a finite"),
+        (dict(stride=0), "stride must be a positive int"),
+        (dict(seed=-1), "seed must be an int"),
+        (dict(num_policies=0), "num_policies must be a positive int"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            pipeline.curate(ENV, work, progress=False, **kwargs)
+    with pytest.raises(ValueError, match="Unknown env name"):
+        pipeline.curate("pendulum", work, progress=False)
+    curated = _curated()
+    for kwargs, match in (
+        (dict(loss="mse"), "loss must be 'occupancy_kl' or 'action_kl'"),
+        (dict(latent_dim=0), "latent_dim must be a positive int"),
+        (dict(lr=float("inf")), "lr must be a finite"),
+        (dict(action_std="wide"), "action_std must be one of"),
+        (dict(batch_size=7), "batch_size must not exceed the curated dataset's 6"),
+        (dict(seed="0"), "seed must be an int"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            pipeline.compress(ENV, curated, work, progress=False, **kwargs)
+    with pytest.raises(ValueError, match="curated on another env"):
+        pipeline.compress("mountain_car", curated, work, progress=False)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("data")
+    with pytest.raises(ValueError, match="is a file"):
+        pipeline.curate(ENV, a_file, progress=False)
+    assert a_file.read_text() == "data"
+    decoder, codes = nn_identity(), torch.zeros(4, PolicySpec.for_env(ENV).num_params)
+    for task, kwargs, match in (
+        ("flying", {}, "Unknown task 'flying'"),
+        ("speed", dict(popsize=3), "popsize must be even"),
+        ("speed", dict(center_lr=-1.0), "center_lr"),
+        ("speed", dict(seed=2**63 - 1), r"seed \+ generations"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            pipeline.optimise(ENV, task, decoder, codes, progress=False, **kwargs)
+    with pytest.raises(ValueError, match="Unknown task 'flying'"):
+        pipeline.check_pipeline(ENV, "flying", curation={"num_policies": 10})
+    with pytest.raises(ValueError, match="loss must be"):
+        pipeline.check_pipeline(ENV, "speed", compression={"loss": "mse"})
+    assert not work.exists()  # nothing was written
+
+
+def nn_identity():
+    return torch.nn.Identity()

@@ -65,6 +65,17 @@ def logger_for(cfg: DictConfig, work_dir: Path, name: str):
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    """Run the three stages; a stale cache's error says how to overwrite it from here."""
+    try:
+        run(cfg)
+    except ValueError as error:
+        if "overwrite=True" not in str(error):
+            raise
+        raise ValueError(f"{error} (with this script: add +overwrite=true)") from None
+
+
+def run(cfg: DictConfig) -> None:
+    """Curate, compress, warm start + PGPE, printing what each stage did."""
     work_dir = Path(cfg.paths.work_dir)
     results_dir = Path(cfg.paths.results_dir or Path(__file__).parent / "results")
     overwrite = bool(cfg.get("overwrite", False))
