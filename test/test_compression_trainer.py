@@ -257,3 +257,26 @@ def test_mini_batches_hold_distinct_policies(reacher_data) -> None:
     torch.testing.assert_close(counts / 400, torch.full((8,), 5 / 8), atol=0.08, rtol=0)
     with pytest.raises(ValueError, match="batch_size must not exceed"):
         _trainer(spec, data[:4], batch_size=5, iterations=3)
+
+
+def test_checkpoint_without_fingerprint_is_checked_by_shape(reacher_data, tmp_path) -> None:
+    """A checkpoint of an older torchrl_opc resumes with a warning if its shapes fit."""
+    spec, data = reacher_data
+    path = tmp_path / "ckpt.pt"
+    kwargs = dict(iterations=2, inner_steps=1)
+    _trainer(spec, data, checkpoint_path=path, **kwargs).train()
+    state = torch.load(path, weights_only=True)
+    del state["fingerprint"]
+    torch.save(state, path)
+    resumed = _trainer(spec, data, checkpoint_path=path, init_seed=5, **kwargs)
+    with pytest.warns(UserWarning, match="no fingerprint"):
+        resumed.train()
+    assert resumed.iteration == 2
+    torch.manual_seed(0)
+    wider = OccupancyKLLoss(
+        PolicyAutoencoder.from_dataset(data["params"], latent_dim=3), spec, k=10
+    )
+    trainer = CompressionTrainer(wider, data, progress=False, checkpoint_path=path, **kwargs)
+    with pytest.raises(ValueError, match=r"ckpt\.pt.*state_shapes") as error:
+        trainer.train()
+    assert "size mismatch" not in str(error.value)

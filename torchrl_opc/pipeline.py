@@ -549,7 +549,7 @@ def curate(
             raise _stale(
                 f"the trajectory store {str(collector.storage_dir)!r}",
                 _store_problem(collector, store_diff)
-                + " (the datasets curated from it are removed with it)",
+                + "; overwrite=True also removes the datasets curated from it",
             )
     removals = []
     if problem is not None or store_diff:
