@@ -69,6 +69,7 @@ from torchrl_opc.curation import (
     sample_states,
     select_top,
 )
+from torchrl_opc.curation import dataset as curated_dataset
 from torchrl_opc.data import trajectory_store
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
@@ -229,7 +230,7 @@ def _store_removal(path: Path) -> Callable[[], None]:
 def _dataset_removal(path: Path) -> Callable[[], None]:
     """The removal of the curated dataset ``path`` (its own files only), checked now."""
     CuratedDataset._check_replaceable(path)  # refuses anything but a dataset alone
-    return _remove_tree(path, {"meta.json", "tensors.pt"}, "a curated dataset")
+    return _remove_tree(path, set(curated_dataset._OWN_FILES), "a curated dataset")
 
 
 def _file_removal(path: Path, what: str, is_own: Callable[[Path], bool]) -> Callable[[], None]:
