@@ -10,10 +10,12 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import pickle
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,15 +121,29 @@ def test_dataset_load_never_unpickles(tmp_path):
         {"params": Payload(marker), "policy_id": torch.zeros(1), "all_scores": scores}, buffer
     )
     data = buffer.getvalue()
-    (path / "tensors.pt").write_bytes(data)
-    meta = json.loads((path / "meta.json").read_text())
-    meta["files"]["tensors.pt"] = {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
-    (path / "meta.json").write_text(json.dumps(meta))  # an attacker rewrites the checksum too
-    with pytest.raises(ValueError, match="tensors.pt"):
+    # the payload inside the record the loader reads, with a valid checksum
+    record = {
+        "format": "torchrl_opc.CuratedDataset",
+        "format_version": 3,
+        "size": len(data),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "payload": torch.frombuffer(bytearray(data), dtype=torch.uint8),
+    }
+    torch.save(record, path / "tensors.pt")
+    with pytest.raises(ValueError, match=r"tensors\.pt.*cannot be read as tensors"):
         CuratedDataset.load(path)
-    (path / "tensors").mkdir()
-    (path / "tensors" / "other.pickle").write_bytes(pickle.dumps(Payload(marker)))
-    with pytest.raises(ValueError):
+    # the payload as the whole file, under a version-2 meta.json naming its checksum
+    (path / "tensors.pt").write_bytes(data)
+    meta = {
+        "format": "torchrl_opc.CuratedDataset",
+        "format_version": 2,
+        "name": "OPC",
+        "size": 1,
+        "num_policies": 10,
+        "files": {"tensors.pt": {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}},
+    }
+    (path / "meta.json").write_text(json.dumps(meta))  # an attacker rewrites the checksum too
+    with pytest.raises(ValueError, match=r"tensors\.pt.*cannot be read as tensors"):
         CuratedDataset.load(path)
     assert not marker.exists()
 
@@ -307,11 +323,11 @@ def test_damaged_dataset_is_refused(tmp_path):
     tensors = path / "tensors.pt"
     data = tensors.read_bytes()
     tensors.write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match=r"tensors\.pt.*bytes, expected"):
+    with pytest.raises(ValueError, match=r"tensors\.pt.*cannot be read.*damaged"):
         CuratedDataset.load(path)
-    flipped = bytearray(data)
-    flipped[len(data) // 2] ^= 0xFF
-    tensors.write_bytes(bytes(flipped))
+    record = torch.load(io.BytesIO(data), weights_only=True)
+    record["payload"][len(record["payload"]) // 2] ^= 0xFF
+    torch.save(record, tensors)
     with pytest.raises(ValueError, match=r"tensors\.pt.*SHA-256"):
         CuratedDataset.load(path)
     (path / "meta.json").write_text("{not json")
@@ -339,7 +355,7 @@ def test_damaged_trainer_checkpoint_is_refused(tmp_path):
         state = trainer.state_dict()
         state["loss_module"][name] = torch.full((2,), value)
         _write_checkpoint(damaged, state)
-        with pytest.raises(ValueError, match="NaN or infinite"):
+        with pytest.raises(ValueError, match=f"damaged.*{name} must be a finite"):
             fresh.load_from_file(damaged)
     state = trainer.state_dict()
     state["loss_module"]["pgpe.stdev"] = torch.tensor([1.0, -1.0])
@@ -405,10 +421,10 @@ def test_kill_after_a_chunk_is_written_before_it_commits(tmp_path, reference, mo
     path = tmp_path / "store"
     original = TrajectoryStore.save_meta
 
-    def killed(self):
-        if "1" in self.meta["chunks"]:
+    def killed(self, meta=None):
+        if "1" in (self.meta if meta is None else meta)["chunks"]:
             raise KeyboardInterrupt("killed before chunk 1 committed")
-        original(self)
+        original(self, meta)
 
     monkeypatch.setattr(TrajectoryStore, "save_meta", killed)
     with pytest.raises(KeyboardInterrupt):
@@ -573,6 +589,337 @@ def test_atomic_write_keeps_the_old_file_on_error(tmp_path):
         atomic_write(path, fails)
     assert path.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["file.bin"]
+
+
+# ---------------------------------------------------------------- 7b. atomic saves, read-only views
+
+
+def _dataset(ids=(3, 1), name="APC"):
+    return CuratedDataset.from_scores(population(10), torch.arange(10.0), list(ids), name)
+
+
+def _same(a, b):
+    return (
+        a.name == b.name
+        and torch.equal(a.params, b.params)
+        and torch.equal(a.policy_ids, b.policy_ids)
+        and torch.equal(a.all_scores, b.all_scores)
+    )
+
+
+def _killed_replace(monkeypatch, at):
+    """Make the ``at``-th ``os.replace`` raise ``KeyboardInterrupt`` (a kill at that rename)."""
+    original, calls = os.replace, []
+
+    def replace(src, dst, *args, **kwargs):
+        calls.append(dst)
+        if len(calls) == at:
+            raise KeyboardInterrupt(f"killed at the rename onto {dst}")
+        return original(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
+    return calls
+
+
+def _write_v2(path, data):
+    """``data`` saved as a format-version-2 dataset (meta.json holding the checksum)."""
+    path.mkdir()
+    buffer = io.BytesIO()
+    torch.save(
+        {"params": data.params, "policy_id": data.policy_ids, "all_scores": data.all_scores},
+        buffer,
+    )
+    payload = buffer.getvalue()
+    (path / "tensors.pt").write_bytes(payload)
+    meta = {
+        "format": "torchrl_opc.CuratedDataset",
+        "format_version": 2,
+        "name": data.name,
+        "size": len(data.policy_ids),
+        "num_policies": len(data.all_scores),
+        "files": {
+            "tensors.pt": {"size": len(payload), "sha256": hashlib.sha256(payload).hexdigest()}
+        },
+    }
+    (path / "meta.json").write_text(json.dumps(meta))
+
+
+def test_dataset_save_killed_at_any_step_leaves_the_old_or_the_new(tmp_path, monkeypatch):
+    old, new = _dataset((3, 1), "APC"), _dataset((0, 5, 7), "OPC")
+    # over a dataset of this version: one rename, the commit
+    path = tmp_path / "curated"
+    old.save(path)
+    calls = _killed_replace(monkeypatch, 1)
+    with pytest.raises(KeyboardInterrupt):
+        new.save(path)
+    monkeypatch.undo()
+    assert [c.name for c in map(Path, calls)] == ["tensors.pt"]
+    assert _same(CuratedDataset.load(path), old)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["curated"]
+    assert sorted(p.name for p in path.iterdir()) == ["meta.json", "tensors.pt"]
+    new.save(path)
+    assert _same(CuratedDataset.load(path), new)
+    # a new dataset: killed at either rename, no dataset and nothing stray; saving again works
+    for at in (1, 2):
+        fresh = tmp_path / f"fresh{at}"
+        _killed_replace(monkeypatch, at)
+        with pytest.raises(KeyboardInterrupt):
+            new.save(fresh)
+        monkeypatch.undo()
+        with pytest.raises(ValueError, match="meta.json|tensors.pt.*missing"):
+            CuratedDataset.load(fresh)
+        assert not [p for p in fresh.iterdir() if p.name.endswith(".tmp")]
+        new.save(fresh)
+        assert _same(CuratedDataset.load(fresh), new)
+    # killed inside the write callback: the temporary file goes, the old dataset stays
+    monkeypatch.setattr(
+        "torchrl_opc._io.torch.save", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt)
+    )
+    with pytest.raises(KeyboardInterrupt):
+        old.save(path)
+    monkeypatch.undo()
+    assert _same(CuratedDataset.load(path), new)
+    assert sorted(p.name for p in path.iterdir()) == ["meta.json", "tensors.pt"]
+    # over a version-2 dataset: killed at either rename, the old or the new loads
+    for at, expected in ((1, old), (2, new)):
+        legacy = tmp_path / f"legacy{at}"
+        _write_v2(legacy, old)
+        assert _same(CuratedDataset.load(legacy), old)
+        _killed_replace(monkeypatch, at)
+        with pytest.raises(KeyboardInterrupt):
+            new.save(legacy)
+        monkeypatch.undo()
+        assert _same(CuratedDataset.load(legacy), expected)
+        assert sorted(p.name for p in legacy.iterdir()) == ["meta.json", "tensors.pt"]
+    # a leftover temporary file of a killed save does not block the next save
+    (path / ".tensors.pt.abc123.tmp").write_bytes(b"partial")
+    old.save(path)
+    assert _same(CuratedDataset.load(path), old)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["curated", "fresh1", "fresh2", "legacy1", "legacy2"]
+    )
+
+
+def test_dataset_saved_through_a_symlink(tmp_path):
+    data = _dataset()
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "meta.json").write_text('{"mine": true}')
+    (user / "tensors.pt").write_text("mine")
+    link = tmp_path / "link"
+    link.symlink_to(user)
+    before = file_states(user)
+    with pytest.raises(ValueError, match="refusing to replace"):
+        data.save(link)
+    assert file_states(user) == before  # nothing of the link's target deleted or written
+    # a link to a dataset (or an empty directory): the dataset is saved in its target
+    target = tmp_path / "target"
+    target.mkdir()
+    (tmp_path / "to_target").symlink_to(target)
+    data.save(tmp_path / "to_target")
+    assert (tmp_path / "to_target").is_symlink()
+    assert _same(CuratedDataset.load(target), data)
+    _dataset((4,), "OPC").save(tmp_path / "to_target")
+    assert CuratedDataset.load(tmp_path / "to_target").name == "OPC"
+    assert sorted(p.name for p in target.iterdir()) == ["meta.json", "tensors.pt"]
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="dangling.*does not exist"):
+        data.save(tmp_path / "dangling")
+    assert not (tmp_path / "nowhere").exists()
+
+
+def _v3_tensors(path, **changes):
+    from torchrl_opc._io import pack_checked
+
+    data = _dataset()
+    value = {
+        "name": data.name,
+        "size": 2,
+        "num_policies": 10,
+        "params": data.params,
+        "policy_id": data.policy_ids,
+        "all_scores": data.all_scores,
+        **changes,
+    }
+    torch.save(pack_checked("torchrl_opc.CuratedDataset", 3, value), path / "tensors.pt")
+
+
+def test_dataset_load_checks_sizes_and_finite_params(tmp_path):
+    path = tmp_path / "curated"
+    _dataset().save(path)
+    for changes, match in (
+        (dict(num_policies=11), "one score per policy"),
+        (dict(all_scores=torch.zeros(2, 5)), "one score per policy"),
+        (dict(params=torch.full((2, 1412), float("nan"))), "NaN, infinite"),
+        (dict(size=3), "a dataset of 3 policies"),
+        (dict(name=7), "no dataset name"),
+    ):
+        _v3_tensors(path, **changes)
+        with pytest.raises(ValueError, match=rf"tensors\.pt.*{match}"):
+            CuratedDataset.load(path)
+
+
+def test_writing_through_the_collected_store_changes_no_file(tmp_path, reference):
+    path = tmp_path / "store"
+    run = collector(path)
+    chunks = iter(run)
+    next(chunks)
+    run.store.buffer.storage.get(slice(None))["observation"].zero_()  # mid-collection
+    list(chunks)
+    store = run.collect()
+    assert (store.trajectories() == reference[1]).all()
+    before = file_states(path)
+    store.trajectories()["observation"].zero_()
+    store.trajectories()["action"].fill_(7.0)
+    store.buffer.extend(store.buffer.storage.get(slice(0, 2)).clone().apply(torch.zeros_like))
+    assert file_states(path) == before
+    loaded = TrajectoryStore.load(path, verify=True)
+    assert (loaded.trajectories() == reference[1]).all()
+
+
+def _snapshot(root):
+    """``{relative path: (mode, mtime)}`` of ``root`` and everything under it."""
+    return {
+        p.relative_to(root).as_posix(): (p.stat().st_mode, p.stat().st_mtime_ns)
+        for p in [root, *sorted(root.rglob("*"))]
+    }
+
+
+def test_collecting_a_complete_store_writes_nothing(tmp_path, reference):
+    path = tmp_path / "store"
+    collector(path).collect()
+    (path / ".lock").unlink()  # e.g. copied onto a read-only medium without it
+    for directory in (path / "storage", path):
+        directory.chmod(0o555)
+    try:
+        before = _snapshot(path)
+        store = collector(path).collect()
+        assert (store.trajectories() == reference[1]).all()
+        assert len(collector(path)) == 0 and list(collector(path)) == []
+        assert _snapshot(path) == before  # no new file (no lock file), no file touched
+    finally:
+        for directory in (path, path / "storage"):
+            directory.chmod(0o755)
+
+
+def test_write_chunk_and_meta_checks(tmp_path, reference):
+    path = tmp_path / "store"
+    collector(path).collect()
+    before = file_states(path)
+    store = TrajectoryStore.load(path)
+    items = store.buffer.storage.get(slice(0, 4)).clone()
+    for chunk, start, data, match in (
+        (3, 0, items, r"chunk must be an int in \[0, 3\)"),
+        (-1, 0, items, "chunk must be an int"),
+        (True, 4, items, "chunk must be an int"),
+        (1, 0, items, r"chunk 1 holds items \[4, 8\).*got items \[0, 4\)"),
+        (2, 8, items, r"chunk 2 holds items \[8, 10\).*got items \[8, 12\)"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            store.write_chunk(chunk, start, data)
+    assert file_states(path) == before
+    good = json.loads((path / "meta.json").read_text())
+    for change, match in (
+        (lambda m: m["storage"].update(batch_shape=["999"]), "malformed storage layout"),
+        (lambda m: m["storage"].update(batch_shape=[True]), "malformed storage layout"),
+        (lambda m: m["storage"].update(batch_shape=[998]), "does not start with the batch"),
+        (lambda m: m["chunks"]["0"].update(start=False), "complete chunk 0"),
+        (lambda m: m["chunks"]["1"].update(stop=9), "complete chunk 1"),
+        (lambda m: m.update(policies_per_chunk=True), "policies_per_chunk"),
+        (lambda m: m.update(num_chunks=4), "num_chunks=4"),
+    ):
+        meta = json.loads(json.dumps(good))
+        change(meta)
+        (path / "meta.json").write_text(json.dumps(meta))
+        with pytest.raises(ValueError, match=rf"meta\.json.*{match}"):
+            TrajectoryStore.load(path)
+    meta = {"num_policies": 2, "trajectories_per_policy": 1, "num_chunks": 1}
+    TrajectoryStore(tmp_path / "other", meta)
+    assert meta == {"num_policies": 2, "trajectories_per_policy": 1, "num_chunks": 1}
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027, 0o077])
+def test_atomic_writes_get_the_umask_permissions(tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        write_json_atomic(tmp_path / "meta.json", {"a": 1})
+        _dataset().save(tmp_path / "curated")
+    finally:
+        os.umask(old)
+    for file in (tmp_path / "meta.json", tmp_path / "curated" / "tensors.pt"):
+        assert file.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_load_from_file_with_a_missing_or_bad_entry_loads_nothing(tmp_path):
+    path = tmp_path / "ckpt"
+    trainer, _ = _pgpe_trainer(2, path)
+    trainer.train()
+    good = trainer.state_dict()
+    fresh, fresh_pgpe = _pgpe_trainer(2)
+    center = fresh_pgpe.center.detach().clone()
+    damaged = tmp_path / "damaged"
+
+    def without(key):
+        return lambda state: state.pop(key)
+
+    for change, match in (
+        (without("state"), r"missing \['state'\]"),
+        (without("collector"), r"missing \['collector'\]"),
+        (without("episode_steps_log"), r"missing \['episode_steps_log'\]"),
+        (lambda state: state["state"].pop("_optim_count"), "trainer counters"),
+        (lambda state: state["state"].update(collected_frames=-1), "trainer counters"),
+        (lambda state: state["collector"].update(generation="2"), "collector state"),
+        (lambda state: state["episode_steps_log"].update(env_steps=None), "episode_steps_log"),
+        (lambda state: state["loss_module"].pop("pgpe.stdev"), "loss_module entries"),
+        (lambda state: state["optimizer"].update(param_groups=[]), "optimizer state"),
+        (lambda state: state["state"]["_last_log"].update(x=float("nan")), "trainer counters"),
+        (
+            lambda state: state["optimizer"]["state"][0].update(step=torch.tensor(float("inf"))),
+            "NaN or infinite",
+        ),
+    ):
+        state = {k: _deep_copy(v) for k, v in good.items()}
+        change(state)
+        _write_checkpoint(damaged, state)
+        with pytest.raises(ValueError, match=rf"damaged.*{match}"):
+            fresh.load_from_file(damaged)
+        assert torch.equal(fresh_pgpe.center.detach(), center)
+        assert fresh_pgpe.generation == 0 and fresh.collector.generation == 0
+        assert fresh.episode_steps.env_steps == 0 and fresh.collected_frames == 0
+    fresh.load_from_file(path)
+    assert fresh_pgpe.generation == 2 and fresh.episode_steps.env_steps == 160
+
+
+def _deep_copy(value):
+    buffer = io.BytesIO()
+    torch.save(value, buffer)
+    buffer.seek(0)
+    return torch.load(buffer, weights_only=False)
+
+
+def test_checkpoint_target_is_checked_cheaply_and_once(tmp_path, monkeypatch):
+    path = tmp_path / "ckpt"
+    trainer, _ = _pgpe_trainer(1, path)
+    trainer.train()
+    checks = []
+    original = PGPETrainer._looks_like_checkpoint
+
+    def counted(file):
+        checks.append(file)
+        return original(file)
+
+    monkeypatch.setattr(PGPETrainer, "_looks_like_checkpoint", staticmethod(counted))
+    monkeypatch.setattr(
+        "torchrl_opc.trainers.pgpe.safe_torch_load",
+        lambda *a, **k: pytest.fail("the checkpoint target was loaded to be checked"),
+    )
+    again, _ = _pgpe_trainer(2, path)
+    again.train()  # two saves over the checked file
+    assert checks == [path]
+    other = tmp_path / "weights.pt"
+    torch.save({"format": "something else", "w": torch.zeros(3)}, other)
+    with pytest.raises(ValueError, match="weights.pt.*no 'torchrl_opc.PGPETrainer' record"):
+        _pgpe_trainer(1, other)
 
 
 # ---------------------------------------------------------------- 8. clear errors

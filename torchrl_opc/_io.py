@@ -4,8 +4,13 @@
   :func:`torch_save_atomic`): a file is replaced by its new content entirely or
   not at all, through a uniquely named temporary file in the same directory
   (two writers never share one) and ``os.replace``;
+  (new files get the permissions the umask allows, as ``open`` would give them);
 * :func:`read_json`: JSON whose errors name the file;
 * :func:`sha256_file`, :func:`sha256_bytes`: checksums recorded beside what is written;
+* :func:`damaged_error`, :func:`check_format_version`: the errors of files that
+  are damaged or of another format version, worded alike everywhere;
+* :func:`pack_checked`, :func:`unpack_checked`: a ``torch.save``-able record of a
+  value serialised with its size and SHA-256, and its checked reading;
 * :func:`safe_torch_load`: ``torch.load(weights_only=True)`` (tensors and plain
   containers only, never arbitrary pickled objects), its errors naming the file;
 * :class:`DirectoryLock`: an advisory, non-blocking ``flock`` on a file of a directory.
@@ -18,6 +23,7 @@ import fcntl
 import hashlib
 import io
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -29,16 +35,34 @@ import torch
 __all__ = [
     "DirectoryLock",
     "atomic_write",
+    "check_format_version",
+    "damaged_error",
+    "pack_checked",
     "read_json",
     "safe_torch_load",
     "sha256_bytes",
     "sha256_file",
     "torch_save_atomic",
+    "unpack_checked",
     "write_bytes_atomic",
     "write_json_atomic",
 ]
 
 _HASH_BLOCK = 1 << 22
+
+
+def _umask() -> int:
+    """The process's umask (read from ``/proc`` where possible, which changes nothing)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def _fsync_directory(directory: Path) -> None:
@@ -63,7 +87,8 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) ->
     ``path`` with ``os.replace``. Readers see the old content or the new one,
     never a part; concurrent writers never share a temporary file; an error
     (or ``KeyboardInterrupt``) in ``write`` leaves ``path`` as it was and
-    removes the temporary file.
+    removes the temporary file. The file gets the permissions ``open`` gives
+    a new file (``0o666`` less the umask), not ``mkstemp``'s ``0o600``.
 
     Args:
         path: the file to write; its directory must exist.
@@ -81,6 +106,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) ->
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as file:
             write(file)
             file.flush()
@@ -128,18 +154,107 @@ def read_json(path: str | os.PathLike, what: str) -> Any:
         ) from None
 
 
-def sha256_file(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of the file ``path``, read in blocks."""
+def sha256_file(path: str | os.PathLike, offset: int = 0, length: int | None = None) -> str:
+    """Hex SHA-256 of ``length`` bytes of the file ``path`` from ``offset``, read in blocks.
+
+    Args:
+        path: the file.
+        offset: the first byte hashed.
+        length: how many bytes to hash (``None``: to the end of the file); a file
+            that ends before hashes only the bytes it has.
+    """
     digest = hashlib.sha256()
+    left = math.inf if length is None else length
     with open(path, "rb") as file:
-        while block := file.read(_HASH_BLOCK):
+        file.seek(offset)
+        while left and (block := file.read(int(min(left, _HASH_BLOCK)))):
             digest.update(block)
+            left -= len(block)
     return digest.hexdigest()
 
 
 def sha256_bytes(data: bytes | bytearray | memoryview) -> str:
     """Hex SHA-256 of ``data``."""
     return hashlib.sha256(data).hexdigest()
+
+
+def damaged_error(file: str | os.PathLike, problem: str, what: str, remedy: str) -> ValueError:
+    """The ``ValueError`` of a damaged file, worded alike everywhere.
+
+    Its message reads ``'<file>' <problem>: <what> is damaged; <remedy>.``
+
+    Args:
+        file: the file at fault.
+        problem: what is wrong with it (e.g. ``"has 3 bytes, expected 8"``).
+        what: what it belongs to (e.g. ``"the trajectory store in '/data/store'"``).
+        remedy: what to do (e.g. ``"delete that directory and rerun its collector"``).
+    """
+    return ValueError(f"{str(file)!r} {problem}: {what} is damaged; {remedy}.")
+
+
+def check_format_version(file: str | os.PathLike, found: object, expected: int) -> None:
+    """Refuse a file whose format version is not ``expected`` (a ``ValueError`` naming it)."""
+    if isinstance(found, bool) or found != expected:
+        raise ValueError(
+            f"{str(file)!r} has format_version {found!r}; this torchrl_opc reads version "
+            f"{expected}: use the torchrl_opc that wrote it."
+        )
+
+
+def pack_checked(format: str, version: int, value: Any) -> dict[str, Any]:
+    """A record of ``value`` for ``torch.save``: its ``torch.save`` bytes, size and SHA-256.
+
+    Read it back with :func:`unpack_checked`.
+
+    Args:
+        format: the record's format name.
+        version: its format version.
+        value: tensors and plain values.
+    """
+    buffer = io.BytesIO()
+    torch.save(value, buffer)
+    data = buffer.getvalue()
+    return {
+        "format": format,
+        "format_version": version,
+        "size": len(data),
+        "sha256": sha256_bytes(data),
+        "payload": torch.frombuffer(bytearray(data), dtype=torch.uint8),
+    }
+
+
+def unpack_checked(
+    path: str | os.PathLike, record: Any, format: str, version: int, what: str, remedy: str
+) -> Any:
+    """The value of a :func:`pack_checked` record read from ``path``, checked.
+
+    Args:
+        path: the file the record was read from (named in errors).
+        record: what :func:`safe_torch_load` read from it.
+        format: the expected format name.
+        version: the expected format version.
+        what: what the file is (e.g. ``"a PGPETrainer checkpoint"``).
+        remedy: what to do if it is damaged.
+
+    Raises:
+        ValueError: naming ``path``, if the record is not of ``format``, of
+            another version, or its payload's size or SHA-256 differ from the
+            recorded ones (or it cannot be read as tensors and plain values).
+    """
+    if not isinstance(record, dict) or record.get("format") != format:
+        raise ValueError(f"{str(path)!r} is not {what} (no {format!r} record).")
+    check_format_version(path, record.get("format_version"), version)
+    payload = record.get("payload")
+    if not isinstance(payload, torch.Tensor) or payload.dtype != torch.uint8 or payload.ndim != 1:
+        raise damaged_error(path, "holds no payload", what, remedy)
+    data = payload.numpy().tobytes()
+    if len(data) != record.get("size"):
+        raise damaged_error(
+            path, f"holds a {len(data)}-byte payload, expected {record.get('size')}", what, remedy
+        )
+    if sha256_bytes(data) != record.get("sha256"):
+        raise damaged_error(path, "holds a payload that does not match its SHA-256", what, remedy)
+    return safe_torch_load(data, f"payload of {what}", name=str(path))
 
 
 def safe_torch_load(source: str | os.PathLike | bytes, what: str, name: str | None = None) -> Any:
@@ -211,7 +326,7 @@ class DirectoryLock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as error:
             os.close(fd)
-            if error.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            if error.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
                 raise RuntimeError(
                     f"{str(self.directory)!r} is locked by another writer ({self.purpose} "
                     f"there; lock file {str(self.path)!r}): wait for it to finish, or use "

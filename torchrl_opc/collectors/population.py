@@ -273,14 +273,24 @@ class PolicyPopulationCollector(BaseCollector):
         """Collect and store every chunk not yet committed, yielding each.
 
         Holds the store's writer lock throughout (released when the iteration
-        ends or is abandoned).
+        ends or is abandoned). A complete store is only read: nothing is
+        written, not even the lock file (it may sit on a read-only mount).
+        What the store's readers get (:attr:`TrajectoryStore.buffer`,
+        :meth:`TrajectoryStore.trajectories`) is mapped copy-on-write: editing
+        it never changes the files.
 
         Raises:
             RuntimeError: if another collector is writing the same :attr:`storage_dir`.
         """
+        if self.store.complete:
+            return
         with self.store.writer_lock():
             self._store = None  # reread under the lock: another writer may have committed
-            yield from self._collect_missing(self.store)
+            store = self.store
+            try:
+                yield from self._collect_missing(store)
+            finally:
+                store.close_writer()
 
     def _collect_missing(self, store: TrajectoryStore) -> Iterator[TensorDictBase]:
         todo = [c for c in range(self.num_chunks) if c not in store.meta["completed_chunks"]]
@@ -308,7 +318,11 @@ class PolicyPopulationCollector(BaseCollector):
         return min(self.policies_per_chunk, len(self.population) - first)
 
     def collect(self) -> TrajectoryStore:
-        """Run the collection to the end (resuming if interrupted) and return the store."""
+        """Run the collection to the end (resuming if interrupted) and return the store.
+
+        The store's views are copy-on-write: editing them (or extending its
+        buffer) changes memory only, never the files.
+        """
         for _ in self:  # each chunk is written to the store as soon as it is collected
             continue
         return self.store

@@ -3,31 +3,44 @@
 Layout of a saved dataset::
 
     curated/
-        meta.json     format, name, sizes, and the size and SHA-256 of tensors.pt
-        tensors.pt    ``torch.save`` of the three tensors (read with ``weights_only=True``)
+        meta.json     the format and its version (the same for every dataset)
+        tensors.pt    the dataset: a record of the ``torch.save`` bytes of the
+                      three tensors, name and sizes, with their size and SHA-256
+                      (read with ``weights_only=True``)
 
-Loading reads JSON and tensors only, checks the recorded size and checksum,
-and never writes. Saving never deletes what it did not write: it replaces an
-existing dataset directory (one with this format's ``meta.json`` and nothing
-else) and refuses any other existing path.
+Saving replaces ``tensors.pt`` atomically (``os.replace`` of a fully written
+temporary file): that one rename is the commit, so an interrupted save leaves
+the previous dataset (or, for a new one, no dataset) and never a directory
+without one, and two concurrent saves leave one of them whole. Nothing is
+ever deleted. Loading reads JSON and tensors only, checks the recorded size
+and checksum, and never writes. Saving refuses any existing path other than
+an empty directory or a dataset alone (leftover temporary files of an
+interrupted save aside); a symbolic link is followed and its target held to
+the same rule.
+
+Datasets of format version 2 (``meta.json`` holding the checksum of a plain
+``tensors.pt``) are still read.
 """
 
 from __future__ import annotations
 
-import io
 import os
-import tempfile
-import uuid
+import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from torchrl_opc._io import (
+    check_format_version,
+    damaged_error,
+    pack_checked,
     read_json,
     safe_torch_load,
     sha256_bytes,
-    write_bytes_atomic,
+    torch_save_atomic,
+    unpack_checked,
     write_json_atomic,
 )
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
@@ -37,8 +50,12 @@ __all__ = ["CuratedDataset"]
 META_FILE = "meta.json"
 TENSORS_FILE = "tensors.pt"
 FORMAT = "torchrl_opc.CuratedDataset"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+_READ_VERSIONS = (2, 3)
 _OWN_FILES = (META_FILE, TENSORS_FILE)
+_TMP_FILE = re.compile(r"\.(meta\.json|tensors\.pt)\.[^/]+\.tmp")  # of an atomic write
+_META = {"format": FORMAT, "format_version": FORMAT_VERSION}
+_REMEDY = "delete it and curate again"
 
 
 def _check_ids(ids: object, num_policies: int) -> torch.Tensor:
@@ -64,16 +81,6 @@ def _check_ids(ids: object, num_policies: int) -> torch.Tensor:
     if (counts > 1).any():
         raise ValueError(f"ids must be distinct, got duplicates {values[counts > 1][:8].tolist()}.")
     return tensor
-
-
-def _remove_own_files(directory: Path) -> None:
-    """Delete the files a dataset save writes in ``directory``, then it if empty."""
-    for name in _OWN_FILES:
-        (directory / name).unlink(missing_ok=True)
-    try:
-        directory.rmdir()
-    except OSError:  # not empty: something else is in it, leave it
-        pass
 
 
 @dataclass
@@ -139,7 +146,10 @@ class CuratedDataset:
 
     @staticmethod
     def _check_replaceable(path: Path) -> None:
-        """Refuse to replace ``path`` unless it is an empty directory or a dataset alone."""
+        """Refuse to replace ``path`` unless it is an empty directory or a dataset alone.
+
+        Leftover temporary files of an interrupted save count as the dataset's own.
+        """
         if not path.is_dir():
             raise ValueError(
                 f"{str(path)!r} exists and is not a directory; refusing to replace it with a "
@@ -160,7 +170,9 @@ class CuratedDataset:
                 f"(no {FORMAT!r} {META_FILE}); refusing to replace it and its contents: "
                 "choose another path, or move them away yourself."
             )
-        foreign = [name for name in contents if name not in _OWN_FILES]
+        foreign = [
+            name for name in contents if name not in _OWN_FILES and not _TMP_FILE.fullmatch(name)
+        ]
         if foreign:
             raise ValueError(
                 f"the curated dataset in {str(path)!r} also holds files it did not write "
@@ -171,53 +183,52 @@ class CuratedDataset:
     def save(self, path: str | os.PathLike) -> None:
         """Write the dataset to directory ``path``, atomically (a complete one or none).
 
-        The dataset is written to a new directory beside ``path``, then renamed
-        onto it. An existing ``path`` is replaced only if it is an empty
-        directory or a dataset saved by :meth:`save` holding nothing else.
+        ``tensors.pt`` (the whole dataset, with its checksum) is replaced by one
+        atomic rename: an interrupted save leaves the previous dataset loadable,
+        and leaves no other directory or file behind (but, if killed outright,
+        a hidden temporary file, which the next save tolerates). Nothing is
+        deleted. An existing ``path`` is written to only if it is an empty
+        directory or a dataset saved by :meth:`save` holding nothing else; a
+        symbolic link is resolved first, and its target held to that rule.
 
         Raises:
-            ValueError: if ``path`` exists and is anything else (nothing is deleted).
+            ValueError: if ``path`` (or the target of the link) exists and is
+                anything else (nothing is written).
         """
         path = Path(path)
-        if path.exists() or path.is_symlink():
+        if path.is_symlink():
+            target = path.resolve()
+            if not target.exists():
+                raise ValueError(
+                    f"{str(path)!r} is a symbolic link to {str(target)!r}, which does not "
+                    "exist; refusing to save a curated dataset through it: choose another path."
+                )
+            path = target
+        old_meta = None
+        if path.exists():
             self._check_replaceable(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        buffer = io.BytesIO()
-        torch.save(
-            {
-                "params": self.params.detach().cpu().contiguous(),
-                "policy_id": self.policy_ids.detach().cpu().to(torch.long).contiguous(),
-                "all_scores": self.all_scores.detach().cpu().contiguous(),
-            },
-            buffer,
-        )
-        payload = buffer.getvalue()
-        meta = {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
+            if (path / META_FILE).is_file():
+                old_meta = read_json(path / META_FILE, "curated dataset's metadata")
+        path.mkdir(parents=True, exist_ok=True)
+        record = pack_checked(FORMAT, FORMAT_VERSION, self._tensors())
+        if old_meta is None or old_meta.get("format_version") == FORMAT_VERSION:
+            if old_meta != _META:  # a new dataset: mark the directory as one first
+                write_json_atomic(path / META_FILE, _META)
+            torch_save_atomic(path / TENSORS_FILE, record)  # the commit
+        else:  # an older dataset: its meta.json must keep describing its tensors.pt
+            torch_save_atomic(path / TENSORS_FILE, record)  # the commit (read by content)
+            write_json_atomic(path / META_FILE, _META)
+
+    def _tensors(self) -> dict[str, Any]:
+        """What ``tensors.pt`` records: the tensors, the name and the sizes."""
+        return {
             "name": self.name,
             "size": len(self.policy_ids),
             "num_policies": len(self.all_scores),
-            "files": {TENSORS_FILE: {"size": len(payload), "sha256": sha256_bytes(payload)}},
+            "params": self.params.detach().cpu().contiguous(),
+            "policy_id": self.policy_ids.detach().cpu().to(torch.long).contiguous(),
+            "all_scores": self.all_scores.detach().cpu().contiguous(),
         }
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-        try:
-            write_bytes_atomic(tmp / TENSORS_FILE, payload)
-            write_json_atomic(tmp / META_FILE, meta)
-            if path.exists():
-                backup = path.parent / f".{path.name}.replaced-{uuid.uuid4().hex}"
-                os.rename(path, backup)
-                try:
-                    os.rename(tmp, path)
-                except BaseException:
-                    os.rename(backup, path)
-                    raise
-                _remove_own_files(backup)
-            else:
-                os.rename(tmp, path)
-        except BaseException:
-            _remove_own_files(tmp)
-            raise
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> CuratedDataset:
@@ -232,12 +243,10 @@ class CuratedDataset:
         if not meta_file.is_file():
             raise ValueError(f"{str(path)!r} is not a curated dataset: it has no {META_FILE}.")
         meta = read_json(meta_file, "curated dataset's metadata")
+        what = f"the curated dataset in {str(path)!r}"
 
-        def damaged(problem: str) -> ValueError:
-            return ValueError(
-                f"{problem}: the curated dataset in {str(path)!r} is damaged; delete it and "
-                "curate again."
-            )
+        def damaged(file: Path, problem: str) -> ValueError:
+            return damaged_error(file, problem, what, _REMEDY)
 
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             if isinstance(meta, dict) and "format" not in meta and "name" in meta:
@@ -249,40 +258,73 @@ class CuratedDataset:
             raise ValueError(
                 f"{str(path)!r} is not a curated dataset: {META_FILE} has no format {FORMAT!r}."
             )
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{str(meta_file)!r} has format_version {meta.get('format_version')!r}; this "
-                f"torchrl_opc reads version {FORMAT_VERSION}: use the torchrl_opc that wrote it."
-            )
-        files = meta.get("files")
-        record = files.get(TENSORS_FILE) if isinstance(files, dict) else None
-        if not isinstance(record, dict) or not isinstance(meta.get("name"), str):
-            raise damaged(f"{str(meta_file)!r} is malformed")
+        version = meta.get("format_version")
+        if version not in _READ_VERSIONS or isinstance(version, bool):
+            check_format_version(meta_file, version, FORMAT_VERSION)
         tensors_file = path / TENSORS_FILE
         if not tensors_file.is_file():
-            raise damaged(f"{str(tensors_file)!r} is missing")
+            raise damaged(tensors_file, "is missing")
         payload = tensors_file.read_bytes()
-        if len(payload) != record.get("size"):
-            raise damaged(
-                f"{str(tensors_file)!r} has {len(payload)} bytes, expected {record.get('size')} "
-                "(truncated or overwritten)"
+        record = None
+        if version == 2:  # meta.json records the size and checksum of a plain tensors.pt
+            files = meta.get("files")
+            record = files.get(TENSORS_FILE) if isinstance(files, dict) else None
+            if not isinstance(record, dict) or not isinstance(meta.get("name"), str):
+                raise damaged(meta_file, "is malformed")
+        if record is not None and (len(payload), sha256_bytes(payload)) == (
+            record.get("size"),
+            record.get("sha256"),
+        ):
+            tensors = safe_torch_load(payload, "curated dataset's tensors", name=str(tensors_file))
+            if isinstance(tensors, dict):
+                tensors = {
+                    **tensors,
+                    "name": meta["name"],
+                    "size": meta.get("size"),
+                    "num_policies": meta.get("num_policies"),
+                }
+        else:  # a dataset saved by this version (also under an older meta.json, mid-save)
+            outer = safe_torch_load(payload, "curated dataset's tensors", name=str(tensors_file))
+            if record is not None and not (isinstance(outer, dict) and "payload" in outer):
+                if len(payload) != record.get("size"):
+                    raise damaged(
+                        tensors_file,
+                        f"has {len(payload)} bytes, expected {record.get('size')} "
+                        "(truncated or overwritten)",
+                    )
+                raise damaged(tensors_file, f"does not match its SHA-256 in {META_FILE}")
+            tensors = unpack_checked(
+                tensors_file, outer, FORMAT, FORMAT_VERSION, "a curated dataset", _REMEDY
             )
-        if sha256_bytes(payload) != record.get("sha256"):
-            raise damaged(f"{str(tensors_file)!r} does not match its SHA-256 in {META_FILE}")
-        tensors = safe_torch_load(payload, "curated dataset's tensors", name=str(tensors_file))
+        return cls._from_tensors(tensors_file, tensors, damaged)
+
+    @classmethod
+    def _from_tensors(cls, tensors_file: Path, tensors: Any, damaged) -> CuratedDataset:
+        """The dataset ``tensors_file`` holds, checked (shapes, sizes, ids, finite values)."""
         if not isinstance(tensors, dict) or not all(
             isinstance(tensors.get(key), torch.Tensor)
             for key in ("params", "policy_id", "all_scores")
         ):
-            raise damaged(f"{str(tensors_file)!r} does not hold params, policy_id and all_scores")
+            raise damaged(tensors_file, "does not hold params, policy_id and all_scores")
+        if not isinstance(tensors.get("name"), str):
+            raise damaged(tensors_file, "holds no dataset name")
         params, all_scores = tensors["params"], tensors["all_scores"]
+        if all_scores.ndim != 1 or tensors.get("num_policies") != len(all_scores):
+            raise damaged(
+                tensors_file,
+                f"holds all_scores of shape {list(all_scores.shape)}, expected one score per "
+                f"policy of the population ({tensors.get('num_policies')!r} policies)",
+            )
         try:
             ids = _check_ids(tensors["policy_id"], len(all_scores))
         except ValueError as error:
-            raise damaged(f"{str(tensors_file)!r}: {error}") from None
-        if params.ndim != 2 or len(params) != len(ids) or len(ids) != meta.get("size"):
+            raise damaged(tensors_file, f"holds bad policy ids ({error})") from None
+        if params.ndim != 2 or len(params) != len(ids) or len(ids) != tensors.get("size"):
             raise damaged(
-                f"{str(tensors_file)!r} holds params {list(params.shape)} for {len(ids)} ids "
-                f"({META_FILE} says {meta.get('size')})"
+                tensors_file,
+                f"holds params {list(params.shape)} for {len(ids)} ids (a dataset of "
+                f"{tensors.get('size')!r} policies)",
             )
-        return cls(params, ids, all_scores, meta["name"])
+        if not params.is_floating_point() or not torch.isfinite(params).all():
+            raise damaged(tensors_file, "holds NaN, infinite or non-float params")
+        return cls(params, ids, all_scores, tensors["name"])

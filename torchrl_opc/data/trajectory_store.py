@@ -18,12 +18,14 @@ Layout of the directory::
 Nothing in the directory is ever unpickled: the store reopens its files from
 the JSON layout. Opening checks every file's size; :meth:`TrajectoryStore.verify`
 (or ``load(..., verify=True)``) also checks every complete chunk's checksums.
-Loading never writes: the files are mapped copy-on-write.
+Loading never writes, and neither does reading a store being written: readers
+(:attr:`TrajectoryStore.buffer`, :meth:`TrajectoryStore.trajectories`) see the
+files mapped copy-on-write, so an in-place edit of what they return changes
+memory only; only the writer's own internal mapping writes the files.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import re
@@ -35,7 +37,16 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 
-from torchrl_opc._io import DirectoryLock, read_json, sha256_bytes, write_json_atomic
+from torchrl_opc._checks import check_positive_int
+from torchrl_opc._io import (
+    DirectoryLock,
+    check_format_version,
+    damaged_error,
+    read_json,
+    sha256_bytes,
+    sha256_file,
+    write_json_atomic,
+)
 from torchrl_opc.envs import task_reward
 
 __all__ = ["TrajectoryStore"]
@@ -59,7 +70,17 @@ _DTYPES = {
 }
 _DTYPE_NAMES = {dtype: name for name, dtype in _DTYPES.items()}
 _KEY_PART = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_\-]*")
-_HASH_BLOCK = 1 << 22
+_REMEDY = "delete that directory and rerun its collector"
+
+
+def _is_int(value: object, minimum: int = 0) -> bool:
+    """Whether ``value`` is an ``int >= minimum`` (bools are not)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= minimum
+
+
+def _damaged(file: Path, store: Path, problem: str) -> ValueError:
+    """The error of a damaged file ``file`` of the store in ``store``."""
+    return damaged_error(file, problem, f"the trajectory store in {str(store)!r}", _REMEDY)
 
 
 def _file_of(key: list[str]) -> str:
@@ -123,17 +144,20 @@ class TrajectoryStore:
         self, path: str | os.PathLike, meta: dict[str, Any], batch_size: int | None = None
     ):
         self.path = Path(path)
-        meta.setdefault("format", FORMAT)
-        meta.setdefault("format_version", FORMAT_VERSION)
-        meta.setdefault("completed_chunks", [])
-        meta.setdefault("chunks", {})
-        meta.setdefault("storage", None)
+        meta = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "completed_chunks": [],
+            "chunks": {},
+            "storage": None,
+            **meta,
+        }  # a copy: the caller's dict is left as it was
         self.meta = meta
         self.batch_size = batch_size
         self.capacity = meta["num_policies"] * meta["trajectories_per_policy"]
-        self._arrays: dict[str, np.memmap] = {}
+        self._arrays: dict[str, np.memmap] = {}  # the writer's own (shared) mappings
         self._writable = False
-        self._data: TensorDict | None = None
+        self._data: TensorDict | None = None  # the readers' copy-on-write mappings
         self.buffer = TensorDictReplayBuffer(
             storage=TensorStorage(None, max_size=self.capacity), batch_size=batch_size
         )
@@ -179,11 +203,7 @@ class TrajectoryStore:
         """Refuse a ``meta.json`` that is not a well-formed store description."""
 
         def damaged(problem: str) -> ValueError:
-            return ValueError(
-                f"{str(meta_file)!r} {problem}: the trajectory store in "
-                f"{str(meta_file.parent)!r} is damaged; delete that directory and rerun "
-                "its collector."
-            )
+            return _damaged(meta_file, meta_file.parent, problem)
 
         if not isinstance(meta, dict):
             raise damaged(f"holds a {type(meta).__name__}, expected a JSON object")
@@ -199,15 +219,18 @@ class TrajectoryStore:
                 f"{str(meta_file.parent)!r} is not a trajectory store: {META_FILE} has "
                 f"format {meta.get('format')!r}, expected {FORMAT!r}."
             )
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{str(meta_file)!r} has format_version {meta.get('format_version')!r}; this "
-                f"torchrl_opc reads version {FORMAT_VERSION}: use the torchrl_opc that wrote it."
+        check_format_version(meta_file, meta.get("format_version"), FORMAT_VERSION)
+        for name in ("num_policies", "trajectories_per_policy", "policies_per_chunk", "num_chunks"):
+            try:
+                check_positive_int(name, meta.get(name))
+            except ValueError as error:
+                raise damaged(f"is malformed ({error})") from None
+        if meta["num_chunks"] != math.ceil(meta["num_policies"] / meta["policies_per_chunk"]):
+            raise damaged(
+                f"has num_chunks={meta['num_chunks']}, but {meta['num_policies']} policies in "
+                f"chunks of {meta['policies_per_chunk']} make "
+                f"{math.ceil(meta['num_policies'] / meta['policies_per_chunk'])}"
             )
-        for name in ("num_policies", "trajectories_per_policy", "num_chunks"):
-            value = meta.get(name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise damaged(f"has {name}={value!r}, expected a positive int")
         capacity = meta["num_policies"] * meta["trajectories_per_policy"]
         completed = meta.get("completed_chunks")
         if (
@@ -232,10 +255,12 @@ class TrajectoryStore:
             not isinstance(storage, dict)
             or storage.get("capacity") != capacity
             or not isinstance(storage.get("batch_shape"), list)
+            or not all(_is_int(n) for n in storage["batch_shape"])
             or not isinstance(storage.get("keys"), list)
             or not storage["keys"]
         ):
             raise damaged(f"has a malformed storage layout {storage!r}")
+        batch_shape = storage["batch_shape"]
         files = set()
         for entry in storage["keys"]:
             if (
@@ -247,23 +272,36 @@ class TrajectoryStore:
                 )
                 or entry.get("dtype") not in _DTYPES
                 or not isinstance(entry.get("shape"), list)
-                or any(
-                    isinstance(n, bool) or not isinstance(n, int) or n < 0 for n in entry["shape"]
-                )
+                or not all(_is_int(n) for n in entry["shape"])
             ):
                 raise damaged(f"has a malformed storage entry {entry!r}")
+            if entry["shape"][: len(batch_shape)] != batch_shape:
+                raise damaged(
+                    f"has a storage entry {entry['key']} of shape {entry['shape']}, which does "
+                    f"not start with the batch shape {batch_shape}"
+                )
             files.add(_file_of(entry["key"]))
         for chunk in completed:
             record = chunks.get(str(chunk))
+            start, stop = TrajectoryStore._chunk_items(meta, chunk)
             if (
                 not isinstance(record, dict)
-                or not isinstance(record.get("start"), int)
-                or not isinstance(record.get("stop"), int)
-                or not 0 <= record["start"] < record["stop"] <= capacity
+                or not _is_int(record.get("start"))
+                or not _is_int(record.get("stop"))
+                or (record["start"], record["stop"]) != (start, stop)
                 or not isinstance(record.get("sha256"), dict)
                 or set(record["sha256"]) != files
             ):
-                raise damaged(f"has no valid record of complete chunk {chunk}")
+                raise damaged(
+                    f"has no valid record of complete chunk {chunk} (items [{start}, {stop}))"
+                )
+
+    @staticmethod
+    def _chunk_items(meta: dict[str, Any], chunk: int) -> tuple[int, int]:
+        """The items ``[start, stop)`` of chunk ``chunk`` of the collection ``meta`` describes."""
+        per_chunk = meta["policies_per_chunk"] * meta["trajectories_per_policy"]
+        capacity = meta["num_policies"] * meta["trajectories_per_policy"]
+        return chunk * per_chunk, min((chunk + 1) * per_chunk, capacity)
 
     def _entries(self) -> list[tuple[list[str], Path, torch.dtype, tuple[int, ...]]]:
         """``(key, file, dtype, full shape)`` of every stored key."""
@@ -287,32 +325,45 @@ class TrajectoryStore:
         for _, file, dtype, shape in self._entries():
             expected = self._nbytes(dtype, shape)
             if not file.is_file():
-                raise ValueError(
-                    f"{str(file)!r} is missing: the trajectory store in {str(self.path)!r} is "
-                    "damaged; delete that directory and rerun its collector."
-                )
+                raise _damaged(file, self.path, "is missing")
             size = file.stat().st_size
             if size != expected:
-                raise ValueError(
-                    f"{str(file)!r} has {size} bytes, expected {expected} (shape {list(shape)}, "
-                    f"{dtype}): the trajectory store in {str(self.path)!r} is damaged "
-                    "(truncated or overwritten); delete that directory and rerun its collector."
+                raise _damaged(
+                    file,
+                    self.path,
+                    f"has {size} bytes, expected {expected} (shape {list(shape)}, {dtype}; "
+                    "truncated or overwritten)",
                 )
 
     def _open(self, *, writable: bool) -> None:
-        """Map the storage files (copy-on-write for reading, shared for writing)."""
+        """Map the storage files: the writer's shared mappings, or the readers' views.
+
+        ``writable=True`` maps the files shared (``r+``) for :meth:`write_chunk`
+        only; nothing a reader gets sees these mappings. ``writable=False``
+        (re)maps them copy-on-write for :attr:`buffer` and :meth:`trajectories`:
+        an in-place edit of a view changes memory, never the files.
+        """
         arrays, tensors = {}, {}
         for key, file, dtype, shape in self._entries():
             np_dtype = torch.empty((), dtype=dtype).numpy().dtype
             array = np.memmap(file, dtype=np_dtype, mode="r+" if writable else "c", shape=shape)
             arrays[_file_of(key)] = array
             tensors[tuple(key)] = torch.from_numpy(array)
+        if writable:
+            self._arrays, self._writable = arrays, True
+            return
         batch = [self.capacity, *self.meta["storage"]["batch_shape"]]
         data = TensorDict(batch_size=batch)
         for key, tensor in tensors.items():
             data.set(key, tensor)
-        self._arrays, self._data, self._writable = arrays, data, writable
+        self._data = data
         self._refresh_buffer()
+
+    def close_writer(self) -> None:
+        """Flush and drop the writer's mappings (:meth:`write_chunk` reopens them if needed)."""
+        for array in self._arrays.values():
+            array.flush()
+        self._arrays, self._writable = {}, False
 
     def _refresh_buffer(self) -> None:
         """Point :attr:`buffer` at the complete items (a prefix of the chunks)."""
@@ -340,20 +391,18 @@ class TrajectoryStore:
         self._check_sizes()
         for key, file, dtype, shape in self._entries():
             row = self._nbytes(dtype, shape[1:])
-            with open(file, "rb") as handle:
-                for chunk in sorted(self.meta["completed_chunks"]):
-                    record = self.meta["chunks"][str(chunk)]
-                    handle.seek(record["start"] * row)
-                    hasher, left = hashlib.sha256(), (record["stop"] - record["start"]) * row
-                    while left and (block := handle.read(min(left, _HASH_BLOCK))):
-                        hasher.update(block)
-                        left -= len(block)
-                    if hasher.hexdigest() != record["sha256"][_file_of(key)]:
-                        raise ValueError(
-                            f"{str(file)!r} does not hold what chunk {chunk} wrote (SHA-256 "
-                            f"mismatch): the trajectory store in {str(self.path)!r} is damaged; "
-                            "delete that directory and rerun its collector."
-                        )
+            for chunk in sorted(self.meta["completed_chunks"]):
+                record = self.meta["chunks"][str(chunk)]
+                length = (record["stop"] - record["start"]) * row
+                if (
+                    sha256_file(file, record["start"] * row, length)
+                    != record["sha256"][_file_of(key)]
+                ):
+                    raise _damaged(
+                        file,
+                        self.path,
+                        f"does not hold what chunk {chunk} wrote (SHA-256 mismatch)",
+                    )
 
     @property
     def complete(self) -> bool:
@@ -378,10 +427,12 @@ class TrajectoryStore:
         rewrites them (stale files of an interrupted first chunk included).
         """
         old = self.meta["storage"]
-        self._arrays, self._data = {}, None
-        self.meta["storage"] = {"capacity": self.capacity, **layout}
-        self.meta["chunks"] = {}
-        self.save_meta()
+        self.close_writer()
+        self._data = None
+        self._refresh_buffer()
+        self.save_meta(
+            {**self.meta, "storage": {"capacity": self.capacity, **layout}, "chunks": {}}
+        )
         if old is not None:
             kept = {_file_of(entry["key"]) for entry in layout["keys"]}
             for entry in old.get("keys", []):
@@ -399,17 +450,35 @@ class TrajectoryStore:
 
         Items are written by index, so rewriting a chunk after an interruption
         replaces it: no duplicate, no gap. The data is flushed to disk before
-        ``meta.json`` records the chunk with the SHA-256 of its bytes.
+        ``meta.json`` records the chunk with the SHA-256 of its bytes. Readers
+        then get fresh copy-on-write views of the files.
+
+        Args:
+            chunk: the chunk, an int in ``[0, num_chunks)``.
+            start: its first item (``chunk * policies_per_chunk * trajectories_per_policy``).
+            trajectories: the chunk's items, exactly the chunk's item range.
 
         Raises:
-            ValueError: if the items fall outside the store, or their keys,
-                shapes or dtypes differ from the chunks already stored.
+            ValueError: if ``chunk`` is not a chunk of the collection, the items
+                are not exactly its items, or their keys, shapes or dtypes differ
+                from the chunks already stored.
         """
-        stop = start + trajectories.shape[0]
-        if not 0 <= start < stop <= self.capacity:
+        if not _is_int(chunk) or chunk >= self.meta["num_chunks"]:
             raise ValueError(
-                f"items [{start}, {stop}) of chunk {chunk} fall outside the store's "
-                f"{self.capacity} items."
+                f"chunk must be an int in [0, {self.meta['num_chunks']}) (the collection's "
+                f"chunks), got {chunk!r}."
+            )
+        expected = self._chunk_items(self.meta, chunk)
+        if not _is_int(start) or not isinstance(trajectories, TensorDictBase):
+            raise ValueError(
+                f"write_chunk takes an int start and a TensorDict of trajectories, got "
+                f"start={start!r} and {type(trajectories).__name__}."
+            )
+        stop = start + (trajectories.shape[0] if trajectories.batch_dims else 0)
+        if (start, stop) != expected:
+            raise ValueError(
+                f"chunk {chunk} holds items [{expected[0]}, {expected[1]}) of the store in "
+                f"{str(self.path)!r}, got items [{start}, {stop})."
             )
         layout = _layout_of(trajectories)
         if not self.meta["completed_chunks"]:
@@ -429,15 +498,26 @@ class TrajectoryStore:
             array[start:stop] = trajectories.get(tuple(key)).detach().cpu().numpy()
             array.flush()
             digests[_file_of(key)] = sha256_bytes(memoryview(array[start:stop]).cast("B"))
-        self.meta["chunks"][str(chunk)] = {"start": start, "stop": stop, "sha256": digests}
-        self.meta["completed_chunks"] = sorted({*self.meta["completed_chunks"], chunk})
-        self.save_meta()
-        self._refresh_buffer()
+        record = {"start": start, "stop": stop, "sha256": digests}
+        self.save_meta(
+            {
+                **self.meta,
+                "chunks": {**self.meta["chunks"], str(chunk): record},
+                "completed_chunks": sorted({*self.meta["completed_chunks"], chunk}),
+            }
+        )
+        self._open(writable=False)  # fresh copy-on-write views for the readers
 
-    def save_meta(self) -> None:
-        """Write :attr:`meta` atomically."""
+    def save_meta(self, meta: dict[str, Any] | None = None) -> None:
+        """Write ``meta`` (default: :attr:`meta`) atomically, then make it :attr:`meta`.
+
+        :attr:`meta` changes only once the file holds the new content: an
+        error (or a kill) while writing leaves both as they were.
+        """
+        meta = self.meta if meta is None else meta
         self.path.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(self.path / META_FILE, self.meta)
+        write_json_atomic(self.path / META_FILE, meta)
+        self.meta = meta
 
     # ------------------------------------------------------------------ views
 

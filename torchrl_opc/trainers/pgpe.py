@@ -13,8 +13,9 @@
 
 from __future__ import annotations
 
-import io
 import os
+import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +29,13 @@ from torchrl.trainers import Trainer, TrainerHookBase
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
 from torchrl_opc._checks import MAX_SEED, check_positive_int, check_seed, find_non_finite
-from torchrl_opc._io import safe_torch_load, sha256_bytes, torch_save_atomic
+from torchrl_opc._io import (
+    damaged_error,
+    pack_checked,
+    safe_torch_load,
+    torch_save_atomic,
+    unpack_checked,
+)
 from torchrl_opc.collectors import GenerationCollector, rollout_population
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
 from torchrl_opc.optim.pgpe import PGPE
@@ -45,6 +52,16 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "torchrl_opc.PGPETrainer"
 CHECKPOINT_VERSION = 1
+_WHAT = "a PGPETrainer checkpoint"
+_REMEDY = "delete it to restart the run (or restore it from a backup)"
+_ZIP_MAGIC = b"PK\x03\x04"  # torch.save's zip archive
+_MAX_RECORD_PICKLE = 1 << 16  # the record's pickle (its payload is stored beside it)
+_COUNTERS = ("collected_frames", "_last_log", "_last_save", "_optim_count")
+
+
+def _is_count(value: object) -> bool:
+    """Whether ``value`` is an ``int >= 0`` (bools are not)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 def episode_returns(
@@ -207,6 +224,12 @@ class PGPEPopulationHook(TrainerHookBase):
     def load_state_dict(self, state_dict: dict) -> None:
         """Nothing to restore (see :meth:`state_dict`)."""
 
+    @staticmethod
+    def check_state_dict(state_dict: object) -> None:
+        """Refuse anything but the (empty) dict :meth:`state_dict` returns."""
+        if not isinstance(state_dict, Mapping):
+            raise ValueError(f"a PGPEPopulationHook state must be a dict, got {state_dict!r}.")
+
     def register(self, trainer: Trainer, name: str = "pgpe_population") -> None:
         """Run at ``setup`` and ``post_steps`` of ``trainer``."""
         trainer.register_op("setup", self)
@@ -234,7 +257,16 @@ class EpisodeStepsLog(TrainerHookBase):
 
     def load_state_dict(self, state_dict: dict) -> None:
         """Restore the step count."""
+        self.check_state_dict(state_dict)
         self.env_steps = int(state_dict["env_steps"])
+
+    @staticmethod
+    def check_state_dict(state_dict: object) -> None:
+        """Refuse a state that is not ``{"env_steps": int >= 0}``."""
+        if not isinstance(state_dict, Mapping) or not _is_count(state_dict.get("env_steps")):
+            raise ValueError(
+                f"an EpisodeStepsLog state must be {{'env_steps': int >= 0}}, got {state_dict!r}."
+            )
 
     def register(self, trainer: Trainer, name: str = "episode_steps_log") -> None:
         """Run at ``pre_steps_log`` of ``trainer``."""
@@ -324,9 +356,10 @@ class PGPETrainer(Trainer):
                 f"seed + generations must be <= 2**63 - 1 (generation g is seeded seed + g), "
                 f"got seed={seed} and generations={generations}."
             )
+        checked = None
         if save_trainer_file is not None:
             save_trainer_file = Path(save_trainer_file)
-            self._check_checkpoint_target(save_trainer_file)
+            checked = self._check_checkpoint_target(save_trainer_file)
         loss = PGPELoss(pgpe, episodes_per_solution=episodes_per_solution)
         slots = pgpe.popsize * episodes_per_solution
         if env.batch_size.numel() != slots:
@@ -356,11 +389,12 @@ class PGPETrainer(Trainer):
         PGPEPopulationHook(pgpe, actor, collector, seed).register(self)
         self.episode_steps = EpisodeStepsLog()
         self.episode_steps.register(self)
-        self._written: tuple[int, int, int] | None = None  # (inode, size, mtime) we wrote
+        # (inode, size, mtime) of the checkpoint file we checked or wrote last
+        self._written: tuple[int, int, int] | None = checked
 
     @staticmethod
     def _read_checkpoint(path: Path) -> dict:
-        """The trainer state in checkpoint file ``path``, checked (size, SHA-256, finite)."""
+        """The trainer state in checkpoint file ``path``, checked (size and SHA-256)."""
         if path.is_dir():
             raise ValueError(
                 f"{str(path)!r} is a directory, not a PGPETrainer checkpoint file (a "
@@ -370,104 +404,164 @@ class PGPETrainer(Trainer):
         if not path.is_file():
             raise ValueError(f"{str(path)!r} does not exist: there is no checkpoint to resume.")
         record = safe_torch_load(path, "PGPETrainer checkpoint")
-
-        def damaged(problem: str) -> ValueError:
-            return ValueError(
-                f"{str(path)!r} {problem}: the checkpoint is damaged; delete it to restart "
-                "the run (or restore it from a backup)."
-            )
-
-        if not isinstance(record, dict) or record.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(
-                f"{str(path)!r} is not a PGPETrainer checkpoint (no {CHECKPOINT_FORMAT!r} record)."
-            )
-        if record.get("format_version") != CHECKPOINT_VERSION:
-            raise ValueError(
-                f"{str(path)!r} has format_version {record.get('format_version')!r}; this "
-                f"torchrl_opc reads version {CHECKPOINT_VERSION}."
-            )
-        payload = record.get("payload")
-        if not isinstance(payload, torch.Tensor) or payload.dtype != torch.uint8:
-            raise damaged("holds no state payload")
-        data = payload.numpy().tobytes()
-        if len(data) != record.get("size"):
-            raise damaged(f"holds a {len(data)}-byte state, expected {record.get('size')}")
-        if sha256_bytes(data) != record.get("sha256"):
-            raise damaged("holds a state that does not match its SHA-256")
-        state = safe_torch_load(data, "PGPETrainer state", name=str(path))
+        state = unpack_checked(path, record, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, _WHAT, _REMEDY)
         if not isinstance(state, dict):
-            raise damaged(f"holds a {type(state).__name__}, expected a state dict")
-        found = find_non_finite(state)
-        if found is not None:
-            raise damaged(f"holds NaN or infinite values at {found}")
+            raise damaged_error(
+                path, f"holds a {type(state).__name__}, expected a state dict", _WHAT, _REMEDY
+            )
         return state
 
-    @classmethod
-    def _check_checkpoint_target(cls, path: Path) -> None:
-        """Refuse to overwrite ``path`` unless it is absent or a PGPETrainer checkpoint."""
-        if not (path.exists() or path.is_symlink()):
-            return
+    @staticmethod
+    def _looks_like_checkpoint(path: Path) -> bool:
+        """Whether ``path`` is a ``torch.save`` zip whose record names the checkpoint format.
+
+        Cheap: reads the zip magic bytes and the record's small pickle, not the payload.
+        """
         try:
-            if path.is_symlink() or not path.is_file():
-                raise ValueError(f"{str(path)!r} is not a regular file")
-            record = safe_torch_load(path, "PGPETrainer checkpoint")
-            if not isinstance(record, dict) or record.get("format") != CHECKPOINT_FORMAT:
-                raise ValueError(f"{str(path)!r} has no {CHECKPOINT_FORMAT!r} record")
-        except ValueError as error:
-            raise ValueError(
-                f"save_trainer_file {str(path)!r} exists and is not a PGPETrainer checkpoint "
-                f"({error}); refusing to overwrite it: choose another path."
-            ) from None
+            with open(path, "rb") as file:
+                if file.read(len(_ZIP_MAGIC)) != _ZIP_MAGIC:
+                    return False
+            with zipfile.ZipFile(path) as archive:
+                records = [i for i in archive.infolist() if i.filename.endswith("/data.pkl")]
+                if len(records) != 1 or records[0].file_size > _MAX_RECORD_PICKLE:
+                    return False
+                return CHECKPOINT_FORMAT.encode() in archive.read(records[0])
+        except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError):
+            return False
+
+    @classmethod
+    def _check_checkpoint_target(cls, path: Path) -> tuple[int, int, int] | None:
+        """Refuse to overwrite ``path`` unless it is absent or a PGPETrainer checkpoint.
+
+        Returns:
+            ``(inode, size, mtime)`` of the checkpoint found, or ``None`` if ``path`` is absent.
+        """
+        path = Path(path)
+        if not (path.exists() or path.is_symlink()):
+            return None
+        if path.is_symlink() or not path.is_file():
+            problem = "it is not a regular file"
+        elif not cls._looks_like_checkpoint(path):
+            problem = f"it has no {CHECKPOINT_FORMAT!r} record"
+        else:
+            stat = path.stat()
+            return stat.st_ino, stat.st_size, stat.st_mtime_ns
+        raise ValueError(
+            f"save_trainer_file {str(path)!r} exists and is not a PGPETrainer checkpoint "
+            f"({problem}); refusing to overwrite it: choose another path."
+        )
 
     def _save_trainer(self) -> None:
-        """Write the trainer's ``state_dict`` to :attr:`save_trainer_file`, atomically."""
+        """Write the trainer's ``state_dict`` to :attr:`save_trainer_file`, atomically.
+
+        The file is checked only if it changed since this trainer checked or wrote it.
+        """
         path = Path(self.save_trainer_file)
-        stat = path.stat() if path.is_file() else None
-        if stat is None or self._written != (stat.st_ino, stat.st_size, stat.st_mtime_ns):
+        try:
+            stat = os.lstat(path)
+            found = stat.st_ino, stat.st_size, stat.st_mtime_ns
+        except FileNotFoundError:
+            found = None
+        if found is not None and found != self._written:
             self._check_checkpoint_target(path)
-        buffer = io.BytesIO()
-        torch.save(self.state_dict(), buffer)
-        data = buffer.getvalue()
-        record = {
-            "format": CHECKPOINT_FORMAT,
-            "format_version": CHECKPOINT_VERSION,
-            "size": len(data),
-            "sha256": sha256_bytes(data),
-            "payload": torch.frombuffer(bytearray(data), dtype=torch.uint8),
-        }
+        record = pack_checked(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, self.state_dict())
         path.parent.mkdir(parents=True, exist_ok=True)
         torch_save_atomic(path, record)
         stat = path.stat()
         self._written = (stat.st_ino, stat.st_size, stat.st_mtime_ns)
 
+    def _check_loadable(self, path: Path, state: dict) -> None:
+        """Refuse a state this trainer's ``load_state_dict`` could not load whole.
+
+        Checks every entry it reads (components, counters, hook states, the
+        optimiser's groups) and that everything but the loss module is finite;
+        the loss module (PGPE) checks its own state, finite weights included,
+        before it loads anything, and it is loaded first.
+        """
+        modules = [key for key in self._modules if key != "optimizer"]
+        missing = [
+            key for key in ("loss_module", "collector", "state", *modules) if key not in state
+        ]
+        if missing:
+            raise ValueError(
+                f"{str(path)!r} does not hold a PGPETrainer state (missing {missing}): the "
+                "checkpoint is damaged or of another trainer; nothing was loaded."
+            )
+
+        def refuse(problem: str) -> ValueError:
+            return damaged_error(path, problem, _WHAT, f"{_REMEDY}; nothing was loaded")
+
+        loss_state = state["loss_module"]
+        expected = set(self.loss_module.state_dict())
+        if not isinstance(loss_state, Mapping) or set(loss_state) != expected:
+            found = sorted(loss_state) if isinstance(loss_state, Mapping) else loss_state
+            raise refuse(f"holds loss_module entries {found!r}, expected {sorted(expected)}")
+        collector = state["collector"]
+        if not isinstance(collector, Mapping) or not _is_count(collector.get("generation")):
+            raise refuse(f"holds collector state {collector!r}, expected {{'generation': int}}")
+        counters = state["state"]
+        if (
+            not isinstance(counters, Mapping)
+            or any(key not in counters for key in _COUNTERS)
+            or not all(_is_count(counters[key]) for key in _COUNTERS if key != "_last_log")
+            or not isinstance(counters["_last_log"], Mapping)
+            or not all(_is_count(value) for value in counters["_last_log"].values())
+        ):
+            raise refuse(f"holds trainer counters {counters!r}, expected ints >= 0 {_COUNTERS}")
+        for key in modules:
+            item, item_state = self._modules[key], state[key]
+            try:
+                if hasattr(item, "check_state_dict"):
+                    item.check_state_dict(item_state)
+                elif not isinstance(item_state, Mapping):
+                    raise ValueError(f"expected a dict, got {type(item_state).__name__}")
+            except ValueError as error:
+                raise refuse(f"holds a bad {key!r} state ({error})") from None
+        optimizer, optimizer_state = self._checkpoint_optimizer(), state.get("optimizer")
+        if optimizer is not None and optimizer_state:
+            groups = (
+                optimizer_state.get("param_groups")
+                if isinstance(optimizer_state, Mapping)
+                else None
+            )
+            if (
+                not isinstance(optimizer_state, Mapping)
+                or not isinstance(optimizer_state.get("state"), Mapping)
+                or not isinstance(groups, list)
+                or len(groups) != len(optimizer.param_groups)
+                or any(
+                    not isinstance(saved, Mapping)
+                    or not isinstance(saved.get("params"), list)
+                    or len(saved["params"]) != len(group["params"])
+                    for saved, group in zip(groups, optimizer.param_groups, strict=False)
+                )
+            ):
+                raise refuse("holds an optimizer state that does not fit the PGPE centre's Adam")
+        found = find_non_finite(
+            {key: value for key, value in state.items() if key != "loss_module"}
+        )
+        if found is not None:
+            raise refuse(f"holds NaN or infinite values at {found}")
+
     def load_from_file(self, file: str | os.PathLike) -> PGPETrainer:
         """Resume from a checkpoint written with ``save_trainer_file``.
 
-        Reads tensors and plain values only, checks the checkpoint's size,
-        SHA-256 and finite weights, and loads nothing unless all hold.
+        Reads tensors and plain values only, checks the checkpoint's size and
+        SHA-256, every entry the trainer reads and finite weights, and loads
+        nothing unless all hold.
 
         Raises:
             ValueError: naming the file, if it is missing, not a PGPETrainer
-                checkpoint, damaged, or holds NaN or infinite weights.
+                checkpoint, damaged, lacks an entry, or holds NaN or infinite
+                weights (nothing is loaded).
         """
         path = Path(file)
         state = self._read_checkpoint(path)
+        self._check_loadable(path, state)
         try:
-            self.pgpe._check_state(state["loss_module"], "pgpe.")
-            generation = state["collector"]["generation"]
-            counters = state["state"]
-        except (KeyError, TypeError):
-            raise ValueError(
-                f"{str(path)!r} does not hold a PGPETrainer state (loss_module, collector, "
-                "state): the checkpoint is damaged or of another trainer."
-            ) from None
+            self.load_state_dict(state)  # the loss module first: it checks before loading
         except ValueError as error:
-            raise ValueError(f"{str(path)!r}: {error}") from None
-        if isinstance(generation, bool) or not isinstance(generation, int) or generation < 0:
-            raise ValueError(f"{str(path)!r} holds collector generation {generation!r}.")
-        if not isinstance(counters, dict):
-            raise ValueError(f"{str(path)!r} holds trainer counters {counters!r}.")
-        self.load_state_dict(state)
+            raise ValueError(f"{str(path)!r}: {error} Nothing was loaded.") from None
         return self
 
 
