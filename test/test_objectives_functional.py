@@ -343,3 +343,20 @@ def test_two_sample_knn_kl_bad_input() -> None:
         two_sample_knn_kl_divergence(x, x + 1.0, k=10)
     with pytest.raises(TypeError, match="samples_q"):
         two_sample_knn_kl_divergence(x, x.numpy())
+
+
+def test_unnormalized_estimator_is_not_shift_invariant() -> None:
+    gen = torch.Generator().manual_seed(0)
+    states = torch.randn(40, 2, generator=gen)
+    nbrs = knn_indices(states, 5)
+    zero = torch.zeros(40)
+    assert knn_kl_divergence(None, zero, neighbors=nbrs, self_normalized=False).item() == 0.0
+    shifted = torch.full((40,), -3.0)  # every ratio e^-3: the target lies elsewhere
+    assert knn_kl_divergence(None, shifted, neighbors=nbrs).item() == 0.0  # eq. 1 cannot see it
+    unnormalized = knn_kl_divergence(None, shifted, neighbors=nbrs, self_normalized=False)
+    assert unnormalized.item() == pytest.approx(3.0)
+    lam = torch.randn(40, generator=gen)  # ln(k/N / sum w) with w_j = e^lam_j / N
+    expected = (math.log(5) - torch.logsumexp(lam[nbrs], dim=1)).mean()
+    torch.testing.assert_close(
+        knn_kl_divergence(None, lam, neighbors=nbrs, self_normalized=False), expected
+    )

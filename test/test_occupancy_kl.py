@@ -69,6 +69,7 @@ def direct_occupancy_kl(
     action_std: str = "fixed",
     bandwidth: float = 0.1,
     particle_stride: int = 1,
+    self_normalized: bool = True,
 ) -> torch.Tensor:
     """Eq. 1 computed trajectory by trajectory, step by step, with the functional core."""
     params, obs, action, mask = td["params"], td["observation"], td["action"], td["mask"]
@@ -96,7 +97,8 @@ def direct_occupancy_kl(
         torch.stack(log_q, 1).double(), torch.stack(log_p, 1).detach().double()
     )
     lam = lam.repeat_interleave(torch.tensor(lengths))
-    return knn_kl_divergence(torch.cat(particles), lam, k=k).float()
+    particles = torch.cat(particles)
+    return knn_kl_divergence(particles, lam, k=k, self_normalized=self_normalized).float()
 
 
 def test_set_keys_renamed_and_unknown() -> None:
@@ -118,9 +120,10 @@ def test_set_keys_renamed_and_unknown() -> None:
         action_loss.set_keys(action="a")
 
 
-def test_perfect_reconstruction_gives_zero() -> None:
+@pytest.mark.parametrize("self_normalized", [True, False])
+def test_perfect_reconstruction_gives_zero(self_normalized: bool) -> None:
     td = make_batch()
-    out = OccupancyKLLoss(Identity(), SPEC, k=5)(td)
+    out = OccupancyKLLoss(Identity(), SPEC, k=5, self_normalized=self_normalized)(td)
     assert out["loss_occupancy_kl"].item() == 0.0
     assert out["effective_sample_size"].item() == pytest.approx(td["mask"].numel() / 12)
     assert out["num_particles"].item() == int(td["mask"].sum())
@@ -130,10 +133,18 @@ def test_perfect_reconstruction_gives_zero() -> None:
 
 
 @pytest.mark.parametrize(
-    "action_std, bandwidth, stride",
-    [("fixed", 0.1, 1), ("fixed", 0.5, 3), ("original", 0.1, 1), ("policy", 0.1, 2)],
+    "action_std, bandwidth, stride, self_normalized",
+    [
+        ("fixed", 0.1, 1, True),
+        ("fixed", 0.5, 3, False),
+        ("original", 0.1, 1, True),
+        ("original", 0.1, 1, False),
+        ("policy", 0.1, 2, True),
+    ],
 )
-def test_matches_direct_computation(action_std: str, bandwidth: float, stride: int) -> None:
+def test_matches_direct_computation(
+    action_std: str, bandwidth: float, stride: int, self_normalized: bool
+) -> None:
     torch.manual_seed(0)
     spec = PolicySpec(
         obs_low=(-1.0, -2.0, 0.0), obs_high=(1.0, 6.0, 0.5), action_dim=2, hidden=(8,)
@@ -141,6 +152,7 @@ def test_matches_direct_computation(action_std: str, bandwidth: float, stride: i
     td = make_batch(spec, num_policies=3, num_traj=2, horizon=15)
     ae = PolicyAutoencoder(spec.num_params, 2)
     kwargs = {"action_std": action_std, "bandwidth": bandwidth, "particle_stride": stride}
+    kwargs["self_normalized"] = self_normalized
     out = OccupancyKLLoss(ae, spec, k=7, **kwargs)(td)
     expected = direct_occupancy_kl(ae, spec, td, 7, **kwargs)
     torch.testing.assert_close(out["loss_occupancy_kl"], expected, rtol=1e-4, atol=1e-4)
@@ -390,3 +402,24 @@ def test_gradient_equals_the_full_computation(action_std: str) -> None:
     for got, want in zip(loss_grads, direct_grads, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-6 * scale)
     assert any(g.abs().sum() > 0 for g in loss_grads)
+
+
+def test_self_normalized_fixed_kernel_is_gamed_by_equally_wrong_actions() -> None:
+    """Saturated actions (random policies are): zero actions are equally wrong everywhere.
+
+    With self-normalised weights (eq. 1) every trajectory then gets the same
+    weight and the loss nearly vanishes; with the mixture ratios it stays of the
+    order of the per-trajectory action error.
+    """
+    spec = PolicySpec.for_env("reacher")
+    full = make_batch(spec, num_policies=5, num_traj=4, horizon=50, low=-8.0, high=8.0, seed=5)
+    td = full.apply(lambda x: x[:, :, :25] if x.ndim > 2 else x)  # equal lengths: all valid
+    assert td["mask"].all()
+    actions = td["action"]
+    assert (actions.abs() > 0.99).float().mean() > 0.9
+    zero = _reconstructions(td["params"], spec)["zero", "own"]
+    error = (actions.pow(2).sum((-1, -2)) / (2 * 0.1**2)).mean().item()  # nats per trajectory
+    paper = OccupancyKLLoss(Fixed(zero), spec, k=10)(td)["loss_occupancy_kl"].item()
+    ratio = OccupancyKLLoss(Fixed(zero), spec, k=10, self_normalized=False)(td)
+    assert paper < 0.05 * error
+    assert ratio["loss_occupancy_kl"].item() > 0.5 * error

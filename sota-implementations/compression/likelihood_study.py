@@ -45,6 +45,9 @@ VARIANTS = {
     "fixed_0.1": {"action_std": "fixed", "bandwidth": 0.1},
     "fixed_0.3": {"action_std": "fixed", "bandwidth": 0.3},
     "fixed_1.0": {"action_std": "fixed", "bandwidth": 1.0},
+    "fixed_0.1_ratio": {"action_std": "fixed", "bandwidth": 0.1, "self_normalized": False},
+    "fixed_0.3_ratio": {"action_std": "fixed", "bandwidth": 0.3, "self_normalized": False},
+    "original_ratio": {"action_std": "original", "self_normalized": False},
 }
 
 
@@ -85,11 +88,16 @@ def summarize(env_name: str, out) -> dict:
 
 
 def run_env(env_name: str, args) -> dict:
-    work = Path(args.work_dir) / env_name
+    work = (
+        Path(args.work_dir) / env_name
+        if args.score == "OPC"
+        else Path(args.work_dir) / f"{env_name}_APC"
+    )
     spec = PolicySpec.for_env(env_name)
     curated = curate(
         env_name,
         work / "curation",
+        score=args.score,
         num_policies=args.num_policies,
         stride=CURATION_STRIDE[env_name],
         seed=args.seed,
@@ -143,7 +151,7 @@ def run_env(env_name: str, args) -> dict:
 
 def table(all_results: dict, args) -> str:
     lines = [
-        f"Scale: top 5 % of {args.num_policies} random policies (OPC score), "
+        f"Scale: top 5 % of {args.num_policies} random policies ({args.score} score), "
         f"{args.trajectories} trajectories each, {args.iterations} mini-batches of 5 x "
         f"{args.inner_steps} inner steps, k = {args.k}, Adam {args.lr}, latent size 2, seed "
         f"{args.seed}; yardstick on {args.eval_policies} dataset policies x 3 trajectories.",
@@ -175,6 +183,7 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--eval-policies", type=int, default=60)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--score", default="OPC", choices=["OPC", "APC"])
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--work-dir", default="runs/likelihood_study")
     parser.add_argument("--results", default=None, help="write the table here (a .md file)")

@@ -210,6 +210,8 @@ def knn_kl_divergence(
     log_weights: torch.Tensor,
     k: int | None = None,
     neighbors: torch.Tensor | None = None,
+    *,
+    self_normalized: bool = True,
 ) -> torch.Tensor:
     """Importance sampling k-NN estimator of ``KL(f || f')`` (eq. 1, Ajgl & Simandl, 2011).
 
@@ -228,6 +230,15 @@ def knn_kl_divergence(
     lengths. The result is differentiable in ``log_weights`` (the neighbours are
     fixed).
 
+    With ``self_normalized=False`` the weights are the density ratios themselves
+    divided by ``N`` (``w_j = exp(lambda_j) / N``, so ``log_weights`` must then
+    be the exact log ratios ``ln f'(x_j) / f(x_j)``), which gives
+    ``D = ln k - mean_i LSE_{j in N_i^k}(lambda_j)``: still exactly 0 when every
+    ratio is 1, but no longer invariant to a common shift of the log weights.
+    Self-normalisation cannot tell a target that matches ``f`` from one that
+    is *equally far* from every particle (every weight equally small), and a
+    loss built on it can be lowered that way; the unnormalised form cannot.
+
     Args:
         particles: ``[N, d]`` particles, used to find the neighbours when
             ``neighbors`` is not given; may be ``None`` otherwise.
@@ -236,6 +247,8 @@ def knn_kl_divergence(
             when omitted, and required without it.
         neighbors: ``[N, k]`` int64 indices from :func:`knn_indices`, computed once
             and reused across steps.
+        self_normalized: normalise the weights over the particles (eq. 1), or
+            divide the ratios by ``N``.
 
     Returns:
         A scalar tensor, the estimate of ``KL(f || f')``, in the dtype of
@@ -298,13 +311,16 @@ def knn_kl_divergence(
         if neighbors.numel() and (neighbors.min() < 0 or neighbors.max() >= num):
             raise ValueError(f"neighbors must hold indices in [0, {num}).")
         neighbors = neighbors.to(log_weights.device)
+    # ln k and ln N as logsumexp computes them, so that zero log weights give exactly 0
+    zeros = log_weights.new_zeros(num)
+    log_k, log_n = torch.logsumexp(zeros[:k], dim=0), torch.logsumexp(zeros, dim=0)
+    if not self_normalized:
+        return (log_k - torch.logsumexp(log_weights[neighbors], dim=1)).mean()
     # Shifting by the (detached) maximum changes nothing mathematically and makes equal
     # weights exactly zero, so both log-sum-exps below are exactly ln k and ln N.
     shifted = log_weights - log_weights.detach().max()
     log_norm = torch.logsumexp(shifted, dim=0)  # ln sum_n wbar_n
     log_mass = torch.logsumexp(shifted[neighbors], dim=1)  # ln sum_{j in N_i^k} wbar_j
-    log_k = torch.tensor(float(k), dtype=shifted.dtype, device=shifted.device).log()
-    log_n = torch.tensor(float(num), dtype=shifted.dtype, device=shifted.device).log()
     return (log_k - log_mass).mean() - (log_n - log_norm)
 
 

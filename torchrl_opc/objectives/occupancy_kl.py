@@ -193,6 +193,10 @@ class OccupancyKLLoss(LossModule):
         particle_stride: keep every ``particle_stride``-th valid step of each
             trajectory as a particle (``t = 0, s, 2s, ...``); the likelihoods
             always sum over every valid step.
+        self_normalized: self-normalise the importance weights over the
+            particles (eq. 1, paper-literal), or use the mixture density ratios
+            divided by the number of particles (see
+            :func:`~torchrl_opc.objectives.knn_kl_divergence`).
 
     Input keys (configurable with :meth:`set_keys`; input batch size ``[P]``):
         * ``params``: ``[P, num_params]`` flat parameters of the original policies.
@@ -281,6 +285,7 @@ class OccupancyKLLoss(LossModule):
         action_std: str = "fixed",
         bandwidth: float = DEFAULT_BANDWIDTH,
         particle_stride: int = 1,
+        self_normalized: bool = True,
     ) -> None:
         super().__init__()
         if not isinstance(autoencoder, nn.Module):
@@ -304,6 +309,11 @@ class OccupancyKLLoss(LossModule):
         self.action_std = action_std
         self.bandwidth = float(bandwidth)
         self.particle_stride = check_positive_int("particle_stride", particle_stride)
+        if not isinstance(self_normalized, bool):
+            raise TypeError(
+                f"self_normalized must be a bool, got {type(self_normalized).__name__}."
+            )
+        self.self_normalized = self_normalized
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -403,8 +413,8 @@ class OccupancyKLLoss(LossModule):
         ``softmax_i(l'_{i,j})``, which is exactly 0 in float64 for all but a few
         ``i`` once trajectories are long (likelihood gaps of hundreds of nats). So
         all pairs are scored without autograd first, and only the pairs with a
-        non-zero weight are scored again with it: the value and the gradient are
-        those of the full computation (tested), at a fraction of its cost.
+        non-zero weight are scored again with it: the value is the full pass's and
+        the gradient that of the full computation (tested), at a fraction of its cost.
         """
         spec = self.policy_spec
         with torch.no_grad():
@@ -424,7 +434,11 @@ class OccupancyKLLoss(LossModule):
             )
             original = None if behavior_log_std is None else behavior_log_std[i : i + 1, steps]
             scored = self._log_likelihoods(subset, sub_mean, self._kernel(sub_log_std, original))
-            rows.append(torch.where(weighted[i], scored[0], full[i]))
+            # the value of the full pass (bit-equal to the originals' at an identity
+            # reconstruction), the gradient of the pairs that carry one
+            rows.append(
+                torch.where(weighted[i], full[i] + (scored[0] - scored[0].detach()), full[i])
+            )
         return torch.stack(rows), mean, log_std
 
     def behavior_log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -506,7 +520,12 @@ class OccupancyKLLoss(LossModule):
         log_prob_target, mean, log_std = self._target(data, recon, behavior_log_std)
         log_weights = trajectory_log_weights(log_prob_target, log_prob_behavior)  # [N]
         particle_traj = data.traj_ids[data.is_particle]
-        loss = knn_kl_divergence(None, log_weights[particle_traj], neighbors=neighbors)
+        loss = knn_kl_divergence(
+            None,
+            log_weights[particle_traj],
+            neighbors=neighbors,
+            self_normalized=self.self_normalized,
+        )
         with torch.no_grad():
             # each reconstruction on the valid steps of its own policy's trajectories
             own = data.traj_ids // (data.num_traj // num_policies)
