@@ -99,6 +99,18 @@ def test_compression_tiny(tmp_path, run_python):
     # a rerun reads the cached results instead of training again
     again = run_python("sota-implementations/compression/compression.py", *overrides)
     assert "iterations x" not in again
+    # other settings on the same work dir are refused, naming the field
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[1] / "sota-implementations/compression/compression.py"
+    other = subprocess.run(
+        [sys.executable, str(script), *overrides, "train.bandwidth=0.3"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert other.returncode != 0 and "train.bandwidth" in other.stderr
 
 
 def test_pipeline_tiny_reaches_the_goal(tmp_path, run_python):

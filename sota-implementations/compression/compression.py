@@ -35,11 +35,11 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import get_logger
 from utils import latent_grid, plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
-from torchrl_opc._io import safe_torch_load, torch_save_atomic
+from torchrl_opc._io import read_json, safe_torch_load, torch_save_atomic, write_json_atomic
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
@@ -63,6 +63,61 @@ def _yardstick(cfg: DictConfig, env_name: str, original, reconstructed) -> dict:
     return out.to_dict()
 
 
+def run_config(cfg: DictConfig, env_name: str, loss_name: str) -> dict:
+    """What determines a run's results: its data, training and evaluation settings."""
+    train = OmegaConf.to_container(cfg.train)
+    if loss_name != "occupancy_kl":  # the occupancy loss's own settings
+        for key in ("k", "action_std", "bandwidth", "particle_stride_per_env", "self_normalized"):
+            train.pop(key, None)
+    train["particle_stride_per_env"] = train.get("particle_stride_per_env", {}).get(env_name, 1)
+    train["iterations_per_env"] = train["iterations_per_env"].get(env_name)
+    for key in ("log_interval", "checkpoint_interval"):
+        train.pop(key)
+    return {
+        "seed": cfg.seed,
+        "collector": OmegaConf.to_container(cfg.collector),
+        "train": train,
+        "yardstick": OmegaConf.to_container(cfg.yardstick),
+        "grid": OmegaConf.to_container(cfg.grid),
+    }
+
+
+def check_run_config(run_dir: Path, config: dict) -> None:
+    """Record ``config`` in a new run dir; refuse a run dir made with another one."""
+    path = run_dir / "config.json"
+    if not path.is_file():
+        if run_dir.is_dir() and any(run_dir.iterdir()):
+            raise ValueError(
+                f"{str(run_dir)!r} holds a run without a recorded configuration (made by an "
+                "older version): delete that run dir, or use another paths.work_dir."
+            )
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(path, config)
+        return
+    found = read_json(path, "Q2 run configuration")
+    if found != config:
+        flat_found, flat_new = _flat(found), _flat(config)
+        diff = {
+            key: (flat_found.get(key), flat_new.get(key))
+            for key in sorted(set(flat_found) | set(flat_new))
+            if flat_found.get(key) != flat_new.get(key)
+        }
+        raise ValueError(
+            f"{str(run_dir)!r} holds a run made with other settings; (found, requested) per "
+            f"differing field: {diff}. Use another paths.work_dir, or delete that run dir."
+        )
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
 def train_autoencoder(
     cfg: DictConfig, env_name: str, loss_name: str, data, seed: int, run_dir: Path
 ) -> PolicyAutoencoder:
@@ -84,6 +139,7 @@ def train_autoencoder(
         action_std=cfg.train.action_std,
         bandwidth=cfg.train.bandwidth,
         particle_stride=cfg.train.particle_stride_per_env.get(env_name, 1),
+        self_normalized=cfg.train.self_normalized,
     )
     trainer = CompressionTrainer(
         loss,
@@ -166,6 +222,7 @@ def run_env(cfg: DictConfig, env_name: str, work_dir: Path) -> tuple[dict, dict]
         for seed in cfg.seeds:
             for loss_name in cfg.losses:
                 run_dir = work_dir / f"{score}_{loss_name}_seed{seed}"
+                check_run_config(run_dir, run_config(cfg, env_name, loss_name))
                 result_file = run_dir / "result.pt"
                 if not result_file.is_file():
                     if data is None:
