@@ -69,7 +69,7 @@ def direct_occupancy_kl(
     action_std: str = "fixed",
     bandwidth: float = 0.1,
     particle_stride: int = 1,
-    self_normalized: bool = True,
+    self_normalized: bool = False,
 ) -> torch.Tensor:
     """Eq. 1 computed trajectory by trajectory, step by step, with the functional core."""
     params, obs, action, mask = td["params"], td["observation"], td["action"], td["mask"]
@@ -350,12 +350,13 @@ def test_paper_literal_likelihood_can_be_gamed() -> None:
     near = params + 0.1 * torch.randn(params.shape, generator=torch.Generator().manual_seed(0))
     gamed = _reconstructions(params, spec)["zero", "max"]
 
-    def loss(recon: torch.Tensor, action_std: str) -> float:
-        loss_fn = OccupancyKLLoss(Fixed(recon), spec, k=10, action_std=action_std)
-        return loss_fn(td)["loss_occupancy_kl"].item()
+    def loss(recon: torch.Tensor, **kwargs) -> float:
+        return OccupancyKLLoss(Fixed(recon), spec, k=10, **kwargs)(td)["loss_occupancy_kl"].item()
 
-    assert loss(gamed, "policy") < loss(near, "policy")
-    assert loss(near, "fixed") < loss(gamed, "fixed")
+    paper = {"action_std": "policy", "self_normalized": True}
+    assert loss(gamed, **paper) < loss(near, **paper)
+    assert loss(near) < loss(gamed)  # the default
+    assert loss(near, self_normalized=True) < loss(gamed, self_normalized=True)
 
 
 def test_diagnostics() -> None:
@@ -419,7 +420,8 @@ def test_self_normalized_fixed_kernel_is_gamed_by_equally_wrong_actions() -> Non
     assert (actions.abs() > 0.99).float().mean() > 0.9
     zero = _reconstructions(td["params"], spec)["zero", "own"]
     error = (actions.pow(2).sum((-1, -2)) / (2 * 0.1**2)).mean().item()  # nats per trajectory
-    paper = OccupancyKLLoss(Fixed(zero), spec, k=10)(td)["loss_occupancy_kl"].item()
-    ratio = OccupancyKLLoss(Fixed(zero), spec, k=10, self_normalized=False)(td)
+    paper = OccupancyKLLoss(Fixed(zero), spec, k=10, self_normalized=True)(td)
+    paper = paper["loss_occupancy_kl"].item()
+    ratio = OccupancyKLLoss(Fixed(zero), spec, k=10)(td)  # the default
     assert paper < 0.05 * error
     assert ratio["loss_occupancy_kl"].item() > 0.5 * error

@@ -329,6 +329,7 @@ def _compress_arguments(
     action_std: str = "fixed",
     bandwidth: float = DEFAULT_BANDWIDTH,
     particle_stride: int = 1,
+    self_normalized: bool = False,
     lr: float = 1e-3,
     iterations: int | None = None,
     seed: int = 0,
@@ -363,9 +364,15 @@ def _compress_arguments(
         )
     bandwidth = check_finite_float("bandwidth", bandwidth, positive=True)
     check_positive_int("particle_stride", particle_stride)
+    if not isinstance(self_normalized, bool):
+        raise TypeError(f"self_normalized must be a bool, got {type(self_normalized).__name__}.")
     if loss == "occupancy_kl":  # the action loss does not use them
         arguments.update(
-            k=k, action_std=action_std, bandwidth=bandwidth, particle_stride=particle_stride
+            k=k,
+            action_std=action_std,
+            bandwidth=bandwidth,
+            particle_stride=particle_stride,
+            self_normalized=self_normalized,
         )
     return arguments
 
@@ -593,7 +600,8 @@ def compression_loss(
         autoencoder: the autoencoder the loss trains.
         spec: the policy architecture.
         **occupancy_kwargs: keyword arguments of :class:`OccupancyKLLoss`
-            (``k``, ``action_std``, ``bandwidth``, ``particle_stride``); ignored
+            (``k``, ``action_std``, ``bandwidth``, ``particle_stride``,
+            ``self_normalized``); ignored
             by the action loss.
     """
     if name == "occupancy_kl":
@@ -617,6 +625,7 @@ def compress(
     action_std: str = "fixed",
     bandwidth: float = DEFAULT_BANDWIDTH,
     particle_stride: int = 1,
+    self_normalized: bool = False,
     lr: float = 1e-3,
     iterations: int | None = None,
     logger: Logger | None = None,
@@ -647,6 +656,7 @@ def compress(
         k: neighbours of the estimator (paper: 30).
         action_std: the likelihood of :class:`OccupancyKLLoss`.
         bandwidth: its kernel std with ``action_std="fixed"``.
+        self_normalized: its importance weights self-normalised (eq. 1) or not.
         particle_stride: every ``particle_stride``-th valid state is a particle.
         lr: Adam learning rate.
         iterations: ``None`` for the coverage rule.
@@ -677,6 +687,7 @@ def compress(
         action_std=action_std,
         bandwidth=bandwidth,
         particle_stride=particle_stride,
+        self_normalized=self_normalized,
         lr=lr,
         iterations=iterations,
         seed=seed,
@@ -759,6 +770,7 @@ def compress(
                 action_std=action_std,
                 bandwidth=bandwidth,
                 particle_stride=particle_stride,
+                self_normalized=self_normalized,
             ),
             data,
             lr=lr,

@@ -187,10 +187,19 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--work-dir", default="runs/likelihood_study")
     parser.add_argument("--results", default=None, help="write the table here (a .md file)")
+    parser.add_argument(
+        "--merge", nargs="*", default=[], help="work dirs of other runs of the same scale to add"
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     all_results = {env_name: run_env(env_name, args) for env_name in args.envs}
+    for other in args.merge:  # variants run by other processes (one cache per process)
+        for env_name, results in all_results.items():
+            cache = Path(other) / env_name / "results.json"
+            if cache.is_file():
+                for name, row in json.loads(cache.read_text()).items():
+                    results.setdefault(name, row)
     text = table(all_results, args)
     print(text)
     if args.results:

@@ -157,9 +157,22 @@ class OccupancyKLLoss(LossModule):
       another policy's mean actions all scored 165.6 with log-std +2, while the
       exact means + 0.05 with the original stds scored 646).
 
-    How the default was chosen, with the rollout yardstick
-    (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs:
-    see ``sota-implementations/compression/README.md``.
+    **The weights** (``self_normalized``). Eq. 1 self-normalises the importance
+    weights, which makes the estimate blind to a common factor: a
+    reconstruction that is *equally wrong* on every trajectory gets equal
+    weights and a loss near 0. Random policies' actions are saturated at +-1
+    (98 % of reacher's curated steps), so zero mean actions are exactly that:
+    on reacher batches they scored 50-83 with the fixed kernel, against
+    3,000-8,000 for other policies' actions. The default therefore uses the
+    mixture density ratios themselves, divided by the number of particles
+    (``self_normalized=False``, :func:`~torchrl_opc.objectives.knn_kl_divergence`):
+    still exactly 0 at a perfect reconstruction, and a reconstruction that
+    lowers every trajectory's likelihood raises the loss.
+
+    The default (``"fixed"``, ``bandwidth=0.1``, ``self_normalized=False``) was
+    chosen by the rollout yardstick
+    (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs;
+    the numbers are in ``sota-implementations/compression/README.md``.
 
     The neighbour search and the original policies' likelihoods depend on the
     batch only, not on the autoencoder, so in Alg. 1 they are computed once per
@@ -194,9 +207,9 @@ class OccupancyKLLoss(LossModule):
             trajectory as a particle (``t = 0, s, 2s, ...``); the likelihoods
             always sum over every valid step.
         self_normalized: self-normalise the importance weights over the
-            particles (eq. 1, paper-literal), or use the mixture density ratios
-            divided by the number of particles (see
-            :func:`~torchrl_opc.objectives.knn_kl_divergence`).
+            particles (eq. 1, paper-literal), or (default) use the mixture
+            density ratios divided by the number of particles (see
+            :func:`~torchrl_opc.objectives.knn_kl_divergence` and above).
 
     Input keys (configurable with :meth:`set_keys`; input batch size ``[P]``):
         * ``params``: ``[P, num_params]`` flat parameters of the original policies.
@@ -285,7 +298,7 @@ class OccupancyKLLoss(LossModule):
         action_std: str = "fixed",
         bandwidth: float = DEFAULT_BANDWIDTH,
         particle_stride: int = 1,
-        self_normalized: bool = True,
+        self_normalized: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(autoencoder, nn.Module):
