@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
@@ -75,3 +76,32 @@ def test_driver_refuses_a_stale_curation(tmp_path) -> None:
     assert "+overwrite=true" in out.stderr
     assert "[2/3 compression]" not in out.stdout
     assert not (work / "compression").exists()
+
+
+def test_compress_logs_the_rollout_yardstick(tmp_path) -> None:
+    from torchrl.record.loggers import CSVLogger
+
+    from torchrl_opc.curation import CuratedDataset
+    from torchrl_opc.modules import PolicyPopulation, PolicySpec
+    from torchrl_opc.pipeline import compress
+
+    pop = PolicyPopulation.uniform(
+        PolicySpec.for_env("reacher"), 8, generator=torch.Generator().manual_seed(0)
+    )
+    curated = CuratedDataset.from_scores(pop, torch.zeros(8), [0, 1, 2, 3, 4, 5], "OPC")
+    logger = CSVLogger(exp_name="ae", log_dir=str(tmp_path / "logs"))
+    compress(
+        "reacher",
+        curated,
+        tmp_path / "work",
+        trajectories_per_policy=1,
+        batch_size=2,
+        inner_steps=1,
+        k=5,
+        iterations=4,
+        logger=logger,
+        yardstick_interval=2,
+        progress=False,
+    )
+    rows = (tmp_path / "logs" / "ae" / "scalars" / "yardstick" / "kl_forward.csv").read_text()
+    assert [row.split(",")[0] for row in rows.splitlines()] == ["2", "4"]

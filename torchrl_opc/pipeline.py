@@ -72,6 +72,7 @@ from torchrl_opc.curation import (
 from torchrl_opc.curation import dataset as curated_dataset
 from torchrl_opc.data import trajectory_store
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
+from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import (
     ACTION_STD_CHOICES,
@@ -462,7 +463,7 @@ def check_pipeline(
     Raises:
         ValueError: naming the first bad argument.
     """
-    ignored = {"progress", "overwrite", "logger", "save_trainer_file"}
+    ignored = {"progress", "overwrite", "logger", "save_trainer_file", "yardstick_interval"}
 
     def kwargs(values: Mapping[str, Any] | None) -> dict[str, Any]:
         return {k: v for k, v in dict(values or {}).items() if k not in ignored}
@@ -629,6 +630,7 @@ def compress(
     lr: float = 1e-3,
     iterations: int | None = None,
     logger: Logger | None = None,
+    yardstick_interval: int | None = None,
     seed: int = 0,
     progress: bool = True,
     overwrite: bool = False,
@@ -657,6 +659,9 @@ def compress(
         action_std: the likelihood of :class:`OccupancyKLLoss`.
         bandwidth: its kernel std with ``action_std="fixed"``.
         self_normalized: its importance weights self-normalised (eq. 1) or not.
+        yardstick_interval: log the rollout yardstick
+            (:class:`~torchrl_opc.evaluation.CompressionYardstick`, 50 dataset
+            policies x 2 episodes) every that many iterations; ``None``: never.
         particle_stride: every ``particle_stride``-th valid state is a particle.
         lr: Adam learning rate.
         iterations: ``None`` for the coverage rule.
@@ -781,10 +786,24 @@ def compress(
             checkpoint_path=checkpoint,
             seed=seed,
             progress=progress,
+            **_yardstick_kwargs(env_name, curated, yardstick_interval, seed),
         ).train()
     with torch.no_grad():
         latent = autoencoder.encode(curated.params)
     return autoencoder, TensorDict(params=curated.params, latent=latent, batch_size=[len(latent)])
+
+
+def _yardstick_kwargs(
+    env_name: str, curated: CuratedDataset, interval: int | None, seed: int
+) -> dict[str, Any]:
+    """The trainer's rollout yardstick: 50 seeded dataset policies, 2 episodes each."""
+    if interval is None:
+        return {}
+    subset = torch.randperm(len(curated.params), generator=torch.Generator().manual_seed(seed))
+    yardstick = CompressionYardstick(
+        env_name, curated.params[subset[:50]], trajectories_per_policy=2, seed=seed
+    )
+    return {"yardstick": yardstick, "yardstick_interval": interval}
 
 
 def optimise(

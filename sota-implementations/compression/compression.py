@@ -44,7 +44,12 @@ from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.envs import TASKS
-from torchrl_opc.evaluation import compression_yardstick, rollout_policies, task_returns
+from torchrl_opc.evaluation import (
+    CompressionYardstick,
+    compression_yardstick,
+    rollout_policies,
+    task_returns,
+)
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.pipeline import compression_loss
 from torchrl_opc.trainers import CompressionTrainer, policy_dataset
@@ -71,8 +76,8 @@ def run_config(cfg: DictConfig, env_name: str, loss_name: str) -> dict:
             train.pop(key, None)
     train["particle_stride_per_env"] = train.get("particle_stride_per_env", {}).get(env_name, 1)
     train["iterations_per_env"] = train["iterations_per_env"].get(env_name)
-    for key in ("log_interval", "checkpoint_interval"):
-        train.pop(key)
+    for key in ("log_interval", "checkpoint_interval", "yardstick_interval"):
+        train.pop(key, None)  # logging only
     return {
         "seed": cfg.seed,
         "collector": OmegaConf.to_container(cfg.collector),
@@ -118,6 +123,18 @@ def _flat(tree: dict, prefix: str = "") -> dict:
     return out
 
 
+def yardstick_kwargs(cfg: DictConfig, env_name: str, params) -> dict:
+    """The trainer's yardstick every ``train.yardstick_interval`` iterations (50 policies)."""
+    interval = cfg.train.get("yardstick_interval")
+    if not interval:
+        return {}
+    subset = torch.randperm(len(params), generator=torch.Generator().manual_seed(cfg.seed))
+    yardstick = CompressionYardstick(
+        env_name, params[subset[:50]], trajectories_per_policy=2, seed=cfg.yardstick.seed
+    )
+    return {"yardstick": yardstick, "yardstick_interval": interval}
+
+
 def train_autoencoder(
     cfg: DictConfig, env_name: str, loss_name: str, data, seed: int, run_dir: Path
 ) -> PolicyAutoencoder:
@@ -154,6 +171,7 @@ def train_autoencoder(
         checkpoint_path=run_dir / "checkpoint.pt",
         checkpoint_interval=cfg.train.checkpoint_interval,
         seed=seed,
+        **yardstick_kwargs(cfg, env_name, data["params"]),
     )
     start = time.perf_counter()
     history = trainer.train()

@@ -25,6 +25,7 @@ train:                       # Alg. 1, App. E
   iterations_per_env: {}     # e.g. +train.iterations_per_env.hopper=1000 caps the coverage rule
   log_interval: 20
   checkpoint_interval: 100
+  yardstick_interval: null   # e.g. 500: log the rollout yardstick (50 policies) during training
 
 yardstick:                   # rollouts of originals and reconstructions from the same states
   policies: 250              # a seeded subset of the curated dataset

@@ -23,6 +23,7 @@ compression:                 # stage 2, Alg. 1 (paper: 20 trajectories, P = 5, k
   particle_stride: 10        # every 10th state is a particle; likelihoods use every step
   lr: 0.001
   iterations: null           # null: every policy drawn with probability >= 0.99
+  yardstick_interval: null   # e.g. 100: log the rollout yardstick every 100 iterations
 
 optimisation:                # stage 3: warm start + PGPE (App. E, mountain_car warm start)
   warm_start_codes: 40
