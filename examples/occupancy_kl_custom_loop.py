@@ -13,13 +13,14 @@ occupancy KL is compared before and after training.
 
     python examples/occupancy_kl_custom_loop.py
 
-What a healthy run prints: the loss noisy but falling (~1,200 -> ~1,000), the
-ESS of the 20 trajectory weights small (1-3), and the rollout ``KL fwd`` far
-below the untrained autoencoder's (~10 -> ~2.4). The mean action error (each
-reconstruction against its own original) need not fall: OPC matches the
-*mixture* occupancy of a batch, not each policy. With the paper-literal
-likelihood (``--action-std policy``), the reconstructed log-stds drift to a
-bound and the loss stops depending on what the reconstructions do.
+What a healthy run prints: the loss very noisy from batch to batch (1,200 to
+3,100: P = 5 policies a batch), the ESS of the 20 trajectory weights small
+(1-4), the mean action error (each reconstruction against its own original)
+slowly falling (~1.16 -> ~0.95; OPC matches the *mixture* occupancy of a batch,
+so it need not vanish), and the rollout ``KL fwd`` far below the untrained
+autoencoder's (~10.3 -> ~2.8). With the paper-literal likelihood
+(``--action-std policy``), the reconstructed log-stds drift to a bound and the
+loss stops depending on what the reconstructions do.
 
 ``torchrl_opc.trainers.CompressionTrainer`` is this loop with the paper's
 stopping rule, logging, diagnostics and checkpoints. For bit-identical reruns

@@ -183,14 +183,14 @@ class OccupancyKLLoss(LossModule):
     ``"behavior_log_prob"``; without them, ``forward`` computes both itself.
 
     What a healthy run logs (reacher, 60 random policies, ``examples/``): the
-    loss noisy but falling (1,200 -> 1,000 in 30 mini-batches), the
-    effective sample size small (1-3 of the batch's 20 trajectories), and the
-    rollout yardstick's ``kl_forward`` well below the untrained autoencoder's
-    (10.3 -> 2.4). ``mean_action_error`` compares each reconstruction with its
-    own original; the mixture objective (eq. 6) does not ask for that, so it
-    need not fall (it does with :class:`ActionKLLoss`). With ``"policy"``, a
-    ``log_std_at_bound`` near 1 and a loss that stops depending on the actions
-    is the gamed plateau described above.
+    loss very noisy from batch to batch at ``P = 5`` (1,200-3,100 over 30
+    mini-batches: judge it over hundreds), the effective sample size of the
+    20 trajectory weights small (1-4), ``mean_action_error`` (each
+    reconstruction against its own original; the mixture objective, eq. 6, does
+    not require it to vanish) slowly falling (1.16 -> 0.95), and the rollout
+    yardstick's ``kl_forward`` far below the untrained autoencoder's
+    (10.3 -> 2.8). With ``"policy"``, a ``log_std_at_bound`` near 1 and a loss
+    that stops depending on the actions is the gamed plateau described above.
 
     Args:
         autoencoder: the policy autoencoder ``g o f``; any ``nn.Module`` mapping
