@@ -19,8 +19,8 @@ What a healthy run prints: the loss very noisy from batch to batch (1,200 to
 slowly falling (~1.16 -> ~0.95; OPC matches the *mixture* occupancy of a batch,
 so it need not vanish), and the rollout ``KL fwd`` far below the untrained
 autoencoder's (~10.3 -> ~2.8). With the paper-literal likelihood
-(``--action-std policy``), the reconstructed log-stds drift to a bound and the
-loss stops depending on what the reconstructions do.
+(``--action-std policy --self-normalized``), the reconstructed log-stds drift
+to a bound and the loss stops depending on what the reconstructions do.
 
 ``torchrl_opc.trainers.CompressionTrainer`` is this loop with the paper's
 stopping rule, logging, diagnostics and checkpoints. For bit-identical reruns
@@ -48,6 +48,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=40)
     parser.add_argument("--inner-steps", type=int, default=5)  # I of Alg. 1
     parser.add_argument("--action-std", default="fixed", choices=["fixed", "original", "policy"])
+    parser.add_argument("--self-normalized", action="store_true")  # eq. 1's weights
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.manual_seed(args.seed)
@@ -74,7 +75,13 @@ def main() -> None:
 
     # 3. the autoencoder (standardised with the policies' statistics) and the loss (k = 30)
     autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
-    loss_fn = OccupancyKLLoss(autoencoder, spec, k=30, action_std=args.action_std)
+    loss_fn = OccupancyKLLoss(
+        autoencoder,
+        spec,
+        k=30,
+        action_std=args.action_std,
+        self_normalized=args.self_normalized,
+    )
     optimizer = torch.optim.Adam(loss_fn.parameters(), lr=3e-3)
 
     # 4. the yardstick: rollouts of 20 of the policies and of their reconstructions
