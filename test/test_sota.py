@@ -118,16 +118,15 @@ def test_pipeline_tiny_reaches_the_goal(tmp_path, run_python):
     import torch
 
     overrides = [
-        "curation.num_policies=1000",
+        "curation.num_policies=2000",  # the main command at 2/5 of its scale
         "compression.trajectories_per_policy=2",
-        "compression.iterations=40",
         "optimisation.generations=10",
         "optimisation.warm_start_codes=16",
         f"paths.work_dir={tmp_path / 'work'}",
         f"paths.results_dir={tmp_path / 'results'}",
     ]
     stdout = run_python("sota-implementations/pipeline/pipeline.py", *overrides)
-    assert "[1/3 curation] kept 50" in stdout and "[2/3 compression]" in stdout
+    assert "[1/3 curation] kept 100" in stdout and "[2/3 compression]" in stdout
     assert "[3/3 optimisation] 10 generations" in stdout
     assert (tmp_path / "results" / "pipeline_mountain_car_standard.png").stat().st_size > 10_000
     result = torch.load(tmp_path / "work" / "pgpe_standard" / "result.pt", weights_only=True)
