@@ -295,7 +295,19 @@ def main(cfg: DictConfig) -> None:
                 plot_env(env_name, results, seed, box, results_dir)
         rows += summary_rows(env_name, results)
         ruler += yardstick_rows(env_name, results, references)
-    write_tables(rows, ruler, results_dir)
+    train = cfg.train
+    scale = (
+        f"Made at: envs {list(cfg.envs)}, seeds {list(cfg.seeds)}, the Q1 datasets of "
+        f"{cfg.paths.curation_dir}, {cfg.collector.trajectories_per_policy} trajectories per "
+        f"policy, latent_dim {train.latent_dim}, P = {train.batch_size}, I = {train.inner_steps}, "
+        f"lr {train.lr}, coverage {train.coverage} (iterations per env: "
+        f"{dict(train.iterations_per_env) or 'the coverage rule'}), occupancy loss k = {train.k}, "
+        f"{train.action_std} std (bandwidth {train.bandwidth}), self_normalized "
+        f"{train.self_normalized}; yardstick on {cfg.yardstick.policies} policies x "
+        f"{cfg.yardstick.trajectories_per_policy} episodes; grids {cfg.grid.size} x "
+        f"{cfg.grid.size} x {cfg.grid.trajectories_per_cell} episodes."
+    )
+    write_tables(rows, ruler, results_dir, scale)
     print((results_dir / "q2_yardstick.md").read_text())
     print(f"tables and figures in {results_dir}")
 

@@ -87,6 +87,12 @@ def summarize(env_name: str, out) -> dict:
     }
 
 
+def _work(args, env_name: str, work_dir: str | None = None) -> Path:
+    """The work dir of one env (and score) of a study."""
+    suffix = "" if args.score == "OPC" else f"_{args.score}"
+    return Path(work_dir or args.work_dir) / f"{env_name}{suffix}"
+
+
 def run_env(env_name: str, args) -> dict:
     work = (
         Path(args.work_dir) / env_name
@@ -187,16 +193,23 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--work-dir", default="runs/likelihood_study")
     parser.add_argument("--results", default=None, help="write the table here (a .md file)")
+    parser.add_argument("--report-only", action="store_true", help="tabulate the cached results")
     parser.add_argument(
         "--merge", nargs="*", default=[], help="work dirs of other runs of the same scale to add"
     )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    all_results = {env_name: run_env(env_name, args) for env_name in args.envs}
+    if args.report_only:  # the cached results only: nothing is curated, collected or trained
+        all_results = {}
+        for env_name in args.envs:
+            cache = _work(args, env_name) / "results.json"
+            all_results[env_name] = json.loads(cache.read_text()) if cache.is_file() else {}
+    else:
+        all_results = {env_name: run_env(env_name, args) for env_name in args.envs}
     for other in args.merge:  # variants run by other processes (one cache per process)
         for env_name, results in all_results.items():
-            cache = Path(other) / env_name / "results.json"
+            cache = _work(args, env_name, other) / "results.json"
             if cache.is_file():
                 for name, row in json.loads(cache.read_text()).items():
                     results.setdefault(name, row)

@@ -113,8 +113,11 @@ def _markdown(header: list[str], lines: list[list[str]]) -> str:
     return "\n".join(out) + "\n"
 
 
-def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path) -> None:
-    """The Q2 grid table and the yardstick table, each as CSV and Markdown."""
+def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: str) -> None:
+    """The Q2 grid table and the yardstick table, each as CSV and Markdown.
+
+    ``scale`` (what the tables were made at) heads both Markdown tables.
+    """
     _write_csv(rows, results_dir / "q2_table.csv")
     _write_csv(ruler, results_dir / "q2_yardstick.csv")
     header = ["env", "task", "box", "dataset", "loss", "seed", "dataset median", "dataset best"]
@@ -128,7 +131,7 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path) -> None
         ]
         cells.append(f"{row['grid_above_median']:.0%}")
         lines.append(cells)
-    (results_dir / "q2_table.md").write_text(_markdown(header, lines))
+    (results_dir / "q2_table.md").write_text(scale + "\n\n" + _markdown(header, lines))
     header = ["env", "dataset", "reconstruction", "seed", "KL fwd", "KL rev", "KL per policy"]
     header += ["mean return error per task"]
     lines = []
@@ -141,7 +144,7 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path) -> None
         cells = [row["env"], row["dataset"], row["reconstruction"], str(row["seed"])]
         cells += [_fmt(row[c]) for c in ("kl_forward", "kl_reverse", "kl_per_policy")]
         lines.append([*cells, errors])
-    (results_dir / "q2_yardstick.md").write_text(_markdown(header, lines))
+    (results_dir / "q2_yardstick.md").write_text(scale + "\n\n" + _markdown(header, lines))
 
 
 def _fmt(value) -> str:
