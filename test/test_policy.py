@@ -89,9 +89,9 @@ def test_log_prob_matches_torch_distributions_and_is_differentiable():
 
 def test_wrong_shapes_raise_value_errors():
     spec = PolicySpec.for_env("mountain_car")
-    with pytest.raises(ValueError, match=r"\[M, 1218\].*\[4, 1000\]"):
+    with pytest.raises(ValueError, match=r"\[M >= 1, 1218\].*\[4, 1000\]"):
         PolicyPopulation(spec, torch.zeros(4, 1000))
-    with pytest.raises(ValueError, match=r"\[M, 1218\].*\[1218\]"):
+    with pytest.raises(ValueError, match=r"\[M >= 1, 1218\].*\[1218\]"):
         PolicyPopulation(spec, torch.zeros(1218))
     with pytest.raises(TypeError, match="params"):
         PolicyPopulation(spec, [0.0] * 1218)

@@ -1327,3 +1327,30 @@ def test_pipeline_checks_arguments_before_collecting(tmp_path, monkeypatch):
 
 def nn_identity():
     return torch.nn.Identity()
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(obs_low=(float("nan"),), obs_high=(1.0,)), "obs_low must hold finite"),
+        (dict(obs_low=(0.0,), obs_high=(float("inf"),)), "obs_high must hold finite"),
+        (dict(obs_low=(), obs_high=()), "obs_low must be a non-empty"),
+        (dict(action_dim=1.5), "action_dim must be a positive int"),
+        (dict(action_dim=0), "action_dim must be a positive int"),
+        (dict(hidden=()), "hidden must be a non-empty"),
+        (dict(log_std_min=3.0, log_std_max=2.0), "log_std_min must be below"),
+        (dict(log_std_max=float("nan")), "log_std_max must be finite"),
+    ],
+)
+def test_policy_spec_refuses_bad_fields(kwargs, match) -> None:
+    fields = {"obs_low": (0.0,), "obs_high": (1.0,), "action_dim": 1, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        PolicySpec(**fields)
+
+
+def test_empty_population_is_refused() -> None:
+    spec = PolicySpec.for_env(ENV)
+    with pytest.raises(ValueError, match=r"M >= 1"):
+        PolicyPopulation(spec, torch.zeros(0, spec.num_params))
+    with pytest.raises(ValueError, match="num_policies"):
+        PolicyPopulation.uniform(spec, 0)

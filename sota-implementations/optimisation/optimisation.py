@@ -17,7 +17,6 @@ skipped when rerun; the figure and the table cover every finished run
 
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 
@@ -28,7 +27,7 @@ from torch import nn
 from torchrl.record.loggers import CSVLogger
 from utils import plot_task, summary_rows, write_tables
 
-from torchrl_opc._io import safe_torch_load
+from torchrl_opc._io import safe_torch_load, torch_save_atomic
 from torchrl_opc.baselines import make_baseline_trainer
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
@@ -87,17 +86,20 @@ def run_pgpe(cfg: DictConfig, method: str, task: str, seed: int) -> dict:
 def run_baseline(cfg: DictConfig, method: str, task: str, seed: int, run_dir: Path) -> dict:
     """One SAC / TD3 / DDPG run; returns its curve (deterministic evaluation returns).
 
-    A run is not resumable mid-way: an interrupted one starts again from scratch.
+    A run is not resumable mid-way: an interrupted one starts again from scratch,
+    logging into a fresh ``attempt_<n>`` folder (the CSV logger appends to the
+    files of an earlier attempt, and nothing here deletes them).
     """
-    shutil.rmtree(run_dir, ignore_errors=True)  # the CSV logger appends to old files
-    logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
+    attempt = 1 + sum(1 for _ in run_dir.glob("attempt_*")) if run_dir.is_dir() else 1
+    log_dir = run_dir / f"attempt_{attempt}"
+    logger = CSVLogger(exp_name="logs", log_dir=str(log_dir))
     kwargs = {key: value for key, value in cfg.baselines.items() if not key.endswith("per_env")}
     kwargs["exploration_std"] = cfg.baselines.exploration_std_per_env[cfg.env]  # TD3 / DDPG
     trainer = make_baseline_trainer(
         method, cfg.env, task, logger=logger, seed=seed, progress_bar=False, **kwargs
     )
     trainer.train()
-    rows = (run_dir / "logs" / "scalars" / "total_r_evaluation.csv").read_text().splitlines()
+    rows = (log_dir / "logs" / "scalars" / "total_r_evaluation.csv").read_text().splitlines()
     steps, returns = zip(*(map(float, row.split(",")) for row in rows), strict=True)
     return {
         "env_steps": torch.tensor(steps, dtype=torch.float64),
@@ -127,8 +129,7 @@ def main(cfg: DictConfig) -> None:
                     else:
                         curve = run_baseline(cfg, method, task, seed, run_file.with_suffix(""))
                     run_file.parent.mkdir(parents=True, exist_ok=True)
-                    torch.save(curve, run_file.with_suffix(".tmp"))
-                    run_file.with_suffix(".tmp").replace(run_file)
+                    torch_save_atomic(run_file, curve)
                     print(
                         f"[{cfg.env} {task}] {method} seed {seed}: final return "
                         f"{curve['returns'][-1]:.1f} after {int(curve['env_steps'][-1])} env "

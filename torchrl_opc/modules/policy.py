@@ -58,6 +58,15 @@ class PolicySpec:
     log_std_max: float = 2.0
 
     def __post_init__(self) -> None:
+        for name in ("obs_low", "obs_high"):
+            bounds = getattr(self, name)
+            if not isinstance(bounds, tuple | list) or not bounds:
+                raise ValueError(f"{name} must be a non-empty sequence of floats, got {bounds!r}.")
+            if any(
+                isinstance(b, bool) or not isinstance(b, int | float) or not math.isfinite(b)
+                for b in bounds
+            ):
+                raise ValueError(f"{name} must hold finite floats, got {bounds!r}.")
         if len(self.obs_low) != len(self.obs_high):
             raise ValueError(
                 f"obs_low and obs_high must have the same length, got {len(self.obs_low)} "
@@ -65,10 +74,21 @@ class PolicySpec:
             )
         if any(hi <= lo for lo, hi in zip(self.obs_low, self.obs_high, strict=True)):
             raise ValueError(f"obs_high must exceed obs_low, got {self.obs_low}, {self.obs_high}.")
-        if self.action_dim < 1 or not self.hidden or min(self.hidden) < 1:
+        check_positive_int("action_dim", self.action_dim)
+        if not isinstance(self.hidden, tuple | list) or not self.hidden:
+            raise ValueError(f"hidden must be a non-empty sequence of ints, got {self.hidden!r}.")
+        for size in self.hidden:
+            check_positive_int("hidden sizes", size)
+        for name in ("log_std_min", "log_std_max"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"{name} must be a float, got {value!r}.")
+            if not math.isfinite(value):
+                raise ValueError(f"{name} must be finite, got {value!r}.")
+        if not self.log_std_min < self.log_std_max:
             raise ValueError(
-                f"action_dim and hidden sizes must be positive, got {self.action_dim}, "
-                f"{self.hidden}."
+                f"log_std_min must be below log_std_max, got {self.log_std_min} and "
+                f"{self.log_std_max}."
             )
 
     @classmethod
@@ -211,9 +231,9 @@ class PolicyPopulation(TensorDictModuleBase):
         super().__init__()
         if not isinstance(params, torch.Tensor):
             raise TypeError(f"params must be a torch.Tensor, got {type(params).__name__}.")
-        if params.ndim != 2 or params.shape[-1] != spec.num_params:
+        if params.ndim != 2 or params.shape[-1] != spec.num_params or not len(params):
             raise ValueError(
-                f"params must have shape [M, {spec.num_params}] for this spec, "
+                f"params must have shape [M >= 1, {spec.num_params}] for this spec, "
                 f"got {list(params.shape)}."
             )
         self.policy_spec = spec
