@@ -1354,3 +1354,26 @@ def test_empty_population_is_refused() -> None:
         PolicyPopulation(spec, torch.zeros(0, spec.num_params))
     with pytest.raises(ValueError, match="num_policies"):
         PolicyPopulation.uniform(spec, 0)
+
+
+def test_a_mini_batch_too_big_for_memory_is_refused_before_allocating(monkeypatch) -> None:
+    from tensordict import TensorDict
+
+    from torchrl_opc.objectives import OccupancyKLLoss, occupancy_kl
+
+    spec = PolicySpec.for_env(ENV)
+    params = population(3).params
+    steps = torch.zeros(3, 1, 4, spec.obs_dim)
+    td = TensorDict(
+        params=params,
+        observation=steps,
+        action=torch.zeros(3, 1, 4, spec.action_dim),
+        mask=torch.ones(3, 1, 4, dtype=torch.bool),
+        batch_size=[3],
+    )
+    loss = OccupancyKLLoss(PolicyAutoencoder(spec.num_params, 2), spec, k=2)
+    monkeypatch.setattr(occupancy_kl, "_available_memory", lambda: 1000)
+    with pytest.raises(MemoryError, match="lower batch_size"):
+        loss(td)
+    monkeypatch.setattr(occupancy_kl, "_available_memory", lambda: None)  # unknown: no check
+    assert torch.isfinite(loss(td)["loss_occupancy_kl"])
