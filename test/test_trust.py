@@ -7,6 +7,7 @@ refused. Truncated or altered files are refused with a message naming them.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 import json
@@ -878,7 +879,7 @@ def test_load_from_file_with_a_missing_or_bad_entry_loads_nothing(tmp_path):
             "NaN or infinite",
         ),
     ):
-        state = {k: _deep_copy(v) for k, v in good.items()}
+        state = {k: copy.deepcopy(v) for k, v in good.items()}
         change(state)
         _write_checkpoint(damaged, state)
         with pytest.raises(ValueError, match=rf"damaged.*{match}"):
@@ -888,13 +889,6 @@ def test_load_from_file_with_a_missing_or_bad_entry_loads_nothing(tmp_path):
         assert fresh.episode_steps.env_steps == 0 and fresh.collected_frames == 0
     fresh.load_from_file(path)
     assert fresh_pgpe.generation == 2 and fresh.episode_steps.env_steps == 160
-
-
-def _deep_copy(value):
-    buffer = io.BytesIO()
-    torch.save(value, buffer)
-    buffer.seek(0)
-    return torch.load(buffer, weights_only=False)
 
 
 def test_checkpoint_target_is_checked_cheaply_and_once(tmp_path, monkeypatch):
