@@ -22,7 +22,7 @@ opc:                         # occupancy_uniqueness (eq. 5, App. B)
   num_particles: 128
   stride_per_env: {mountain_car: 10, reacher: 1, hopper: 2}   # temporal downsampling
 
-apc:                         # action_novelty (eq. 3)
+apc:                         # action_novelty (eq. 2)
   num_states: 100
   k: 15                      # k_n nearest policies
 

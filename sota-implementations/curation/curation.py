@@ -1,7 +1,7 @@
 """Q1 of the paper: does occupancy-based curation keep more rare, high-return policies?
 
 Per env (Sec. 5.1, Fig. 1, App. F.1): draw N random policies (seed 0), collect one
-reward-free trajectory each, score every policy by the APC novelty (eq. 3) and the
+reward-free trajectory each, score every policy by the APC novelty (eq. 2) and the
 OPC uniqueness (eq. 5), keep the top 5 % by each, and compare the reward
 distributions of the three sets on every task of the env.
 

@@ -4,7 +4,7 @@
   (eq. 5) from per-policy Gaussian mixtures (:func:`fit_gmms`, App. B.2) and a
   reference mixture (App. B.3);
 * :func:`action_novelty`: the APC baseline, mean distance to the ``k_n`` nearest
-  policies in action space (eq. 3);
+  policies in action space (eq. 2);
 * :func:`select_top`: the curated dataset, the top 5 % by default, persisted as a
   :class:`CuratedDataset`.
 """

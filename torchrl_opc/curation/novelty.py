@@ -1,11 +1,11 @@
-"""The APC novelty score (eq. 3): k-nearest-neighbour distance in action space.
+"""The APC novelty score (eq. 2): k-nearest-neighbour distance in action space.
 
 APC (Tenedini et al., 2025) scores a policy by its mean divergence to its
 ``k_n`` nearest policies, comparing their immediate actions on a fixed set of
 sampled states; the paper's baseline (App. F.1) uses the Euclidean distance
 between the deterministic (mean) actions on all the states, concatenated. For
 Gaussian policies sharing one fixed standard deviation ``sigma`` that distance is
-the eq. 3 KL up to a monotone map (``KL = |mu - mu'|^2 / (2 sigma^2)``), so the
+the eq. 2 KL up to a monotone map (``KL = |mu - mu'|^2 / (2 sigma^2)``), so the
 neighbours are the same.
 """
 
@@ -32,7 +32,7 @@ def knn_novelty(
     metric: str = "euclidean",
     n_jobs: int | None = None,
 ) -> torch.Tensor:
-    """Eq. 3: each point's mean distance to its ``k`` nearest other points.
+    """Eq. 2: each point's mean distance to its ``k`` nearest other points.
 
     The neighbours come from scikit-learn's ``NearestNeighbors`` (a k-d or
     ball tree in few dimensions, blocked BLAS distances otherwise). A point is
@@ -85,7 +85,7 @@ def action_novelty(
     batch_size: int = 4096,
     n_jobs: int | None = None,
 ) -> torch.Tensor:
-    """The APC score (eq. 3) of every policy, from its mean actions on shared states.
+    """The APC score (eq. 2) of every policy, from its mean actions on shared states.
 
     Each policy is the vector of its deterministic actions on all ``states``
     (``[B * action_dim]``); its score is the mean ``metric`` distance to its
