@@ -280,3 +280,13 @@ def test_checkpoint_without_fingerprint_is_checked_by_shape(reacher_data, tmp_pa
     with pytest.raises(ValueError, match=r"ckpt\.pt.*state_shapes") as error:
         trainer.train()
     assert "size mismatch" not in str(error.value)
+
+
+def test_policy_dataset_warns_on_a_downsampled_store(tmp_path) -> None:
+    spec = PolicySpec.for_env("mountain_car")
+    pop = PolicyPopulation.uniform(spec, 3, generator=torch.Generator().manual_seed(0))
+    store = PolicyPopulationCollector(
+        "mountain_car", pop, downsample=10, storage_dir=tmp_path / "s", progress=False
+    ).collect()
+    with pytest.warns(UserWarning, match="particle_stride"):
+        policy_dataset(pop.params, store)

@@ -173,6 +173,14 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
             f"policies of {expected_params} parameters, got {params.shape[1]} "
             f"({list(params.shape)}): the params of another architecture or env."
         )
+    stride = meta.get("downsample", 1)
+    if stride != 1:
+        warnings.warn(
+            f"{where} keeps every {stride}-th step only: OccupancyKLLoss's trajectory "
+            "likelihoods would then sum the kept steps, a different estimator. Collect with "
+            "downsample=1 and thin the particles with OccupancyKLLoss(particle_stride=...).",
+            stacklevel=2,
+        )
     steps = store.trajectories()  # [M, n, T]
     if params.ndim != 2 or params.shape[0] != steps.shape[0]:
         raise ValueError(
