@@ -36,6 +36,7 @@ from torchrl_opc.objectives.functional import two_sample_knn_kl_divergence
 
 __all__ = [
     "CompressionYardstick",
+    "seeded_subset",
     "compression_yardstick",
     "occupancy_divergences",
     "rollout_policies",
@@ -91,6 +92,22 @@ def rollout_policies(
         env = make_env(env_name, num_envs=len(policies) * n, seed=env_seed)
         groups.append(rollout_population(env, policies, max_steps))
     return torch.cat(groups).view(len(population), n, -1)
+
+
+def seeded_subset(params: torch.Tensor, num_policies: int, seed: int) -> torch.Tensor:
+    """The first ``num_policies`` rows of a seeded random permutation of ``params``.
+
+    The evaluation policies of a yardstick: the same seed gives the same subset.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.evaluation import seeded_subset
+        >>> seeded_subset(torch.arange(10.0)[:, None], 3, seed=0).shape
+        torch.Size([3, 1])
+    """
+    check_positive_int("num_policies", num_policies)
+    order = torch.randperm(len(params), generator=torch.Generator().manual_seed(seed))
+    return params[order[:num_policies]]
 
 
 def _subsample(states: torch.Tensor, max_particles: int, generator: torch.Generator):
@@ -302,6 +319,19 @@ class CompressionYardstick:
         self.trajectories_per_policy = trajectories_per_policy
         self.seed = seed
         self.kwargs = kwargs
+
+    @classmethod
+    def on_subset(
+        cls,
+        env_name: str,
+        params: torch.Tensor,
+        num_policies: int,
+        *,
+        subset_seed: int,
+        **kwargs,
+    ) -> CompressionYardstick:
+        """The yardstick on :func:`seeded_subset` ``(params, num_policies, subset_seed)``."""
+        return cls(env_name, seeded_subset(params, num_policies, subset_seed), **kwargs)
 
     def __call__(self, autoencoder: nn.Module) -> TensorDict:
         """The yardstick of ``autoencoder``'s reconstructions of the evaluation policies."""

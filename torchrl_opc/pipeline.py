@@ -799,9 +799,8 @@ def _yardstick_kwargs(
     """The trainer's rollout yardstick: 50 seeded dataset policies, 2 episodes each."""
     if interval is None:
         return {}
-    subset = torch.randperm(len(curated.params), generator=torch.Generator().manual_seed(seed))
-    yardstick = CompressionYardstick(
-        env_name, curated.params[subset[:50]], trajectories_per_policy=2, seed=seed
+    yardstick = CompressionYardstick.on_subset(
+        env_name, curated.params, 50, subset_seed=seed, trajectories_per_policy=2, seed=seed
     )
     return {"yardstick": yardstick, "yardstick_interval": interval}
 

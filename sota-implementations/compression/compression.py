@@ -48,6 +48,7 @@ from torchrl_opc.evaluation import (
     CompressionYardstick,
     compression_yardstick,
     rollout_policies,
+    seeded_subset,
     task_returns,
 )
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
@@ -128,9 +129,13 @@ def yardstick_kwargs(cfg: DictConfig, env_name: str, params) -> dict:
     interval = cfg.train.get("yardstick_interval")
     if not interval:
         return {}
-    subset = torch.randperm(len(params), generator=torch.Generator().manual_seed(cfg.seed))
-    yardstick = CompressionYardstick(
-        env_name, params[subset[:50]], trajectories_per_policy=2, seed=cfg.yardstick.seed
+    yardstick = CompressionYardstick.on_subset(
+        env_name,
+        params,
+        50,
+        subset_seed=cfg.seed,
+        trajectories_per_policy=2,
+        seed=cfg.yardstick.seed,
     )
     return {"yardstick": yardstick, "yardstick_interval": interval}
 
@@ -218,10 +223,7 @@ def run_env(cfg: DictConfig, env_name: str, work_dir: Path) -> tuple[dict, dict]
             task: reference.episode_returns(task)[curated.policy_ids].mean(-1)
             for task in TASKS[env_name]
         }
-        subset = torch.randperm(
-            len(curated.params), generator=torch.Generator().manual_seed(cfg.yardstick.seed)
-        )[: cfg.yardstick.policies]
-        evaluation = curated.params[subset]
+        evaluation = seeded_subset(curated.params, cfg.yardstick.policies, cfg.yardstick.seed)
         ref_file = work_dir / f"{score}_references.pt"
         if not ref_file.is_file():
             ref_file.parent.mkdir(parents=True, exist_ok=True)

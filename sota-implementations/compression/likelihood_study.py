@@ -29,7 +29,7 @@ from utils import zero_means
 
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.envs import TASKS
-from torchrl_opc.evaluation import compression_yardstick
+from torchrl_opc.evaluation import compression_yardstick, seeded_subset
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
 from torchrl_opc.pipeline import curate
@@ -118,8 +118,7 @@ def run_env(env_name: str, args) -> dict:
         progress=False,
     ).collect()
     data = policy_dataset(curated.params, store)
-    subset = torch.randperm(len(curated.params), generator=torch.Generator().manual_seed(1))
-    evaluation = curated.params[subset[: args.eval_policies]]
+    evaluation = seeded_subset(curated.params, args.eval_policies, seed=1)
 
     def yardstick(reconstructed: torch.Tensor) -> dict:
         out = compression_yardstick(

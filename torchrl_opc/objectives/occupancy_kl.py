@@ -434,7 +434,7 @@ class OccupancyKLLoss(LossModule):
         with torch.no_grad():
             population = PolicyPopulation(self.policy_spec, data.params.detach())
             mean, log_std = population.distribution_params(data.states)
-            kernel = None if self.action_std == "fixed" else log_std
+            kernel = self._kernel(log_std, log_std)  # an original's own std is its "original"
             return mean, log_std, self._log_likelihoods(data, mean, kernel)
 
     def _kernel(
