@@ -186,26 +186,81 @@ def test_action_kl_matches_direct_computation() -> None:
     )
 
 
-def test_precomputed_neighbors_same_loss() -> None:
+@pytest.mark.parametrize("action_std", ["fixed", "original"])
+def test_prepared_batch_same_loss_and_gradient(action_std, monkeypatch) -> None:
+    """``prepare`` keeps the neighbours on the loss: bit-equal outputs, the batch untouched."""
     td = make_batch()
+    torch.manual_seed(0)
     ae = PolicyAutoencoder(SPEC.num_params, 2)
-    loss_fn = OccupancyKLLoss(ae, SPEC, k=5)
-    computed = loss_fn(td)["loss_occupancy_kl"]
+    loss_fn = OccupancyKLLoss(ae, SPEC, k=5, action_std=action_std)
+    computed = loss_fn(td)
+    grads = torch.autograd.grad(computed["loss_occupancy_kl"], list(ae.parameters()))
     nbrs = loss_fn.neighbors(td)
     assert nbrs.shape == (int(td["mask"].sum()), 5)
     normalized = SPEC.normalize(td["observation"][td["mask"]])  # the policies' normaliser
     torch.testing.assert_close(nbrs, knn_indices(normalized, 5))
-    td.set_non_tensor("knn_indices", nbrs)
-    torch.testing.assert_close(loss_fn(td)["loss_occupancy_kl"], computed)
-    prepared = loss_fn.prepare(td.clone())
-    assert prepared["behavior_log_prob"].shape == (3, 6)
-    torch.testing.assert_close(loss_fn(prepared)["loss_occupancy_kl"], computed)
-    flat = TensorDict(td.exclude("knn_indices", "behavior_log_prob").to_dict(), batch_size=[])
-    flat["knn_indices"] = nbrs  # a plain entry works when the input is unbatched
-    torch.testing.assert_close(loss_fn(flat)["loss_occupancy_kl"], computed)
+    keys = set(td.keys())
+    assert loss_fn.prepare(td) is td and set(td.keys()) == keys  # nothing rides in the batch
+    searches = []
+    from torchrl_opc.objectives import occupancy_kl
+
+    monkeypatch.setattr(
+        occupancy_kl, "knn_indices", lambda *args: searches.append(1) or knn_indices(*args)
+    )
+    for _ in range(2):  # the inner steps reuse the prepared search
+        prepared = loss_fn(td)
+        assert (prepared == computed.detach()).all()
+        prepared_grads = torch.autograd.grad(prepared["loss_occupancy_kl"], list(ae.parameters()))
+        assert all(torch.equal(a, b) for a, b in zip(grads, prepared_grads, strict=True))
+    assert searches == []
+    # the same tensors in a keyword call or another TensorDict are the same batch
+    loss_fn(TensorDict(td.to_dict(), batch_size=[]))
+    assert searches == []
+    # a copy, a moved batch or one changed in place is another batch: searched again
+    assert (loss_fn(td.clone()) == computed.detach()).all()
+    assert searches == [1]
+    loss_fn.prepare(td)
+    td["observation"].mul_(0.5)
+    fresh = OccupancyKLLoss(ae, SPEC, k=5, action_std=action_std)(td.clone())
+    searches.clear()
+    assert (loss_fn(td) == fresh).all()
+    assert searches == [1]
+    loss_fn.prepare(td)
+    loss_fn.k = 4  # a hyperparameter changed since prepare
+    searches.clear()
+    assert loss_fn(td)["num_particles"] == computed["num_particles"]
+    assert searches == [1]
+
+
+def test_losses_expose_keys_and_take_keyword_tensors() -> None:
+    td = make_batch()
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    loss_fn = OccupancyKLLoss(ae, SPEC, k=5)
+    assert loss_fn.in_keys == ["params", "observation", "action", "mask"]
+    out = loss_fn(td)
+    assert sorted(out.keys()) == sorted(loss_fn.out_keys)
+    values = loss_fn(*(td[key] for key in loss_fn.in_keys))  # positional, in in_keys order
+    assert all(torch.equal(v, out[key]) for v, key in zip(values, loss_fn.out_keys, strict=True))
+    loss_fn.select_out_keys("loss_occupancy_kl", "effective_sample_size")
+    assert sorted(loss_fn(td).keys()) == ["effective_sample_size", "loss_occupancy_kl"]
+    loss, ess = loss_fn(**td.to_dict())
+    assert torch.equal(loss, out["loss_occupancy_kl"])
+    assert torch.equal(ess, out["effective_sample_size"])
+    renamed = td.rename_key_("observation", ("next", "obs"))
+    loss_fn.set_keys(observation=("next", "obs"))
+    assert loss_fn.in_keys == ["params", ("next", "obs"), "action", "mask"]
+    assert torch.equal(loss_fn(renamed)["loss_occupancy_kl"], out["loss_occupancy_kl"])
     with pytest.raises(ValueError, match="knn_indices"):
-        flat["knn_indices"] = nbrs[:, :3]
-        loss_fn(flat)
+        loss_fn.set_keys(knn_indices="nbrs")  # no longer an input key
+
+    action_fn = ActionKLLoss(ae, SPEC)
+    assert action_fn.in_keys == ["params", "observation", "mask"]
+    assert action_fn.out_keys == ["loss_action_kl"]
+    flat = TensorDict(params=td["params"], observation=torch.rand(3, 5, 3), batch_size=[3])
+    expected = action_fn(flat)["loss_action_kl"]
+    assert torch.equal(action_fn(params=flat["params"], observation=flat["observation"]), expected)
+    action_fn.set_keys(params="theta")
+    assert action_fn.in_keys == ["theta", "observation", "mask"]
 
 
 def test_gradients_finite_hopper_magnitudes() -> None:
@@ -215,8 +270,7 @@ def test_gradients_finite_hopper_magnitudes() -> None:
     torch.manual_seed(0)
     ae = PolicyAutoencoder.from_dataset(td["params"], 2)
     loss_fn = OccupancyKLLoss(ae, spec, k=30)
-    _ = td.set_non_tensor("knn_indices", loss_fn.neighbors(td))
-    out = loss_fn(td)
+    out = loss_fn(loss_fn.prepare(td))
     assert torch.isfinite(out["loss_occupancy_kl"])
     out["loss_occupancy_kl"].backward()
     grads = [p.grad for p in ae.parameters()]

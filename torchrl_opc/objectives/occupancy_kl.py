@@ -9,9 +9,11 @@
   of each original policy and its reconstruction at sampled states.
 
 Both follow TorchRL's :class:`~torchrl.objectives.LossModule` conventions: the
-input keys are configurable with :meth:`set_keys`, and ``forward`` returns a
-``TensorDict`` whose ``loss_*`` entries are to be optimised (summed) and whose
-other entries are detached diagnostics.
+input keys are configurable with :meth:`set_keys` and listed in ``in_keys``,
+``forward`` returns a ``TensorDict`` whose ``loss_*`` entries are to be
+optimised (summed) and whose other entries are detached diagnostics, all
+listed in ``out_keys`` (so ``select_out_keys`` works), and ``forward`` can be
+called with keyword tensors instead of a ``TensorDict`` (``@dispatch``).
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
-from tensordict import TensorDict, TensorDictBase, is_non_tensor
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 from torch.distributions import kl_divergence
@@ -51,6 +54,16 @@ class _Trajectories(NamedTuple):
     traj_ids: torch.Tensor  # [S] trajectory of each step, in [0, N)
     is_particle: torch.Tensor  # [S] bool, the steps kept as particles
     num_traj: int  # N = P * n
+
+
+class _BatchCache(NamedTuple):
+    """What :meth:`OccupancyKLLoss.prepare` computed for one batch, and which batch it was."""
+
+    inputs: tuple[torch.Tensor, ...]  # the batch's input tensors, held (not copied)
+    versions: tuple[int, ...]  # their version counters: an in-place change misses
+    settings: tuple  # the hyperparameters the entries depend on
+    neighbors: torch.Tensor  # [num_particles, k]
+    behavior_log_prob: torch.Tensor | None  # [P, N], None with action_std="original"
 
 
 def _get(tensordict: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
@@ -203,11 +216,15 @@ class OccupancyKLLoss(LossModule):
 
     The neighbour search and the original policies' likelihoods depend on the
     batch only, not on the autoencoder, so in Alg. 1 they are computed once per
-    mini-batch and reused across the ``I`` inner gradient steps: :meth:`prepare`
-    stores the neighbours under the ``"knn_indices"`` key of the input as a
-    non-tensor entry (its leading dimension is the number of particles, not
-    ``P``) and the ``[P, N]`` original log-likelihoods under
-    ``"behavior_log_prob"``; without them, ``forward`` computes both itself.
+    mini-batch and reused across the ``I`` inner gradient steps:
+    :meth:`prepare` computes them and keeps them on the loss, keyed to the
+    batch's input tensors (the same tensor objects, unchanged in place), and
+    ``forward`` reuses them for that batch; for any other batch (another
+    mini-batch, the batch moved with ``.to(device)``, a modified one) it
+    computes both itself. The batch is left as it was.
+
+    The input is a mini-batch of :func:`~torchrl_opc.trainers.policy_dataset`,
+    one item per policy: its parameters and its stored trajectories.
 
     What a healthy run logs (reacher, 60 random policies, ``examples/``): the
     loss very noisy from batch to batch at ``P = 5`` (1,200-3,100 over 30
@@ -245,14 +262,8 @@ class OccupancyKLLoss(LossModule):
         * ``action``: ``[P, n, T, action_dim]`` actions ``a_t`` taken in them.
         * ``mask``: ``[P, n, T]`` bool, ``True`` on valid (non-padded) steps; the
           padded steps are never evaluated, so they may hold anything.
-        * ``knn_indices`` (optional): ``[num_particles, k]`` int64 neighbour
-          indices of the particles, from :meth:`neighbors`, stored as a
-          non-tensor entry (or as a plain entry of an input whose batch size
-          is ``[]``).
-        * ``behavior_log_prob`` (optional): ``[P, N]`` log-likelihoods
-          ``l_{i,j}`` from :meth:`behavior_log_prob`.
 
-    Output entries:
+    Output entries (``out_keys``):
         * ``loss_occupancy_kl``: the differentiable estimate of eq. 1.
         * ``effective_sample_size``: ``1 / sum_j w_j^2`` of the ``N`` trajectory
           weights (detached).
@@ -280,16 +291,27 @@ class OccupancyKLLoss(LossModule):
         ... )
         >>> ae = PolicyAutoencoder(spec.num_params, latent_dim=2)
         >>> loss_fn = OccupancyKLLoss(ae, spec, k=5, particle_stride=2)
+        >>> loss_fn.in_keys
+        ['params', 'observation', 'action', 'mask']
         >>> td = loss_fn.prepare(td)  # neighbours and original likelihoods, once per batch
         >>> for _ in range(2):  # the I inner steps of Alg. 1
         ...     out = loss_fn(td)
         ...     out["loss_occupancy_kl"].backward()
-        >>> sorted(out.keys())  # doctest: +NORMALIZE_WHITESPACE
-        ['effective_sample_size', 'log_std_at_bound', 'loss_occupancy_kl',
-         'mean_action_error', 'num_particles']
+        >>> sorted(out.keys()) == sorted(loss_fn.out_keys)
+        True
         >>> out["num_particles"].item()  # 6 trajectories x 5 of their 10 steps
         30
         >>> bool(torch.isfinite(out["loss_occupancy_kl"]))
+        True
+
+        Called with keyword tensors, it returns the ``out_keys`` values:
+
+        >>> _ = loss_fn.select_out_keys("loss_occupancy_kl")
+        >>> loss = loss_fn(
+        ...     params=td["params"], observation=td["observation"], action=td["action"],
+        ...     mask=td["mask"],
+        ... )
+        >>> torch.equal(loss, out["loss_occupancy_kl"])
         True
     """
 
@@ -302,16 +324,12 @@ class OccupancyKLLoss(LossModule):
             observation: states of the trajectories, ``[P, n, T, obs_dim]``.
             action: actions of the trajectories, ``[P, n, T, action_dim]``.
             mask: valid steps, ``[P, n, T]`` bool.
-            knn_indices: optional precomputed neighbours, ``[num_particles, k]`` int64.
-            behavior_log_prob: optional precomputed ``[P, N]`` original log-likelihoods.
         """
 
         params: NestedKey = "params"
         observation: NestedKey = "observation"
         action: NestedKey = "action"
         mask: NestedKey = "mask"
-        knn_indices: NestedKey = "knn_indices"
-        behavior_log_prob: NestedKey = "behavior_log_prob"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -354,9 +372,41 @@ class OccupancyKLLoss(LossModule):
                 f"self_normalized must be a bool, got {type(self_normalized).__name__}."
             )
         self.self_normalized = self_normalized
+        self._in_keys: list[NestedKey] | None = None
+        self._out_keys: list[NestedKey] | None = None
+        self._cache: _BatchCache | None = None
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+    def _set_in_keys(self) -> None:
+        keys = self.tensor_keys
+        self._in_keys = [keys.params, keys.observation, keys.action, keys.mask]
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The input entries ``forward`` reads (follows :meth:`set_keys`)."""
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values: list[NestedKey]) -> None:
+        self._in_keys = values
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        """The entries of ``forward``'s output (narrowed by ``select_out_keys``)."""
+        if self._out_keys is None:
+            self._out_keys = [
+                "loss_occupancy_kl",
+                "effective_sample_size",
+                "num_particles",
+                "mean_action_error",
+                "log_std_at_bound",
+            ]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values: list[NestedKey]) -> None:
+        self._out_keys = values
 
     def _trajectories(self, tensordict: TensorDictBase) -> _Trajectories:
         """Validated ``params`` and the valid steps of the batch, flattened."""
@@ -405,10 +455,10 @@ class OccupancyKLLoss(LossModule):
         """The ``k`` nearest particles of every particle, for reuse across steps.
 
         The states do not change across the ``I`` inner steps of Alg. 1, so
-        neither do their neighbours (:meth:`prepare` stores them).
+        neither do their neighbours (:meth:`prepare` keeps them).
 
         Args:
-            tensordict: the input of :meth:`forward` (``knn_indices`` not needed).
+            tensordict: the input of :meth:`forward`.
 
         Returns:
             ``[num_particles, k]`` int64 indices into the particles (the valid
@@ -493,48 +543,58 @@ class OccupancyKLLoss(LossModule):
         """
         return self._behavior(self._trajectories(tensordict))[2]
 
-    def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Attach what does not depend on the autoencoder, once per mini-batch (Alg. 1).
+    def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, ...]:
+        return tuple(tensordict.get(key, None) for key in self.in_keys)
 
-        :class:`~torchrl_opc.trainers.CompressionTrainer` calls this before the
-        ``I`` inner steps of every mini-batch.
+    def _settings(self) -> tuple:
+        return self.k, self.particle_stride, self.action_std, self.bandwidth, self.policy_spec
+
+    def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Compute what does not depend on the autoencoder, once per mini-batch (Alg. 1).
+
+        :meth:`neighbors` and, unless ``action_std="original"`` (which needs
+        the original stds at every step), :meth:`behavior_log_prob` are kept
+        on the loss for this batch: later calls of ``forward`` on the same
+        input tensors, unchanged, reuse them (the ``I`` inner steps of Alg. 1).
+        :class:`~torchrl_opc.trainers.CompressionTrainer` calls it at
+        ``batch_process``. Only the last prepared batch is kept.
 
         Args:
             tensordict: the input of :meth:`forward`.
 
         Returns:
-            The same tensordict, with :meth:`neighbors` under ``knn_indices``
-            and, unless ``action_std="original"`` (which needs the original
-            stds at every step), :meth:`behavior_log_prob` under
-            ``behavior_log_prob``.
+            ``tensordict``, unchanged.
         """
         data = self._trajectories(tensordict)
-        tensordict.set_non_tensor(
-            self.tensor_keys.knn_indices, knn_indices(self._particles(data), self.k)
+        inputs = self._inputs(tensordict)
+        self._cache = _BatchCache(
+            inputs=inputs,
+            versions=tuple(value._version for value in inputs),
+            settings=self._settings(),
+            neighbors=knn_indices(self._particles(data), self.k),
+            behavior_log_prob=None if self.action_std == "original" else self._behavior(data)[2],
         )
-        if self.action_std != "original":
-            tensordict.set(self.tensor_keys.behavior_log_prob, self._behavior(data)[2])
         return tensordict
 
-    def _cached(self, tensordict: TensorDictBase, key: NestedKey, shape: tuple[int, ...], dtype):
-        value = tensordict.get(key, None)
-        if is_non_tensor(value):
-            value = tensordict.get_non_tensor(key)
-        if value is None:
+    def _prepared(self, tensordict: TensorDictBase) -> _BatchCache | None:
+        """The cache of :meth:`prepare` if it was computed for this very batch."""
+        cache = self._cache
+        if cache is None or cache.settings != self._settings():
             return None
-        if not isinstance(value, torch.Tensor) or value.shape != shape or value.dtype != dtype:
-            raise ValueError(
-                f"{key!r} must be a {dtype} tensor {list(shape)}, "
-                f"got {getattr(value, 'dtype', type(value))} "
-                f"{list(getattr(value, 'shape', []))}: recompute it with prepare()."
-            )
-        return value
+        inputs = self._inputs(tensordict)
+        if len(inputs) != len(cache.inputs) or any(
+            a is not b or a._version != version
+            for a, b, version in zip(inputs, cache.inputs, cache.versions, strict=True)
+        ):
+            return None
+        return cache
 
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute ``KL(d_psi || d_psi_hat)`` on the mini-batch.
 
         Args:
-            tensordict: input with batch size ``[P]`` and the keys above.
+            tensordict: input with batch size ``[P]`` (or ``[]``) and the keys above.
 
         Returns:
             A ``TensorDict(batch_size=[])`` with the output entries above.
@@ -544,16 +604,15 @@ class OccupancyKLLoss(LossModule):
             ValueError: if an entry has the wrong shape or dtype (the message names
                 the key), or ``k`` exceeds the number of particles.
         """
-        keys = self.tensor_keys
         data = self._trajectories(tensordict)
         num_policies = data.params.shape[0]
         num_particles = int(data.is_particle.sum())
-        neighbors = self._cached(tensordict, keys.knn_indices, (num_particles, self.k), torch.int64)
-        if neighbors is None:
+        cache = self._prepared(tensordict)
+        if cache is None:
             neighbors = knn_indices(self._particles(data), self.k)
-        log_prob_behavior = self._cached(
-            tensordict, keys.behavior_log_prob, (num_policies, data.num_traj), torch.float64
-        )
+            log_prob_behavior = None
+        else:
+            neighbors, log_prob_behavior = cache.neighbors, cache.behavior_log_prob
         behavior_log_std = None
         if log_prob_behavior is None or self.action_std == "original":
             _, behavior_log_std, log_prob_behavior = self._behavior(data)
@@ -617,7 +676,7 @@ class ActionKLLoss(LossModule):
         * ``mask``: ``[P, n, T]`` bool valid steps, read only with the
           trajectory layout.
 
-    Output entries:
+    Output entries (``out_keys``):
         * ``loss_action_kl``: the differentiable mean KL.
 
     Examples:
@@ -634,9 +693,14 @@ class ActionKLLoss(LossModule):
         ...     batch_size=[3],
         ... )
         >>> loss_fn = ActionKLLoss(PolicyAutoencoder(spec.num_params, latent_dim=2), spec)
+        >>> loss_fn.in_keys, loss_fn.out_keys
+        (['params', 'observation', 'mask'], ['loss_action_kl'])
         >>> out = loss_fn(td)
         >>> out["loss_action_kl"].backward()
         >>> bool(out["loss_action_kl"] >= 0)
+        True
+        >>> loss = loss_fn(params=td["params"], observation=td["observation"])  # keyword tensors
+        >>> torch.equal(loss, out["loss_action_kl"])
         True
     """
 
@@ -666,15 +730,41 @@ class ActionKLLoss(LossModule):
             raise TypeError(f"policy_spec must be a PolicySpec, got {type(policy_spec).__name__}.")
         self.autoencoder = autoencoder
         self.policy_spec = policy_spec
+        self._in_keys: list[NestedKey] | None = None
+        self._out_keys: list[NestedKey] | None = None
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+    def _set_in_keys(self) -> None:
+        keys = self.tensor_keys
+        self._in_keys = [keys.params, keys.observation, keys.mask]
 
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The input entries ``forward`` reads (follows :meth:`set_keys`)."""
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values: list[NestedKey]) -> None:
+        self._in_keys = values
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        """The entries of ``forward``'s output."""
+        if self._out_keys is None:
+            self._out_keys = ["loss_action_kl"]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values: list[NestedKey]) -> None:
+        self._out_keys = values
+
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute the mean action KL on the mini-batch.
 
         Args:
-            tensordict: input with batch size ``[P]`` and the keys above.
+            tensordict: input with batch size ``[P]`` (or ``[]``) and the keys above.
 
         Returns:
             A ``TensorDict(batch_size=[])`` with ``loss_action_kl``.
