@@ -34,10 +34,61 @@ def test_baseline_trains_and_evaluates(algorithm, env_name, task, tmp_path) -> N
     actor_after = list(trainer.loss_module.actor_network_params.values(True, True))
     assert trainer.collected_frames == 96
     assert any(not torch.equal(a, b) for a, b in zip(actor_before, actor_after, strict=True))
-    rows = (tmp_path / "run" / "scalars" / "total_r_evaluation.csv").read_text().splitlines()
-    assert len(rows) == 3 and all(
-        torch.isfinite(torch.tensor(float(r.split(",")[1]))) for r in rows
+    evaluations = logger.experiment.scalars["total_r_evaluation"]  # (env steps, return)
+    assert [step for step, _ in evaluations] == [32, 64, 96]
+    assert all(torch.isfinite(torch.as_tensor(value)) for _, value in evaluations)
+
+
+def _train(algorithm: str, seed: int, log_dir) -> tuple[list, list]:
+    logger = CSVLogger(exp_name="run", log_dir=str(log_dir))
+    trainer = make_baseline_trainer(
+        algorithm,
+        "reacher",
+        "speed",
+        total_frames=64,
+        frames_per_batch=32,
+        optim_steps_per_batch=2,
+        init_random_frames=32,
+        batch_size=16,
+        critic_cells=16,
+        eval_interval=1,
+        logger=logger,
+        seed=seed,
+        progress_bar=False,
     )
+    torch.manual_seed(seed)  # the script's job: TorchRL's exploration draws from it
+    trainer.train()
+    params = [p.detach().clone() for p in trainer.loss_module.parameters()]
+    return [float(value) for _, value in logger.experiment.scalars["total_r_evaluation"]], params
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_same_seed_same_numbers_and_the_global_rng_untouched(algorithm, tmp_path) -> None:
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    make_baseline_trainer(algorithm, "mountain_car", "standard", total_frames=32, seed=5)
+    assert torch.equal(torch.get_rng_state(), state)  # building neither seeds nor draws
+    returns, params = _train(algorithm, 3, tmp_path / "a")
+    again, params_again = _train(algorithm, 3, tmp_path / "b")
+    assert returns == again
+    assert all(torch.equal(a, b) for a, b in zip(params, params_again, strict=True))
+    other = make_baseline_trainer(algorithm, "mountain_car", "standard", total_frames=32, seed=4)
+    first = make_baseline_trainer(algorithm, "mountain_car", "standard", total_frames=32, seed=5)
+    assert not torch.equal(
+        next(other.loss_module.parameters()), next(first.loss_module.parameters())
+    )  # the weights come from the seed
+
+
+def test_observation_norm_is_the_policy_normaliser() -> None:
+    from tensordict import TensorDict
+
+    from torchrl_opc.baselines import observation_norm
+    from torchrl_opc.modules import PolicySpec
+
+    spec = PolicySpec.for_env("hopper")
+    obs = torch.randn(5, spec.obs_dim) * 3
+    normalised = observation_norm(spec)(TensorDict(observation=obs, batch_size=[5]))
+    assert torch.allclose(normalised["observation"], spec.normalize(obs))
 
 
 def test_actor_has_the_compressed_policy_shape() -> None:

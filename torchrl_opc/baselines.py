@@ -1,17 +1,23 @@
 """Deep RL baselines of the Q3 experiment: SAC, TD3 and DDPG from TorchRL (Sec. 5.3, App. E).
 
 :func:`make_baseline_trainer` builds TorchRL's own trainer
-(:class:`~torchrl.trainers.algorithms.SACTrainer`, ``TD3Trainer``,
-``DDPGTrainer``) with TorchRL's losses, collector, replay buffer and target
-updater, on one of the paper's envs and tasks, with an actor of the shape of the
-compressed policy (the env's fixed-bound normaliser, 2 x 32 ELU, ``tanh``
-actions) and the evaluation of the deterministic actor by
+(:class:`~torchrl.trainers.algorithms.SACTrainer`, ``TD3Trainer``, and for DDPG
+the generic :class:`~torchrl.trainers.Trainer` with its replay-buffer and
+target-update hooks) with TorchRL's losses, collector, replay buffer and target
+updater, on one of the paper's envs and tasks. The actor has the shape of the
+compressed policy: the env's fixed-bound normaliser (:func:`observation_norm`,
+an ``ObservationNorm`` on the env), 2 x 32 ELU, ``tanh`` actions; the critics
+are ``ValueOperator(MLP(...))``. The deterministic actor is evaluated by
 :class:`~torchrl.trainers.LogValidationReward` (``total_r_evaluation``: one
 episode's return).
+
+TorchRL 0.15 marks ``SACTrainer`` and ``TD3Trainer`` as prototypes; they are
+used knowingly, and their prototype warning is not repeated here.
 """
 
 from __future__ import annotations
 
+import warnings
 from functools import partial
 from typing import Literal
 
@@ -20,7 +26,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import ExplorationType, RewardSum, TransformedEnv
+from torchrl.envs import Compose, ExplorationType, ObservationNorm, RewardSum, TransformedEnv
 from torchrl.modules import (
     MLP,
     AdditiveGaussianModule,
@@ -39,57 +45,82 @@ from torchrl.trainers import (
 from torchrl.trainers.algorithms import SACTrainer, TD3Trainer
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import check_positive_int, check_seed
+from torchrl_opc._seeding import derive_seed, init_linear_layers_
 from torchrl_opc.envs import ENV_CLASSES, make_env
 from torchrl_opc.modules import PolicySpec
 
-__all__ = ["ALGORITHMS", "make_baseline_trainer"]
+__all__ = [
+    "ALGORITHMS",
+    "CRITIC_LAYERS",
+    "NUM_QVALUE_NETS",
+    "make_baseline_trainer",
+    "observation_norm",
+]
 
 ALGORITHMS = ("sac", "td3", "ddpg")
 
+CRITIC_LAYERS = 2
+"""Hidden layers of each critic (the common zoo critic: 2 x ``critic_cells`` ReLU)."""
 
-class _Normalize(nn.Module):
-    """The paper policy's fixed normaliser: the env's state bounds onto ``[-1, 1]``."""
+NUM_QVALUE_NETS = 2
+"""Critics of SAC and TD3 (clipped double Q); DDPG has one."""
 
-    def __init__(self, spec: PolicySpec) -> None:
-        super().__init__()
-        self.spec = spec
+_ROUNDED_RANDOM_FRAMES = r"init_random_frames \(\d+\) is not exactly a multiple"
+_PROTOTYPE_TRAINER = r"(SAC|TD3)Trainer is an experimental/prototype feature"
 
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return self.spec.normalize(observation)
+# keys of the seeds derived from ``seed`` (torchrl_opc._seeding.derive_seed)
+_WEIGHTS_SEED, _REPLAY_SEED, _EVALUATION_ENV_SEED = 0, 1, 2
 
 
-def _actor_net(spec: PolicySpec, out_features: int) -> nn.Module:
-    return nn.Sequential(
-        _Normalize(spec),
-        MLP(
-            in_features=spec.obs_dim,
-            out_features=out_features,
-            num_cells=list(spec.hidden),
-            activation_class=nn.ELU,
-        ),
+def observation_norm(spec: PolicySpec) -> ObservationNorm:
+    """The paper policy's fixed normaliser as a TorchRL transform: state bounds onto ``[-1, 1]``.
+
+    Same map as :meth:`~torchrl_opc.modules.PolicySpec.normalize`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.baselines import observation_norm
+        >>> from torchrl_opc.modules import PolicySpec
+        >>> spec = PolicySpec.for_env("mountain_car")
+        >>> bounds = TensorDict(observation=torch.tensor([spec.obs_low, spec.obs_high]))
+        >>> observation_norm(spec)(bounds)["observation"].tolist()
+        [[-1.0, -1.0], [1.0, 1.0]]
+    """
+    low, high = torch.tensor(spec.obs_low), torch.tensor(spec.obs_high)
+    return ObservationNorm(
+        loc=(high + low) / 2,
+        scale=(high - low) / 2,
+        in_keys=["observation"],
+        standard_normal=True,
     )
 
 
-def _critic(spec: PolicySpec, cells: int) -> ValueOperator:
-    class _Q(nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.norm = _Normalize(spec)
-            self.mlp = MLP(
-                in_features=spec.obs_dim + spec.action_dim,
-                out_features=1,
-                num_cells=[cells, cells],
-                activation_class=nn.ReLU,
-            )
+def _mlp(
+    in_features: int,
+    out_features: int,
+    num_cells: list[int],
+    activation_class: type[nn.Module],
+    generator: torch.Generator,
+) -> MLP:
+    """TorchRL's MLP with its weights drawn from ``generator``."""
+    mlp = MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=num_cells,
+        activation_class=activation_class,
+    )
+    return init_linear_layers_(mlp, generator)
 
-        def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-            return self.mlp(torch.cat([self.norm(observation), action], -1))
 
-    return ValueOperator(_Q(), in_keys=["observation", "action"])
+def _critic(spec: PolicySpec, cells: int, generator: torch.Generator) -> ValueOperator:
+    """``Q(s, a)`` on the normalised observation and the action (concatenated by the MLP)."""
+    net = _mlp(spec.obs_dim + spec.action_dim, 1, [cells] * CRITIC_LAYERS, nn.ReLU, generator)
+    return ValueOperator(net, in_keys=["observation", "action"])
 
 
-def _DDPGTrainer(
+def _ddpg_trainer(
     *,
     replay_buffer: TensorDictReplayBuffer,
     target_net_updater: SoftUpdate,
@@ -150,7 +181,9 @@ def make_baseline_trainer(
         total_frames: env steps of training.
         frames_per_batch: env steps per collection (the train frequency).
         optim_steps_per_batch: gradient steps per collection.
-        init_random_frames: env steps of random actions before learning.
+        init_random_frames: env steps of random actions before learning
+            (TorchRL collects them in whole collections: rounded up to a
+            multiple of ``frames_per_batch``).
         batch_size: replay batch size.
         buffer_size: replay buffer capacity.
         lr: Adam learning rate of all networks.
@@ -161,14 +194,25 @@ def make_baseline_trainer(
         critic_cells: hidden units of the critics.
         eval_interval: collections between evaluations of the deterministic actor.
         logger: a TorchRL logger (evaluations are logged as ``total_r_evaluation``).
-        seed: seed of torch, the env and the collector.
+        seed: seed of the weights (drawn from their own generator), the
+            replay sampling, the training and the evaluation envs.
         progress_bar: TorchRL's tqdm bar.
+
+    Torch's global RNG is never seeded here, and what building the trainer
+    draws from it is drawn in a fork (the caller's RNG is left as it was).
+    TorchRL's parts
+    draw from it while training (the random initial frames, SAC's action
+    samples, TD3 / DDPG exploration noise and TD3's target smoothing): seed it
+    (``torch.manual_seed``) before ``trainer.train()`` for a reproducible run,
+    as ``sota-implementations/optimisation`` does.
 
     Returns:
         The trainer; ``trainer.train()`` runs it.
 
     Examples:
+        >>> import torch
         >>> from torchrl_opc.baselines import make_baseline_trainer
+        >>> _ = torch.manual_seed(0)  # TorchRL's exploration draws from the global RNG
         >>> trainer = make_baseline_trainer(
         ...     "td3", "mountain_car", "standard", total_frames=64, init_random_frames=32,
         ...     batch_size=16, progress_bar=False,
@@ -180,81 +224,106 @@ def make_baseline_trainer(
     if algorithm not in ALGORITHMS:
         raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}.")
     check_positive_int("total_frames", total_frames)
-    torch.manual_seed(seed)
-    spec = PolicySpec.for_env(env_name)
-    env = TransformedEnv(
-        make_env(env_name, task, num_envs=1, seed=seed),
-        RewardSum(in_keys=["reward"], out_keys=["reward_sum"]),
-    )
-    action_spec = env.full_action_spec["action"]
-    qvalue = _critic(spec, critic_cells)
-    if algorithm == "sac":
-        actor = ProbabilisticActor(
-            TensorDictModule(
-                nn.Sequential(_actor_net(spec, 2 * spec.action_dim), NormalParamExtractor()),
-                in_keys=["observation"],
-                out_keys=["loc", "scale"],
-            ),
-            in_keys=["loc", "scale"],
-            spec=action_spec,
-            distribution_class=TanhNormal,
-            return_log_prob=True,
+    seed = check_seed("seed", seed)
+    # TorchRL's Collector (a trial forward of the exploration policy) and the envs draw from
+    # torch's global RNG while being built: in a fork, so the caller's RNG is left as it was
+    # (nothing they draw there outlives the construction)
+    with torch.random.fork_rng(devices=[]):
+        weights = torch.Generator().manual_seed(derive_seed(seed, _WEIGHTS_SEED))
+        spec = PolicySpec.for_env(env_name)
+        env = TransformedEnv(
+            make_env(env_name, task, num_envs=1, seed=seed),
+            Compose(observation_norm(spec), RewardSum(in_keys=["reward"], out_keys=["reward_sum"])),
         )
-        exploration = actor
-        loss = SACLoss(actor, qvalue, num_qvalue_nets=2, alpha_init=alpha, fixed_alpha=True)
-        trainer_cls = SACTrainer
-    else:
-        actor = TensorDictModule(
-            nn.Sequential(_actor_net(spec, spec.action_dim), nn.Tanh()),
-            in_keys=["observation"],
-            out_keys=["action"],
-        )
-        noise = AdditiveGaussianModule(
-            action_spec, sigma_init=exploration_std, sigma_end=exploration_std
-        )
-        exploration = TensorDictSequential(actor, noise)
-        if algorithm == "td3":
-            loss = TD3Loss(actor, qvalue, action_spec=action_spec, num_qvalue_nets=2)
-            trainer_cls = partial(TD3Trainer, exploration_module=noise)
+        action_spec = env.full_action_spec["action"]
+        qvalues = [
+            _critic(spec, critic_cells, weights)
+            for _ in range(1 if algorithm == "ddpg" else NUM_QVALUE_NETS)
+        ]
+        hidden = list(spec.hidden)
+        if algorithm == "sac":
+            actor = ProbabilisticActor(
+                TensorDictModule(
+                    nn.Sequential(
+                        _mlp(spec.obs_dim, 2 * spec.action_dim, hidden, nn.ELU, weights),
+                        NormalParamExtractor(),
+                    ),
+                    in_keys=["observation"],
+                    out_keys=["loc", "scale"],
+                ),
+                in_keys=["loc", "scale"],
+                spec=action_spec,
+                distribution_class=TanhNormal,
+                return_log_prob=True,
+            )
+            exploration = actor
+            loss = SACLoss(
+                actor, qvalues, num_qvalue_nets=NUM_QVALUE_NETS, alpha_init=alpha, fixed_alpha=True
+            )
+            trainer_cls = SACTrainer
         else:
-            loss = DDPGLoss(actor, qvalue)
-            trainer_cls = _DDPGTrainer
-    loss.make_value_estimator(gamma=gamma)
-    with torch.no_grad():  # materialise lazy shapes before the optimiser sees the parameters
-        exploration(env.reset())
-    collector = Collector(
-        env,
-        exploration,
-        frames_per_batch=frames_per_batch,
-        total_frames=total_frames,
-        init_random_frames=init_random_frames,
-        auto_register_policy_transforms=False,
-    )
-    collector.set_seed(seed)
-    trainer = trainer_cls(
-        collector=collector,
-        total_frames=total_frames,
-        frame_skip=1,
-        optim_steps_per_batch=optim_steps_per_batch,
-        loss_module=loss,
-        optimizer=torch.optim.Adam(loss.parameters(), lr=lr),
-        replay_buffer=TensorDictReplayBuffer(
-            storage=LazyTensorStorage(buffer_size), batch_size=batch_size
-        ),
-        batch_size=batch_size,
-        target_net_updater=SoftUpdate(loss, tau=tau),
-        logger=logger,
-        log_interval=frames_per_batch - 1,
-        progress_bar=progress_bar,
-        log_actions=False,
-    )
-    max_steps = ENV_CLASSES[env_name].MAX_STEPS
-    LogValidationReward(
-        record_interval=eval_interval,
-        record_frames=max_steps,
-        record_episodes=1,
-        policy_exploration=actor,
-        environment=TransformedEnv(make_env(env_name, task, num_envs=1, seed=seed + 10_000)),
-        exploration_type=ExplorationType.DETERMINISTIC,
-    ).register(trainer)
+            actor = TensorDictModule(
+                nn.Sequential(
+                    _mlp(spec.obs_dim, spec.action_dim, hidden, nn.ELU, weights), nn.Tanh()
+                ),
+                in_keys=["observation"],
+                out_keys=["action"],
+            )
+            noise = AdditiveGaussianModule(
+                action_spec, sigma_init=exploration_std, sigma_end=exploration_std
+            )
+            exploration = TensorDictSequential(actor, noise)
+            if algorithm == "td3":
+                loss = TD3Loss(
+                    actor, qvalues, action_spec=action_spec, num_qvalue_nets=NUM_QVALUE_NETS
+                )
+                trainer_cls = partial(TD3Trainer, exploration_module=noise)
+            else:
+                loss = DDPGLoss(actor, qvalues[0])
+                trainer_cls = _ddpg_trainer
+        loss.make_value_estimator(gamma=gamma)
+        with warnings.catch_warnings():  # the rounding is documented above
+            warnings.filterwarnings("ignore", _ROUNDED_RANDOM_FRAMES, UserWarning)
+            collector = Collector(
+                env,
+                exploration,
+                frames_per_batch=frames_per_batch,
+                total_frames=total_frames,
+                init_random_frames=init_random_frames,
+                auto_register_policy_transforms=False,
+            )
+        collector.set_seed(seed)
+        replay_buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(buffer_size),
+            batch_size=batch_size,
+            generator=torch.Generator().manual_seed(derive_seed(seed, _REPLAY_SEED)),
+        )
+        with warnings.catch_warnings():  # chosen knowingly: see the module docstring
+            warnings.filterwarnings("ignore", _PROTOTYPE_TRAINER, UserWarning)
+            trainer = trainer_cls(
+                collector=collector,
+                total_frames=total_frames,
+                frame_skip=1,
+                optim_steps_per_batch=optim_steps_per_batch,
+                loss_module=loss,
+                optimizer=torch.optim.Adam(loss.parameters(), lr=lr),
+                replay_buffer=replay_buffer,
+                batch_size=batch_size,
+                target_net_updater=SoftUpdate(loss, tau=tau),
+                logger=logger,
+                log_interval=frames_per_batch - 1,  # log after every collection
+                progress_bar=progress_bar,
+                log_actions=False,
+            )
+        evaluation_env = make_env(
+            env_name, task, num_envs=1, seed=derive_seed(seed, _EVALUATION_ENV_SEED)
+        )
+        LogValidationReward(
+            record_interval=eval_interval,
+            record_frames=ENV_CLASSES[env_name].MAX_STEPS,
+            record_episodes=1,
+            policy_exploration=actor,
+            environment=TransformedEnv(evaluation_env, observation_norm(spec)),
+            exploration_type=ExplorationType.DETERMINISTIC,
+        ).register(trainer)
     return trainer
