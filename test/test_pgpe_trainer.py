@@ -7,17 +7,15 @@ import torch
 from tensordict import TensorDict
 from torchrl.record.loggers import CSVLogger
 
+from torchrl_opc import objectives, trainers
+from torchrl_opc._io import pack_checked, unpack_checked
 from torchrl_opc.collectors import GenerationCollector
 from torchrl_opc.envs import make_env
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicySpec
+from torchrl_opc.objectives import PGPELoss, episode_returns
 from torchrl_opc.optim import PGPE, fitness_shaping, pgpe_gradients
-from torchrl_opc.trainers import (
-    PGPELoss,
-    PGPETrainer,
-    episode_returns,
-    evaluate_latents,
-    latent_warm_start,
-)
+from torchrl_opc.trainers import PGPETrainer, evaluate_latents, latent_warm_start
+from torchrl_opc.trainers.pgpe import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 
 SPEC = PolicySpec.for_env("mountain_car")
 
@@ -25,8 +23,25 @@ SPEC = PolicySpec.for_env("mountain_car")
 def _batch(reward, mask) -> TensorDict:
     slots, steps = reward.shape
     return TensorDict(
-        {("next", "reward"): reward[..., None], "mask": mask}, batch_size=[slots, steps]
+        {("next", "reward"): reward[..., None], ("collector", "mask"): mask, "mask": mask},
+        batch_size=[slots, steps],
     )
+
+
+def test_pgpe_loss_moved_to_objectives_and_exposes_its_keys() -> None:
+    assert trainers.PGPELoss is objectives.PGPELoss  # the old import path still works
+    assert trainers.episode_returns is objectives.episode_returns
+    loss_fn = PGPELoss(PGPE(2, 4, seed=0))
+    assert loss_fn.in_keys == [("next", "reward"), ("collector", "mask")]
+    assert loss_fn.out_keys == [
+        "loss_pgpe",
+        "fitness_mean",
+        "fitness_max",
+        "stdev_mean",
+        "episode_steps",
+    ]
+    loss_fn.set_keys(mask="mask")
+    assert loss_fn.in_keys == [("next", "reward"), "mask"]
 
 
 def test_episode_returns_sum_the_valid_steps() -> None:
@@ -132,7 +147,47 @@ def test_resume_after_interruption_is_exact(tmp_path) -> None:
     assert resumed_pgpe.generation == 4
     assert torch.equal(resumed_pgpe.center, straight_pgpe.center)
     assert torch.equal(resumed_pgpe.stdev, straight_pgpe.stdev)
-    assert resumed.episode_steps.env_steps == straight.episode_steps.env_steps == 4 * 120
+    assert resumed.collected_frames == straight.collected_frames == 4 * 120
+
+
+def test_checkpoint_holds_the_optimizer_state_once_and_reads_older_ones(tmp_path) -> None:
+    """No trainer ``optimizer`` entry (PGPE's optimisers are in the loss module's state)."""
+    straight, straight_pgpe = _trainer(4)
+    straight.train()
+    path = tmp_path / "ckpt"
+    first, first_pgpe = _trainer(2, path)
+    first.train()
+    record = torch.load(path, weights_only=True)
+    state = unpack_checked(path, record, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "a", "b")
+    assert "optimizer" not in state and "episode_steps_log" not in state
+    assert set(state["loss_module"]["pgpe._extra_state"]) >= {"center_optimizer"}
+    # a checkpoint of the previous layout: the centre's Adam also under "optimizer",
+    # and the env steps in an "episode_steps_log" hook
+    state["optimizer"] = first_pgpe.center_optimizer.state_dict()
+    state["episode_steps_log"] = {"env_steps": first.collected_frames}
+    old = tmp_path / "old"
+    torch.save(pack_checked(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, state), old)
+    resumed, resumed_pgpe = _trainer(4, old, pgpe_seed=5)
+    resumed.load_from_file(old)
+    resumed.train()
+    assert torch.equal(resumed_pgpe.center, straight_pgpe.center)
+    assert torch.equal(resumed_pgpe.stdev, straight_pgpe.stdev)
+    assert resumed.collected_frames == straight.collected_frames
+    with pytest.warns(DeprecationWarning, match="collected_frames"):
+        assert resumed.episode_steps.env_steps == resumed.collected_frames
+
+
+def test_progress_bar_counts_generations_and_finishes(capsys) -> None:
+    autoencoder = PolicyAutoencoder(SPEC.num_params, latent_dim=2)
+    trainer = PGPETrainer(
+        PGPE(2, 4, seed=0),
+        LatentDecoderActor(autoencoder, SPEC),
+        make_env("mountain_car", "standard", num_envs=4, seed=0),
+        generations=3,
+        max_steps=10,
+    )
+    trainer.train()
+    assert "3/3" in capsys.readouterr().err
 
 
 def test_logs_every_generation(tmp_path) -> None:

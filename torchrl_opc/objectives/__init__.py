@@ -7,7 +7,9 @@
 * :func:`effective_sample_size`: ``1 / sum w^2``, a diagnostic of the weights;
 * :func:`two_sample_knn_kl_divergence`: ``KL(p || q)`` from samples of both (the yardstick);
 * :class:`OccupancyKLLoss`: OPC's TorchRL loss ``KL(d_psi || d_psi_hat)`` (eq. 1, Alg. 1);
-* :class:`ActionKLLoss`: APC's baseline loss ``E[KL(pi_theta || pi_theta_hat)]``.
+* :class:`ActionKLLoss`: APC's baseline loss ``E[KL(pi_theta || pi_theta_hat)]``;
+* :class:`PGPELoss`: the PGPE update (eq. 4) as a surrogate loss, and
+  :func:`episode_returns`, the returns it reads from a generation's batch.
 """
 
 from torchrl_opc.objectives.functional import (
@@ -24,13 +26,16 @@ from torchrl_opc.objectives.occupancy_kl import (
     ActionKLLoss,
     OccupancyKLLoss,
 )
+from torchrl_opc.objectives.pgpe import PGPELoss, episode_returns
 
 __all__ = [
     "ACTION_STD_CHOICES",
     "DEFAULT_BANDWIDTH",
     "ActionKLLoss",
     "OccupancyKLLoss",
+    "PGPELoss",
     "effective_sample_size",
+    "episode_returns",
     "gaussian_log_likelihood",
     "knn_indices",
     "knn_kl_divergence",

@@ -287,23 +287,28 @@ class PGPE(nn.Module):
         Args:
             fitness: ``[popsize]`` fitnesses (higher is better).
         """
-        loss = self.surrogate_loss(fitness)
+        self.update(self.surrogate_loss(fitness))
+
+    def update(self, loss: torch.Tensor) -> None:
+        """One PGPE step from :meth:`surrogate_loss` of the last :meth:`ask`'s fitnesses.
+
+        Steps the centre with its Adam, and ``stdev`` along its gradient within
+        the relative cap and the floor, decays both learning rates and ends the
+        generation (the next :meth:`ask` draws a new population). :meth:`tell`
+        calls it; so does the ``OptimizationStepper`` of
+        :class:`~torchrl_opc.trainers.PGPETrainer`, with the loss of
+        :class:`~torchrl_opc.objectives.PGPELoss`.
+
+        Args:
+            loss: the scalar :meth:`surrogate_loss` (or a loss with its gradient).
+        """
         self.center_optimizer.zero_grad()
         self.stdev_optimizer.zero_grad()
         loss.backward()
         self.center_optimizer.step()
-        self.finish_generation()
-
-    def finish_generation(self) -> None:
-        """The rest of an update once the centre's optimiser has stepped.
-
-        Steps ``stdev`` along its gradient (from :meth:`surrogate_loss`) within
-        the relative cap and the floor, decays both learning rates and ends the
-        generation. :meth:`tell` calls it; a TorchRL ``Trainer`` whose optimiser
-        is :attr:`center_optimizer` calls it after each optimisation step.
-        """
         old_stdev = self.stdev.detach().clone()
         self.stdev_optimizer.step()
+        self.center_optimizer.zero_grad()
         self.stdev_optimizer.zero_grad()
         with torch.no_grad():
             allowed = old_stdev * self.max_stdev_change

@@ -1,4 +1,7 @@
-"""Training loops: latent behavior compression (Alg. 1) and PGPE on TorchRL's Trainer."""
+"""Training loops: latent behavior compression (Alg. 1) and PGPE on TorchRL's Trainer.
+
+``PGPELoss`` and ``episode_returns`` are :mod:`torchrl_opc.objectives`'s, importable here too.
+"""
 
 from torchrl_opc.trainers.compression import (
     CompressionTrainer,
@@ -8,6 +11,7 @@ from torchrl_opc.trainers.compression import (
 )
 from torchrl_opc.trainers.pgpe import (
     PGPELoss,
+    PGPEOptimizationStepper,
     PGPEPopulationHook,
     PGPETrainer,
     episode_returns,
@@ -19,6 +23,7 @@ __all__ = [
     "CompressionTrainer",
     "DistinctRandomSampler",
     "PGPELoss",
+    "PGPEOptimizationStepper",
     "PGPEPopulationHook",
     "PGPETrainer",
     "coverage_iterations",

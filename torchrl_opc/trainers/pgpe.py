@@ -1,32 +1,35 @@
 """PGPE driven by TorchRL's :class:`~torchrl.trainers.Trainer` (Sec. 4 item 3, App. E).
 
-* :func:`episode_returns`: the return of each env slot's episode in a
-  generation batch;
-* :class:`PGPELoss`: a ``LossModule`` whose surrogate loss has the PGPE update
-  as its gradient;
 * :class:`PGPEPopulationHook`: writes each new generation into the collector's
   :class:`~torchrl_opc.modules.LatentDecoderActor`;
+* :class:`PGPEOptimizationStepper`: the trainer's optimisation step, one PGPE
+  update (:meth:`~torchrl_opc.optim.PGPE.update`) of the
+  :class:`~torchrl_opc.objectives.PGPELoss` surrogate;
 * :class:`PGPETrainer`: the ``Trainer`` wiring them: one generation per
   collected batch, one optimisation step per generation;
 * :func:`evaluate_latents`, :func:`latent_warm_start`: the paper's warm start.
+
+:class:`~torchrl_opc.objectives.PGPELoss` and
+:func:`~torchrl_opc.objectives.episode_returns` live in
+:mod:`torchrl_opc.objectives` and are importable from here too.
 """
 
 from __future__ import annotations
 
+import math
 import os
+import warnings
 import zipfile
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
-from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
-from torchrl.trainers import Trainer, TrainerHookBase
-from torchrl.trainers.trainers import DefaultOptimizationStepper
+from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
+from tqdm.auto import tqdm
 
 from torchrl_opc._checks import MAX_SEED, check_positive_int, check_seed, find_non_finite
 from torchrl_opc._io import (
@@ -38,11 +41,12 @@ from torchrl_opc._io import (
 )
 from torchrl_opc.collectors import GenerationCollector, rollout_population
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
+from torchrl_opc.objectives.pgpe import PGPELoss, episode_returns
 from torchrl_opc.optim.pgpe import PGPE
 
 __all__ = [
-    "EpisodeStepsLog",
     "PGPELoss",
+    "PGPEOptimizationStepper",
     "PGPEPopulationHook",
     "PGPETrainer",
     "episode_returns",
@@ -62,131 +66,6 @@ _COUNTERS = ("collected_frames", "_last_log", "_last_save", "_optim_count")
 def _is_count(value: object) -> bool:
     """Whether ``value`` is an ``int >= 0`` (bools are not)."""
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
-
-
-def episode_returns(
-    batch: TensorDictBase,
-    reward_key: NestedKey = ("next", "reward"),
-    mask_key: NestedKey = "mask",
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Return and length of each env slot's episode in a ``[slots, T]`` generation batch.
-
-    Args:
-        batch: one episode per slot, as :class:`~torchrl_opc.collectors.GenerationCollector`
-            and :func:`~torchrl_opc.collectors.rollout_population` return it.
-        reward_key: per-step rewards ``[slots, T, 1]``.
-        mask_key: valid steps ``[slots, T]``.
-
-    Returns:
-        ``(returns [slots], lengths [slots])``.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_opc.trainers import episode_returns
-        >>> mask = torch.tensor([[1, 1, 0, 0], [1, 1, 1, 1]], dtype=torch.bool)
-        >>> batch = TensorDict(
-        ...     {("next", "reward"): torch.ones(2, 4, 1), "mask": mask}, batch_size=[2, 4]
-        ... )
-        >>> episode_returns(batch)
-        (tensor([2., 4.]), tensor([2, 4]))
-    """
-    if batch.batch_dims != 2:
-        raise ValueError(f"batch must have batch size [slots, T], got {list(batch.batch_size)}.")
-    mask = batch.get(mask_key)
-    reward = batch.get(reward_key).reshape(*batch.batch_size)
-    return (reward * mask).sum(1), mask.sum(1)
-
-
-class PGPELoss(LossModule):
-    """The PGPE update as a TorchRL loss: ``loss_pgpe``'s gradient is minus eq. 4's ascent step.
-
-    Reads a batch of ``popsize * episodes_per_solution`` env slots (slot ``j``
-    evaluates solution ``j // episodes_per_solution`` of the last ``pgpe.ask()``),
-    takes each solution's fitness as the mean return of its slots' episodes,
-    and returns :meth:`PGPE.surrogate_loss` of it.
-
-    Args:
-        pgpe: the optimiser whose ``center`` and ``stdev`` this loss trains.
-
-    Keyword Args:
-        episodes_per_solution: env slots per solution.
-
-    Input keys (configurable with :meth:`set_keys`): ``reward`` and ``mask``
-    (``("next", "reward")`` and the valid steps ``"mask"``).
-
-    Output entries: ``loss_pgpe``, and the detached diagnostics ``fitness_mean``,
-    ``fitness_max``, ``stdev_mean`` and ``episode_steps`` (env steps of the
-    evaluated episodes).
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_opc.optim import PGPE
-        >>> from torchrl_opc.trainers import PGPELoss
-        >>> pgpe = PGPE(2, 4, seed=0)
-        >>> _ = pgpe.ask()
-        >>> mask = torch.ones(4, 5, dtype=torch.bool)
-        >>> batch = TensorDict({("next", "reward"): torch.randn(4, 5, 1), "mask": mask}, [4, 5])
-        >>> out = PGPELoss(pgpe)(batch)
-        >>> out["loss_pgpe"].backward()
-        >>> pgpe.center.grad.shape, int(out["episode_steps"])
-        (torch.Size([2]), 20)
-    """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Configurable input keys.
-
-        Attributes:
-            reward: per-step rewards of the collected batch.
-            mask: valid steps of each slot's episode.
-        """
-
-        reward: NestedKey = ("next", "reward")
-        mask: NestedKey = "mask"
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
-
-    def __init__(self, pgpe: PGPE, *, episodes_per_solution: int = 1) -> None:
-        super().__init__()
-        if not isinstance(pgpe, PGPE):
-            raise TypeError(f"pgpe must be a PGPE, got {type(pgpe).__name__}.")
-        self.pgpe = pgpe
-        self.episodes_per_solution = check_positive_int(
-            "episodes_per_solution", episodes_per_solution
-        )
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    def fitness(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each solution's fitness ``[popsize]`` and the batch's episode lengths ``[slots]``."""
-        slots = self.pgpe.popsize * self.episodes_per_solution
-        if tensordict.batch_dims != 2 or tensordict.shape[0] != slots:
-            raise ValueError(
-                f"the batch must be [popsize * episodes_per_solution = {slots}, T], "
-                f"got {list(tensordict.batch_size)}."
-            )
-        returns, lengths = episode_returns(
-            tensordict, self.tensor_keys.reward, self.tensor_keys.mask
-        )
-        return returns.view(self.pgpe.popsize, self.episodes_per_solution).mean(1), lengths
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """The surrogate loss of one generation's batch."""
-        fitness, lengths = self.fitness(tensordict)
-        return TensorDict(
-            {
-                "loss_pgpe": self.pgpe.surrogate_loss(fitness),
-                "fitness_mean": fitness.mean().detach(),
-                "fitness_max": fitness.max().detach(),
-                "stdev_mean": self.pgpe.stdev.detach().mean(),
-                "episode_steps": lengths.sum(),
-            },
-            batch_size=[],
-        )
 
 
 class PGPEPopulationHook(TrainerHookBase):
@@ -237,41 +116,31 @@ class PGPEPopulationHook(TrainerHookBase):
         trainer.register_module(name, self)
 
 
-class EpisodeStepsLog(TrainerHookBase):
-    """Log ``env_steps``, the env steps of the evaluated episodes so far.
+class PGPEOptimizationStepper(OptimizationStepper):
+    """The optimisation step of :class:`PGPETrainer`: one PGPE update per generation.
 
-    The x-axis of the paper's learning curves (Fig. 3).
+    TorchRL's mechanism for algorithms whose update is not one optimiser's
+    step: the loss module's ``loss_*`` entries (the
+    :class:`~torchrl_opc.objectives.PGPELoss` surrogate) go to
+    :meth:`PGPE.update <torchrl_opc.optim.PGPE.update>`, which steps the
+    centre's Adam and the capped stdev, decays both learning rates and ends
+    the generation. Stateless: the optimisers' states live in the loss
+    module's ``pgpe`` (saved once, in its ``state_dict``).
+
+    Args:
+        pgpe: the optimiser the loss module trains.
     """
 
-    def __init__(self) -> None:
-        self.env_steps = 0
+    def __init__(self, pgpe: PGPE) -> None:
+        if not isinstance(pgpe, PGPE):
+            raise TypeError(f"pgpe must be a PGPE, got {type(pgpe).__name__}.")
+        self.pgpe = pgpe
 
-    def __call__(self, batch: TensorDictBase) -> dict:
-        """Add the batch's first-episode steps; returns the log entry."""
-        self.env_steps += int(episode_returns(batch)[1].sum())
-        return {"env_steps": self.env_steps, "log_pbar": True}
-
-    def state_dict(self) -> dict:
-        """The step count."""
-        return {"env_steps": self.env_steps}
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        """Restore the step count."""
-        self.check_state_dict(state_dict)
-        self.env_steps = int(state_dict["env_steps"])
-
-    @staticmethod
-    def check_state_dict(state_dict: object) -> None:
-        """Refuse a state that is not ``{"env_steps": int >= 0}``."""
-        if not isinstance(state_dict, Mapping) or not _is_count(state_dict.get("env_steps")):
-            raise ValueError(
-                f"an EpisodeStepsLog state must be {{'env_steps': int >= 0}}, got {state_dict!r}."
-            )
-
-    def register(self, trainer: Trainer, name: str = "episode_steps_log") -> None:
-        """Run at ``pre_steps_log`` of ``trainer``."""
-        trainer.register_op("pre_steps_log", self)
-        trainer.register_module(name, self)
+    def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        """Compute the loss on ``sub_batch`` and apply one PGPE update; the detached outputs."""
+        losses = trainer.compute_loss(sub_batch)
+        self.pgpe.update(sum(value for key, value in losses.items() if key.startswith("loss")))
+        return losses.detach()
 
 
 class PGPETrainer(Trainer):
@@ -282,14 +151,20 @@ class PGPETrainer(Trainer):
     :class:`~torchrl_opc.modules.LatentDecoderActor` holding the generation's
     ``popsize`` codes) for one episode in each of the ``popsize *
     episodes_per_solution`` slots of ``env``; :class:`PGPELoss` turns the
-    returns into the surrogate loss; the trainer's optimiser is the PGPE
-    centre's ``torch.optim.Adam``; a ``post_optim`` op
-    (:meth:`PGPE.finish_generation`) steps the stdev; :class:`PGPEPopulationHook`
-    writes the next generation into the actor.
+    returns into the surrogate loss; :class:`PGPEOptimizationStepper` (TorchRL's
+    ``OptimizationStepper``: the trainer has no ``optimizer`` of its own) applies
+    the whole PGPE update, centre and stdev; :class:`PGPEPopulationHook` writes
+    the next generation into the actor. The run ends when the collector has
+    yielded its ``generations`` batches: ``total_frames`` is no bound (the
+    number of valid env steps is not known in advance).
 
+    The env steps are TorchRL's frame count: the collector marks the valid
+    steps under ``("collector", "mask")``, so :attr:`collected_frames` counts
+    the env steps of the evaluated episodes, checkpointed with the trainer.
     Logging goes through the ``logger`` (CSV, or wandb offline) at every
-    generation, with the valid env steps so far as step: the loss outputs and
-    ``env_steps`` (:class:`EpisodeStepsLog`). With ``save_trainer_file`` the
+    generation, with :attr:`collected_frames` as step: the loss outputs,
+    ``optim_steps`` and ``env_steps`` (:attr:`collected_frames`). The progress
+    bar counts generations. With ``save_trainer_file`` the
     trainer's ``state_dict`` is checkpointed to that one file after every
     generation (atomically: the previous checkpoint stays whole until the new
     one replaces it); :meth:`load_from_file` then resumes it exactly. The file
@@ -311,8 +186,7 @@ class PGPETrainer(Trainer):
         save_trainer_file: checkpoint file, or ``None``.
         seed: base seed of the episodes (generation ``g`` is seeded ``seed + g``),
             an int with ``seed + generations <= 2**63 - 1``.
-        progress_bar: show TorchRL's tqdm bar (in valid env steps, out of the
-            ``generations * slots * max_steps`` most a run can take).
+        progress_bar: show a tqdm bar of the generations.
 
     Examples:
         >>> import torch
@@ -332,7 +206,7 @@ class PGPETrainer(Trainer):
         ...     progress_bar=False,
         ... )
         >>> trainer.train()
-        >>> pgpe.generation, trainer.episode_steps.env_steps
+        >>> pgpe.generation, trainer.collected_frames  # 2 generations x 4 slots x 20 steps
         (2, 160)
     """
 
@@ -370,27 +244,57 @@ class PGPETrainer(Trainer):
         collector = GenerationCollector(env, actor, max_steps=max_steps, generations=generations)
         super().__init__(
             collector=collector,
-            total_frames=generations * slots * max_steps,  # at most; counts valid steps
+            total_frames=math.inf,  # no bound: the collector's generations end the run
             frame_skip=1,
             optim_steps_per_batch=1,
             loss_module=loss,
-            optimizer=pgpe.center_optimizer,
-            optimization_stepper=DefaultOptimizationStepper(),
+            optimization_stepper=PGPEOptimizationStepper(pgpe),
             logger=logger,
-            clip_grad_norm=False,
-            progress_bar=progress_bar,
+            progress_bar=False,  # TorchRL's bar counts frames: the generations' bar below
             save_trainer_file=save_trainer_file,
             save_trainer_interval=1,  # every generation
             log_interval=0,  # every generation
         )
         self.pgpe = pgpe
         self.actor = actor
-        self.register_op("post_optim", pgpe.finish_generation)
+        self.generations = generations
         PGPEPopulationHook(pgpe, actor, collector, seed).register(self)
-        self.episode_steps = EpisodeStepsLog()
-        self.episode_steps.register(self)
+        self.register_op("pre_steps_log", self._log_env_steps)
+        self._bar: tqdm | None = None
+        if progress_bar:
+            self.register_op("setup", self._open_bar)
+            self.register_op("post_steps_log", self._advance_bar)
+            self.register_op("shutdown", self._close_bar)
         # (inode, size, mtime) of the checkpoint file we checked or wrote last
         self._written: tuple[int, int, int] | None = checked
+
+    def _log_env_steps(self, batch: TensorDictBase) -> dict:
+        """The ``env_steps`` log entry: the valid env steps so far (the paper's Fig. 3 x-axis)."""
+        return {"env_steps": self.collected_frames}
+
+    def _open_bar(self) -> None:
+        self._bar = tqdm(total=self.generations, initial=self.pgpe.generation, desc="pgpe")
+
+    def _advance_bar(self, batch: TensorDictBase) -> None:
+        fitness = self.loss_module.fitness(batch)[0]
+        self._bar.set_postfix(
+            fitness_mean=f"{fitness.mean().item():.4g}", env_steps=self.collected_frames
+        )
+        self._bar.update()
+
+    def _close_bar(self) -> None:
+        self._bar.close()
+
+    @property
+    def episode_steps(self) -> SimpleNamespace:
+        """Deprecated: ``episode_steps.env_steps`` is :attr:`collected_frames`."""
+        warnings.warn(
+            "PGPETrainer.episode_steps.env_steps is deprecated: use trainer.collected_frames "
+            "(TorchRL's frame count: the valid env steps).",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return SimpleNamespace(env_steps=self.collected_frames)
 
     @staticmethod
     def _read_checkpoint(path: Path) -> dict:
@@ -473,12 +377,12 @@ class PGPETrainer(Trainer):
     def _check_loadable(self, path: Path, state: dict) -> None:
         """Refuse a state this trainer's ``load_state_dict`` could not load whole.
 
-        Checks every entry it reads (components, counters, hook states, the
-        optimiser's groups) and that everything but the loss module is finite;
+        Checks every entry it reads (components, counters, hook states) and
+        that everything but the loss module is finite;
         the loss module (PGPE) checks its own state, finite weights included,
         before it loads anything, and it is loaded first.
         """
-        modules = [key for key in self._modules if key != "optimizer"]
+        modules = list(self._modules)
         missing = [
             key for key in ("loss_module", "collector", "state", *modules) if key not in state
         ]
@@ -517,26 +421,6 @@ class PGPETrainer(Trainer):
                     raise ValueError(f"expected a dict, got {type(item_state).__name__}")
             except ValueError as error:
                 raise refuse(f"holds a bad {key!r} state ({error})") from None
-        optimizer, optimizer_state = self._checkpoint_optimizer(), state.get("optimizer")
-        if optimizer is not None and optimizer_state:
-            groups = (
-                optimizer_state.get("param_groups")
-                if isinstance(optimizer_state, Mapping)
-                else None
-            )
-            if (
-                not isinstance(optimizer_state, Mapping)
-                or not isinstance(optimizer_state.get("state"), Mapping)
-                or not isinstance(groups, list)
-                or len(groups) != len(optimizer.param_groups)
-                or any(
-                    not isinstance(saved, Mapping)
-                    or not isinstance(saved.get("params"), list)
-                    or len(saved["params"]) != len(group["params"])
-                    for saved, group in zip(groups, optimizer.param_groups, strict=False)
-                )
-            ):
-                raise refuse("holds an optimizer state that does not fit the PGPE centre's Adam")
         found = find_non_finite(
             {key: value for key, value in state.items() if key != "loss_module"}
         )
