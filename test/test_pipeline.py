@@ -105,3 +105,29 @@ def test_compress_logs_the_rollout_yardstick(tmp_path) -> None:
     )
     rows = (tmp_path / "logs" / "ae" / "scalars" / "yardstick" / "kl_forward.csv").read_text()
     assert [row.split(",")[0] for row in rows.splitlines()] == ["2", "4"]
+
+
+def test_stages_leave_the_global_rng_alone_and_a_seed_repeats_them(tmp_path) -> None:
+    from torchrl_opc.pipeline import compress, optimise
+
+    def untouched(stage):
+        state = torch.get_rng_state()
+        out = stage()
+        assert torch.equal(torch.get_rng_state(), state), "a stage seeded or drew the global RNG"
+        return out
+
+    curated = untouched(
+        lambda: curate("reacher", tmp_path / "curation", num_policies=40, fraction=0.2, score="APC")
+    )
+    kwargs = dict(trajectories_per_policy=1, batch_size=2, inner_steps=1, k=5, iterations=2)
+    first = untouched(lambda: compress("reacher", curated, tmp_path / "a", seed=3, **kwargs))
+    torch.manual_seed(99)  # another global state gives the same numbers
+    again = compress("reacher", curated, tmp_path / "b", seed=3, progress=False, **kwargs)
+    assert torch.equal(first[1]["latent"], again[1]["latent"])
+    run = dict(generations=2, popsize=4, warm_start_codes=4, seed=1, progress=False)
+    result = untouched(lambda: optimise("reacher", "speed", first[0], first[1]["latent"], **run))
+    torch.manual_seed(7)
+    repeated = optimise("reacher", "speed", first[0], first[1]["latent"], **run)
+    assert [h["fitness_mean"] for h in result["history"]] == [
+        h["fitness_mean"] for h in repeated["history"]
+    ]

@@ -61,6 +61,7 @@ from torchrl_opc._io import (
     torch_save_atomic,
     write_json_atomic,
 )
+from torchrl_opc._seeding import init_linear_layers_
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import (
     CuratedDataset,
@@ -641,9 +642,11 @@ def compress(
     ``work_dir/compression.fingerprint.json`` records them and the curated
     dataset (name, size, SHA-256 of its parameters); with the same
     fingerprint, the collection and the training resume from ``work_dir`` (a
-    finished training is loaded, not rerun). The autoencoder is initialised
-    and trained under a forked global RNG seeded with ``seed``: the caller's
-    RNG is left as it was, and the same seed gives the same weights.
+    finished training is loaded, not rerun). The autoencoder's initial weights
+    are drawn from a generator seeded with ``seed`` (PyTorch's default
+    initialisation), its mini-batches from the trainer's own: torch's global
+    RNG is neither seeded nor drawn from, and the same seed gives the same
+    weights.
 
     Args:
         env_name: the env.
@@ -763,31 +766,31 @@ def compress(
     write_json_atomic(fingerprint_file, expected)
     store = collector.collect()
     data = policy_dataset(curated.params, store)
-    with torch.random.fork_rng(devices=[]):  # the caller's global RNG is left as it was
-        torch.manual_seed(seed)
+    with torch.random.fork_rng(devices=[]):  # building draws weights: not from the caller's RNG
         autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=latent_dim)
-        CompressionTrainer(
-            compression_loss(
-                loss,
-                autoencoder,
-                spec,
-                k=k,
-                action_std=action_std,
-                bandwidth=bandwidth,
-                particle_stride=particle_stride,
-                self_normalized=self_normalized,
-            ),
-            data,
-            lr=lr,
-            batch_size=batch_size,
-            inner_steps=inner_steps,
-            iterations=iterations,
-            logger=logger,
-            checkpoint_path=checkpoint,
-            seed=seed,
-            progress=progress,
-            **_yardstick_kwargs(env_name, curated, yardstick_interval, seed),
-        ).train()
+    init_linear_layers_(autoencoder, torch.Generator().manual_seed(seed))
+    CompressionTrainer(
+        compression_loss(
+            loss,
+            autoencoder,
+            spec,
+            k=k,
+            action_std=action_std,
+            bandwidth=bandwidth,
+            particle_stride=particle_stride,
+            self_normalized=self_normalized,
+        ),
+        data,
+        lr=lr,
+        batch_size=batch_size,
+        inner_steps=inner_steps,
+        iterations=iterations,
+        logger=logger,
+        checkpoint_path=checkpoint,
+        seed=seed,
+        progress=progress,
+        **_yardstick_kwargs(env_name, curated, yardstick_interval, seed),
+    ).train()
     with torch.no_grad():
         latent = autoencoder.encode(curated.params)
     return autoencoder, TensorDict(params=curated.params, latent=latent, batch_size=[len(latent)])
@@ -975,7 +978,7 @@ def optimise(
         fitness = trainer.loss_module.fitness(batch)[0]
         history.append(
             {
-                "env_steps": warm_steps + trainer.episode_steps.env_steps,
+                "env_steps": warm_steps + trainer.collected_frames,
                 "fitness_mean": fitness.mean().item(),
                 "fitness_max": fitness.max().item(),
                 "center": pgpe.center.detach().clone(),
