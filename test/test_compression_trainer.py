@@ -123,7 +123,7 @@ def test_action_kl_training_on_trajectory_layout(reacher_data) -> None:
     assert last < 0.5 * first
 
 
-def test_resume_after_interruption_is_exact(reacher_data, tmp_path, monkeypatch) -> None:
+def test_resume_after_interruption_is_exact(reacher_data, tmp_path) -> None:
     spec, data = reacher_data
     kwargs = dict(batch_size=5, inner_steps=2, iterations=6, seed=3)
     straight = _trainer(spec, data, **kwargs)
@@ -131,14 +131,12 @@ def test_resume_after_interruption_is_exact(reacher_data, tmp_path, monkeypatch)
 
     path = tmp_path / "ckpt.pt"
     crashing = _trainer(spec, data, checkpoint_path=path, checkpoint_interval=3, **kwargs)
-    step = crashing.step
 
-    def step_then_crash():
+    def crash():
         if crashing.iteration == 4:
             raise KeyboardInterrupt
-        return step()
 
-    monkeypatch.setattr(crashing, "step", step_then_crash)
+    crashing.register_op("post_steps", crash)
     with pytest.raises(KeyboardInterrupt):
         crashing.train()
     assert torch.load(path, weights_only=True)["iteration"] == 3
@@ -290,3 +288,21 @@ def test_policy_dataset_warns_on_a_downsampled_store(tmp_path) -> None:
     ).collect()
     with pytest.warns(UserWarning, match="particle_stride"):
         policy_dataset(pop.params, store)
+
+
+def test_runs_on_torchrl_trainer_with_one_search_per_mini_batch(reacher_data, monkeypatch):
+    """TorchRL's loop: I optimisation steps per mini-batch, the search at batch_process."""
+    from torchrl.trainers import Trainer
+
+    from torchrl_opc.objectives import occupancy_kl
+
+    spec, data = reacher_data
+    searches = []
+    search = occupancy_kl.knn_indices
+    monkeypatch.setattr(occupancy_kl, "knn_indices", lambda *a: searches.append(1) or search(*a))
+    trainer = _trainer(spec, data, batch_size=4, inner_steps=3, iterations=5)
+    assert isinstance(trainer, Trainer) and trainer.optim_steps_per_batch == 3
+    history = trainer.train()
+    assert len(searches) == 5  # once per mini-batch, not once per inner step
+    assert trainer.collected_frames == trainer.iteration == 5  # one frame per mini-batch
+    assert trainer._optim_count == 15 and history.shape == (5,)

@@ -4,8 +4,10 @@
   mini-batches after which every policy has been drawn with a given probability;
 * :func:`policy_dataset`: one TensorDict item per policy, its parameters and its
   stored trajectories, the data both compression losses train on;
-* :class:`CompressionTrainer`: uniform mini-batches from a TorchRL replay buffer,
-  ``I`` inner gradient steps per batch, TorchRL logging, checkpoints that resume.
+* :class:`CompressionTrainer`: Alg. 1 on TorchRL's :class:`~torchrl.trainers.Trainer`:
+  uniform mini-batches from a TorchRL replay buffer, the neighbour search at
+  ``batch_process``, ``I`` inner gradient steps per batch
+  (``optim_steps_per_batch``), TorchRL logging, checkpoints that resume.
 """
 
 from __future__ import annotations
@@ -16,16 +18,18 @@ import hashlib
 import math
 import os
 import warnings
-from collections.abc import Callable
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
+from torchrl.collectors import BaseCollector
 from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
-from tqdm.auto import tqdm
+from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_opc._checks import check_positive_int, find_non_finite
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
@@ -249,25 +253,108 @@ def _deterministic_algorithms():
         torch.use_deterministic_algorithms(enabled, warn_only=warn_only)
 
 
-class CompressionTrainer:
+class _MiniBatchCollector(BaseCollector):
+    """The data source of :class:`CompressionTrainer`: one uniform mini-batch per iteration.
+
+    Yields ``replay_buffer.sample()`` until the trainer's ``iteration`` reaches
+    its ``iterations``, each with batch size ``[]`` (it holds ``P`` policies):
+    TorchRL's ``Trainer`` counts one frame per collected item, so its
+    ``collected_frames`` is the number of mini-batches drawn. Its state is the
+    replay buffer's generator, saved by the trainer.
+    """
+
+    def __init__(self, replay_buffer: TensorDictReplayBuffer, trainer: CompressionTrainer) -> None:
+        super().__init__()
+        self.replay_buffer = replay_buffer
+        self.trainer = trainer
+        self.init_random_frames = 0
+
+    def iterator(self) -> Iterator[TensorDictBase]:
+        """Yield the remaining mini-batches."""
+        while self.trainer.iteration < self.trainer.iterations:
+            batch = self.replay_buffer.sample()
+            batch.batch_size = torch.Size([])
+            yield batch
+
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        """Seed the mini-batch draws."""
+        self.replay_buffer._rng.manual_seed(seed)
+        return seed
+
+    def state_dict(self) -> OrderedDict:
+        """Stateless: the trainer's state holds the sampling generator."""
+        return OrderedDict()
+
+    def load_state_dict(self, state_dict: OrderedDict) -> None:
+        """Nothing to restore (see :meth:`state_dict`)."""
+
+    def shutdown(
+        self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True
+    ) -> None:
+        """Nothing to release."""
+
+
+class _InnerStepper(OptimizationStepper):
+    """One inner gradient step of Alg. 1, refusing a non-finite loss or parameter.
+
+    The sum of the loss's ``loss_*`` entries is optimised with the trainer's
+    optimiser, under torch's deterministic algorithms; the detached float
+    outputs of the iteration's steps are kept for their mean.
+    """
+
+    def __init__(self) -> None:
+        self.outputs: list[TensorDict] = []
+
+    def step(self, trainer: CompressionTrainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        """Run one gradient step on ``sub_batch``; the detached loss outputs."""
+        inner = len(self.outputs)
+        with _deterministic_algorithms():
+            out = trainer.compute_loss(sub_batch)
+            loss = sum(value for key, value in out.items() if key.startswith("loss_"))
+            if not torch.isfinite(loss).all():
+                terms = {k: v.item() for k, v in out.items() if k.startswith("loss_")}
+                trainer._diverged(inner, f"the loss is not finite ({terms})")
+            trainer.optimizer.zero_grad()
+            loss.backward()
+            trainer.optimizer.step()
+            found = find_non_finite(dict(trainer.loss_module.named_parameters()))
+            if found is not None:
+                trainer._diverged(inner, f"the gradient step made parameter {found} non-finite")
+        out = out.detach().float()
+        self.outputs.append(out)
+        return out.clone()  # the trainer averages into the first step's outputs in place
+
+    def iteration_mean(self) -> TensorDict:
+        """The mean of this iteration's step outputs; starts the next iteration."""
+        mean = torch.stack(self.outputs).mean(0)
+        self.outputs = []
+        return mean
+
+
+class CompressionTrainer(Trainer):
     """Latent behavior compression, Alg. 1 of the paper (App. D).
 
-    Each iteration draws a mini-batch of ``batch_size`` distinct policies
-    uniformly, independently of the other iterations (a TorchRL replay buffer
-    with :class:`DistinctRandomSampler` over a :class:`~torchrl.data.TensorStorage`
-    that wraps the dataset without a copy), lets the loss precompute what does
-    not depend on the autoencoder
+    The loop is TorchRL's :class:`~torchrl.trainers.Trainer`'s. Each collected
+    batch is one iteration: a mini-batch of ``batch_size`` distinct policies
+    drawn uniformly, independently of the other iterations (a TorchRL replay
+    buffer with :class:`DistinctRandomSampler` over a
+    :class:`~torchrl.data.TensorStorage` that wraps the dataset without a
+    copy), yielded as one item (batch size ``[]``), so TorchRL's
+    :attr:`collected_frames` counts the iterations. At ``batch_process`` the
+    loss precomputes what does not depend on the autoencoder
     (``loss_module.prepare(batch)`` when the loss has it: the neighbour search
-    of :class:`~torchrl_opc.objectives.OccupancyKLLoss`), then runs
-    ``inner_steps`` gradient steps on that batch; the loss, and so the
-    importance weights, is re-evaluated at every step. Training stops after
-    ``iterations`` mini-batches, by default :func:`coverage_iterations` (the
-    paper's rule: every policy drawn with probability ``>= 0.99``).
+    of :class:`~torchrl_opc.objectives.OccupancyKLLoss`), then
+    ``optim_steps_per_batch = inner_steps`` gradient steps run on that batch
+    (an ``OptimizationStepper``); the loss, and so the importance weights, is
+    re-evaluated at every step. Training stops after ``iterations``
+    mini-batches, by default :func:`coverage_iterations` (the paper's rule:
+    every policy drawn with probability ``>= 0.99``).
 
     The optimised quantity is the sum of the loss's ``loss_*`` entries, as in
     TorchRL; the other entries are averaged over each logging window and
-    written to ``logger`` (any :class:`torchrl.record.loggers.Logger`: CSV, or
-    wandb offline) with the iteration as step.
+    logged through the trainer (``post_steps_log``) to ``logger`` (any
+    :class:`torchrl.record.loggers.Logger`: CSV, or wandb offline) with the
+    iteration as step. The progress bar is TorchRL's, in iterations.
 
     Diagnostics: with ``eval_batch`` (a fixed held-out mini-batch, e.g. policies
     not in ``dataset``), every logged point adds the loss outputs on it
@@ -280,10 +367,20 @@ class CompressionTrainer:
 
     With ``checkpoint_path``, the trainer writes the loss module, the
     optimiser, the sampling generator and the iteration every
-    ``checkpoint_interval`` iterations and at the end (atomically: a temporary
-    file moved into place), and :meth:`train` starts from that file when it
-    exists, so an interrupted run resumes and ends with the same weights as an
-    uninterrupted one.
+    ``checkpoint_interval`` iterations and at the end (the trainer's
+    ``save_trainer_file``, atomically: a temporary file moved into place), and
+    :meth:`train` starts from that file when it exists, so an interrupted run
+    resumes and ends with the same weights as an uninterrupted one.
+
+    The checkpoint is one ``torch.save`` file of tensors and plain values
+    (:meth:`state_dict`), read with ``torch.load(weights_only=True)``, not a
+    ``torchrl.checkpoint.Checkpoint``: loading the latter's default directory
+    format unpickles a pickled non-tensor field a crafted checkpoint holds
+    (TorchRL 0.15, tensordict 0.15: ``tensordict.load`` runs with
+    ``allow_pickle=None``, which unpickles; measured), the Trainer's
+    ``Checkpoint`` integration restores the process-global RNG, and the
+    checkpoints of runs in progress, and the scripts that read them, use this
+    file.
 
     Args:
         loss_module: a TorchRL loss whose input is a ``[P]`` mini-batch of
@@ -392,20 +489,19 @@ class CompressionTrainer:
         )
         if self.iterations < 1:  # pragma: no cover - excluded by the coverage check
             raise ValueError(f"coverage={coverage!r} gives {self.iterations} iterations.")
-        self.optimizer = optimizer or torch.optim.Adam(loss_module.parameters(), lr=lr)
-        self.logger = logger
+        optimizer = optimizer or torch.optim.Adam(loss_module.parameters(), lr=lr)
         self.log_interval = check_positive_int("log_interval", log_interval)
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         self.checkpoint_interval = check_positive_int("checkpoint_interval", checkpoint_interval)
         self.progress = progress
         self.generator = torch.Generator().manual_seed(seed)
-        self.replay_buffer = TensorDictReplayBuffer(
+        replay_buffer = TensorDictReplayBuffer(
             storage=TensorStorage(dataset),
             sampler=DistinctRandomSampler(),
-            batch_size=self.batch_size,
+            batch_size=batch_size,
             generator=self.generator,
         )
-        self.eval_batch = None if eval_batch is None else self._prepare()(eval_batch.clone())
+        self.eval_batch = None if eval_batch is None else eval_batch.clone()
         if yardstick is not None and not callable(yardstick):
             raise TypeError(f"yardstick must be callable, got {type(yardstick).__name__}.")
         if yardstick is not None:
@@ -416,6 +512,32 @@ class CompressionTrainer:
         self.history: list[TensorDict] = []
         self.yardstick_history: list[dict] = []
         """``{"iteration": i, **scalars}`` of every yardstick evaluation."""
+        self._stepper = _InnerStepper()
+        self._window: list[TensorDict] = []  # the iterations since the last logged point
+        super().__init__(
+            collector=_MiniBatchCollector(replay_buffer, self),
+            total_frames=self.iterations,  # one frame per mini-batch
+            frame_skip=1,
+            optim_steps_per_batch=self.inner_steps,
+            loss_module=loss_module,
+            optimizer=optimizer,
+            optimization_stepper=self._stepper,
+            replay_buffer=replay_buffer,
+            batch_size=batch_size,
+            logger=logger,
+            progress_bar=progress,
+            save_trainer_file=self.checkpoint_path,
+            save_trainer_interval=self.checkpoint_interval - 1,  # saves once it has elapsed
+            log_interval=0,  # the hooks below decide when
+            auto_log_optim_steps=False,
+        )
+        prepare = getattr(loss_module, "prepare", None)
+        if prepare is not None:
+            self.register_op("batch_process", prepare)
+        self.register_op("post_steps", self._end_iteration)
+        self.register_op("post_steps_log", self._log_window)
+        if yardstick is not None:
+            self.register_op("post_steps_log", self._log_yardstick)
         self._fingerprint = self._make_fingerprint(dataset, seed)
         self._checkpoint_iteration: int | None = None  # of the last checkpoint written or read
 
@@ -462,42 +584,31 @@ class CompressionTrainer:
         """The run's fingerprint (see ``_make_fingerprint``), stored in every checkpoint."""
         return copy.deepcopy(self._fingerprint)
 
-    def _prepare(self) -> Callable[[TensorDictBase], TensorDictBase]:
-        return getattr(self.loss_module, "prepare", lambda batch: batch)
-
-    def step(self) -> TensorDict:
-        """One iteration of Alg. 1: a mini-batch and ``inner_steps`` gradient steps.
-
-        Runs with torch's deterministic algorithms on, so that the same seed
-        gives the same weights whatever the number of threads.
-
-        Returns:
-            The detached loss outputs, averaged over the inner steps.
-
-        Raises:
-            RuntimeError: at the first NaN or infinite loss (before its gradient
-                step) or NaN or infinite parameter after a gradient step, naming
-                the iteration; the iteration is not counted, and the last
-                checkpoint, written before, is kept.
-        """
-        batch = self._prepare()(self.replay_buffer.sample())
-        outputs = []
-        with _deterministic_algorithms():
-            for inner in range(self.inner_steps):
-                out = self.loss_module(batch)
-                loss = sum(value for key, value in out.items() if key.startswith("loss_"))
-                if not torch.isfinite(loss).all():
-                    terms = {k: v.item() for k, v in out.items() if k.startswith("loss_")}
-                    self._diverged(inner, f"the loss is not finite ({terms})")
-                self.optimizer.zero_grad()
-                loss.backward()
-                self.optimizer.step()
-                found = find_non_finite(dict(self.loss_module.named_parameters()))
-                if found is not None:
-                    self._diverged(inner, f"the gradient step made parameter {found} non-finite")
-                outputs.append(out.detach().float())
+    def _end_iteration(self) -> None:
+        """``post_steps``: the iteration is done; its mean loss outputs join the history."""
+        out = self._stepper.iteration_mean()
         self.iteration += 1
-        return torch.stack(outputs).mean(0)
+        self.history.append(out)
+        self._window.append(out)
+
+    def _log_window(self, batch: TensorDictBase) -> dict | None:
+        """``post_steps_log``: the window's mean outputs (and ``eval/...``) at logged points."""
+        if self.iteration % self.log_interval and self.iteration != self.iterations:
+            return None
+        mean = torch.stack(self._window).mean(0)
+        self._window.clear()
+        scalars = _flatten(mean)
+        if self.eval_batch is not None:
+            scalars.update(_flatten(self.evaluate(self.eval_batch), "eval"))
+        return {**scalars, "log_pbar": True}
+
+    def _log_yardstick(self, batch: TensorDictBase) -> dict | None:
+        """``post_steps_log``: the yardstick every ``yardstick_interval`` iterations, at the end."""
+        if self.iteration % self.yardstick_interval and self.iteration != self.iterations:
+            return None
+        scalars = _flatten(self.yardstick(self.loss_module.autoencoder), "yardstick")
+        self.yardstick_history.append({"iteration": self.iteration, **scalars})
+        return scalars
 
     def _diverged(self, inner: int, problem: str) -> None:
         """Raise the ``RuntimeError`` of a non-finite loss or parameter in :meth:`step`."""
@@ -522,67 +633,48 @@ class CompressionTrainer:
         A checkpoint at :attr:`checkpoint_path` is read first (tensors and plain
         values only) and refused, before anything is loaded, unless its
         fingerprint is this run's (see :meth:`load_state_dict`). If a step
-        fails (e.g. a non-finite loss, :meth:`step`), nothing more is saved: the
-        last checkpoint stays as it was.
+        fails (e.g. a non-finite loss), nothing more is saved: the last
+        checkpoint stays as it was.
 
         Returns:
-            ``[iterations]`` TensorDict of the per-iteration loss outputs.
+            ``[iterations]`` TensorDict of the per-iteration loss outputs
+            (each the mean over the iteration's inner steps).
 
         Raises:
             ValueError: naming the checkpoint file, if it is of another run.
             RuntimeError: if the loss or the parameters become non-finite.
         """
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
-            state = safe_torch_load(self.checkpoint_path, "compression trainer checkpoint")
-            try:
-                self.load_state_dict(state)
-            except ValueError as error:
-                raise ValueError(f"{str(self.checkpoint_path)!r}: {error}") from None
-            self._checkpoint_iteration = self.iteration
-        window: list[TensorDict] = []
-        with tqdm(
-            total=self.iterations,
-            initial=self.iteration,
-            desc="compression",
-            disable=not self.progress,
-        ) as bar:
-            while self.iteration < self.iterations:
-                out = self.step()
-                self.history.append(out)
-                window.append(out)
-                bar.update()
-                last = self.iteration == self.iterations
-                if self.iteration % self.log_interval == 0 or last:
-                    mean = torch.stack(window).mean(0)
-                    window.clear()
-                    bar.set_postfix({key: f"{value.item():.4g}" for key, value in mean.items()})
-                    scalars = _flatten(mean)
-                    if self.eval_batch is not None:
-                        scalars.update(_flatten(self.evaluate(self.eval_batch), "eval"))
-                    self._log(scalars)
-                if self.yardstick is not None and (
-                    self.iteration % self.yardstick_interval == 0 or last
-                ):
-                    scalars = _flatten(self.yardstick(self.loss_module.autoencoder), "yardstick")
-                    self.yardstick_history.append({"iteration": self.iteration, **scalars})
-                    self._log(scalars)
-                if self.checkpoint_path is not None and (
-                    self.iteration % self.checkpoint_interval == 0
-                    or self.iteration == self.iterations
-                ):
-                    self.save(self.checkpoint_path)
-                    self._checkpoint_iteration = self.iteration
+            self.load_from_file(self.checkpoint_path)
+        if self.iteration < self.iterations:
+            super().train()
         return torch.stack(self.history)
+
+    def load_from_file(self, file: str | os.PathLike) -> CompressionTrainer:
+        """Resume from a checkpoint :meth:`save` wrote (tensors and plain values only).
+
+        Raises:
+            ValueError: naming the file, if it is of another run or holds
+                non-finite values (nothing is loaded).
+        """
+        path = Path(file)
+        state = safe_torch_load(path, "compression trainer checkpoint")
+        try:
+            self.load_state_dict(state)
+        except ValueError as error:
+            raise ValueError(f"{str(path)!r}: {error}") from None
+        self._checkpoint_iteration = self.iteration
+        return self
+
+    def _save_trainer(self) -> None:
+        """The trainer's scheduled checkpoint: :meth:`save` to :attr:`checkpoint_path`."""
+        self.save(self.checkpoint_path)
+        self._checkpoint_iteration = self.iteration
 
     def evaluate(self, batch: TensorDictBase) -> TensorDict:
         """The loss outputs on ``batch`` without gradient (e.g. a held-out mini-batch)."""
         with torch.no_grad():
             return self.loss_module(batch).detach().float()
-
-    def _log(self, scalars: dict[str, float]) -> None:
-        if self.logger is not None:
-            for key, value in scalars.items():
-                self.logger.log_scalar(key, value, step=self.iteration)
 
     def state_dict(self) -> dict:
         """Everything :meth:`train` needs to resume exactly."""
@@ -655,6 +747,9 @@ class CompressionTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
         self.iteration = state["iteration"]
+        # TorchRL's counters: one frame per iteration, checkpoints at the iterations saved
+        self.collected_frames = self._last_save = self.iteration
+        self._optim_count = self.iteration * self.inner_steps
         history = state["history"]
         self.history = (
             []
