@@ -536,6 +536,8 @@ class CompressionTrainer(Trainer):
             self.register_op("batch_process", prepare)
         self.register_op("post_steps", self._end_iteration)
         self.register_op("post_steps_log", self._log_window)
+        if self.eval_batch is not None:
+            self.register_op("post_steps_log", self._log_eval)
         if yardstick is not None:
             self.register_op("post_steps_log", self._log_yardstick)
         self._fingerprint = self._make_fingerprint(dataset, seed)
@@ -591,16 +593,22 @@ class CompressionTrainer(Trainer):
         self.history.append(out)
         self._window.append(out)
 
+    def _log_point(self) -> bool:
+        return self.iteration % self.log_interval == 0 or self.iteration == self.iterations
+
     def _log_window(self, batch: TensorDictBase) -> dict | None:
-        """``post_steps_log``: the window's mean outputs (and ``eval/...``) at logged points."""
-        if self.iteration % self.log_interval and self.iteration != self.iterations:
+        """``post_steps_log``: the window's mean loss outputs at logged points (and on the bar)."""
+        if not self._log_point():
             return None
         mean = torch.stack(self._window).mean(0)
         self._window.clear()
-        scalars = _flatten(mean)
-        if self.eval_batch is not None:
-            scalars.update(_flatten(self.evaluate(self.eval_batch), "eval"))
-        return {**scalars, "log_pbar": True}
+        return {**_flatten(mean), "log_pbar": True}
+
+    def _log_eval(self, batch: TensorDictBase) -> dict | None:
+        """``post_steps_log``: the loss outputs on the held-out batch at logged points."""
+        if not self._log_point():
+            return None
+        return _flatten(self.evaluate(self.eval_batch), "eval")
 
     def _log_yardstick(self, batch: TensorDictBase) -> dict | None:
         """``post_steps_log``: the yardstick every ``yardstick_interval`` iterations, at the end."""
