@@ -619,7 +619,7 @@ class CompressionTrainer(Trainer):
         return scalars
 
     def _diverged(self, inner: int, problem: str) -> None:
-        """Raise the ``RuntimeError`` of a non-finite loss or parameter in :meth:`step`."""
+        """Raise the ``RuntimeError`` of a non-finite loss or parameter in an inner step."""
         if self.checkpoint_path is None:
             kept = "no checkpoint_path was given, so there is no checkpoint to resume from"
         elif self._checkpoint_iteration is None:
