@@ -6,9 +6,15 @@ reward-free batched env, store the trajectories on disk, then score the
 stored trajectories on each downstream task.
 
     python examples/collect_population.py --env mountain_car --num-policies 5000
+    python examples/collect_population.py --storage-dir runs/mc_5000   # keep (and resume) it
+
+Without ``--storage-dir`` the store lives in a temporary directory, removed at
+the end.
 """
 
 import argparse
+import contextlib
+import tempfile
 import time
 
 import torch
@@ -32,27 +38,44 @@ def main() -> None:
         spec, args.num_policies, generator=torch.Generator().manual_seed(args.seed)
     )
     print(f"{args.num_policies} random {args.env} policies, {spec.num_params} parameters each")
-    start = time.perf_counter()
-    store = PolicyPopulationCollector(
-        args.env,
-        population,
-        trajectories_per_policy=args.trajectories_per_policy,
-        storage_dir=args.storage_dir,
-        seed=args.seed,
-    ).collect()
-    seconds = time.perf_counter() - start
+    if args.storage_dir is None:
+        where = tempfile.TemporaryDirectory(prefix="opc_trajectories_")  # removed at the end
+    else:
+        where = contextlib.nullcontext(args.storage_dir)
+    with where as storage_dir:
+        collector = PolicyPopulationCollector(
+            args.env,
+            population,
+            trajectories_per_policy=args.trajectories_per_policy,
+            storage_dir=storage_dir,
+            seed=args.seed,
+        )
+        todo, chunks = len(collector), collector.num_chunks  # chunks not yet in the store
+        start = time.perf_counter()
+        store = collector.collect()
+        seconds = time.perf_counter() - start
+        steps = int(store.trajectories()["mask"].sum())
+        if todo == chunks:  # all of it collected now: a rate
+            done = f"{steps:,} env steps in {seconds:.1f} s ({steps / seconds:,.0f}/s)"
+        elif todo:  # resumed: the earlier chunks were not collected now
+            done = f"resumed: {todo} of {chunks} chunks collected now ({seconds:.1f} s)"
+        else:
+            done = "nothing left to collect: read from the store"
+        kept = storage_dir if args.storage_dir else "a temporary directory (removed at the end)"
+        print(f"stored {len(store)} trajectories in {kept}; {done}")
+        summarise(store, args.env)
+
+
+def summarise(store, env_name: str) -> None:
+    """Episode lengths and per-task returns of the stored trajectories."""
     data = store.trajectories()
     lengths = data["mask"].sum(-1).float()
-    print(
-        f"stored {len(store)} trajectories in {store.path} "
-        f"({seconds:.1f} s, {lengths.sum().item() / seconds:,.0f} env-steps/s)"
-    )
     print(
         f"episode length: mean {lengths.mean():.1f}, "
         f"min {lengths.min():.0f}, max {lengths.max():.0f}"
     )
     print(f"{'task':<12} {'mean':>10} {'p95':>10} {'max':>10} {'nonzero':>8}")
-    for task in TASKS[args.env]:
+    for task in TASKS[env_name]:
         returns = store.episode_returns(task).flatten()
         print(
             f"{task:<12} {returns.mean():10.2f} {returns.quantile(0.95):10.2f} "

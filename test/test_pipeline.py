@@ -42,12 +42,13 @@ def test_curate_apc_keeps_the_top_fraction(tmp_path) -> None:
     assert again.policy_ids.tolist() == curated.policy_ids.tolist()  # loaded, not recomputed
 
 
-def _run_driver(*overrides: str) -> subprocess.CompletedProcess:
+def _run_driver(*overrides: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, str(ROOT / "sota-implementations/pipeline/pipeline.py"), *overrides],
         capture_output=True,
         text=True,
         timeout=600,
+        env=env,
     )
 
 
@@ -131,3 +132,25 @@ def test_stages_leave_the_global_rng_alone_and_a_seed_repeats_them(tmp_path) -> 
     assert [h["fitness_mean"] for h in result["history"]] == [
         h["fitness_mean"] for h in repeated["history"]
     ]
+
+
+def test_driver_logs_one_wandb_run_per_stage(tmp_path) -> None:
+    import os
+
+    pytest.importorskip("wandb")
+    work = tmp_path / "work"
+    out = _run_driver(
+        "curation.num_policies=200",
+        "compression.trajectories_per_policy=1",
+        "compression.iterations=3",
+        "optimisation.generations=2",
+        "optimisation.warm_start_codes=4",
+        "logger.backend=wandb",
+        f"paths.work_dir={work}",
+        f"paths.results_dir={tmp_path / 'results'}",
+        env={**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"},
+    )
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert "while a run is active" not in out.stderr
+    runs = sorted((work / "logs" / "wandb").glob("offline-run-*"))
+    assert len(runs) == 2  # the compression stage's and PGPE's, each finished

@@ -24,6 +24,34 @@ def tiny_curation(run_python, env: str, tmp_path):
     return work
 
 
+def _digests(folder) -> dict:
+    import hashlib
+
+    files = (path for path in folder.rglob("*") if path.is_file())
+    return {str(path): hashlib.sha256(path.read_bytes()).hexdigest() for path in files}
+
+
+def _committed(experiment: str):
+    from pathlib import Path
+
+    return Path(__file__).resolve().parents[1] / "sota-implementations" / experiment / "results"
+
+
+def test_curation_readme_example_leaves_the_committed_results(tmp_path, run_python):
+    """The curation README's small command writes beside its work dir, saying its scale."""
+    before = _digests(_committed("curation"))
+    run_python(
+        "sota-implementations/curation/curation.py",
+        "envs=[reacher]",
+        "population.num_policies=2000",
+        f"paths.work_dir={tmp_path / 'work'}",  # the README's runs/curation_reacher_2000
+    )
+    assert _digests(_committed("curation")) == before
+    table = (tmp_path / "work" / "results" / "q1_table.md").read_text()
+    assert table.startswith("Made at: policies per env {'reacher': 2000}")
+    assert (tmp_path / "work" / "results" / "q1_reacher.png").is_file()
+
+
 @pytest.mark.parametrize("envs", ["[mountain_car]", "[reacher,hopper]"])
 def test_curation_tiny(tmp_path, envs, run_python):
     overrides = [
@@ -57,18 +85,11 @@ TINY_COMPRESSION = [
 ]
 
 
-def _digests(folder) -> dict:
-    import hashlib
-
-    files = (path for path in folder.rglob("*") if path.is_file())
-    return {str(path): hashlib.sha256(path.read_bytes()).hexdigest() for path in files}
-
-
 def test_compression_tiny(tmp_path, run_python):
     from pathlib import Path
 
     curation = tiny_curation(run_python, "reacher", tmp_path)
-    committed = Path(__file__).resolve().parents[1] / "sota-implementations/compression/results"
+    committed = _committed("compression")
     before = _digests(committed)
     overrides = [
         "envs=[reacher]",
@@ -164,14 +185,16 @@ def test_optimisation_tiny(tmp_path, run_python):
         f"paths.curation_dir={curation}",
         f"paths.compression_dir={compression}",
         f"paths.work_dir={tmp_path / 'work'}",
-        f"paths.results_dir={tmp_path / 'results'}",
     ]
+    before = _digests(_committed("optimisation"))
     stdout = run_python("sota-implementations/optimisation/optimisation.py", *overrides)
-    table = (tmp_path / "results" / "q3_mountain_car.md").read_text()
+    results = tmp_path / "work" / "results"  # a non-default run never writes over results/
+    table = (results / "q3_mountain_car.md").read_text()
+    assert table.startswith("Made at: mountain_car, seeds [0]")
     for method in ("WS-O-PGPE", "O-PGPE", "A-PGPE", "P-PGPE", "sac", "td3", "ddpg"):
         assert f"| standard | {method} | 1 |" in table
         assert f"{method} seed 0: final return" in stdout
-    assert (tmp_path / "results" / "q3_mountain_car_standard.png").stat().st_size > 10_000
+    assert (results / "q3_mountain_car_standard.png").stat().st_size > 10_000
     again = run_python("sota-implementations/optimisation/optimisation.py", *overrides)
     assert "seed 0: final return" not in again  # every run is cached
     more_seeds = ["seeds=[0,1]" if o == "seeds=[0]" else o for o in overrides]
@@ -179,3 +202,5 @@ def test_optimisation_tiny(tmp_path, run_python):
         "sota-implementations/optimisation/optimisation.py", *more_seeds, "report_only=true"
     )
     assert "seed 1:" not in report and "| standard | sac | 1 |" in report  # nothing new ran
+    assert "7 configured runs are not finished" in report
+    assert _digests(_committed("optimisation")) == before

@@ -40,6 +40,7 @@ from torchrl.record.loggers import get_logger
 from utils import latent_grid, plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
 from torchrl_opc._io import read_json, safe_torch_load, torch_save_atomic, write_json_atomic
+from torchrl_opc._results import choose_results_dir
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
@@ -54,8 +55,6 @@ from torchrl_opc.evaluation import (
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.pipeline import compression_loss
 from torchrl_opc.trainers import CompressionTrainer, policy_dataset
-
-NEUTRAL_OVERRIDES = ("paths.", "torch_threads")
 
 
 def _yardstick(cfg: DictConfig, env_name: str, original, reconstructed) -> dict:
@@ -274,20 +273,16 @@ def run_env(cfg: DictConfig, env_name: str, work_dir: Path) -> tuple[dict, dict]
     return results, references
 
 
-def _results_dir(cfg: DictConfig) -> Path:
-    if cfg.paths.results_dir:
-        return Path(cfg.paths.results_dir)
-    overrides = HydraConfig.get().overrides.task
-    if all(o.lstrip("+~").startswith(NEUTRAL_OVERRIDES) for o in overrides):
-        return Path(__file__).parent / "results"
-    return Path(cfg.paths.work_dir) / "results"  # a non-default run never touches results/
-
-
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    results_dir = _results_dir(cfg)
+    results_dir = choose_results_dir(
+        HydraConfig.get().overrides.task,
+        explicit=cfg.paths.results_dir,
+        committed=Path(__file__).parent / "results",
+        elsewhere=Path(cfg.paths.work_dir) / "results",
+    )
     results_dir.mkdir(parents=True, exist_ok=True)
     rows, ruler = [], []
     for env_name in cfg.envs:

@@ -26,6 +26,8 @@ apc:                         # action_novelty (eq. 2)
   num_states: 100
   k: 15                      # k_n nearest policies
 
+torch_threads: null           # e.g. 1 on a shared machine; null: torch's default
+
 paths:
   work_dir: runs/curation    # trajectory stores and scores (large, resumable), from the launch dir
   results_dir: null          # tables and figures; null: results/ beside this script

@@ -6,10 +6,15 @@ OPC uniqueness (eq. 5), keep the top 5 % by each, and compare the reward
 distributions of the three sets on every task of the env.
 
     python sota-implementations/curation/curation.py                      # paper scale
-    python sota-implementations/curation/curation.py envs=[reacher] population.num_policies=2000
+    python sota-implementations/curation/curation.py envs=[reacher] population.num_policies=2000 \
+        paths.work_dir=runs/curation_reacher_2000
 
 Every stage is resumable: the trajectory store resumes by chunk, scores and
-curated datasets are cached under ``paths.work_dir``.
+curated datasets are cached under ``paths.work_dir``. Tables and figures go to
+``results/`` beside this script only for the committed configuration (no
+overrides but ``paths.*`` and ``torch_threads``); any other run writes them to
+``<work_dir>/results`` unless ``paths.results_dir`` is set. Each table says the
+scale it was made at.
 """
 
 from __future__ import annotations
@@ -19,9 +24,11 @@ from pathlib import Path
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 from utils import plot_env, summary_rows, write_tables
 
+from torchrl_opc._results import choose_results_dir
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import (
     CuratedDataset,
@@ -86,17 +93,41 @@ def score_env(cfg: DictConfig, env_name: str, work_dir: Path) -> dict:
     return {"returns": returns, "scores": scores, "curated": curated}
 
 
+def scale(cfg: DictConfig) -> str:
+    """What a table was made at: the envs, population sizes and scoring settings."""
+    sizes = {
+        env: cfg.population.num_policies_per_env.get(env, cfg.population.num_policies)
+        for env in cfg.envs
+    }
+    opc, apc = cfg.opc, cfg.apc
+    return (
+        f"Made at: policies per env {sizes}, seed {cfg.seed}, "
+        f"{cfg.collector.trajectories_per_policy} trajectory per policy, top "
+        f"{cfg.curation.fraction:.0%} kept; OPC: {opc.num_components} {opc.covariance_type} "
+        f"components, reference {opc.reference}, {opc.num_particles} particles, stride "
+        f"{dict(opc.stride_per_env)}; APC: {apc.num_states} states, k_n = {apc.k}."
+    )
+
+
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    results_dir = Path(cfg.paths.results_dir or Path(__file__).parent / "results")
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    results_dir = choose_results_dir(
+        HydraConfig.get().overrides.task,
+        explicit=cfg.paths.results_dir,
+        committed=Path(__file__).parent / "results",
+        elsewhere=Path(cfg.paths.work_dir) / "results",
+    )
     results_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for env_name in cfg.envs:
         out = score_env(cfg, env_name, Path(cfg.paths.work_dir) / env_name)
         plot_env(env_name, out["returns"], out["scores"], out["curated"], results_dir)
         rows += summary_rows(env_name, out["returns"], out["curated"])
-    write_tables(rows, results_dir)
+    write_tables(rows, results_dir, scale(cfg))
     print((results_dir / "q1_table.md").read_text())
+    print(f"tables and figures in {results_dir}")
 
 
 if __name__ == "__main__":

@@ -31,8 +31,8 @@ def summary_rows(env_name: str, returns: dict, curated: dict) -> list[dict]:
     return rows
 
 
-def write_tables(rows: list[dict], results_dir: Path) -> None:
-    """The Q1 table as CSV and Markdown."""
+def write_tables(rows: list[dict], results_dir: Path, scale: str) -> None:
+    """The Q1 table as CSV and Markdown; ``scale`` (what it was made at) heads the Markdown."""
     with open(results_dir / "q1_table.csv", "w", newline="") as file:
         writer = csv.DictWriter(file, fieldnames=list(rows[0]))
         writer.writeheader()
@@ -48,7 +48,7 @@ def write_tables(rows: list[dict], results_dir: Path) -> None:
         cells += [_fmt(row[f"{name}_{stat}"]) for name in SETS for stat in ("mean", "p95")]
         cells += [f"{row['APC_top1_retained']:.0%}", f"{row['OPC_top1_retained']:.0%}"]
         lines.append("| " + " | ".join(cells) + " |")
-    (results_dir / "q1_table.md").write_text("\n".join(lines) + "\n")
+    (results_dir / "q1_table.md").write_text(scale + "\n\n" + "\n".join(lines) + "\n")
 
 
 def _fmt(value) -> str:

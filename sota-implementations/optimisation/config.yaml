@@ -40,6 +40,8 @@ baselines:                   # App. E (APC's mountain_car / reacher settings) wh
   eval_interval: 10          # collections (320 env steps) between evaluations
   exploration_std_per_env: {mountain_car: 0.75, reacher: 0.5, hopper: 0.1}   # TD3 / DDPG
 
+torch_threads: null          # e.g. 1 on a shared machine; null: torch's default
+
 paths:
   curation_dir: runs/curation
   compression_dir: runs/compression

@@ -12,7 +12,12 @@ autoencoders the Q2 script trained (``sota-implementations/compression``).
 
 Every run writes its learning curve atomically under ``paths.work_dir`` and is
 skipped when rerun; the figure and the table cover every finished run
-(``report_only=true`` reports them without starting the missing ones).
+(``report_only=true`` reports them without starting the missing ones). They go
+to ``results/`` beside this script only for the committed configuration (no
+overrides but ``env``, ``report_only``, ``paths.*`` and ``torch_threads``)
+with every configured run finished; any other run writes them to
+``<work_dir>/results`` unless ``paths.results_dir`` is set. Each table says the
+scale it was made at.
 """
 
 from __future__ import annotations
@@ -22,12 +27,14 @@ from pathlib import Path
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 from torch import nn
 from torchrl.record.loggers import CSVLogger
 from utils import plot_task, summary_rows, write_tables
 
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
+from torchrl_opc._results import NEUTRAL_OVERRIDES, choose_results_dir
 from torchrl_opc.baselines import make_baseline_trainer
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
@@ -98,23 +105,36 @@ def run_baseline(cfg: DictConfig, method: str, task: str, seed: int, run_dir: Pa
     trainer = make_baseline_trainer(
         method, cfg.env, task, logger=logger, seed=seed, progress_bar=False, **kwargs
     )
+    torch.manual_seed(seed)  # TorchRL's exploration and sampling draw from the global RNG
     trainer.train()
-    rows = (log_dir / "logs" / "scalars" / "total_r_evaluation.csv").read_text().splitlines()
-    steps, returns = zip(*(map(float, row.split(",")) for row in rows), strict=True)
+    evaluations = logger.experiment.scalars["total_r_evaluation"]  # (env steps, return)
     return {
-        "env_steps": torch.tensor(steps, dtype=torch.float64),
-        "returns": torch.tensor(returns),
+        "env_steps": torch.tensor([float(step) for step, _ in evaluations], dtype=torch.float64),
+        "returns": torch.tensor([float(value) for _, value in evaluations]),
     }
+
+
+def scale(cfg: DictConfig) -> str:
+    """What a table was made at: the seeds and budgets (the table's seeds column: what ran)."""
+    env, baselines = cfg.env, cfg.baselines
+    return (
+        f"Made at: {env}, seeds {list(cfg.seeds)}, latent_dim "
+        f"{cfg.latent_dim} (Q2 latents {dict(cfg.latents)}); PGPE: "
+        f"{cfg.pgpe.generations_per_env[env]} generations of {cfg.pgpe.popsize}, warm start "
+        f"{cfg.warm_start.codes} codes; baselines: {baselines.total_frames} env steps, "
+        f"{baselines.optim_steps_per_batch} gradient steps per {baselines.frames_per_batch} "
+        f"frames, batch {baselines.batch_size}."
+    )
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    results_dir = Path(cfg.paths.results_dir or Path(__file__).parent / "results")
-    results_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     work_dir = Path(cfg.paths.work_dir) / cfg.env
     reference = TrajectoryStore.load(Path(cfg.paths.curation_dir) / cfg.env / "trajectories")
     curated = CuratedDataset.load(Path(cfg.paths.curation_dir) / cfg.env / "curated_OPC")
-    rows = []
+    rows, tables, missing = [], [], 0
     for task in cfg.tasks_per_env[cfg.env]:
         curves = {method: [] for method in cfg.methods}
         for seed in cfg.seeds:  # seed-major: a stopped run has every method at some seeds
@@ -122,6 +142,7 @@ def main(cfg: DictConfig) -> None:
                 run_file = work_dir / task / f"{method}_seed{seed}.pt"
                 if not run_file.is_file():
                     if cfg.report_only:
+                        missing += 1
                         continue
                     start = time.perf_counter()
                     if method.endswith("PGPE"):
@@ -137,11 +158,28 @@ def main(cfg: DictConfig) -> None:
                     )
                 curves[method].append(safe_torch_load(run_file, "Q3 learning curve"))
         curves = {method: runs for method, runs in curves.items() if runs}
-        dataset_best = reference.episode_returns(task).mean(-1)[curated.policy_ids].max().item()
+        if curves:
+            best = reference.episode_returns(task).mean(-1)[curated.policy_ids].max().item()
+            tables.append((task, curves, best))
+            rows += summary_rows(cfg.env, task, curves, best)
+    if not rows:
+        raise ValueError(f"no finished run under {str(work_dir)!r} to report (report_only=true).")
+    results_dir = choose_results_dir(
+        HydraConfig.get().overrides.task,
+        explicit=cfg.paths.results_dir,
+        committed=Path(__file__).parent / "results",
+        elsewhere=Path(cfg.paths.work_dir) / "results",
+        neutral=(*NEUTRAL_OVERRIDES, "env=", "report_only="),
+        complete=not missing,  # a report of some of the configured runs is not committed
+    )
+    results_dir.mkdir(parents=True, exist_ok=True)
+    for task, curves, dataset_best in tables:
         plot_task(cfg.env, task, curves, dataset_best, results_dir)
-        rows += summary_rows(cfg.env, task, curves, dataset_best)
-    write_tables(rows, results_dir, cfg.env)
+    write_tables(rows, results_dir, cfg.env, scale(cfg))
     print((results_dir / f"q3_{cfg.env}.md").read_text())
+    if missing:
+        print(f"{missing} configured runs are not finished (the seeds column says which ran)")
+    print(f"table and figures in {results_dir}")
 
 
 if __name__ == "__main__":

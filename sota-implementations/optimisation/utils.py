@@ -61,8 +61,8 @@ def summary_rows(env_name: str, task: str, curves: dict, dataset_best: float) ->
     return rows
 
 
-def write_tables(rows: list[dict], results_dir: Path, env_name: str) -> None:
-    """The Q3 table of one env as CSV and Markdown."""
+def write_tables(rows: list[dict], results_dir: Path, env_name: str, scale: str) -> None:
+    """The Q3 table of one env as CSV and Markdown; ``scale`` heads the Markdown."""
     with open(results_dir / f"q3_{env_name}.csv", "w", newline="") as file:
         writer = csv.DictWriter(file, fieldnames=list(rows[0]))
         writer.writeheader()
@@ -90,7 +90,7 @@ def write_tables(rows: list[dict], results_dir: Path, env_name: str) -> None:
             f"{row['dataset_best']:.1f}",
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    (results_dir / f"q3_{env_name}.md").write_text("\n".join(lines) + "\n")
+    (results_dir / f"q3_{env_name}.md").write_text(scale + "\n\n" + "\n".join(lines) + "\n")
 
 
 def _fmt(value) -> str:

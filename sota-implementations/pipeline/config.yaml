@@ -1,5 +1,5 @@
 # The three stages of OPC for one env and task, from one config (Sec. 4). The defaults
-# are the quickstart: mountain_car at a small scale, under 5 minutes on 2 CPU cores.
+# are the quickstart: mountain_car at a small scale (its time: benchmarks/README.md).
 env: mountain_car
 task: standard
 seed: 0

@@ -14,13 +14,14 @@ files the stages wrote are removed).
 from __future__ import annotations
 
 import time
+from contextlib import closing
 from pathlib import Path
 
 import hydra
 import matplotlib
 import torch
 from omegaconf import DictConfig
-from torchrl.record.loggers import get_logger
+from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
 from torchrl_opc.data import TrajectoryStore
@@ -53,8 +54,12 @@ def plot_curve(cfg: DictConfig, result: dict, dataset_best: float, path: Path) -
     plt.close(fig)
 
 
-def logger_for(cfg: DictConfig, work_dir: Path, name: str):
-    """A TorchRL logger of the configured backend under ``work_dir/logs``."""
+def logger_for(cfg: DictConfig, work_dir: Path, name: str) -> Logger:
+    """A TorchRL logger of the configured backend under ``work_dir/logs``.
+
+    Each stage closes its own (``Logger.close``: a wandb run is finished), so
+    the next stage's metrics go to a run of their own.
+    """
     return get_logger(
         cfg.logger.backend,
         logger_name=str(work_dir / "logs"),
@@ -107,15 +112,16 @@ def run(cfg: DictConfig) -> None:
 
     start = time.perf_counter()
     print(f"[2/3 compression] {cfg.compression.loss}, latent size {cfg.compression.latent_dim}")
-    autoencoder, codes = compress(
-        cfg.env,
-        curated,
-        work_dir / "compression",
-        logger=logger_for(cfg, work_dir, "compression"),
-        seed=cfg.seed,
-        overwrite=overwrite,
-        **cfg.compression,
-    )
+    with closing(logger_for(cfg, work_dir, "compression")) as logger:  # one run per stage
+        autoencoder, codes = compress(
+            cfg.env,
+            curated,
+            work_dir / "compression",
+            logger=logger,
+            seed=cfg.seed,
+            overwrite=overwrite,
+            **cfg.compression,
+        )
     box = torch.stack([codes["latent"].min(0).values, codes["latent"].max(0).values], 1)
     print(
         f"[2/3 compression] the curated policies encode into the box "
@@ -126,17 +132,18 @@ def run(cfg: DictConfig) -> None:
     start = time.perf_counter()
     print(f"[3/3 optimisation] warm start + PGPE on {cfg.task}")
     # a finished run of the same fingerprint returns its saved result without running
-    result = optimise(
-        cfg.env,
-        cfg.task,
-        autoencoder,
-        codes["latent"],
-        logger=logger_for(cfg, work_dir, f"pgpe_{cfg.task}"),
-        save_trainer_file=work_dir / f"pgpe_{cfg.task}" / "trainer",
-        seed=cfg.seed,
-        overwrite=overwrite,
-        **cfg.optimisation,
-    )
+    with closing(logger_for(cfg, work_dir, f"pgpe_{cfg.task}")) as logger:
+        result = optimise(
+            cfg.env,
+            cfg.task,
+            autoencoder,
+            codes["latent"],
+            logger=logger,
+            save_trainer_file=work_dir / f"pgpe_{cfg.task}" / "trainer",
+            seed=cfg.seed,
+            overwrite=overwrite,
+            **cfg.optimisation,
+        )
     result_file = work_dir / f"pgpe_{cfg.task}" / "result.pt"  # a copy for the user
     torch_save_atomic(result_file, result)
     result = safe_torch_load(result_file, "pipeline result")  # plain containers only
