@@ -54,7 +54,7 @@ def main() -> None:
         start = time.perf_counter()
         store = collector.collect()
         seconds = time.perf_counter() - start
-        steps = int(store.trajectories()["mask"].sum())
+        steps = store.num_steps
         if todo == chunks:  # all of it collected now: a rate
             done = f"{steps:,} env steps in {seconds:.1f} s ({steps / seconds:,.0f}/s)"
         elif todo:  # resumed: the earlier chunks were not collected now
@@ -68,8 +68,7 @@ def main() -> None:
 
 def summarise(store, env_name: str) -> None:
     """Episode lengths and per-task returns of the stored trajectories."""
-    data = store.trajectories()
-    lengths = data["mask"].sum(-1).float()
+    lengths = store.trajectory_lengths().float()
     print(
         f"episode length: mean {lengths.mean():.1f}, "
         f"min {lengths.min():.0f}, max {lengths.max():.0f}"

@@ -3,9 +3,11 @@ import math
 
 import pytest
 import torch
+from torchrl.data import SliceSampler, TensorDictReplayBuffer
+from torchrl.envs.utils import step_mdp
 
-from torchrl_opc.collectors import PolicyPopulationCollector
-from torchrl_opc.data import TrajectoryStore
+from torchrl_opc.collectors import PolicyPopulationCollector, trajectory_seed
+from torchrl_opc.data import TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import TASKS, make_env
 from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
@@ -75,8 +77,67 @@ def test_store_reloads_exactly(tmp_path):
     loaded = TrajectoryStore.load(tmp_path)
     assert loaded.complete and loaded.meta == store.meta
     assert (loaded.trajectories() == store.trajectories()).all()
-    sample = loaded.buffer.sample(4)
-    assert sample.batch_size == (4, 50)
+    assert loaded.buffer.sample(4).batch_size == (4,)  # one item per step
+
+
+def test_store_holds_valid_steps_only_and_slices_follow_trajectories(tmp_path):
+    pop = population("hopper", 6)
+    store = collect("hopper", pop, tmp_path, trajectories_per_policy=2)
+    padded = store.trajectories()
+    assert store.num_steps == int(padded["mask"].sum()) == len(store.buffer)
+    assert torch.equal(store.trajectory_lengths(), padded["mask"].sum(-1))
+    files = sum(f.stat().st_size for f in (tmp_path / "storage").rglob("*.memmap"))
+    assert files == store.nbytes
+    per_step = sum(v[0].numel() * v.element_size() for v in store.steps().values(True, True))
+    assert store.nbytes == store.num_steps * per_step
+    sampler = SliceSampler(slice_len=4, traj_key=TRAJECTORY_KEY, strict_length=False)
+    buffer = TensorDictReplayBuffer(storage=store.buffer.storage, sampler=sampler, batch_size=40)
+    sample = buffer.sample()
+    ids = sample[TRAJECTORY_KEY]
+    starts = torch.cat([torch.tensor([True]), ids[1:] != ids[:-1]])
+    for slice_ids in torch.tensor_split(ids, starts.nonzero().squeeze(-1)[1:].tolist()):
+        assert (slice_ids == slice_ids[0]).all()  # a slice never crosses two trajectories
+
+
+@pytest.mark.parametrize("env_name", ["mountain_car", "reacher", "hopper"])
+def test_continuous_batching_equals_each_trajectory_rolled_out_alone(env_name, tmp_path):
+    pop = population(env_name, 5, seed=2)
+    n, seed = 2, 7
+    # Few slots: most trajectories start in a slot another one has just left.
+    store = collect(env_name, pop, tmp_path, trajectories_per_policy=n, num_slots=3, seed=seed)
+    data = store.trajectories()
+    for p in range(5):
+        for j in range(n):
+            env = make_env(env_name)
+            td = env.reset(seeds=[trajectory_seed(seed, p, j)])
+            observations, actions = [], []
+            while True:
+                td = pop[p](td)
+                observations.append(td["observation"][0])
+                actions.append(td["action"][0])
+                td = env.step(td)
+                if td["next", "done"].all():
+                    break
+                td = step_mdp(td)
+            length = int(data["mask"][p, j].sum())
+            assert length == len(observations)
+            assert torch.equal(data["observation"][p, j, :length], torch.stack(observations))
+            assert torch.equal(data["action"][p, j, :length], torch.stack(actions))
+
+
+def test_trajectories_do_not_depend_on_chunks_or_slots(tmp_path):
+    pop = population("hopper", 9, seed=1)
+    reference = collect("hopper", pop, tmp_path / "ref", trajectories_per_policy=2).steps()
+    for chunk, slots in [(4, 5), (1, 1), (2, 3)]:
+        other = collect(
+            "hopper",
+            pop,
+            tmp_path / f"{chunk}_{slots}",
+            trajectories_per_policy=2,
+            policies_per_chunk=chunk,
+            num_slots=slots,
+        ).steps()
+        assert (other == reference).all()
 
 
 def test_interrupted_collection_resumes_without_duplicates_or_gaps(tmp_path, monkeypatch):
@@ -84,24 +145,30 @@ def test_interrupted_collection_resumes_without_duplicates_or_gaps(tmp_path, mon
     kwargs = dict(trajectories_per_policy=2, policies_per_chunk=3, seed=1, progress=False)
     reference = collect("mountain_car", pop, tmp_path / "ref", **kwargs).trajectories()
 
-    original = PolicyPopulationCollector.collect_chunk
+    original = TrajectoryStore.write_chunk
 
-    def crash_on_third_chunk(self, chunk):
-        if chunk == 2:
-            raise KeyboardInterrupt("simulated interruption")
-        return original(self, chunk)
+    def die_while_writing_third_chunk(self, chunk, steps):
+        if chunk < 2:
+            return original(self, chunk, steps)
+        for _, file, _, _, row in self._entries():
+            with open(file, "ab") as handle:
+                handle.write(b"\x01" * row * 3)  # bytes past the committed steps, uncommitted
+        raise KeyboardInterrupt("simulated interruption")
 
-    monkeypatch.setattr(PolicyPopulationCollector, "collect_chunk", crash_on_third_chunk)
+    monkeypatch.setattr(TrajectoryStore, "write_chunk", die_while_writing_third_chunk)
     with pytest.raises(KeyboardInterrupt):
         collect("mountain_car", pop, tmp_path / "run", **kwargs)
     meta = json.loads((tmp_path / "run" / "meta.json").read_text())
-    assert meta["completed_chunks"] == [0, 1]
-    monkeypatch.setattr(PolicyPopulationCollector, "collect_chunk", original)
+    assert len(meta["chunks"]) == 2
+    interrupted = TrajectoryStore.load(tmp_path / "run", verify=True)  # the tail is ignored
+    assert len(interrupted) == 12 and not interrupted.complete
+    monkeypatch.setattr(TrajectoryStore, "write_chunk", original)
 
     resumed = PolicyPopulationCollector("mountain_car", pop, storage_dir=tmp_path / "run", **kwargs)
-    chunks = [chunk["policy_id"][:, 0].unique().tolist() for chunk in resumed]
+    chunks = [(chunk[TRAJECTORY_KEY] // 2).unique().tolist() for chunk in resumed]
     assert chunks == [[6, 7, 8], [9]]  # only the chunks that were missing
     assert (resumed.store.trajectories() == reference).all()
+    TrajectoryStore.load(tmp_path / "run", verify=True)
     assert (
         list(PolicyPopulationCollector("mountain_car", pop, storage_dir=tmp_path / "run", **kwargs))
         == []
@@ -133,7 +200,8 @@ def test_rewards_recomputed_from_reward_free_store_equal_env_rewards(env_name, t
     for task in TASKS[env_name]:
         paid = collect(env_name, pop, tmp_path / task, task=task, trajectories_per_policy=2)
         data = paid.trajectories()
-        expected = (data["next", "reward"].squeeze(-1) * data["mask"]).sum(-1)
+        reward = data["next", "reward"].squeeze(-1).to(torch.float64)
+        expected = (reward * data["mask"]).sum(-1).to(torch.float32)
         torch.testing.assert_close(free.episode_returns(task), expected)
 
 

@@ -68,8 +68,8 @@ def test_policy_dataset_layout(reacher_data) -> None:
 
 def _store_of(data):
     class FakeStore:  # just enough of a TrajectoryStore for the shape check
-        def trajectories(self):
-            return data.select("observation", "action", "mask")
+        def trajectories(self, keys=None):
+            return data.select(*(keys or ("observation", "action")), "mask")
 
     return FakeStore()
 

@@ -26,7 +26,7 @@ from torchrl_opc._checks import check_seed
 from torchrl_opc._io import DirectoryLock, atomic_write, read_json, write_json_atomic
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset, select_top
-from torchrl_opc.data import TrajectoryStore
+from torchrl_opc.data import TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import make_env
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.optim import PGPE
@@ -187,7 +187,7 @@ def test_trainer_checkpoint_load_never_unpickles(tmp_path):
     trainer, _ = _pgpe_trainer(2)
     # a payload inside the checked state, with a valid checksum
     state = trainer.state_dict()
-    state["episode_steps_log"] = {"env_steps": Payload(marker)}
+    state["collector"] = {"generation": Payload(marker)}
     _write_checkpoint(tmp_path / "inner", state)
     # a payload as the whole file
     torch.save({"format": CHECKPOINT_FORMAT, "x": Payload(marker)}, tmp_path / "outer")
@@ -298,8 +298,8 @@ def test_truncated_or_altered_store_files_are_refused(tmp_path, reference):
     TrajectoryStore.load(path)  # the fast size check passes
     with pytest.raises(ValueError, match=r"observation\.memmap.*SHA-256"):
         TrajectoryStore.load(path, verify=True)
-    (path / "storage" / "mask.memmap").unlink()
-    with pytest.raises(ValueError, match=r"mask\.memmap.*missing"):
+    (path / "storage" / "action.memmap").unlink()
+    with pytest.raises(ValueError, match=r"action\.memmap.*missing"):
         TrajectoryStore.load(path)
 
 
@@ -394,25 +394,26 @@ def test_pgpe_refuses_non_finite_states():
 # ---------------------------------------------------------------- 4. unresumable first chunk
 
 
-def test_kill_after_the_memmaps_exist_before_chunk_0_commits(tmp_path, reference, monkeypatch):
+def test_kill_after_chunk_0_is_written_before_it_commits(tmp_path, reference, monkeypatch):
     path = tmp_path / "store"
-    original = TrajectoryStore._open
+    original = TrajectoryStore.save_meta
 
-    def killed(self, *, writable):
-        if writable:
-            raise KeyboardInterrupt("killed after the storage files were created")
-        return original(self, writable=writable)
+    def killed(self, meta=None):
+        if (self.meta if meta is None else meta)["chunks"]:
+            raise KeyboardInterrupt("killed after the data of chunk 0, before its commit")
+        original(self, meta)
 
-    monkeypatch.setattr(TrajectoryStore, "_open", killed)
+    monkeypatch.setattr(TrajectoryStore, "save_meta", killed)
     with pytest.raises(KeyboardInterrupt):
         collector(path).collect()
-    monkeypatch.setattr(TrajectoryStore, "_open", original)
-    assert (path / "storage" / "observation.memmap").is_file()
-    assert json.loads((path / "meta.json").read_text())["completed_chunks"] == []
-    # a kill in the middle of creating them: one file short, another with garbage
+    monkeypatch.setattr(TrajectoryStore, "save_meta", original)
+    assert (path / "storage" / "observation.memmap").stat().st_size > 0
+    assert json.loads((path / "meta.json").read_text())["chunks"] == []
+    assert len(TrajectoryStore.load(path)) == 0  # nothing committed, nothing read
+    # a kill in the middle of writing them: one file short, another with garbage
     with open(path / "storage" / "action.memmap", "r+b") as file:
         file.truncate(7)
-    (path / "storage" / "mask.memmap").write_bytes(b"\x01" * 100)
+    (path / "storage" / "observation.memmap").write_bytes(b"\x01" * 100_000)
     store = collector(path).collect()
     assert (store.trajectories() == reference[1]).all()
     TrajectoryStore.load(path, verify=True)
@@ -423,7 +424,7 @@ def test_kill_after_a_chunk_is_written_before_it_commits(tmp_path, reference, mo
     original = TrajectoryStore.save_meta
 
     def killed(self, meta=None):
-        if "1" in (self.meta if meta is None else meta)["chunks"]:
+        if len((self.meta if meta is None else meta)["chunks"]) > 1:
             raise KeyboardInterrupt("killed before chunk 1 committed")
         original(self, meta)
 
@@ -431,8 +432,8 @@ def test_kill_after_a_chunk_is_written_before_it_commits(tmp_path, reference, mo
     with pytest.raises(KeyboardInterrupt):
         collector(path).collect()
     monkeypatch.setattr(TrajectoryStore, "save_meta", original)
-    assert json.loads((path / "meta.json").read_text())["completed_chunks"] == [0]
-    assert len(TrajectoryStore.load(path)) == 4  # only the committed items are sampled
+    assert len(json.loads((path / "meta.json").read_text())["chunks"]) == 1
+    assert len(TrajectoryStore.load(path)) == 4  # only the committed trajectories are read
     store = collector(path).collect()
     assert (store.trajectories() == reference[1]).all()
     TrajectoryStore.load(path, verify=True)
@@ -808,26 +809,41 @@ def test_write_chunk_and_meta_checks(tmp_path, reference):
     collector(path).collect()
     before = file_states(path)
     store = TrajectoryStore.load(path)
-    items = store.buffer.storage.get(slice(0, 4)).clone()
-    for chunk, start, data, match in (
-        (3, 0, items, r"chunk must be an int in \[0, 3\)"),
-        (-1, 0, items, "chunk must be an int"),
-        (True, 4, items, "chunk must be an int"),
-        (1, 0, items, r"chunk 1 holds items \[4, 8\).*got items \[0, 4\)"),
-        (2, 8, items, r"chunk 2 holds items \[8, 10\).*got items \[8, 12\)"),
+    steps = store.steps().clone()
+    ids = steps[TRAJECTORY_KEY]
+    chunk_0 = steps[ids < 4]
+    for chunk, data, match in (
+        (3, chunk_0, "is complete"),
+        (0, chunk_0, "chunk must be the next chunk"),
+        (True, chunk_0, "chunk must be the next chunk"),
     ):
         with pytest.raises(ValueError, match=match):
-            store.write_chunk(chunk, start, data)
+            store.write_chunk(chunk, data)
+    fresh = TrajectoryStore(tmp_path / "fresh", store.meta | {"chunks": [], "storage": None})
+    for data, match in (
+        (steps[ids < 2], r"chunk 0 holds trajectories \[0, 4\)"),  # a trajectory missing
+        (steps[ids < 6], r"chunk 0 holds trajectories \[0, 4\)"),  # one of the next chunk
+        (chunk_0.flip(0), r"chunk 0 holds trajectories \[0, 4\).*in order"),
+        (chunk_0.exclude(*TRAJECTORY_KEY[:1]), "must hold"),
+        (steps.view(-1, 1)[:4], "flat steps"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            fresh.write_chunk(0, data)
+    fresh.write_chunk(0, chunk_0)
+    with pytest.raises(ValueError, match="layout"):
+        fresh.write_chunk(1, steps[(ids >= 4) & (ids < 8)].exclude("action"))
     assert file_states(path) == before
     good = json.loads((path / "meta.json").read_text())
     for change, match in (
-        (lambda m: m["storage"].update(batch_shape=["999"]), "malformed storage layout"),
-        (lambda m: m["storage"].update(batch_shape=[True]), "malformed storage layout"),
-        (lambda m: m["storage"].update(batch_shape=[998]), "does not start with the batch"),
-        (lambda m: m["chunks"]["0"].update(start=False), "complete chunk 0"),
-        (lambda m: m["chunks"]["1"].update(stop=9), "complete chunk 1"),
+        (lambda m: m["storage"].update(keys="x"), "malformed storage layout"),
+        (lambda m: m["storage"]["keys"][0].update(shape=[True]), "malformed storage entry"),
+        (lambda m: m["chunks"][0].update(items=[0, 3]), "chunk 0"),
+        (lambda m: m["chunks"][1]["steps"].__setitem__(0, 1), "chunk 1"),
+        (lambda m: m["chunks"][2]["sha256"].popitem(), "chunk 2"),
         (lambda m: m.update(policies_per_chunk=True), "policies_per_chunk"),
         (lambda m: m.update(num_chunks=4), "num_chunks=4"),
+        (lambda m: m.update(max_steps=0), "max_steps"),
+        (lambda m: m.update(format_version=2), "format_version 2.*rerun its collector"),
     ):
         meta = json.loads(json.dumps(good))
         change(meta)
@@ -866,16 +882,21 @@ def test_load_from_file_with_a_missing_or_bad_entry_loads_nothing(tmp_path):
     for change, match in (
         (without("state"), r"missing \['state'\]"),
         (without("collector"), r"missing \['collector'\]"),
-        (without("episode_steps_log"), r"missing \['episode_steps_log'\]"),
         (lambda state: state["state"].pop("_optim_count"), "trainer counters"),
         (lambda state: state["state"].update(collected_frames=-1), "trainer counters"),
         (lambda state: state["collector"].update(generation="2"), "collector state"),
-        (lambda state: state["episode_steps_log"].update(env_steps=None), "episode_steps_log"),
         (lambda state: state["loss_module"].pop("pgpe.stdev"), "loss_module entries"),
-        (lambda state: state["optimizer"].update(param_groups=[]), "optimizer state"),
+        (
+            lambda state: state["loss_module"]["pgpe._extra_state"]["center_optimizer"].update(
+                param_groups=[]
+            ),
+            "parameter groups",
+        ),
         (lambda state: state["state"]["_last_log"].update(x=float("nan")), "trainer counters"),
         (
-            lambda state: state["optimizer"]["state"][0].update(step=torch.tensor(float("inf"))),
+            lambda state: state["loss_module"]["pgpe._extra_state"]["center_optimizer"]["state"][
+                0
+            ].update(step=torch.tensor(float("inf"))),
             "NaN or infinite",
         ),
     ):
@@ -886,9 +907,9 @@ def test_load_from_file_with_a_missing_or_bad_entry_loads_nothing(tmp_path):
             fresh.load_from_file(damaged)
         assert torch.equal(fresh_pgpe.center.detach(), center)
         assert fresh_pgpe.generation == 0 and fresh.collector.generation == 0
-        assert fresh.episode_steps.env_steps == 0 and fresh.collected_frames == 0
+        assert fresh.collected_frames == 0
     fresh.load_from_file(path)
-    assert fresh_pgpe.generation == 2 and fresh.episode_steps.env_steps == 160
+    assert fresh_pgpe.generation == 2 and fresh.collected_frames == 160
 
 
 def test_checkpoint_target_is_checked_cheaply_and_once(tmp_path, monkeypatch):

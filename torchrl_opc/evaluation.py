@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from torchrl_opc._checks import check_positive_int
+from torchrl_opc._seeding import derive_seed
 from torchrl_opc.collectors.population import rollout_population
 from torchrl_opc.envs import ENV_CLASSES, TASKS, make_env, task_reward
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
@@ -88,7 +88,7 @@ def rollout_policies(
     groups = []
     for group, first in enumerate(range(0, len(population), per_group)):
         policies = population[first : first + per_group]
-        env_seed = int(np.random.SeedSequence([seed, group]).generate_state(1)[0])
+        env_seed = derive_seed(seed, group)
         env = make_env(env_name, num_envs=len(policies) * n, seed=env_seed)
         groups.append(rollout_population(env, policies, max_steps))
     return torch.cat(groups).view(len(population), n, -1)

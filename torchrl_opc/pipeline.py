@@ -579,7 +579,7 @@ def curate(
     work_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(fingerprint_file, expected)
     store = collector.collect()
-    trajectories = store.trajectories()
+    trajectories = store.trajectories(["observation"])  # what both scores read
     if score == "OPC":
         scores = occupancy_uniqueness(trajectories, stride=stride, seed=seed)["score"]
     else:

@@ -58,7 +58,7 @@ def score_env(cfg: DictConfig, env_name: str, work_dir: Path) -> dict:
         storage_dir=work_dir / "trajectories",
         seed=cfg.seed,
     ).collect()
-    trajectories = store.trajectories()
+    trajectories = store.trajectories(["observation"])  # what both scores read
     print(f"[{env_name}] {len(store)} trajectories ({time.perf_counter() - start:.0f} s)")
 
     scores = {}

@@ -11,33 +11,37 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from torchrl_opc._checks import check_positive_int, check_seed
-from torchrl_opc.data.trajectory_store import META_FILE, TrajectoryStore
-from torchrl_opc.envs import check_env_name, check_task, make_env
+from torchrl_opc._seeding import derive_seed
+from torchrl_opc.collectors._ray import check_ray_options, ray_chunks
+from torchrl_opc.data.trajectory_store import META_FILE, TRAJECTORY_KEY, TrajectoryStore
+from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
 from torchrl_opc.modules.policy import PolicyPopulation
 
-__all__ = ["PolicyPopulationCollector", "rollout_population"]
+__all__ = [
+    "PolicyPopulationCollector",
+    "collect_chunk",
+    "rollout_population",
+    "trajectory_seed",
+]
 
 DONE_KEYS = ("done", "terminated", "truncated")
+DEFAULT_SLOTS = 8192
+BACKENDS = ("local", "ray")
 
 
 def _population_digest(population: PolicyPopulation) -> str:
     """SHA-1 of the population's parameters: a resumed run must roll the same policies."""
     params = population.params.detach().to("cpu", torch.float32).contiguous()
     return hashlib.sha1(params.numpy().tobytes()).hexdigest()
-
-
-def _chunk_seed(seed: int, chunk: int) -> int:
-    """Seed of chunk ``chunk``: independent of how many chunks there are."""
-    return int(np.random.SeedSequence([seed, chunk]).generate_state(1)[0])
 
 
 def rollout_population(
@@ -106,24 +110,186 @@ def rollout_population(
     return data
 
 
+def trajectory_seed(seed: int, policy_id: int, trajectory: int) -> int:
+    """Seed of the initial state of trajectory ``trajectory`` of policy ``policy_id``.
+
+    Determined by the three ints alone, so a collection's trajectories do not
+    depend on its chunks, slots, workers or order of completion.
+    """
+    return derive_seed(seed, policy_id, trajectory)
+
+
+class _ContinuousRollout:
+    """Keeps a batched env full: a slot whose episode ends starts the next pending trajectory.
+
+    Trajectory ``i`` is policy ``i // n``'s ``(i % n)``-th episode, started from
+    the initial state seeded by :func:`trajectory_seed`; every valid step
+    (every ``downsample``-th of each episode) is recorded with its trajectory's
+    index. Policies are called as TorchRL modules, ``policy(td)``, on a
+    TensorDict of the acting slots' ``"observation"`` and ``"policy_id"``
+    (``i // n - first_policy``: the population may hold a chunk's policies only).
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        policy: TensorDictModuleBase,
+        trajectories: torch.Tensor,
+        *,
+        trajectories_per_policy: int,
+        seed: int,
+        downsample: int,
+        keep_reward: bool,
+        first_policy: int = 0,
+    ) -> None:
+        self.env, self.policy, self.first_policy = env, policy, first_policy
+        self.todo = trajectories.tolist()  # pending trajectory indices, in order
+        self.next = 0
+        self.n, self.seed, self.downsample = trajectories_per_policy, seed, downsample
+        self.dropped = DONE_KEYS if keep_reward else (*DONE_KEYS, ("next", "reward"))
+        num_slots = env.batch_size[0]
+        self.slot_trajectory = torch.full((num_slots,), -1, dtype=torch.int64)
+        self.slot_step = torch.zeros(num_slots, dtype=torch.int64)
+        self.acting = torch.arange(num_slots)  # the slots the policy is evaluated on
+        self.td = self._start(torch.ones(num_slots, dtype=torch.bool), None)
+
+    def _start(self, free: torch.Tensor, td: TensorDictBase | None) -> TensorDictBase | None:
+        """Start pending trajectories in the ``free`` slots (as many as are pending)."""
+        slots = free.nonzero().squeeze(-1)[: len(self.todo) - self.next]
+        if not len(slots):
+            return td
+        new = torch.tensor(self.todo[self.next : self.next + len(slots)], dtype=torch.int64)
+        self.next += len(slots)
+        seeds = [trajectory_seed(self.seed, i // self.n, i % self.n) for i in new.tolist()]
+        self.slot_trajectory[slots] = new
+        self.slot_step[slots] = 0
+        if td is None:  # the first reset, of every slot
+            return self.env.reset(seeds=seeds)
+        reset = torch.zeros_like(free)
+        reset[slots] = True
+        request = td.select(*DONE_KEYS).set("_reset", reset.unsqueeze(-1))
+        td[slots] = self.env.reset(request, seeds=seeds)[slots].exclude("_reset")
+        return td
+
+    def busy_below(self, stop: int) -> bool:
+        """Whether a trajectory ``< stop`` is still running or waiting to start."""
+        running = (self.slot_trajectory >= 0) & (self.slot_trajectory < stop)
+        return (self.next < len(self.todo) and self.todo[self.next] < stop) or bool(running.any())
+
+    def step(self) -> TensorDictBase:
+        """One env step of every live slot; returns the recorded steps (flat)."""
+        live = self.slot_trajectory >= 0
+        if self.next == len(self.todo) and live.sum() * 2 <= len(self.acting):
+            self.acting = live.nonzero().squeeze(-1)  # nothing left to start: shrink
+        td = self.td
+        trajectory = self.slot_trajectory[self.acting]
+        acting = TensorDict(
+            observation=td["observation"][self.acting],
+            policy_id=torch.where(
+                trajectory >= 0, trajectory // self.n - self.first_policy, 0
+            ),  # a slot that has ended acts for policy 0 until the acting set shrinks
+            batch_size=[len(self.acting)],
+        )
+        action = self.env.full_action_spec[self.env.action_key].zero()
+        with torch.no_grad():
+            action[self.acting] = self.policy(acting)["action"].to(action.dtype)
+        td.set(self.env.action_key, action)
+        td = self.env.step(td)
+        kept = live & (self.slot_step % self.downsample == 0)
+        record = td.exclude(*self.dropped)[kept]
+        record.set(TRAJECTORY_KEY, self.slot_trajectory[kept])
+        ended = live & td["next", "done"].reshape(-1)
+        self.slot_step += live
+        self.slot_trajectory[ended] = -1
+        self.td = self._start(ended, step_mdp(td, keep_other=False))
+        return record
+
+
+def _in_trajectory_order(steps: TensorDictBase) -> TensorDictBase:
+    """Recorded steps (step after step) reordered trajectory after trajectory."""
+    return steps[torch.sort(steps.get(TRAJECTORY_KEY), stable=True).indices]
+
+
+def collect_chunk(
+    env_name: str,
+    population: PolicyPopulation,
+    *,
+    task: str | None = None,
+    first_policy: int = 0,
+    trajectories_per_policy: int = 1,
+    num_slots: int = 8192,
+    downsample: int = 1,
+    seed: int = 0,
+    num_threads: int | None = None,
+) -> TensorDictBase:
+    """Every trajectory of the policies ``first_policy, first_policy + 1, ...``, flat.
+
+    What one chunk of :class:`PolicyPopulationCollector` holds, collected on
+    its own by continuous batching in a fresh env (what a Ray task of the
+    collector runs); bit-identical to the same policies' steps collected with
+    the rest of the population.
+
+    Args:
+        env_name: ``"mountain_car"``, ``"reacher"`` or ``"hopper"``.
+        population: the chunk's policies (policy ``first_policy + i`` is row ``i``).
+
+    Keyword Args:
+        task: a task name (rewards are then recorded) or ``None``.
+        first_policy: the index of ``population``'s first policy in the whole population.
+        trajectories_per_policy: episodes per policy.
+        num_slots: env slots at most.
+        downsample: temporal stride of the recorded steps.
+        seed: the collection's seed.
+        num_threads: native threads of a MuJoCo env (default: the CPUs available).
+
+    Returns:
+        The valid steps, trajectory after trajectory, with ``("collector", "traj_ids")``.
+    """
+    n = trajectories_per_policy
+    todo = torch.arange(first_policy * n, (first_policy + len(population)) * n)
+    env = make_env(env_name, task, num_envs=min(num_slots, len(todo)), num_threads=num_threads)
+    rollout = _ContinuousRollout(
+        env,
+        population,
+        todo,
+        trajectories_per_policy=n,
+        seed=seed,
+        downsample=downsample,
+        keep_reward=task is not None,
+        first_policy=first_policy,
+    )
+    steps = []
+    while rollout.busy_below(len(todo) + first_policy * n):
+        steps.append(rollout.step())
+    return _in_trajectory_order(torch.cat(steps))
+
+
 class PolicyPopulationCollector(BaseCollector):
     """Collects ``trajectories_per_policy`` full episodes of every policy of a population.
 
-    All policies of a chunk act in one batched env (one slot per policy and
-    trajectory, distinct seeded initial states), with deterministic (mean)
-    actions as the paper rolls out (App. D). Each chunk is written to a
-    :class:`~torchrl_opc.data.TrajectoryStore` as soon as it ends and committed
-    atomically; rerunning an interrupted collection with the same arguments
-    skips the committed chunks, so nothing is lost, duplicated or missing (the
-    partial files of a chunk that was not committed are rewritten). One
-    collector at a time writes a store: iterating holds an advisory lock on
-    :attr:`storage_dir`, and a second collector there gets a ``RuntimeError``.
-    The same seed gives bit-identical trajectories (each chunk's env is seeded
-    from ``(seed, chunk index)`` only).
+    The policies act in one batched env of ``num_slots`` slots kept full by
+    continuous batching: when a slot's episode ends, the next pending
+    (policy, trajectory) starts in it, until the population is exhausted; a
+    policy is only evaluated on the slots it acts in. Actions are
+    deterministic (the mean) as the paper rolls out (App. D), computed by
+    calling the population as a TorchRL module on each step's acting slots
+    (their ``"observation"`` and ``"policy_id"``). Each trajectory starts from
+    an initial state seeded from ``(seed, policy id, trajectory index)``
+    alone, so the stored trajectories are bit-identical whatever the chunk
+    size, the number of slots or the order in which episodes end.
 
-    Iterating the collector yields each newly collected chunk
-    (``[policies_in_chunk * trajectories_per_policy, T]``);
-    :meth:`collect` runs it to the end and returns the store.
+    Only valid steps are stored, flat, in a
+    :class:`~torchrl_opc.data.TrajectoryStore`; a chunk of
+    ``policies_per_chunk`` policies is committed atomically as soon as all its
+    trajectories have ended (chunks in order). Rerunning an interrupted
+    collection with the same arguments skips the committed chunks, so nothing
+    is lost, duplicated or missing. One collector at a time writes a store:
+    iterating holds an advisory lock on :attr:`storage_dir`, and a second
+    collector there gets a ``RuntimeError``.
+
+    Iterating the collector yields each newly committed chunk's steps, flat
+    (``[num_steps]``, with ``("collector", "traj_ids")``); :meth:`collect` runs
+    it to the end and returns the store.
 
     Args:
         env_name: ``"mountain_car"``, ``"reacher"`` or ``"hopper"``.
@@ -132,27 +298,44 @@ class PolicyPopulationCollector(BaseCollector):
     Keyword Args:
         task: a task name (rewards are then stored too) or ``None`` (reward-free).
         trajectories_per_policy: episodes per policy.
-        policies_per_chunk: policies rolled out together; defaults to a chunk of
-            at most 8,192 env slots.
-        storage_dir: directory of the store; a fresh temporary one if ``None``.
+        policies_per_chunk: policies per committed chunk; defaults to chunks of
+            at most 8,192 trajectories.
+        num_slots: env slots stepped together (default: 8,192, or fewer if the
+            population has fewer trajectories).
+        storage_dir: directory of the store; if ``None``, a fresh one in the
+            system's temporary directory, removed once neither the collector
+            nor its store is referenced any more (or at exit).
         downsample: temporal stride of the stored steps (1 keeps every step).
         seed: seed of the initial states, an int in ``[0, 2**63 - 1]``.
         progress: show a ``tqdm`` bar.
+        backend: ``"local"`` (this process) or ``"ray"``: every chunk is a
+            stateless Ray task on a local Ray or a cluster, the driver (this
+            process) the only writer of the store; the store is bit-identical
+            to the local one.
+        backend_options: options of the Ray backend (see
+            :func:`torchrl_opc.collectors._ray.check_ray_options`):
+            ``ray_init_config`` (``ray.init`` arguments, e.g.
+            ``{"address": "auto"}``), ``remote_config`` (each task's resources,
+            default ``{"num_cpus": 1}``), ``max_inflight``, ``max_retries``.
 
     Examples:
         >>> import torch
         >>> from torchrl_opc.collectors import PolicyPopulationCollector
         >>> from torchrl_opc.modules import PolicyPopulation, PolicySpec
         >>> pop = PolicyPopulation.uniform(
-        ...     PolicySpec.for_env("reacher"), 10, generator=torch.Generator().manual_seed(0)
+        ...     PolicySpec.for_env("hopper"), 10, generator=torch.Generator().manual_seed(0)
         ... )
         >>> collector = PolicyPopulationCollector(
-        ...     "reacher", pop, trajectories_per_policy=2, policies_per_chunk=4, progress=False
+        ...     "hopper", pop, trajectories_per_policy=2, policies_per_chunk=4, num_slots=3,
+        ...     progress=False,
         ... )
-        >>> [chunk.batch_size for chunk in collector]
-        [torch.Size([8, 50]), torch.Size([8, 50]), torch.Size([4, 50])]
-        >>> collector.store.trajectories()["policy_id"][:, 0, 0].tolist()
+        >>> [chunk["collector", "traj_ids"].unique().tolist() for chunk in collector][-1]
+        [16, 17, 18, 19]
+        >>> store = collector.store
+        >>> store.trajectories()["policy_id"][:, 0, 0].tolist()
         [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+        >>> store.num_steps == int(store.trajectory_lengths().sum())
+        True
     """
 
     trajs_per_batch = None
@@ -166,13 +349,25 @@ class PolicyPopulationCollector(BaseCollector):
         task: str | None = None,
         trajectories_per_policy: int = 1,
         policies_per_chunk: int | None = None,
+        num_slots: int | None = None,
         storage_dir: str | os.PathLike | None = None,
         downsample: int = 1,
         seed: int = 0,
         progress: bool = True,
+        backend: str = "local",
+        backend_options: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         check_task(check_env_name(env_name), task)
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}.")
+        if backend == "local" and backend_options:
+            raise ValueError(
+                f'backend_options are options of backend="ray"; got {backend_options!r} '
+                'with backend="local".'
+            )
+        self.backend = backend
+        self.backend_options = check_ray_options(backend_options) if backend == "ray" else {}
         if not isinstance(population, PolicyPopulation):
             raise TypeError(
                 f"population must be a PolicyPopulation, got {type(population).__name__}."
@@ -182,18 +377,23 @@ class PolicyPopulationCollector(BaseCollector):
         if policies_per_chunk is not None:
             check_positive_int("policies_per_chunk", policies_per_chunk)
         else:
-            policies_per_chunk = max(1, 8192 // trajectories_per_policy)
+            policies_per_chunk = max(1, DEFAULT_SLOTS // trajectories_per_policy)
+        if num_slots is not None:
+            check_positive_int("num_slots", num_slots)
         self.env_name = env_name
         self.task = task
         self.population = population
         self.trajectories_per_policy = trajectories_per_policy
         self.policies_per_chunk = min(policies_per_chunk, len(population))
+        self.num_slots = min(num_slots or DEFAULT_SLOTS, len(population) * trajectories_per_policy)
         self.downsample = downsample
         self.seed = check_seed("seed", seed)
         self.progress = progress
-        if storage_dir is None:
-            storage_dir = tempfile.mkdtemp(prefix="opc_trajectories_")
-        self.storage_dir = Path(storage_dir)
+        # A directory of our own, removed once neither we nor the store refer to it.
+        self._temporary = (
+            tempfile.TemporaryDirectory(prefix="opc_trajectories_") if storage_dir is None else None
+        )
+        self.storage_dir = Path(storage_dir if self._temporary is None else self._temporary.name)
         if self.storage_dir.exists() and not self.storage_dir.is_dir():
             raise ValueError(
                 f"storage_dir {str(self.storage_dir)!r} is a file, expected a directory "
@@ -217,6 +417,7 @@ class PolicyPopulationCollector(BaseCollector):
             "policies_per_chunk": self.policies_per_chunk,
             "num_chunks": self.num_chunks,
             "downsample": self.downsample,
+            "max_steps": math.ceil(ENV_CLASSES[self.env_name].MAX_STEPS / self.downsample),
             "seed": self.seed,
         }
 
@@ -234,6 +435,7 @@ class PolicyPopulationCollector(BaseCollector):
                     else:
                         fresh.save_meta()
                         self._store = fresh
+            self._store.temporary_directory = self._temporary
         return self._store
 
     def _open_store(self) -> TrajectoryStore:
@@ -248,26 +450,6 @@ class PolicyPopulationCollector(BaseCollector):
                 f"(found, requested) per differing field: {diff}. Use another directory."
             )
         return store
-
-    def collect_chunk(self, chunk: int) -> TensorDictBase:
-        """Roll out the policies of chunk ``chunk`` (does not write them)."""
-        first = chunk * self.policies_per_chunk
-        policies = self.population[first : first + self.policies_per_chunk]
-        n = self.trajectories_per_policy
-        env = make_env(self.env_name, self.task, num_envs=len(policies) * n)
-        env.set_seed(_chunk_seed(self.seed, chunk))
-        max_steps = type(env).MAX_STEPS
-        data = rollout_population(
-            env, policies, max_steps, downsample=self.downsample, keep_reward=self.task is not None
-        )
-        ids = TensorDict(
-            policy_id=torch.arange(first, first + len(policies), dtype=torch.int32)
-            .repeat_interleave(n)
-            .unsqueeze(-1),
-            trajectory_id=torch.arange(n, dtype=torch.int32).repeat(len(policies)).unsqueeze(-1),
-            batch_size=[data.shape[0], 1],
-        )
-        return data.update(ids.expand(data.shape).clone())
 
     def iterator(self) -> Iterator[TensorDictBase]:
         """Collect and store every chunk not yet committed, yielding each.
@@ -286,32 +468,55 @@ class PolicyPopulationCollector(BaseCollector):
             return
         with self.store.writer_lock():
             self._store = None  # reread under the lock: another writer may have committed
-            store = self.store
-            try:
-                yield from self._collect_missing(store)
-            finally:
-                store.close_writer()
+            yield from self._collect_missing(self.store)
 
     def _collect_missing(self, store: TrajectoryStore) -> Iterator[TensorDictBase]:
-        todo = [c for c in range(self.num_chunks) if c not in store.meta["completed_chunks"]]
-        n = self.trajectories_per_policy
+        first = store.num_complete_chunks
         with tqdm(
             total=len(self.population),
-            initial=len(self.population) - sum(self._chunk_size(c) for c in todo),
+            initial=min(first * self.policies_per_chunk, len(self.population)),
             desc=f"collecting {self.env_name}",
             unit="policy",
             disable=not self.progress,
         ) as bar:
-            for chunk in todo:
-                data = self.collect_chunk(chunk)
-                store.write_chunk(chunk, chunk * self.policies_per_chunk * n, data)
+            if self.backend == "ray":
+                chunks = ray_chunks(self, range(first, self.num_chunks), self.backend_options)
+            else:
+                chunks = self._local_chunks(first)
+            for chunk, data in chunks:
+                store.write_chunk(chunk, data)
                 bar.update(self._chunk_size(chunk))
-                bar.set_postfix(steps=int(data["mask"].sum()))
+                bar.set_postfix(steps=len(data))
                 yield data
+
+    def _local_chunks(self, first: int) -> Iterator[tuple[int, TensorDictBase]]:
+        """Chunks ``first, ...`` by continuous batching in one env kept full across chunks."""
+        n = self.trajectories_per_policy
+        start = first * self.policies_per_chunk * n
+        todo = torch.arange(start, len(self.population) * n)
+        env = make_env(self.env_name, self.task, num_envs=min(self.num_slots, len(todo)))
+        rollout = _ContinuousRollout(
+            env,
+            self.population,
+            todo,
+            trajectories_per_policy=n,
+            seed=self.seed,
+            downsample=self.downsample,
+            keep_reward=self.task is not None,
+        )
+        pending: list[TensorDictBase] = []
+        for chunk in range(first, self.num_chunks):
+            stop = min((chunk + 1) * self.policies_per_chunk, len(self.population)) * n
+            while rollout.busy_below(stop):
+                pending.append(rollout.step())
+            steps = torch.cat(pending)
+            ours = steps.get(TRAJECTORY_KEY) < stop
+            pending = [steps[~ours]]
+            yield chunk, _in_trajectory_order(steps[ours])
 
     def __len__(self) -> int:
         """Number of chunks that iterating will collect (those not yet committed)."""
-        return self.num_chunks - len(self.store.meta["completed_chunks"])
+        return self.num_chunks - self.store.num_complete_chunks
 
     def _chunk_size(self, chunk: int) -> int:
         first = chunk * self.policies_per_chunk
@@ -335,10 +540,8 @@ class PolicyPopulationCollector(BaseCollector):
         return self.seed
 
     def state_dict(self) -> OrderedDict:
-        """The seed and the committed chunks."""
-        return OrderedDict(
-            seed=self.seed, completed_chunks=list(self.store.meta["completed_chunks"])
-        )
+        """The seed and the number of committed chunks."""
+        return OrderedDict(seed=self.seed, completed_chunks=self.store.num_complete_chunks)
 
     def load_state_dict(self, state_dict: OrderedDict) -> None:
         """Check that ``state_dict`` describes this collection (progress lives in the store)."""

@@ -35,6 +35,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_opc._checks import check_positive_int
+from torchrl_opc._seeding import derive_seed
 
 __all__ = ["fit_gmms", "gmm_log_prob", "gmm_sample"]
 
@@ -56,11 +57,6 @@ def _check_seed(seed: object) -> int:
     if seed < 0:
         raise ValueError(f"seed must be non-negative, got {seed}.")
     return seed
-
-
-def _child_seed(seed: int, *keys: int) -> int:
-    """A seed derived from ``seed`` and ``keys`` only (independent of any batching)."""
-    return int(np.random.SeedSequence([seed, *keys]).generate_state(1)[0])
 
 
 def _check_states(states: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -407,7 +403,7 @@ def _fit_torch(states, mask, k, full, reg_covar, max_iter, tol, seed, chunk_poin
         idx = order[start:stop]
         horizon = int(last[idx].max())
         x, w = _pack(states[idx, ..., :horizon, :], mask[idx, ..., :horizon])
-        gen = torch.Generator().manual_seed(_child_seed(seed, chunk))
+        gen = torch.Generator().manual_seed(derive_seed(seed, chunk))
         fitted = _em_batch(x, w, k, full, reg_covar, max_iter, tol, gen)
         for key, value in fitted.items():
             out[key][idx] = value
@@ -463,7 +459,7 @@ def _fit_sklearn_block(points, first, k, full, reg_covar, max_iter, tol, seed):
     # one BLAS/OpenMP thread per fit: tiny k-means runs are several times slower with more
     with threadpool_limits(1):
         return [
-            _fit_sklearn_one(x, k, full, reg_covar, max_iter, tol, _child_seed(seed, first + i))
+            _fit_sklearn_one(x, k, full, reg_covar, max_iter, tol, derive_seed(seed, first + i))
             for i, x in enumerate(points)
         ]
 

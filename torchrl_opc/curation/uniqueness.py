@@ -16,12 +16,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_opc._checks import check_positive_int
+from torchrl_opc._seeding import derive_seed
 from torchrl_opc.curation.gmm import (
     Backend,
     CovarianceType,
     _check_gmms,
     _check_seed,
-    _child_seed,
     _log_density_coefficients,
     _quadratic_features,
     fit_gmms,
@@ -159,7 +159,7 @@ def uniqueness_from_gmms(
     if not isinstance(include_self, bool):
         raise TypeError(f"include_self must be a bool, got {type(include_self).__name__}.")
     num = gmms.batch_size[0]
-    ref = _reference_indices(reference, num, torch.Generator().manual_seed(_child_seed(seed, 0)))
+    ref = _reference_indices(reference, num, torch.Generator().manual_seed(derive_seed(seed, 0)))
     num_ref = len(ref)
     position = torch.full((num,), -1, dtype=torch.long)
     position[ref] = torch.arange(num_ref)
@@ -180,7 +180,7 @@ def uniqueness_from_gmms(
     buffer = torch.empty(min(per_chunk, num) * num_particles, num_ref * k, dtype=torch.float64)
     for chunk, start in enumerate(range(0, num, per_chunk)):
         idx = torch.arange(start, min(start + per_chunk, num))
-        gen = torch.Generator().manual_seed(_child_seed(seed, 1, chunk))
+        gen = torch.Generator().manual_seed(derive_seed(seed, 1, chunk))
         sub = gmms[idx]
         cheap = gmm_sample(sub, entropy_particles, generator=gen)  # only d_i is evaluated here
         entropy[idx] = -gmm_log_prob(sub, cheap).mean(-1)

@@ -1,27 +1,34 @@
-"""A directory of trajectories: a TorchRL replay buffer on memory-mapped files.
+"""A directory of trajectories: only their valid steps, flat, on memory-mapped files.
 
-One item per trajectory, ``[T]``-padded, ordered policy-major: item
-``policy_id * trajectories_per_policy + trajectory_id``. Every item holds the
-env's per-step keys (``"observation"``, ``"action"``, ``("next", ...)``), a
-boolean ``"mask"`` of valid steps and the int32 ids ``"policy_id"`` and
-``"trajectory_id"`` (per step, as TorchRL stores trajectory ids).
+Steps are stored flat and unpadded, in TorchRL's conventions: one row per
+env step, trajectory after trajectory in policy-major order (trajectory
+``policy_id * trajectories_per_policy + trajectory_id``), each row tagged with
+its trajectory's index in ``("collector", "traj_ids")`` (what TorchRL's
+collectors write and its ``SliceSampler`` reads; the policy is
+``traj_ids // trajectories_per_policy``), beside the env's per-step keys
+(``"observation"``, ``"action"``, ``("next", ...)``). The padded ``[num_policies,
+trajectories_per_policy, T]`` view the curation scores and the losses read is
+built on demand by :meth:`TrajectoryStore.trajectories`, with a boolean
+``"mask"`` of valid steps.
 
 Layout of the directory::
 
     store/
-        meta.json      what was collected, the layout of the files, and each
-                       complete chunk with the SHA-256 of its bytes (atomic)
-        storage/       one raw C-order memmap file per key, ``[capacity, T, ...]``
+        meta.json      what was collected, the per-step layout of the files, and
+                       each committed chunk (its trajectories, its steps, the
+                       SHA-256 of its bytes in every file); written atomically
+        storage/       one raw C-order file per key, ``[num_steps, ...]``
                        (``observation.memmap``, ``next/observation.memmap``, ...)
         .lock          held by the collector writing the store
 
-Nothing in the directory is ever unpickled: the store reopens its files from
-the JSON layout. Opening checks every file's size; :meth:`TrajectoryStore.verify`
-(or ``load(..., verify=True)``) also checks every complete chunk's checksums.
-Loading never writes, and neither does reading a store being written: readers
-(:attr:`TrajectoryStore.buffer`, :meth:`TrajectoryStore.trajectories`) see the
-files mapped copy-on-write, so an in-place edit of what they return changes
-memory only; only the writer's own internal mapping writes the files.
+Chunks are committed in order: chunk ``c``'s steps are appended to every file
+and flushed, then ``meta.json`` records them. Bytes past the committed steps
+(an interrupted write) are the writer's own and are overwritten by the next
+commit. Nothing is ever unpickled: the store reopens its files from the JSON
+layout. Opening checks every file's size; :meth:`TrajectoryStore.verify` (or
+``load(..., verify=True)``) also checks every chunk's checksums. Loading never
+writes, and readers see the files mapped copy-on-write, so an in-place edit of
+what they return changes memory only.
 """
 
 from __future__ import annotations
@@ -37,10 +44,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 
-from torchrl_opc._checks import check_positive_int
 from torchrl_opc._io import (
     DirectoryLock,
-    check_format_version,
     damaged_error,
     read_json,
     sha256_bytes,
@@ -49,13 +54,14 @@ from torchrl_opc._io import (
 )
 from torchrl_opc.envs import task_reward
 
-__all__ = ["TrajectoryStore"]
+__all__ = ["TRAJECTORY_KEY", "TrajectoryStore"]
 
 META_FILE = "meta.json"
 STORAGE_DIR = "storage"
 LOCK_FILE = ".lock"
 FORMAT = "torchrl_opc.TrajectoryStore"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+TRAJECTORY_KEY = ("collector", "traj_ids")
 
 _DTYPES = {
     "bool": torch.bool,
@@ -71,6 +77,7 @@ _DTYPES = {
 _DTYPE_NAMES = {dtype: name for name, dtype in _DTYPES.items()}
 _KEY_PART = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_\-]*")
 _REMEDY = "delete that directory and rerun its collector"
+_COLLECTION_FIELDS = ("num_policies", "trajectories_per_policy", "policies_per_chunk")
 
 
 def _is_int(value: object, minimum: int = 0) -> bool:
@@ -88,37 +95,44 @@ def _file_of(key: list[str]) -> str:
     return "/".join(key) + ".memmap"
 
 
-def _layout_of(trajectories: TensorDictBase) -> dict[str, Any]:
-    """The JSON layout of a chunk: per-item batch shape, and each leaf's shape and dtype."""
+def _sorted_keys(steps: TensorDictBase) -> list[list[str]]:
+    keys = steps.keys(include_nested=True, leaves_only=True)
+    return sorted([k] if isinstance(k, str) else list(k) for k in keys)
+
+
+def _layout_of(steps: TensorDictBase) -> list[dict[str, Any]]:
+    """The JSON layout of flat steps: each leaf's per-step shape and dtype."""
     entries = []
-    for key in sorted(
-        trajectories.keys(include_nested=True, leaves_only=True),
-        key=lambda k: (k,) if isinstance(k, str) else k,
-    ):
-        key = [key] if isinstance(key, str) else list(key)
+    for key in _sorted_keys(steps):
         if not all(_KEY_PART.fullmatch(part) for part in key):
             raise ValueError(f"trajectory key {key} cannot name a storage file.")
-        value = trajectories.get(tuple(key))
+        value = steps.get(tuple(key))
         if value.dtype not in _DTYPE_NAMES:
             raise ValueError(f"trajectory key {key} has unsupported dtype {value.dtype}.")
         entries.append(
             {"key": key, "shape": list(value.shape[1:]), "dtype": _DTYPE_NAMES[value.dtype]}
         )
-    return {"batch_shape": list(trajectories.batch_size[1:]), "keys": entries}
+    return entries
+
+
+def _row_bytes(entry: dict[str, Any]) -> int:
+    return math.prod(entry["shape"]) * torch.empty((), dtype=_DTYPES[entry["dtype"]]).element_size()
 
 
 class TrajectoryStore:
-    """Trajectories of a policy population, persisted in a directory.
+    """Trajectories of a policy population, persisted in a directory (valid steps only).
 
     Built by :class:`~torchrl_opc.collectors.PolicyPopulationCollector`; open an
     existing one with :meth:`load`. :attr:`buffer` is a plain TorchRL
-    ``TensorDictReplayBuffer`` over the complete chunks (sample trajectories
-    from it as usual).
+    ``TensorDictReplayBuffer`` over the committed steps, one item per step;
+    sample whole sub-trajectories from it with TorchRL's
+    ``SliceSampler(traj_key=("collector", "traj_ids"))``.
 
     Args:
         path: the store's directory.
-        meta: what was collected (env, task, counts, seed, ...) and, for an
-            existing store, its layout and complete chunks (as :meth:`load` reads them).
+        meta: what was collected (env, task, counts, seed, padded length
+            ``max_steps``, ...) and, for an existing store, its layout and
+            committed chunks (as :meth:`load` reads them).
         batch_size: default sample size of :attr:`buffer` (``None``: pass it to ``sample``).
 
     Examples:
@@ -126,15 +140,17 @@ class TrajectoryStore:
         >>> from torchrl_opc.collectors import PolicyPopulationCollector
         >>> from torchrl_opc.modules import PolicyPopulation, PolicySpec
         >>> pop = PolicyPopulation.uniform(
-        ...     PolicySpec.for_env("mountain_car"), 3, generator=torch.Generator().manual_seed(0)
+        ...     PolicySpec.for_env("hopper"), 3, generator=torch.Generator().manual_seed(0)
         ... )
         >>> path = tempfile.mkdtemp()
         >>> store = PolicyPopulationCollector(
-        ...     "mountain_car", pop, trajectories_per_policy=2, storage_dir=path, progress=False
+        ...     "hopper", pop, trajectories_per_policy=2, storage_dir=path, progress=False
         ... ).collect()
-        >>> store.trajectories().batch_size
-        torch.Size([3, 2, 999])
-        >>> store.episode_returns("speed").shape
+        >>> store.trajectories().batch_size  # padded on read
+        torch.Size([3, 2, 1000])
+        >>> store.num_steps == int(store.trajectories()["mask"].sum()) == len(store.buffer)
+        True
+        >>> store.episode_returns("forward").shape
         torch.Size([3, 2])
         >>> TrajectoryStore.load(path, verify=True).meta["num_policies"]
         3
@@ -144,26 +160,20 @@ class TrajectoryStore:
         self, path: str | os.PathLike, meta: dict[str, Any], batch_size: int | None = None
     ):
         self.path = Path(path)
-        meta = {
+        self.meta = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
-            "completed_chunks": [],
-            "chunks": {},
+            "chunks": [],
             "storage": None,
             **meta,
         }  # a copy: the caller's dict is left as it was
-        self.meta = meta
         self.batch_size = batch_size
-        self.capacity = meta["num_policies"] * meta["trajectories_per_policy"]
-        self._arrays: dict[str, np.memmap] = {}  # the writer's own (shared) mappings
-        self._writable = False
-        self._data: TensorDict | None = None  # the readers' copy-on-write mappings
-        self.buffer = TensorDictReplayBuffer(
-            storage=TensorStorage(None, max_size=self.capacity), batch_size=batch_size
-        )
-        if meta["completed_chunks"]:
-            self._check_sizes()
-            self._open(writable=False)
+        self.capacity = self.meta["num_policies"] * self.meta["trajectories_per_policy"]
+        self._steps: TensorDict | None = None  # the readers' copy-on-write mappings
+        # What keeps a collector's own temporary directory alive (see the collector).
+        self.temporary_directory: object | None = None
+        self._lengths = torch.zeros(0, dtype=torch.int64)
+        self._refresh()
 
     # ------------------------------------------------------------------ reading
 
@@ -179,11 +189,12 @@ class TrajectoryStore:
         Args:
             path: the store's directory.
             batch_size: default sample size of :attr:`buffer`.
-            verify: also check the SHA-256 of every complete chunk (reads all the data).
+            verify: also check the SHA-256 of every committed chunk (reads all the data).
 
         Raises:
             ValueError: if ``path`` is not a trajectory store, or it is damaged
-                (the message names the file and what to do).
+                or of another format version (the message names the file and
+                what to do).
         """
         path = Path(path)
         if path.exists() and not path.is_dir():
@@ -219,48 +230,32 @@ class TrajectoryStore:
                 f"{str(meta_file.parent)!r} is not a trajectory store: {META_FILE} has "
                 f"format {meta.get('format')!r}, expected {FORMAT!r}."
             )
-        check_format_version(meta_file, meta.get("format_version"), FORMAT_VERSION)
-        for name in ("num_policies", "trajectories_per_policy", "policies_per_chunk", "num_chunks"):
-            try:
-                check_positive_int(name, meta.get(name))
-            except ValueError as error:
-                raise damaged(f"is malformed ({error})") from None
-        if meta["num_chunks"] != math.ceil(meta["num_policies"] / meta["policies_per_chunk"]):
+        version = meta.get("format_version")
+        if version != FORMAT_VERSION or isinstance(version, bool):
+            raise ValueError(
+                f"{str(meta_file)!r} has format_version {version!r}; this torchrl_opc reads "
+                f"version {FORMAT_VERSION} (valid steps only; version 2 padded every "
+                "trajectory, and its initial states were seeded per chunk): delete that "
+                "directory and rerun its collector."
+            )
+        for name in (*_COLLECTION_FIELDS, "num_chunks", "max_steps"):
+            if not _is_int(meta.get(name), 1):
+                raise damaged(f"has {name}={meta.get(name)!r}, expected a positive int")
+        expected_chunks = math.ceil(meta["num_policies"] / meta["policies_per_chunk"])
+        if meta["num_chunks"] != expected_chunks:
             raise damaged(
                 f"has num_chunks={meta['num_chunks']}, but {meta['num_policies']} policies in "
-                f"chunks of {meta['policies_per_chunk']} make "
-                f"{math.ceil(meta['num_policies'] / meta['policies_per_chunk'])}"
+                f"chunks of {meta['policies_per_chunk']} make {expected_chunks}"
             )
-        capacity = meta["num_policies"] * meta["trajectories_per_policy"]
-        completed = meta.get("completed_chunks")
-        if (
-            not isinstance(completed, list)
-            or any(isinstance(c, bool) or not isinstance(c, int) for c in completed)
-            or len(set(completed)) != len(completed)
-            or any(not 0 <= c < meta["num_chunks"] for c in completed)
-        ):
-            raise damaged(
-                f"has completed_chunks={completed!r}, expected distinct chunk indices in "
-                f"[0, {meta['num_chunks']})"
-            )
-        chunks = meta.get("chunks")
-        if not isinstance(chunks, dict):
-            raise damaged(f"has chunks={chunks!r}, expected a JSON object")
-        storage = meta.get("storage")
+        chunks, storage = meta.get("chunks"), meta.get("storage")
+        if not isinstance(chunks, list) or len(chunks) > meta["num_chunks"]:
+            raise damaged(f"has chunks={chunks!r}, expected a list of committed chunks")
         if storage is None:
-            if completed:
-                raise damaged("lists complete chunks but no storage layout")
+            if chunks:
+                raise damaged("lists committed chunks but no storage layout")
             return
-        if (
-            not isinstance(storage, dict)
-            or storage.get("capacity") != capacity
-            or not isinstance(storage.get("batch_shape"), list)
-            or not all(_is_int(n) for n in storage["batch_shape"])
-            or not isinstance(storage.get("keys"), list)
-            or not storage["keys"]
-        ):
+        if not isinstance(storage, dict) or not isinstance(storage.get("keys"), list):
             raise damaged(f"has a malformed storage layout {storage!r}")
-        batch_shape = storage["batch_shape"]
         files = set()
         for entry in storage["keys"]:
             if (
@@ -275,139 +270,130 @@ class TrajectoryStore:
                 or not all(_is_int(n) for n in entry["shape"])
             ):
                 raise damaged(f"has a malformed storage entry {entry!r}")
-            if entry["shape"][: len(batch_shape)] != batch_shape:
-                raise damaged(
-                    f"has a storage entry {entry['key']} of shape {entry['shape']}, which does "
-                    f"not start with the batch shape {batch_shape}"
-                )
             files.add(_file_of(entry["key"]))
-        for chunk in completed:
-            record = chunks.get(str(chunk))
-            start, stop = TrajectoryStore._chunk_items(meta, chunk)
+        if _file_of(list(TRAJECTORY_KEY)) not in files:
+            raise damaged(f"has no {TRAJECTORY_KEY} entry in its storage layout")
+        steps = 0
+        for chunk, record in enumerate(chunks):
+            items = TrajectoryStore._chunk_items(meta, chunk)
             if (
                 not isinstance(record, dict)
-                or not _is_int(record.get("start"))
-                or not _is_int(record.get("stop"))
-                or (record["start"], record["stop"]) != (start, stop)
+                or record.get("items") != list(items)
+                or not isinstance(record.get("steps"), list)
+                or len(record["steps"]) != 2
+                or record["steps"][0] != steps
+                or not _is_int(record["steps"][1], steps + items[1] - items[0])
                 or not isinstance(record.get("sha256"), dict)
                 or set(record["sha256"]) != files
             ):
                 raise damaged(
-                    f"has no valid record of complete chunk {chunk} (items [{start}, {stop}))"
+                    f"has no valid record of chunk {chunk} (trajectories [{items[0]}, "
+                    f"{items[1]}), steps from {steps})"
                 )
+            steps = record["steps"][1]
 
     @staticmethod
     def _chunk_items(meta: dict[str, Any], chunk: int) -> tuple[int, int]:
-        """The items ``[start, stop)`` of chunk ``chunk`` of the collection ``meta`` describes."""
+        """The trajectories ``[start, stop)`` of chunk ``chunk`` of the collection ``meta``."""
         per_chunk = meta["policies_per_chunk"] * meta["trajectories_per_policy"]
         capacity = meta["num_policies"] * meta["trajectories_per_policy"]
         return chunk * per_chunk, min((chunk + 1) * per_chunk, capacity)
 
-    def _entries(self) -> list[tuple[list[str], Path, torch.dtype, tuple[int, ...]]]:
-        """``(key, file, dtype, full shape)`` of every stored key."""
-        storage = self.meta["storage"]
+    @property
+    def num_complete_chunks(self) -> int:
+        """Chunks committed so far (chunks ``0, 1, ...``: they are committed in order)."""
+        return len(self.meta["chunks"])
+
+    @property
+    def complete(self) -> bool:
+        """Whether every chunk of the collection has been written."""
+        return self.num_complete_chunks == self.meta["num_chunks"]
+
+    @property
+    def num_steps(self) -> int:
+        """Valid steps stored (in every file)."""
+        return self.meta["chunks"][-1]["steps"][1] if self.meta["chunks"] else 0
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the committed steps in the storage files (``meta.json`` excluded)."""
+        if self.meta["storage"] is None:
+            return 0
+        return self.num_steps * sum(entry[-1] for entry in self._entries())
+
+    def _entries(self) -> list[tuple[list[str], Path, torch.dtype, list[int], int]]:
+        """``(key, file, dtype, per-step shape, bytes per step)`` of every stored key."""
+        if self.meta["storage"] is None:
+            return []
         return [
             (
                 entry["key"],
                 self.path / STORAGE_DIR / _file_of(entry["key"]),
                 _DTYPES[entry["dtype"]],
-                (self.capacity, *entry["shape"]),
+                entry["shape"],
+                _row_bytes(entry),
             )
-            for entry in storage["keys"]
+            for entry in self.meta["storage"]["keys"]
         ]
 
-    @staticmethod
-    def _nbytes(dtype: torch.dtype, shape: tuple[int, ...]) -> int:
-        return math.prod(shape) * torch.empty((), dtype=dtype).element_size()
-
     def _check_sizes(self) -> None:
-        """Refuse missing files, and files whose size is not the layout's."""
-        for _, file, dtype, shape in self._entries():
-            expected = self._nbytes(dtype, shape)
+        """Refuse missing files, and files shorter than the committed steps."""
+        for _, file, dtype, shape, row in self._entries():
+            expected = self.num_steps * row
             if not file.is_file():
                 raise _damaged(file, self.path, "is missing")
             size = file.stat().st_size
-            if size != expected:
+            if size < expected:
                 raise _damaged(
                     file,
                     self.path,
-                    f"has {size} bytes, expected {expected} (shape {list(shape)}, {dtype}; "
-                    "truncated or overwritten)",
+                    f"has {size} bytes, expected at least {expected} ({self.num_steps} steps "
+                    f"of shape {shape}, {dtype}; truncated)",
                 )
 
-    def _open(self, *, writable: bool) -> None:
-        """Map the storage files: the writer's shared mappings, or the readers' views.
-
-        ``writable=True`` maps the files shared (``r+``) for :meth:`write_chunk`
-        only; nothing a reader gets sees these mappings. ``writable=False``
-        (re)maps them copy-on-write for :attr:`buffer` and :meth:`trajectories`:
-        an in-place edit of a view changes memory, never the files.
-        """
-        arrays, tensors = {}, {}
-        for key, file, dtype, shape in self._entries():
-            np_dtype = torch.empty((), dtype=dtype).numpy().dtype
-            array = np.memmap(file, dtype=np_dtype, mode="r+" if writable else "c", shape=shape)
-            arrays[_file_of(key)] = array
-            tensors[tuple(key)] = torch.from_numpy(array)
-        if writable:
-            self._arrays, self._writable = arrays, True
-            return
-        batch = [self.capacity, *self.meta["storage"]["batch_shape"]]
-        data = TensorDict(batch_size=batch)
-        for key, tensor in tensors.items():
-            data.set(key, tensor)
-        self._data = data
-        self._refresh_buffer()
-
-    def close_writer(self) -> None:
-        """Flush and drop the writer's mappings (:meth:`write_chunk` reopens them if needed)."""
-        for array in self._arrays.values():
-            array.flush()
-        self._arrays, self._writable = {}, False
-
-    def _refresh_buffer(self) -> None:
-        """Point :attr:`buffer` at the complete items (a prefix of the chunks)."""
-        done, stop = set(self.meta["completed_chunks"]), 0
-        chunk = 0
-        while chunk in done:
-            stop = self.meta["chunks"][str(chunk)]["stop"]
-            chunk += 1
+    def _refresh(self) -> None:
+        """(Re)map the committed steps copy-on-write and point :attr:`buffer` at them."""
+        steps = None
+        if self.num_steps:
+            self._check_sizes()
+            steps = TensorDict(batch_size=[self.num_steps])
+            for key, file, dtype, shape, _ in self._entries():
+                np_dtype = torch.empty((), dtype=dtype).numpy().dtype
+                array = np.memmap(file, dtype=np_dtype, mode="c", shape=(self.num_steps, *shape))
+                steps.set(tuple(key), torch.from_numpy(array))
+        self._steps = steps
+        if steps is None:
+            self._lengths = torch.zeros(0, dtype=torch.int64)
+        else:
+            num_items = self._chunk_items(self.meta, self.num_complete_chunks - 1)[1]
+            self._lengths = torch.bincount(steps.get(TRAJECTORY_KEY), minlength=num_items)
         storage = (
-            TensorStorage(self._data[:stop])
-            if stop and self._data is not None
-            else TensorStorage(None, max_size=self.capacity)
+            TensorStorage(steps)
+            if steps is not None
+            else TensorStorage(None, max_size=max(1, self.capacity))
         )
         self.buffer = TensorDictReplayBuffer(storage=storage, batch_size=self.batch_size)
 
     def verify(self) -> None:
-        """Check the SHA-256 of every complete chunk of every file (reads all the data).
+        """Check the SHA-256 of every committed chunk of every file (reads all the data).
 
         Raises:
             ValueError: naming the first file and chunk whose bytes differ from
                 what was written.
         """
-        if not self.meta["completed_chunks"]:
+        if not self.num_steps:
             return
         self._check_sizes()
-        for key, file, dtype, shape in self._entries():
-            row = self._nbytes(dtype, shape[1:])
-            for chunk in sorted(self.meta["completed_chunks"]):
-                record = self.meta["chunks"][str(chunk)]
-                length = (record["stop"] - record["start"]) * row
-                if (
-                    sha256_file(file, record["start"] * row, length)
-                    != record["sha256"][_file_of(key)]
-                ):
+        for key, file, _, _, row in self._entries():
+            for chunk, record in enumerate(self.meta["chunks"]):
+                start, stop = record["steps"]
+                digest = sha256_file(file, start * row, (stop - start) * row)
+                if digest != record["sha256"][_file_of(key)]:
                     raise _damaged(
                         file,
                         self.path,
                         f"does not hold what chunk {chunk} wrote (SHA-256 mismatch)",
                     )
-
-    @property
-    def complete(self) -> bool:
-        """Whether every chunk of the collection has been written."""
-        return len(self.meta["completed_chunks"]) == self.meta["num_chunks"]
 
     # ------------------------------------------------------------------ writing
 
@@ -419,94 +405,88 @@ class TrajectoryStore:
         self.path.mkdir(parents=True, exist_ok=True)
         return DirectoryLock(self.path, "a collector is writing the trajectory store", LOCK_FILE)
 
-    def _create_storage(self, layout: dict[str, Any]) -> None:
-        """(Re)create the storage files, zero-filled, for a store with no complete chunk.
+    def write_chunk(self, chunk: int, steps: TensorDictBase) -> None:
+        """Append chunk ``chunk``'s steps to the files and commit it (atomically).
 
-        The layout is committed to ``meta.json`` first, so the files it names are
-        known to be the store's own: a later run that finds no complete chunk
-        rewrites them (stale files of an interrupted first chunk included).
-        """
-        old = self.meta["storage"]
-        self.close_writer()
-        self._data = None
-        self._refresh_buffer()
-        self.save_meta(
-            {**self.meta, "storage": {"capacity": self.capacity, **layout}, "chunks": {}}
-        )
-        if old is not None:
-            kept = {_file_of(entry["key"]) for entry in layout["keys"]}
-            for entry in old.get("keys", []):
-                name = _file_of(entry["key"])
-                if name not in kept:
-                    (self.path / STORAGE_DIR / name).unlink(missing_ok=True)
-        for _, file, dtype, shape in self._entries():
-            file.parent.mkdir(parents=True, exist_ok=True)
-            with open(file, "wb") as handle:  # truncates stale content
-                handle.truncate(self._nbytes(dtype, shape))
-        self._open(writable=True)
-
-    def write_chunk(self, chunk: int, start: int, trajectories: TensorDictBase) -> None:
-        """Write ``trajectories`` at items ``start, ...`` and commit ``chunk`` (atomically).
-
-        Items are written by index, so rewriting a chunk after an interruption
-        replaces it: no duplicate, no gap. The data is flushed to disk before
-        ``meta.json`` records the chunk with the SHA-256 of its bytes. Readers
-        then get fresh copy-on-write views of the files.
+        Chunks are committed in order. The bytes are flushed to disk before
+        ``meta.json`` records the chunk with the SHA-256 of its bytes; a write
+        interrupted before that leaves the store as it was (its bytes past the
+        committed steps are overwritten by the next commit). Readers then get
+        fresh copy-on-write views of the files.
 
         Args:
-            chunk: the chunk, an int in ``[0, num_chunks)``.
-            start: its first item (``chunk * policies_per_chunk * trajectories_per_policy``).
-            trajectories: the chunk's items, exactly the chunk's item range.
+            chunk: the chunk, the number of chunks already committed.
+            steps: its valid steps, flat ``[num_steps]``, trajectory after
+                trajectory (non-decreasing ``("collector", "traj_ids")``, each
+                of the chunk's trajectories present).
 
         Raises:
-            ValueError: if ``chunk`` is not a chunk of the collection, the items
-                are not exactly its items, or their keys, shapes or dtypes differ
-                from the chunks already stored.
+            ValueError: if ``chunk`` is not the next chunk, ``steps`` are not
+                exactly its trajectories in order, or their keys, shapes or
+                dtypes differ from the chunks already stored.
         """
-        if not _is_int(chunk) or chunk >= self.meta["num_chunks"]:
+        if chunk != self.num_complete_chunks or not _is_int(chunk):
             raise ValueError(
-                f"chunk must be an int in [0, {self.meta['num_chunks']}) (the collection's "
-                f"chunks), got {chunk!r}."
+                f"chunk must be the next chunk of the store in {str(self.path)!r} "
+                f"({self.num_complete_chunks}; chunks are committed in order), got {chunk!r}."
             )
-        expected = self._chunk_items(self.meta, chunk)
-        if not _is_int(start) or not isinstance(trajectories, TensorDictBase):
+        if chunk >= self.meta["num_chunks"]:
+            raise ValueError(f"the store in {str(self.path)!r} is complete; got chunk {chunk}.")
+        if not isinstance(steps, TensorDictBase) or steps.batch_dims != 1:
             raise ValueError(
-                f"write_chunk takes an int start and a TensorDict of trajectories, got "
-                f"start={start!r} and {type(trajectories).__name__}."
+                f"steps must be a TensorDict of flat steps [num_steps], got "
+                f"{type(steps).__name__} {getattr(steps, 'batch_size', '')}."
             )
-        stop = start + (trajectories.shape[0] if trajectories.batch_dims else 0)
-        if (start, stop) != expected:
+        self._check_chunk_steps(chunk, steps)
+        layout = _layout_of(steps)
+        if self.meta["storage"] is None:
+            self.save_meta({**self.meta, "storage": {"keys": layout}})
+        elif layout != self.meta["storage"]["keys"]:
             raise ValueError(
-                f"chunk {chunk} holds items [{expected[0]}, {expected[1]}) of the store in "
-                f"{str(self.path)!r}, got items [{start}, {stop})."
+                f"chunk {chunk} has layout {layout}, but the store in {str(self.path)!r} "
+                f"holds {self.meta['storage']['keys']}."
             )
-        layout = _layout_of(trajectories)
-        if not self.meta["completed_chunks"]:
-            self._create_storage(layout)
-        else:
-            stored = {k: v for k, v in self.meta["storage"].items() if k != "capacity"}
-            if layout != stored:
-                raise ValueError(
-                    f"chunk {chunk} has layout {layout}, but the store in {str(self.path)!r} "
-                    f"holds {stored}."
-                )
-            if not self._writable:
-                self._open(writable=True)
+        start = self.num_steps
         digests = {}
-        for key, _, _, _ in self._entries():
-            array = self._arrays[_file_of(key)]
-            array[start:stop] = trajectories.get(tuple(key)).detach().cpu().numpy()
-            array.flush()
-            digests[_file_of(key)] = sha256_bytes(memoryview(array[start:stop]).cast("B"))
-        record = {"start": start, "stop": stop, "sha256": digests}
-        self.save_meta(
-            {
-                **self.meta,
-                "chunks": {**self.meta["chunks"], str(chunk): record},
-                "completed_chunks": sorted({*self.meta["completed_chunks"], chunk}),
-            }
-        )
-        self._open(writable=False)  # fresh copy-on-write views for the readers
+        for key, file, _, _, row in self._entries():
+            data = steps.get(tuple(key)).detach().cpu().contiguous().numpy()
+            file.parent.mkdir(parents=True, exist_ok=True)
+            with open(file, "r+b" if file.exists() else "wb") as handle:
+                handle.truncate(start * row)  # past the committed steps: the writer's own bytes
+                handle.seek(start * row)
+                handle.write(memoryview(data).cast("B"))
+                handle.flush()
+                os.fsync(handle.fileno())
+            digests[_file_of(key)] = sha256_bytes(memoryview(data).cast("B"))
+        items = self._chunk_items(self.meta, chunk)
+        record = {"items": list(items), "steps": [start, start + len(steps)], "sha256": digests}
+        self.save_meta({**self.meta, "chunks": [*self.meta["chunks"], record]})
+        self._refresh()
+
+    def _check_chunk_steps(self, chunk: int, steps: TensorDictBase) -> None:
+        """Refuse steps that are not exactly chunk ``chunk``'s trajectories, in order."""
+        if TRAJECTORY_KEY not in steps.keys(include_nested=True):
+            raise ValueError(f"steps must hold {TRAJECTORY_KEY} (each step's trajectory).")
+        ids = steps.get(TRAJECTORY_KEY)
+        start, stop = self._chunk_items(self.meta, chunk)
+        if ids.dtype != torch.int64 or ids.ndim != 1:
+            raise ValueError(
+                f"steps[{TRAJECTORY_KEY}] must be int64 [num_steps], got {ids.dtype} "
+                f"{list(ids.shape)}."
+            )
+        counts = torch.bincount(ids - start, minlength=stop - start) if len(ids) else ids
+        if (
+            not len(ids)
+            or int(ids.min()) != start
+            or int(ids.max()) != stop - 1
+            or bool((ids[1:] < ids[:-1]).any())
+            or bool((counts == 0).any())
+        ):
+            raise ValueError(
+                f"chunk {chunk} holds trajectories [{start}, {stop}) of the store in "
+                f"{str(self.path)!r}, in order and each with at least one step; got steps of "
+                f"trajectories {ids.unique().tolist()[:8]}..."
+            )
 
     def save_meta(self, meta: dict[str, Any] | None = None) -> None:
         """Write ``meta`` (default: :attr:`meta`) atomically, then make it :attr:`meta`.
@@ -522,25 +502,86 @@ class TrajectoryStore:
     # ------------------------------------------------------------------ views
 
     def __len__(self) -> int:
-        return len(self.buffer)
+        """Trajectories stored."""
+        return len(self._lengths)
 
-    def trajectories(self) -> TensorDictBase:
-        """All trajectories, a memory-mapped ``[num_policies, trajectories_per_policy, T]`` view."""
+    def _check_complete(self) -> None:
         if not self.complete:
             raise RuntimeError(
                 f"the store in {str(self.path)!r} is incomplete "
-                f"({len(self.meta['completed_chunks'])}/{self.meta['num_chunks']} chunks): "
+                f"({self.num_complete_chunks}/{self.meta['num_chunks']} chunks): "
                 "rerun its collector with the same arguments to finish it."
             )
-        data = self.buffer.storage.get(slice(None))
-        return data.view(self.meta["num_policies"], self.meta["trajectories_per_policy"], -1)
+
+    def steps(self) -> TensorDictBase:
+        """Every stored step, a memory-mapped flat ``[num_steps]`` view (copy-on-write)."""
+        self._check_complete()
+        return self._steps
+
+    def trajectory_lengths(self) -> torch.Tensor:
+        """Stored steps of every trajectory, ``[num_policies, trajectories_per_policy]``."""
+        self._check_complete()
+        return self._lengths.view(self.meta["num_policies"], -1)
+
+    def trajectories(
+        self, keys: list[str | tuple[str, ...]] | None = None, *, policies: Any = None
+    ) -> TensorDict:
+        """The padded ``[num_policies, trajectories_per_policy, T]`` view, built in memory.
+
+        Steps after a trajectory's end are zeros; ``"mask"`` marks the valid
+        ones. The padding is allocated zero-filled by the OS, so it costs RAM
+        only where a memory page also holds valid steps: roughly the valid
+        steps' size for short episodes, ``M * n * T`` rows for long ones.
+        ``T`` is the env's episode limit (divided by the collector's
+        ``downsample``, rounded up).
+
+        Args:
+            keys: the per-step keys to pad (default: all); the int32
+                ``"policy_id"`` and ``"trajectory_id"`` of every step and the
+                ``"mask"`` are always included.
+            policies: a subset of the policies (a slice, or indices as
+                ``torch.Tensor.__getitem__`` takes them); default: all.
+        """
+        self._check_complete()
+        n, length = self.meta["trajectories_per_policy"], self.meta["max_steps"]
+        policy_ids = torch.arange(self.meta["num_policies"])
+        policy_ids = policy_ids[policies if policies is not None else slice(None)].reshape(-1)
+        items = (policy_ids[:, None] * n + torch.arange(n)).reshape(-1)
+        lengths = self._lengths[items]
+        offsets = torch.cumsum(self._lengths, 0) - self._lengths
+        # The flat rows of the selected trajectories and their padded positions.
+        starts = torch.cumsum(lengths, 0) - lengths
+        within = torch.arange(int(lengths.sum())) - torch.repeat_interleave(starts, lengths)
+        rows = torch.repeat_interleave(offsets[items], lengths) + within
+        position = torch.repeat_interleave(torch.arange(len(items)), lengths) * length + within
+        wanted = None if keys is None else {k if isinstance(k, tuple) else (k,) for k in keys}
+        out = TensorDict(batch_size=[len(items) * length])
+        for key, _, dtype, shape, _ in self._entries():
+            if tuple(key) == TRAJECTORY_KEY or (wanted is not None and tuple(key) not in wanted):
+                continue
+            # calloc'ed by NumPy: the OS maps the padding's pages only once written
+            np_dtype = torch.empty((), dtype=dtype).numpy().dtype
+            padded = torch.from_numpy(np.zeros((len(items) * length, *shape), dtype=np_dtype))
+            padded[position] = self._steps.get(tuple(key))[rows]
+            out.set(tuple(key), padded)
+        mask = torch.zeros(len(items) * length, dtype=torch.bool)
+        mask[position] = True
+        out.set("mask", mask)
+        out = out.view(len(policy_ids), n, length)
+        shape = (len(policy_ids), n, length)
+        out.set("policy_id", policy_ids.to(torch.int32)[:, None, None].expand(shape).clone())
+        out.set("trajectory_id", torch.arange(n, dtype=torch.int32)[:, None].expand(shape).clone())
+        return out
 
     def episode_returns(self, task: str) -> torch.Tensor:
         """Undiscounted return of every stored trajectory on ``task``, ``[M, n]``.
 
-        Exact when the store was collected with ``downsample=1``; with a stride
-        ``k`` it sums the rewards of the kept steps only.
+        Computed on the flat steps. Exact when the store was collected with
+        ``downsample=1``; with a stride ``k`` it sums the rewards of the kept
+        steps only.
         """
-        data = self.trajectories()
-        rewards = task_reward(self.meta["env_name"], task, data).squeeze(-1)
-        return (rewards * data["mask"]).sum(-1)
+        steps = self.steps()
+        rewards = task_reward(self.meta["env_name"], task, steps).reshape(-1)
+        returns = torch.zeros(self.capacity, dtype=torch.float64)  # summed in float64
+        returns.index_add_(0, steps.get(TRAJECTORY_KEY), rewards.to(torch.float64))
+        return returns.to(rewards.dtype).view(self.meta["num_policies"], -1)

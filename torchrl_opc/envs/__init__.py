@@ -23,6 +23,7 @@ def make_env(
     *,
     num_envs: int = 1,
     seed: int | None = None,
+    num_threads: int | None = None,
 ) -> EnvBase:
     """Build one of the paper's envs with ``batch_size=[num_envs]``.
 
@@ -32,6 +33,9 @@ def make_env(
             reward-free env of the pre-training stage (reward always 0).
         num_envs: number of env slots stepped together.
         seed: seed of the env's initial-state generator.
+        num_threads: native threads stepping a MuJoCo env's simulations (default:
+            the CPUs available to the process); mountain_car steps in torch and
+            ignores it.
 
     Returns:
         A TorchRL env that passes :func:`torchrl.envs.utils.check_env_specs`;
@@ -45,7 +49,12 @@ def make_env(
     """
     check_task(name, task)
     check_positive_int("num_envs", num_envs)
-    env = ENV_CLASSES[name](task, num_envs=num_envs)
+    if num_threads is not None:
+        check_positive_int("num_threads", num_threads)
+    if name == "mountain_car":
+        env = ENV_CLASSES[name](task, num_envs=num_envs)
+    else:
+        env = ENV_CLASSES[name](task, num_envs=num_envs, num_threads=num_threads)
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -29,10 +29,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from torchrl_opc.envs._seeds import check_seeds
 
 MAX_STEPS: int = 999
 OBSERVATION_LOW: tuple[float, ...] = (-1.2, -0.07)
@@ -174,7 +177,9 @@ class MountainCarEnv(EnvBase):
     the standard goal (position ``>= 0.45`` and velocity ``>= 0``) and are truncated
     after :data:`MAX_STEPS` steps, for every task. A done car stays frozen (same
     observation, reward 0, done) until it is reset. Initial positions are drawn
-    uniformly in ``[-0.6, -0.4]`` (velocity 0) from the env's ``torch.Generator``.
+    uniformly in ``[-0.6, -0.4]`` (velocity 0) from the env's ``torch.Generator``,
+    or one per slot from its own seed with ``reset(td, seeds=...)`` (one int per
+    reset slot, in slot order; each drawn as a 1-car env seeded with it would).
 
     The state is kept inside the env in float64, with gymnasium's precision
     rules (see the module docstring). To start cars from given states, pass a
@@ -236,7 +241,7 @@ class MountainCarEnv(EnvBase):
         self._left_visited = torch.zeros(n, dtype=torch.bool, device=dev)
         self._truncated = torch.zeros(n, dtype=torch.bool, device=dev)
         self._generator = torch.Generator(device=dev)
-        self._set_seed(int(torch.empty((), dtype=torch.int64).random_().item()))
+        self._set_seed(None)  # a fresh seed, without drawing from the global RNG
 
     def _make_specs(self) -> None:
         shape, dev = self.batch_size, self.device
@@ -286,11 +291,13 @@ class MountainCarEnv(EnvBase):
             if tensordict is None or "state" not in tensordict.keys():
                 raise KeyError('reset(set_state=True) needs a float64 "state" entry [N, 2].')
             new_state = tensordict["state"].to(self.device, torch.float64)
+        elif kwargs.get("seeds") is not None:
+            seeds = check_seeds(kwargs["seeds"], int(reset.sum()))
+            position = torch.zeros(self.batch_size, dtype=torch.float64, device=self.device)
+            position[reset] = self._seeded_positions(seeds)
+            new_state = torch.stack([position, torch.zeros_like(position)], -1)
         else:
-            position = torch.rand(
-                self.batch_size, generator=self._generator, dtype=torch.float64, device=self.device
-            )
-            position = RESET_LOW + (RESET_HIGH - RESET_LOW) * position
+            position = self._initial_positions(self.batch_size[0])
             new_state = torch.stack([position, torch.zeros_like(position)], -1)
         self._state = torch.where(reset.unsqueeze(-1), new_state, self._state)
         self._exact = self._exact | reset
@@ -336,6 +343,23 @@ class MountainCarEnv(EnvBase):
             reward = torch.where(active.unsqueeze(-1), self._reward_fn(transition), 0.0)
         out["reward"] = reward
         return out
+
+    def _initial_positions(self, n: int) -> torch.Tensor:
+        """``n`` float64 initial positions ``U(RESET_LOW, RESET_HIGH)`` from the env's generator."""
+        u = torch.rand(n, generator=self._generator, dtype=torch.float64, device=self.device)
+        return RESET_LOW + (RESET_HIGH - RESET_LOW) * u
+
+    def _seeded_positions(self, seeds: np.ndarray) -> torch.Tensor:
+        """One initial position per seed, each drawn as ``_initial_positions(1)`` from it."""
+        saved = self._generator.get_state()
+        try:
+            positions = []
+            for seed in seeds.tolist():
+                self._generator.manual_seed(seed)
+                positions.append(self._initial_positions(1))
+        finally:
+            self._generator.set_state(saved)
+        return torch.cat(positions) if positions else torch.zeros(0, dtype=torch.float64)
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:

@@ -26,6 +26,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_opc._checks import check_positive_int
+from torchrl_opc.envs._seeds import check_seeds as _check_seeds
 
 __all__ = ["BatchedMujocoEnv", "gymnasium_model"]
 
@@ -97,11 +98,15 @@ class BatchedMujocoEnv(EnvBase):
     ``MAX_STEPS`` steps, counted by the env.
 
     Initial states are drawn by the subclass from the env's ``torch.Generator``
-    (seeded by ``set_seed``). To start slots from given states, as the tests do
-    with states copied from gymnasium, pass float64 ``"qpos"`` ``[num_envs, nq]``
-    and ``"qvel"`` ``[num_envs, nv]`` entries to ``reset`` with
-    ``set_state=True``; only the slots selected by ``"_reset"`` (all by
-    default) take them. :attr:`qpos` and :attr:`qvel` return the current state.
+    (seeded by ``set_seed``), or one per slot from its own seed:
+    ``reset(td, seeds=...)`` takes one int per reset slot (in slot order) and
+    draws each slot's state as a 1-slot env seeded with it would, whatever the
+    other slots do (the population collector seeds every trajectory this way).
+    To start slots from given states, as the tests do with states copied from
+    gymnasium, pass float64 ``"qpos"`` ``[num_envs, nq]`` and ``"qvel"``
+    ``[num_envs, nv]`` entries to ``reset`` with ``set_state=True``;
+    only the slots selected by ``"_reset"`` (all by default) take them.
+    :attr:`qpos` and :attr:`qvel` return the current state.
 
     Subclasses set the class constants and implement :meth:`_initial_state`,
     :meth:`_observation` and, where needed, :meth:`_terminal` and
@@ -276,6 +281,8 @@ class BatchedMujocoEnv(EnvBase):
                     )
                 qpos = tensordict["qpos"].cpu().to(torch.float64).numpy()[ids]
                 qvel = tensordict["qvel"].cpu().to(torch.float64).numpy()[ids]
+            elif kwargs.get("seeds") is not None:
+                qpos, qvel = self._seeded_initial_states(_check_seeds(kwargs["seeds"], ids.size))
             else:
                 qpos, qvel = self._initial_state(ids.size)
             self._sims.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
@@ -326,6 +333,21 @@ class BatchedMujocoEnv(EnvBase):
                 reward[index] = self._reward_fn(transition[index])
         out["reward"] = reward
         return out
+
+    def _seeded_initial_states(self, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One initial state per seed, each drawn as ``_initial_state(1)`` from that seed.
+
+        The env's own generator is left as it was.
+        """
+        saved = self._generator.get_state()
+        try:
+            states = []
+            for seed in seeds.tolist():
+                self._generator.manual_seed(seed)
+                states.append(self._initial_state(1))
+        finally:
+            self._generator.set_state(saved)
+        return np.concatenate([q for q, _ in states]), np.concatenate([v for _, v in states])
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:

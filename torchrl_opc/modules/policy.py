@@ -186,11 +186,12 @@ class PolicyPopulation(TensorDictModuleBase):
 
     All policies are evaluated in one batched matrix product per layer. As a
     TorchRL policy it reads ``"observation"`` and writes ``"action"`` (the
-    deterministic mean by default, as the paper rolls out): the flattened batch
-    of the input must be laid out policy-major, ``M`` blocks of equal size
-    (env slot ``j`` is acted on by policy ``j // (N // M)``); with ``M == 1``
-    any batch shape works, so a single policy runs in ``env.rollout`` and
-    TorchRL's ``Collector``.
+    deterministic mean by default, as the paper rolls out). Which policy acts on
+    which entry: the input's ``"policy_id"`` (one index per entry) if it holds
+    one; otherwise the flattened batch is laid out policy-major, ``M`` blocks of
+    equal size (env slot ``j`` is acted on by policy ``j // (N // M)``). With
+    ``M == 1`` any batch shape works, so a single policy runs in ``env.rollout``
+    and TorchRL's ``Collector``.
 
     Args:
         spec: the architecture.
@@ -203,6 +204,8 @@ class PolicyPopulation(TensorDictModuleBase):
         generator: random generator for sampled actions.
         in_keys: the observation key (default ``["observation"]``).
         out_keys: the action key (default ``["action"]``).
+        policy_id_key: the key of the per-slot policy index, if the input holds
+            it (what :class:`~torchrl_opc.collectors.PolicyPopulationCollector` passes).
 
     Examples:
         >>> import torch
@@ -213,6 +216,11 @@ class PolicyPopulation(TensorDictModuleBase):
         >>> env = make_env("mountain_car", num_envs=8, seed=0)  # 2 slots per policy
         >>> env.rollout(3, pop)["action"].shape
         torch.Size([8, 3, 1])
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict(observation=torch.zeros(3, 2), policy_id=torch.tensor([3, 0, 3]))
+        >>> action = pop(td.auto_batch_size_())["action"]  # slots 0 and 2: policy 3
+        >>> action.shape, bool((action[0] == action[2]).all())
+        (torch.Size([3, 1]), True)
         >>> obs = torch.zeros(4, 10, 2)  # 10 states per policy
         >>> pop.log_prob(obs, torch.zeros(4, 10, 1)).shape
         torch.Size([4, 10])
@@ -227,6 +235,7 @@ class PolicyPopulation(TensorDictModuleBase):
         generator: torch.Generator | None = None,
         in_keys: Sequence[str | tuple[str, ...]] = ("observation",),
         out_keys: Sequence[str | tuple[str, ...]] = ("action",),
+        policy_id_key: str | tuple[str, ...] = "policy_id",
     ) -> None:
         super().__init__()
         if not isinstance(params, torch.Tensor):
@@ -242,6 +251,8 @@ class PolicyPopulation(TensorDictModuleBase):
         self.generator = generator
         self.in_keys = list(in_keys)
         self.out_keys = list(out_keys)
+        self.policy_id_key = policy_id_key
+        self._row_cache: tuple | None = None
 
     @classmethod
     def uniform(
@@ -277,14 +288,7 @@ class PolicyPopulation(TensorDictModuleBase):
     def __getitem__(self, index) -> PolicyPopulation:
         """A sub-population (``index`` selects rows of :attr:`params`)."""
         params = self.params[index]
-        return type(self)(
-            self.policy_spec,
-            params.unsqueeze(0) if params.ndim == 1 else params,
-            deterministic=self.deterministic,
-            generator=self.generator,
-            in_keys=self.in_keys,
-            out_keys=self.out_keys,
-        )
+        return self._with_params(params.unsqueeze(0) if params.ndim == 1 else params)
 
     def to_module(self, index: int) -> PolicyMLP:
         """Policy ``index`` as a standalone :class:`PolicyMLP` (a copy of its parameters)."""
@@ -363,21 +367,79 @@ class PolicyPopulation(TensorDictModuleBase):
         return self.distribution(observation).log_prob(action.to(self.params.dtype))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Act on ``tensordict[in_keys[0]]``, writing ``out_keys[0]``."""
+        """Act on ``tensordict[in_keys[0]]``, writing ``out_keys[0]``.
+
+        If ``tensordict`` holds :attr:`policy_id_key`, entry ``j`` is acted on
+        by policy ``policy_id[j]`` (any layout: what the population collector
+        passes, one policy per env slot); otherwise the batch is split
+        policy-major into ``M`` equal blocks.
+        """
         observation = tensordict.get(self.in_keys[0])
         batch = observation.shape[:-1]
         num_slots = math.prod(batch)
-        if num_slots % len(self):
+        policy_id = tensordict.get(self.policy_id_key, None)
+        if policy_id is not None:
+            policies = self._rows(policy_id.reshape(-1), num_slots)
+            obs = observation.reshape(num_slots, 1, -1)
+        elif num_slots % len(self):
             raise ValueError(
                 f"the observation batch {list(batch)} ({num_slots} slots) cannot be split "
-                f"evenly among {len(self)} policies."
+                f"evenly among {len(self)} policies (or give each slot a {self.policy_id_key!r})."
             )
-        obs = observation.reshape(len(self), num_slots // len(self), -1)
-        if self.deterministic:
-            action = self.mean_action(obs)
         else:
-            mean, log_std = self.distribution_params(obs)
+            policies = self
+            obs = observation.reshape(len(self), num_slots // len(self), -1)
+        if self.deterministic:
+            action = policies.mean_action(obs)
+        else:
+            mean, log_std = policies.distribution_params(obs)
             noise = torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype)
             action = (mean + log_std.exp() * noise).clamp(-1, 1)
         tensordict.set(self.out_keys[0], action.reshape(*batch, -1).to(observation.dtype))
         return tensordict
+
+    def _rows(self, policy_id: torch.Tensor, num_slots: int) -> PolicyPopulation:
+        """The policies ``policy_id`` (one per slot) as a population of ``num_slots``.
+
+        Without gradients, the gathered parameters are kept and only the rows
+        whose id changed since the last call are gathered again (a collector's
+        slots change policy only when an episode ends); any in-place change of
+        :attr:`params` invalidates the cache.
+        """
+        if policy_id.dtype.is_floating_point or policy_id.dtype == torch.bool:
+            raise TypeError(f"{self.policy_id_key!r} must be integer, got {policy_id.dtype}.")
+        if policy_id.numel() != num_slots:
+            raise ValueError(
+                f"{self.policy_id_key!r} must hold one id per slot ({num_slots}), "
+                f"got {policy_id.numel()}."
+            )
+        policy_id = policy_id.to(torch.int64)
+        if num_slots and not 0 <= int(policy_id.min()) <= int(policy_id.max()) < len(self):
+            raise ValueError(
+                f"{self.policy_id_key!r} must be in [0, {len(self)}) (this population's "
+                f"policies), got ids in [{int(policy_id.min())}, {int(policy_id.max())}]."
+            )
+        if torch.is_grad_enabled() and self.params.requires_grad:
+            return self[policy_id]
+        version = (self.params.data_ptr(), self.params._version)
+        cached = self._row_cache
+        if cached is None or cached[0] != version or cached[1].shape != policy_id.shape:
+            rows = self.params[policy_id]
+        else:
+            rows, changed = cached[2], (cached[1] != policy_id).nonzero().squeeze(-1)
+            if len(changed):
+                rows[changed] = self.params[policy_id[changed]]
+        self._row_cache = (version, policy_id.clone(), rows)
+        return self._with_params(rows)
+
+    def _with_params(self, params: torch.Tensor) -> PolicyPopulation:
+        """This population's settings over other parameters."""
+        return type(self)(
+            self.policy_spec,
+            params,
+            deterministic=self.deterministic,
+            generator=self.generator,
+            in_keys=self.in_keys,
+            out_keys=self.out_keys,
+            policy_id_key=self.policy_id_key,
+        )

@@ -377,6 +377,21 @@ class PGPE(nn.Module):
             raise ValueError(
                 f"{where}['noise'] must be None or a [{self.popsize // 2}, {self.dim}] tensor."
             )
+        for name in ("center_optimizer", "stdev_optimizer"):
+            groups = state[name].get("param_groups") if isinstance(state[name], dict) else None
+            expected = [len(group["params"]) for group in getattr(self, name).param_groups]
+            if (
+                not isinstance(groups, list)
+                or [
+                    len(group.get("params", ())) if isinstance(group, dict) else None
+                    for group in groups
+                ]
+                != expected
+            ):
+                raise ValueError(
+                    f"{where}[{name!r}] is not a state of this optimizer: its parameter groups "
+                    f"differ (expected {len(expected)} of sizes {expected})."
+                )
         if not isinstance(state["schedulers"], (list, tuple)) or len(state["schedulers"]) != 2:
             raise ValueError(f"{where}['schedulers'] must hold two scheduler states.")
         found = find_non_finite(state)

@@ -128,9 +128,10 @@ class DistinctRandomSampler(RandomSampler):
 def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
     """One item per policy: its flat parameters and its stored trajectories.
 
-    The trajectories stay in the store's memory map (no copy), so a Hopper
-    dataset of 2,500 policies with 20 trajectories of 1,000 steps costs no RAM
-    until a mini-batch reads it.
+    The trajectories' observations and actions are padded in memory from the
+    store's valid steps (:meth:`~torchrl_opc.data.TrajectoryStore.trajectories`):
+    a Hopper dataset of 2,500 long-lived policies with 20 trajectories of 1,000
+    steps takes about 2.8 GB.
 
     ``params`` is checked against what the store's ``meta.json`` records of
     the population it was collected with (``num_policies``, ``num_params`` and
@@ -185,7 +186,7 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
             "downsample=1 and thin the particles with OccupancyKLLoss(particle_stride=...).",
             stacklevel=2,
         )
-    steps = store.trajectories()  # [M, n, T]
+    steps = store.trajectories(["observation", "action"])  # [M, n, T], padded in memory
     if params.ndim != 2 or params.shape[0] != steps.shape[0]:
         raise ValueError(
             f"params must be [M={steps.shape[0]}, num_params] (the store's policies), "

@@ -1,0 +1,141 @@
+"""The Ray backend of the population collector: a farm of stateless chunk tasks.
+
+Each Ray task collects one chunk (:func:`~torchrl_opc.collectors.collect_chunk`)
+in its own process and returns its steps; the driver, the only process that
+writes the store and its ``meta.json``, commits them in chunk order. Ray
+retries a task whose worker dies (``max_retries``); an interrupted driver
+resumes from the store like the local backend, since every trajectory is
+seeded by its own ids. TorchRL's ``RayCollector`` distributes frame-budget
+collectors, not this population-sized work, hence a farm of our own.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Iterator
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_opc._checks import check_positive_int
+
+RAY_OPTIONS = ("ray_init_config", "remote_config", "max_inflight", "max_retries")
+
+
+def import_ray() -> Any:
+    """Ray, imported on first use (it is the optional ``[ray]`` extra)."""
+    try:
+        return importlib.import_module("ray")
+    except ImportError as error:
+        raise ImportError(
+            'backend="ray" needs Ray: pip install "torchrl_opc[ray]" (or pip install ray).'
+        ) from error
+
+
+def check_ray_options(options: dict[str, Any] | None) -> dict[str, Any]:
+    """The Ray backend's options, checked, with their defaults.
+
+    * ``ray_init_config``: keyword arguments of ``ray.init`` when no Ray is
+      running in this process (e.g. ``{"address": "auto"}`` to join a cluster
+      started with ``ray start``); a local Ray started here is shut down at the end.
+    * ``remote_config``: resources of each chunk task (default ``{"num_cpus": 1}``);
+      a MuJoCo env in a task steps on as many native threads as it has CPUs.
+    * ``max_inflight``: tasks submitted and not yet committed, at most
+      (default: the cluster's CPUs divided by the CPUs of a task).
+    * ``max_retries``: retries of a task whose worker died (default 3).
+    """
+    options = dict(options or {})
+    unknown = set(options) - set(RAY_OPTIONS)
+    if unknown:
+        raise ValueError(
+            f"backend_options has unknown keys {sorted(unknown)}; expected some of "
+            f"{list(RAY_OPTIONS)}."
+        )
+    for name in ("ray_init_config", "remote_config"):
+        if not isinstance(options.get(name, {}), dict):
+            raise TypeError(
+                f"backend_options[{name!r}] must be a dict, got {type(options[name]).__name__}."
+            )
+    options.setdefault("ray_init_config", {})
+    options["remote_config"] = {"num_cpus": 1, **options.get("remote_config", {})}
+    if options.get("max_inflight") is not None:
+        check_positive_int("backend_options['max_inflight']", options["max_inflight"])
+    options.setdefault("max_inflight", None)
+    max_retries = options.setdefault("max_retries", 3)
+    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
+        raise ValueError(
+            f"backend_options['max_retries'] must be an int >= 0, got {max_retries!r}."
+        )
+    return options
+
+
+def _collect_chunk_task(
+    env_name: str,
+    params: torch.Tensor,
+    spec: Any,
+    kwargs: dict[str, Any],
+    num_cpus: float,
+) -> dict[str, Any]:
+    """A Ray task: one chunk's steps, as plain tensors (``TensorDict.to_dict``)."""
+    from torchrl_opc.collectors.population import collect_chunk
+    from torchrl_opc.modules.policy import PolicyPopulation
+
+    threads = max(1, int(num_cpus))
+    torch.set_num_threads(threads)
+    population = PolicyPopulation(spec, params)
+    return collect_chunk(env_name, population, num_threads=threads, **kwargs).to_dict()
+
+
+def ray_chunks(
+    collector: Any, chunks: range, options: dict[str, Any]
+) -> Iterator[tuple[int, TensorDictBase]]:
+    """Collect ``chunks`` of ``collector`` as Ray tasks; yield ``(chunk, steps)`` in order.
+
+    Holds at most ``max_inflight`` tasks submitted and not yet yielded; on
+    exit (a commit failed, the driver is interrupted) the tasks still running
+    are cancelled, and a Ray started here is shut down.
+    """
+    ray = import_ray()
+    started = not ray.is_initialized()
+    if started:
+        ray.init(**options["ray_init_config"])
+    inflight: dict[Any, int] = {}  # task -> chunk
+    try:
+        remote_config = options["remote_config"]
+        num_cpus = remote_config.get("num_cpus", 1)
+        task = ray.remote(max_retries=options["max_retries"], **remote_config)(_collect_chunk_task)
+        max_inflight = options["max_inflight"] or max(
+            1, int(ray.cluster_resources().get("CPU", 1) // max(num_cpus, 1e-9))
+        )
+        spec = collector.population.policy_spec
+        n, per_chunk = collector.trajectories_per_policy, collector.policies_per_chunk
+        kwargs = {
+            "task": collector.task,
+            "trajectories_per_policy": n,
+            "num_slots": collector.num_slots,
+            "downsample": collector.downsample,
+            "seed": collector.seed,
+        }
+        todo, done = list(chunks), {}
+        for chunk in chunks:
+            # Submit while fewer than max_inflight chunks are submitted or waiting to commit.
+            while todo and len(inflight) + len(done) < max_inflight:
+                c = todo.pop(0)
+                first = c * per_chunk
+                params = collector.population.params[first : first + per_chunk].detach().cpu()
+                ref = task.remote(
+                    collector.env_name, params, spec, {**kwargs, "first_policy": first}, num_cpus
+                )
+                inflight[ref] = c
+            while chunk not in done:
+                ready, _ = ray.wait(list(inflight), num_returns=1)
+                for ref in ready:
+                    done[inflight.pop(ref)] = ray.get(ref)
+            steps = done.pop(chunk)
+            yield chunk, TensorDict.from_dict(steps, batch_dims=1)
+    finally:
+        for ref in inflight:
+            ray.cancel(ref, force=True)
+        if started:
+            ray.shutdown()
