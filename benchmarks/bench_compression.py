@@ -16,11 +16,14 @@ searching the neighbours and scoring the originals again), averaged over
 """
 
 import argparse
+import functools
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
@@ -40,30 +43,57 @@ def benchmark_data(env_name: str, num_policies: int, seed: int = 0):
     else:
         gen = torch.Generator().manual_seed(seed)
         population, source = PolicyPopulation.uniform(spec, num_policies, generator=gen), "random"
-    store = PolicyPopulationCollector(
-        env_name,
-        population,
-        trajectories_per_policy=20,
-        storage_dir=tempfile.mkdtemp(prefix="bench_compression_"),
-        seed=seed,
-        progress=False,
-    ).collect()
-    return spec, policy_dataset(population.params, store).to_tensordict(), source
+    with tempfile.TemporaryDirectory(prefix="bench_compression_") as storage_dir:
+        store = PolicyPopulationCollector(
+            env_name,
+            population,
+            trajectories_per_policy=20,
+            storage_dir=storage_dir,
+            seed=seed,
+            progress=False,
+        ).collect()
+        data = policy_dataset(population.params, store).to_tensordict()  # in memory
+    return spec, data, source
 
 
-def time_iterations(trainer: CompressionTrainer, reuse: bool, batches: int) -> float:
-    """Mean seconds per iteration; ``reuse=False`` drops ``prepare`` (all redone per step)."""
-    loss = trainer.loss_module
-    prepare = loss.prepare
+def make_loss(
+    spec: PolicySpec, data: TensorDict, env_name: str, action_std: str
+) -> OccupancyKLLoss:
+    """The benchmarked loss, on the same initial autoencoder at every call (seed 0)."""
+    torch.manual_seed(0)
+    return OccupancyKLLoss(
+        PolicyAutoencoder.from_dataset(data["params"], latent_dim=2),
+        spec,
+        k=30,
+        action_std=action_std,
+        particle_stride=PARTICLE_STRIDE.get(env_name, 1),
+    )
+
+
+def time_iterations(
+    make_loss: Callable[[], OccupancyKLLoss],
+    data: TensorDict,
+    reuse: bool,
+    batches: int,
+    inner_steps: int,
+) -> float:
+    """Mean seconds per iteration of ``CompressionTrainer.train()``, the first one dropped.
+
+    The trainer runs ``batches + 1`` iterations; a ``post_steps`` hook stamps the
+    end of each, and the first (warm-up) iteration is left out. ``reuse=False``
+    replaces the loss's ``prepare`` by the identity before the trainer is built
+    (it registers ``prepare`` then), so every step redoes it all.
+    """
+    loss = make_loss()
     if not reuse:
-        loss.prepare = lambda batch: batch  # the forward then does it all itself
-    trainer.step()  # warm-up
-    start = time.perf_counter()
-    for _ in range(batches):
-        trainer.step()
-    elapsed = (time.perf_counter() - start) / batches
-    loss.prepare = prepare
-    return elapsed
+        loss.prepare = lambda batch: batch
+    trainer = CompressionTrainer(
+        loss, data, batch_size=5, inner_steps=inner_steps, iterations=batches + 1, progress=False
+    )
+    stamps: list[float] = []
+    trainer.register_op("post_steps", lambda: stamps.append(time.perf_counter()))
+    trainer.train()
+    return (stamps[-1] - stamps[0]) / batches
 
 
 def main() -> None:
@@ -76,25 +106,10 @@ def main() -> None:
     paper_iterations = coverage_iterations(2500, 5)
     for env_name in args.envs:
         spec, data, source = benchmark_data(env_name, 5 * (args.batches + 1))
-        torch.manual_seed(0)
-        ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
-        trainer = CompressionTrainer(
-            OccupancyKLLoss(
-                ae,
-                spec,
-                k=30,
-                action_std=args.action_std,
-                particle_stride=PARTICLE_STRIDE.get(env_name, 1),
-            ),
-            data,
-            batch_size=5,
-            inner_steps=args.inner_steps,
-            iterations=paper_iterations,
-            progress=False,
-        )
+        make = functools.partial(make_loss, spec, data, env_name, args.action_std)
         states = data["mask"].sum().item() / len(data) * 5
-        reused = time_iterations(trainer, reuse=True, batches=args.batches)
-        plain = time_iterations(trainer, reuse=False, batches=args.batches)
+        reused = time_iterations(make, data, True, args.batches, args.inner_steps)
+        plain = time_iterations(make, data, False, args.batches, args.inner_steps)
         print(
             f"{env_name} ({source} policies, ~{states:,.0f} states per batch, "
             f"I = {args.inner_steps}, {args.action_std}): {reused * 1e3:.0f} ms per iteration "
