@@ -28,13 +28,14 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import check_positive_int, check_seed
 from torchrl_opc._seeding import derive_seed
 
 __all__ = ["fit_gmms", "gmm_log_prob", "gmm_sample"]
@@ -160,7 +161,10 @@ def _covariance_cholesky(prec: torch.Tensor) -> torch.Tensor:
 
 
 def gmm_sample(
-    gmms: TensorDictBase, num_samples: int, *, generator: torch.Generator | None = None
+    gmms: TensorDictBase,
+    num_samples: int,
+    *,
+    generator: torch.Generator | Sequence[torch.Generator] | None = None,
 ) -> torch.Tensor:
     """Draw ``num_samples`` particles from each mixture (the particles of App. B.2).
 
@@ -172,7 +176,9 @@ def gmm_sample(
     Args:
         gmms: ``M`` mixtures (see the module docstring).
         num_samples: particles per mixture.
-        generator: random generator (same state, same particles).
+        generator: random generator (same state, same particles), or one per
+            mixture: mixture ``i`` then draws from ``generator[i]`` only, so its
+            particles do not depend on which mixtures are sampled with it.
 
     Returns:
         ``[M, num_samples, d]`` float64 particles.
@@ -189,11 +195,20 @@ def gmm_sample(
     check_positive_int("num_samples", num_samples)
     weights, means, prec = gmms["weights"], gmms["means"], gmms["precisions_cholesky"]
     num, k, d = means.shape
-    offset = torch.rand(num, 1, generator=generator, dtype=weights.dtype)
+    if isinstance(generator, Sequence):
+        if len(generator) != num:
+            raise ValueError(
+                f"generator must be one generator or one per mixture ({num}), got {len(generator)}."
+            )
+        offset = torch.stack([torch.rand(1, generator=g, dtype=weights.dtype) for g in generator])
+        z = torch.stack([torch.randn(num_samples, d, generator=g) for g in generator])
+    else:
+        offset = torch.rand(num, 1, generator=generator, dtype=weights.dtype)
+        # float32 draws (5x faster than float64 ones; no Monte Carlo average can tell)
+        z = torch.randn(num, num_samples, d, generator=generator)
+    z = z.to(weights.dtype)
     u = (torch.arange(num_samples, dtype=weights.dtype) + offset) / num_samples
     comp = torch.searchsorted(weights.cumsum(-1).contiguous(), u).clamp_(max=k - 1)
-    # float32 draws (5x faster than float64 ones; no Monte Carlo average can tell)
-    z = torch.randn(num, num_samples, d, generator=generator).to(weights.dtype)
     mu = means.gather(1, comp.unsqueeze(-1).expand(-1, -1, d))
     if prec.ndim == 4:  # every component's transform of every draw, then pick: all bmm
         spread = z.unsqueeze(1) @ _covariance_cholesky(prec).mT  # [M, K, N, d]
@@ -239,17 +254,37 @@ def _log_density_coefficients(weights, means, prec) -> torch.Tensor:
 # --------------------------------------------------------------------------- torch EM
 
 
-def _kmeans_responsibilities(
-    x: torch.Tensor, w: torch.Tensor, k: int, generator: torch.Generator
+def _per_row_multinomial(
+    weights: torch.Tensor, counts: list[int], generators: list[torch.Generator]
 ) -> torch.Tensor:
-    """Hard k-means (k-means++ seeding, Lloyd steps) assignments ``[B, L, K]`` of valid points."""
+    """One index per row of ``weights [B, L]``, row ``i`` drawn from ``generators[i]``.
+
+    Row ``i``'s draw reads its ``counts[i]`` leading (valid) entries only: how
+    far the batch pads it changes nothing.
+    """
+    return torch.cat(
+        [
+            torch.multinomial(row[:count], 1, generator=gen)
+            for row, count, gen in zip(weights, counts, generators, strict=True)
+        ]
+    )
+
+
+def _kmeans_responsibilities(
+    x: torch.Tensor, w: torch.Tensor, k: int, generators: list[torch.Generator]
+) -> torch.Tensor:
+    """Hard k-means (k-means++ seeding, Lloyd steps) assignments ``[B, L, K]`` of valid points.
+
+    Row ``i``'s seeding draws from ``generators[i]`` only.
+    """
     batch = torch.arange(x.shape[0])
-    first = torch.multinomial(w, 1, generator=generator).squeeze(1)
+    counts = w.sum(-1).to(torch.int64).tolist()  # valid points lead each row
+    first = _per_row_multinomial(w, counts, generators)
     centers = [x[batch, first]]
     dist = (x - centers[0].unsqueeze(1)).square().sum(-1)
     for _ in range(1, k):
         # D^2 sampling over valid points; all-identical points fall back to uniform
-        pick = torch.multinomial(w * dist + w * 1e-300, 1, generator=generator).squeeze(1)
+        pick = _per_row_multinomial(w * dist + w * 1e-300, counts, generators)
         centers.append(x[batch, pick])
         dist = torch.minimum(dist, (x - centers[-1].unsqueeze(1)).square().sum(-1))
     centers = torch.stack(centers, 1)  # [B, K, d]
@@ -315,9 +350,11 @@ def _em_batch(
     reg_covar: float,
     max_iter: int,
     tol: float,
-    generator: torch.Generator,
+    generators: list[torch.Generator],
 ) -> dict[str, torch.Tensor]:
     """EM on ``B`` padded point sets ``x [B, L, d]`` with 0/1 weights ``w [B, L]``.
+
+    Set ``i``'s initialisation draws from ``generators[i]`` only.
 
     The points are centred per set (the means are shifted back at the end), so
     the moment form of the covariance loses nothing to cancellation in float64.
@@ -328,7 +365,7 @@ def _em_batch(
     x = (x - centre.unsqueeze(1)) * w.unsqueeze(-1)
     phi = _quadratic_features(x, full) * w.unsqueeze(-1)  # [B, L, F], padding rows zero
     total = phi.sum(1)
-    resp = _kmeans_responsibilities(x, w, k, generator)
+    resp = _kmeans_responsibilities(x, w, k, generators)
     params = _m_step(resp.mT @ phi, total, d, reg_covar, full)
     out = [p.clone() for p in params]
     active = torch.arange(x.shape[0])
@@ -378,7 +415,7 @@ def _pack(states: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch
     return x, w
 
 
-def _fit_torch(states, mask, k, full, reg_covar, max_iter, tol, seed, chunk_points):
+def _fit_torch(states, mask, k, full, reg_covar, max_iter, tol, seed, first_policy, chunk_points):
     num, d = states.shape[0], states.shape[-1]
     counts = mask.flatten(1).sum(1)
     # time steps after the last valid one of a policy are never read (Hopper pads to 1,000)
@@ -403,8 +440,10 @@ def _fit_torch(states, mask, k, full, reg_covar, max_iter, tol, seed, chunk_poin
         idx = order[start:stop]
         horizon = int(last[idx].max())
         x, w = _pack(states[idx, ..., :horizon, :], mask[idx, ..., :horizon])
-        gen = torch.Generator().manual_seed(derive_seed(seed, chunk))
-        fitted = _em_batch(x, w, k, full, reg_covar, max_iter, tol, gen)
+        generators = [
+            torch.Generator().manual_seed(derive_seed(seed, first_policy + i)) for i in idx.tolist()
+        ]
+        fitted = _em_batch(x, w, k, full, reg_covar, max_iter, tol, generators)
         for key, value in fitted.items():
             out[key][idx] = value
         start, chunk = stop, chunk + 1
@@ -464,14 +503,21 @@ def _fit_sklearn_block(points, first, k, full, reg_covar, max_iter, tol, seed):
         ]
 
 
-def _fit_sklearn(states, mask, k, full, reg_covar, max_iter, tol, seed, n_jobs):
+def _fit_sklearn(states, mask, k, full, reg_covar, max_iter, tol, seed, first_policy, n_jobs):
     from joblib import Parallel, delayed
 
     points = [states[i][mask[i]].to(torch.float64).numpy() for i in range(states.shape[0])]
     size = math.ceil(len(points) / (4 * n_jobs))
     blocks = Parallel(n_jobs=n_jobs)(
         delayed(_fit_sklearn_block)(
-            points[start : start + size], start, k, full, reg_covar, max_iter, tol, seed
+            points[start : start + size],
+            first_policy + start,
+            k,
+            full,
+            reg_covar,
+            max_iter,
+            tol,
+            seed,
         )
         for start in range(0, len(points), size)
     )
@@ -493,10 +539,16 @@ def fit_gmms(
     max_iter: int = 100,
     tol: float = 1e-3,
     seed: int = 0,
+    first_policy: int = 0,
     chunk_points: int = 262_144,
     n_jobs: int = 1,
 ) -> TensorDict:
     """Fit one Gaussian mixture to the valid states of each policy (App. B.2).
+
+    Policy ``i`` (row ``i``, policy ``first_policy + i`` of the population) is
+    initialised from a seed of ``(seed, first_policy + i)`` alone, so a mixture
+    does not depend on which policies are fitted with it: fitting a population
+    in pieces (chunks, workers) gives its mixtures fitted whole.
 
     Degenerate inputs give valid mixtures: a policy with fewer states than
     components gets identical components (the same density as fewer of them);
@@ -515,6 +567,7 @@ def fit_gmms(
         max_iter: EM iterations at most.
         tol: convergence threshold on the change of the mean log-likelihood.
         seed: seed of the k-means initialisations (same seed, same mixtures).
+        first_policy: the population index of row 0 (keys the initialisations).
         chunk_points: the torch backend fits as many mixtures at once as fit
             this many padded states (memory ~ ``chunk_points * K * d * 24`` bytes).
         n_jobs: worker processes of the sklearn backend (one thread each).
@@ -543,6 +596,7 @@ def fit_gmms(
     check_positive_int("chunk_points", chunk_points)
     check_positive_int("n_jobs", n_jobs)
     _check_seed(seed)
+    check_seed("first_policy", first_policy)
     if covariance_type not in ("full", "diag"):
         raise ValueError(f"covariance_type must be 'full' or 'diag', got {covariance_type!r}.")
     if backend not in ("torch", "sklearn"):
@@ -553,10 +607,28 @@ def fit_gmms(
     full = covariance_type == "full"
     if backend == "torch":
         fitted = _fit_torch(
-            states, mask, num_components, full, reg_covar, max_iter, tol, seed, chunk_points
+            states,
+            mask,
+            num_components,
+            full,
+            reg_covar,
+            max_iter,
+            tol,
+            seed,
+            first_policy,
+            chunk_points,
         )
     else:
         fitted = _fit_sklearn(
-            states, mask, num_components, full, reg_covar, max_iter, tol, seed, n_jobs
+            states,
+            mask,
+            num_components,
+            full,
+            reg_covar,
+            max_iter,
+            tol,
+            seed,
+            first_policy,
+            n_jobs,
         )
     return TensorDict(fitted, batch_size=[states.shape[0]])
