@@ -27,6 +27,7 @@ from tensordict import TensorDict
 
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
+from torchrl_opc.data import MASK_KEY
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import OccupancyKLLoss
 from torchrl_opc.trainers import CompressionTrainer, coverage_iterations, policy_dataset
@@ -107,7 +108,7 @@ def main() -> None:
     for env_name in args.envs:
         spec, data, source = benchmark_data(env_name, 5 * (args.batches + 1))
         make = functools.partial(make_loss, spec, data, env_name, args.action_std)
-        states = data["mask"].sum().item() / len(data) * 5
+        states = data[MASK_KEY].sum().item() / len(data) * 5
         reused = time_iterations(make, data, True, args.batches, args.inner_steps)
         plain = time_iterations(make, data, False, args.batches, args.inner_steps)
         print(

@@ -36,6 +36,7 @@ from torchrl_opc.curation import (
     sample_states,
     uniqueness_from_gmms,
 )
+from torchrl_opc.data import MASK_KEY
 from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
 SHAPES = {  # (trajectories per policy, padded steps, state dims)
@@ -63,7 +64,7 @@ def synthetic_trajectories(env_name: str, num_policies: int, seed: int = 0) -> T
             lengths = lengths.round().clamp(3, steps).long()
             mask[start : start + m] = torch.arange(steps) < lengths.unsqueeze(-1)
     obs[~mask] = 0
-    return TensorDict({"observation": obs, "mask": mask}, batch_size=[num_policies, n, steps])
+    return TensorDict({"observation": obs, MASK_KEY: mask}, batch_size=[num_policies, n, steps])
 
 
 def timed(fn, *args, **kwargs):
@@ -74,7 +75,7 @@ def timed(fn, *args, **kwargs):
 
 def bench_env(env_name: str, args: argparse.Namespace) -> dict:
     td = synthetic_trajectories(env_name, args.num_policies)
-    obs, mask = td["observation"], td["mask"]
+    obs, mask = td["observation"], td[MASK_KEY]
     fit_kwargs = {"num_components": 3, "covariance_type": "full", "seed": 0}
     result = {
         "env": env_name,

@@ -7,7 +7,7 @@ from torchrl.data import SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import step_mdp
 
 from torchrl_opc.collectors import PolicyPopulationCollector, trajectory_seed
-from torchrl_opc.data import TRAJECTORY_KEY, TrajectoryStore
+from torchrl_opc.data import MASK_KEY, TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import TASKS, make_env
 from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
@@ -33,7 +33,7 @@ def test_layout_ids_and_masks(env_name, tmp_path):
     assert data.batch_size == (5, 3, max_steps)
     assert (data["policy_id"] == torch.arange(5).view(5, 1, 1)).all()
     assert (data["trajectory_id"] == torch.arange(3).view(1, 3, 1)).all()
-    mask = data["mask"]
+    mask = data[MASK_KEY]
     length = mask.sum(-1)
     assert (length >= 1).all()
     # valid steps form a prefix, and the last valid step is the (only) done one
@@ -51,12 +51,12 @@ def test_stored_actions_are_each_policys_mean_action(env_name, tmp_path):
     pop = population(env_name, 4)
     data = collect(env_name, pop, tmp_path, trajectories_per_policy=2).trajectories()
     for i in range(4):
-        mask = data["mask"][i]
+        mask = data[MASK_KEY][i]
         mean, _ = pop.to_module(i)(data["observation"][i][mask])
         # float32 sums of 32 terms of size ~100 (weights in +-2.5) in another order
         torch.testing.assert_close(data["action"][i][mask], mean, atol=1e-4, rtol=1e-4)
     # transitions chain: next observation of step t is the observation of step t + 1
-    both = data["mask"][..., 1:]
+    both = data[MASK_KEY][..., 1:]
     torch.testing.assert_close(
         data["next", "observation"][..., :-1, :][both], data["observation"][..., 1:, :][both]
     )
@@ -84,8 +84,9 @@ def test_store_holds_valid_steps_only_and_slices_follow_trajectories(tmp_path):
     pop = population("hopper", 6)
     store = collect("hopper", pop, tmp_path, trajectories_per_policy=2)
     padded = store.trajectories()
-    assert store.num_steps == int(padded["mask"].sum()) == len(store.buffer)
-    assert torch.equal(store.trajectory_lengths(), padded["mask"].sum(-1))
+    assert "mask" not in padded.keys()  # TorchRL's ("collector", "mask") only
+    assert store.num_steps == int(padded[MASK_KEY].sum()) == len(store.buffer)
+    assert torch.equal(store.trajectory_lengths(), padded[MASK_KEY].sum(-1))
     files = sum(f.stat().st_size for f in (tmp_path / "storage").rglob("*.memmap"))
     assert files == store.nbytes
     per_step = sum(v[0].numel() * v.element_size() for v in store.steps().values(True, True))
@@ -119,7 +120,7 @@ def test_continuous_batching_equals_each_trajectory_rolled_out_alone(env_name, t
                 if td["next", "done"].all():
                     break
                 td = step_mdp(td)
-            length = int(data["mask"][p, j].sum())
+            length = int(data[MASK_KEY][p, j].sum())
             assert length == len(observations)
             assert torch.equal(data["observation"][p, j, :length], torch.stack(observations))
             assert torch.equal(data["action"][p, j, :length], torch.stack(actions))
@@ -190,7 +191,7 @@ def test_downsampling_keeps_every_kth_step(tmp_path):
     down = collect("reacher", pop, tmp_path / "down", downsample=4).trajectories()
     assert down.shape[-1] == math.ceil(50 / 4)
     torch.testing.assert_close(down["observation"], full["observation"][..., ::4, :])
-    assert torch.equal(down["mask"], full["mask"][..., ::4])
+    assert torch.equal(down[MASK_KEY], full[MASK_KEY][..., ::4])
 
 
 @pytest.mark.parametrize("env_name", ["mountain_car", "reacher", "hopper"])
@@ -201,7 +202,7 @@ def test_rewards_recomputed_from_reward_free_store_equal_env_rewards(env_name, t
         paid = collect(env_name, pop, tmp_path / task, task=task, trajectories_per_policy=2)
         data = paid.trajectories()
         reward = data["next", "reward"].squeeze(-1).to(torch.float64)
-        expected = (reward * data["mask"]).sum(-1).to(torch.float32)
+        expected = (reward * data[MASK_KEY]).sum(-1).to(torch.float32)
         torch.testing.assert_close(free.episode_returns(task), expected)
 
 

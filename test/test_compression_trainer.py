@@ -9,6 +9,7 @@ import torch
 from torchrl.record.loggers import CSVLogger
 
 from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.data import MASK_KEY
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
@@ -61,7 +62,7 @@ def test_policy_dataset_layout(reacher_data) -> None:
     assert data.batch_size == torch.Size([40])
     assert data["params"].shape == (40, spec.num_params)
     assert data["observation"].shape == (40, 3, 50, spec.obs_dim)
-    assert data["mask"].all()  # reacher never terminates early
+    assert data[MASK_KEY].all()  # reacher never terminates early
     with pytest.raises(ValueError, match="params must be"):
         policy_dataset(data["params"][:5], _store_of(data))
 
@@ -69,7 +70,7 @@ def test_policy_dataset_layout(reacher_data) -> None:
 def _store_of(data):
     class FakeStore:  # just enough of a TrajectoryStore for the shape check
         def trajectories(self, keys=None):
-            return data.select(*(keys or ("observation", "action")), "mask")
+            return data.select(*(keys or ("observation", "action")), MASK_KEY)
 
     return FakeStore()
 

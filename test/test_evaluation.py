@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from torchrl_opc.data import MASK_KEY
 from torchrl_opc.envs import TASKS
 from torchrl_opc.evaluation import (
     CompressionYardstick,
@@ -31,7 +32,7 @@ def test_rollouts_share_initial_states_and_match_the_policies() -> None:
     assert not torch.equal(first["observation"][0, 0, 0], first["observation"][0, 1, 0])
     # every valid action is the policy's mean action at that state
     spec = PolicySpec.for_env("hopper")
-    mask = first["mask"][1]
+    mask = first[MASK_KEY][1]
     mean = PolicyPopulation(spec, a[1:2]).mean_action(first["observation"][1][mask])[0]
     torch.testing.assert_close(first["action"][1][mask], mean)
 
@@ -41,7 +42,7 @@ def test_rollouts_in_groups(monkeypatch) -> None:
     a, b = _params("reacher", 5, seed=0), _params("reacher", 5, seed=1)
     first = rollout_policies("reacher", a, trajectories_per_policy=2, seed=0)
     other = rollout_policies("reacher", b, trajectories_per_policy=2, seed=0)
-    assert first.batch_size == (5, 2, 50) and bool(first["mask"].all())
+    assert first.batch_size == (5, 2, 50) and bool(first[MASK_KEY].all())
     torch.testing.assert_close(first["observation"][:, :, 0], other["observation"][:, :, 0])
     assert not torch.equal(first["observation"][0, :, 0], first["observation"][2, :, 0])
 

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
 
+from torchrl_opc.data import MASK_KEY
 from torchrl_opc.modules import PolicyPopulation, PolicySpec
 from torchrl_opc.modules.autoencoder import PolicyAutoencoder
 from torchrl_opc.objectives import (
@@ -57,7 +59,8 @@ def make_batch(
     mask = torch.arange(horizon) < lengths[..., None]
     obs = torch.where(mask[..., None], obs, torch.full_like(obs, float("nan")))  # junk padding
     return TensorDict(
-        params=params, observation=obs, action=action, mask=mask, batch_size=[num_policies]
+        {"params": params, "observation": obs, "action": action, MASK_KEY: mask},
+        batch_size=[num_policies],
     )
 
 
@@ -72,7 +75,7 @@ def direct_occupancy_kl(
     self_normalized: bool = False,
 ) -> torch.Tensor:
     """Eq. 1 computed trajectory by trajectory, step by step, with the functional core."""
-    params, obs, action, mask = td["params"], td["observation"], td["action"], td["mask"]
+    params, obs, action, mask = td["params"], td["observation"], td["action"], td[MASK_KEY]
     recon = autoencoder(params)
     num_policies, num_traj = obs.shape[:2]
 
@@ -106,7 +109,7 @@ def test_set_keys_renamed_and_unknown() -> None:
     ae = PolicyAutoencoder(SPEC.num_params, 2)
     loss_fn = OccupancyKLLoss(ae, SPEC, k=5)
     expected = loss_fn(td)["loss_occupancy_kl"]
-    renamed = td.rename_key_("observation", "state").rename_key_("mask", ("collector", "valid"))
+    renamed = td.rename_key_("observation", "state").rename_key_(MASK_KEY, ("collector", "valid"))
     loss_fn.set_keys(observation="state", mask=("collector", "valid"))
     assert loss_fn.tensor_keys.observation == "state"
     torch.testing.assert_close(loss_fn(renamed)["loss_occupancy_kl"], expected)
@@ -125,8 +128,8 @@ def test_perfect_reconstruction_gives_zero(self_normalized: bool) -> None:
     td = make_batch()
     out = OccupancyKLLoss(Identity(), SPEC, k=5, self_normalized=self_normalized)(td)
     assert out["loss_occupancy_kl"].item() == 0.0
-    assert out["effective_sample_size"].item() == pytest.approx(td["mask"].numel() / 12)
-    assert out["num_particles"].item() == int(td["mask"].sum())
+    assert out["effective_sample_size"].item() == pytest.approx(td[MASK_KEY].numel() / 12)
+    assert out["num_particles"].item() == int(td[MASK_KEY].sum())
     obs = td["observation"].nan_to_num(0.0).flatten(1, 2)
     action_out = ActionKLLoss(Identity(), SPEC)(TensorDict(params=td["params"], observation=obs))
     assert action_out["loss_action_kl"].item() == 0.0
@@ -158,7 +161,7 @@ def test_matches_direct_computation(
     torch.testing.assert_close(out["loss_occupancy_kl"], expected, rtol=1e-4, atol=1e-4)
     assert out["loss_occupancy_kl"].item() > 0
     assert not out["effective_sample_size"].requires_grad
-    lengths = td["mask"].sum(-1)
+    lengths = td[MASK_KEY].sum(-1)
     assert out["num_particles"].item() == int(((lengths + stride - 1) // stride).sum())
 
 
@@ -196,8 +199,8 @@ def test_prepared_batch_same_loss_and_gradient(action_std, monkeypatch) -> None:
     computed = loss_fn(td)
     grads = torch.autograd.grad(computed["loss_occupancy_kl"], list(ae.parameters()))
     nbrs = loss_fn.neighbors(td)
-    assert nbrs.shape == (int(td["mask"].sum()), 5)
-    normalized = SPEC.normalize(td["observation"][td["mask"]])  # the policies' normaliser
+    assert nbrs.shape == (int(td[MASK_KEY].sum()), 5)
+    normalized = SPEC.normalize(td["observation"][td[MASK_KEY]])  # the policies' normaliser
     torch.testing.assert_close(nbrs, knn_indices(normalized, 5))
     keys = set(td.keys())
     assert loss_fn.prepare(td) is td and set(td.keys()) == keys  # nothing rides in the batch
@@ -236,31 +239,31 @@ def test_losses_expose_keys_and_take_keyword_tensors() -> None:
     td = make_batch()
     ae = PolicyAutoencoder(SPEC.num_params, 2)
     loss_fn = OccupancyKLLoss(ae, SPEC, k=5)
-    assert loss_fn.in_keys == ["params", "observation", "action", "mask"]
+    assert loss_fn.in_keys == ["params", "observation", "action", MASK_KEY]
     out = loss_fn(td)
     assert sorted(out.keys()) == sorted(loss_fn.out_keys)
     values = loss_fn(*(td[key] for key in loss_fn.in_keys))  # positional, in in_keys order
     assert all(torch.equal(v, out[key]) for v, key in zip(values, loss_fn.out_keys, strict=True))
     loss_fn.select_out_keys("loss_occupancy_kl", "effective_sample_size")
     assert sorted(loss_fn(td).keys()) == ["effective_sample_size", "loss_occupancy_kl"]
-    loss, ess = loss_fn(**td.to_dict())
+    loss, ess = loss_fn(**td.flatten_keys("_").to_dict())  # collector_mask=...
     assert torch.equal(loss, out["loss_occupancy_kl"])
     assert torch.equal(ess, out["effective_sample_size"])
     renamed = td.rename_key_("observation", ("next", "obs"))
     loss_fn.set_keys(observation=("next", "obs"))
-    assert loss_fn.in_keys == ["params", ("next", "obs"), "action", "mask"]
+    assert loss_fn.in_keys == ["params", ("next", "obs"), "action", MASK_KEY]
     assert torch.equal(loss_fn(renamed)["loss_occupancy_kl"], out["loss_occupancy_kl"])
     with pytest.raises(ValueError, match="knn_indices"):
         loss_fn.set_keys(knn_indices="nbrs")  # no longer an input key
 
     action_fn = ActionKLLoss(ae, SPEC)
-    assert action_fn.in_keys == ["params", "observation", "mask"]
+    assert action_fn.in_keys == ["params", "observation", MASK_KEY]
     assert action_fn.out_keys == ["loss_action_kl"]
     flat = TensorDict(params=td["params"], observation=torch.rand(3, 5, 3), batch_size=[3])
     expected = action_fn(flat)["loss_action_kl"]
     assert torch.equal(action_fn(params=flat["params"], observation=flat["observation"]), expected)
     action_fn.set_keys(params="theta")
-    assert action_fn.in_keys == ["theta", "observation", "mask"]
+    assert action_fn.in_keys == ["theta", "observation", MASK_KEY]
 
 
 def test_gradients_finite_hopper_magnitudes() -> None:
@@ -305,13 +308,13 @@ def test_bad_shapes_raise() -> None:
         "params": td["params"][:, :-1],
         "observation": td["observation"][..., :2],
         "action": td["action"][..., :1],
-        "mask": td["mask"].float(),
+        MASK_KEY: td[MASK_KEY].float(),
     }
     for key, bad in cases.items():
         broken = td.clone()
         broken.del_(key)
         broken = TensorDict({**broken.to_dict(), key: bad}, batch_size=[])
-        with pytest.raises(ValueError, match=key):
+        with pytest.raises(ValueError, match=re.escape(str(key))):
             loss_fn(broken)
     with pytest.raises(KeyError, match="action"):
         loss_fn(td.exclude("action"))
@@ -421,7 +424,7 @@ def test_diagnostics() -> None:
     assert exact["mean_action_error"].item() < 1e-6
     assert exact["log_std_at_bound"].item() == 1.0
     zero = OccupancyKLLoss(Fixed(recon["zero", "own"]), spec, k=5)(td)
-    actions = td["action"][td["mask"]]
+    actions = td["action"][td[MASK_KEY]]
     torch.testing.assert_close(zero["mean_action_error"], actions.pow(2).mean().sqrt())
 
 
@@ -469,7 +472,7 @@ def test_self_normalized_fixed_kernel_is_gamed_by_equally_wrong_actions() -> Non
     spec = PolicySpec.for_env("reacher")
     full = make_batch(spec, num_policies=5, num_traj=4, horizon=50, low=-8.0, high=8.0, seed=5)
     td = full.apply(lambda x: x[:, :, :25] if x.ndim > 2 else x)  # equal lengths: all valid
-    assert td["mask"].all()
+    assert td[MASK_KEY].all()
     actions = td["action"]
     assert (actions.abs() > 0.99).float().mean() > 0.9
     zero = _reconstructions(td["params"], spec)["zero", "own"]

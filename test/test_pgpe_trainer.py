@@ -10,6 +10,7 @@ from torchrl.record.loggers import CSVLogger
 from torchrl_opc import objectives, trainers
 from torchrl_opc._io import pack_checked, unpack_checked
 from torchrl_opc.collectors import GenerationCollector
+from torchrl_opc.data import MASK_KEY
 from torchrl_opc.envs import make_env
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicySpec
 from torchrl_opc.objectives import PGPELoss, episode_returns
@@ -23,7 +24,7 @@ SPEC = PolicySpec.for_env("mountain_car")
 def _batch(reward, mask) -> TensorDict:
     slots, steps = reward.shape
     return TensorDict(
-        {("next", "reward"): reward[..., None], ("collector", "mask"): mask, "mask": mask},
+        {("next", "reward"): reward[..., None], MASK_KEY: mask},
         batch_size=[slots, steps],
     )
 
@@ -32,7 +33,7 @@ def test_pgpe_loss_moved_to_objectives_and_exposes_its_keys() -> None:
     assert trainers.PGPELoss is objectives.PGPELoss  # the old import path still works
     assert trainers.episode_returns is objectives.episode_returns
     loss_fn = PGPELoss(PGPE(2, 4, seed=0))
-    assert loss_fn.in_keys == [("next", "reward"), ("collector", "mask")]
+    assert loss_fn.in_keys == [("next", "reward"), MASK_KEY]
     assert loss_fn.out_keys == [
         "loss_pgpe",
         "fitness_mean",
@@ -53,6 +54,8 @@ def test_episode_returns_sum_the_valid_steps() -> None:
     for slot in range(6):
         assert returns[slot].item() == pytest.approx(reward[slot, : lengths[slot]].sum().item())
     assert torch.equal(counted, lengths)
+    own_key = _batch(reward, mask).rename_key_(MASK_KEY, "valid")  # a user's own key
+    assert torch.equal(episode_returns(own_key, mask_key="valid")[0], returns)
 
 
 def test_generations_match_gymnasium_style_loops() -> None:
@@ -66,6 +69,7 @@ def test_generations_match_gymnasium_style_loops() -> None:
         generations=1,
     )
     (batch,) = list(collector)
+    assert "mask" not in batch.keys()  # the valid steps once, as TorchRL's ("collector", "mask")
     returns, lengths = episode_returns(batch)
     env = make_env("mountain_car", "standard", num_envs=3, seed=0)
     rollout = env.rollout(999, actor, break_when_any_done=False)

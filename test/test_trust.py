@@ -26,7 +26,7 @@ from torchrl_opc._checks import check_seed
 from torchrl_opc._io import DirectoryLock, atomic_write, read_json, write_json_atomic
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset, select_top
-from torchrl_opc.data import TRAJECTORY_KEY, TrajectoryStore
+from torchrl_opc.data import MASK_KEY, TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import make_env
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.optim import PGPE
@@ -1185,9 +1185,9 @@ def _loss_input(bad_key=None, where="valid"):
         "params": PolicyPopulation.uniform(spec, P, generator=generator).params,
         "observation": torch.rand(P, n, T, spec.obs_dim, generator=generator) * 2 - 1,
         "action": torch.rand(P, n, T, spec.action_dim, generator=generator) * 2 - 1,
-        "mask": torch.ones(P, n, T, dtype=torch.bool),
+        MASK_KEY: torch.ones(P, n, T, dtype=torch.bool),
     }
-    td["mask"][:, :, -2:] = False
+    td[MASK_KEY][:, :, -2:] = False
     if bad_key is not None:
         index = (1, 0, 2) if where == "valid" else (1, 0, T - 1)
         td[bad_key][index if bad_key != "params" else 1] = float("nan")
@@ -1383,7 +1383,7 @@ def test_a_mini_batch_too_big_for_memory_is_refused_before_allocating(monkeypatc
         params=params,
         observation=steps,
         action=torch.zeros(3, 1, 4, spec.action_dim),
-        mask=torch.ones(3, 1, 4, dtype=torch.bool),
+        collector={"mask": torch.ones(3, 1, 4, dtype=torch.bool)},
         batch_size=[3],
     )
     loss = OccupancyKLLoss(PolicyAutoencoder(spec.num_params, 2), spec, k=2)

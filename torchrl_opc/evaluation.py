@@ -30,6 +30,7 @@ from torch import nn
 from torchrl_opc._checks import check_positive_int
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc.collectors.population import rollout_population
+from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.envs import ENV_CLASSES, TASKS, make_env, task_reward
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
 from torchrl_opc.objectives.functional import two_sample_knn_kl_divergence
@@ -64,7 +65,8 @@ def rollout_policies(
         seed: seed of the initial states.
 
     Returns:
-        ``[M, trajectories_per_policy, T]`` reward-free steps with ``"mask"``.
+        ``[M, trajectories_per_policy, T]`` reward-free steps with
+        ``("collector", "mask")``.
 
     Examples:
         >>> import torch
@@ -139,7 +141,7 @@ def occupancy_divergences(
     exact nats.
 
     Args:
-        original: ``[M, n, T]`` rollouts of the original policies (with ``"mask"``).
+        original: ``[M, n, T]`` rollouts of the original policies (with ``("collector", "mask")``).
         reconstructed: ``[M, n', T']`` rollouts of their reconstructions, same ``M``.
         spec: the policies' architecture (its normaliser).
         k: neighbour rank of the estimator (per policy it is capped by the
@@ -167,7 +169,7 @@ def occupancy_divergences(
     def states(rollouts: TensorDictBase) -> list[torch.Tensor]:
         out = []
         for policy in rollouts.unbind(0):
-            obs = spec.normalize(policy["observation"][policy["mask"]].to(torch.float64))
+            obs = spec.normalize(policy["observation"][policy[MASK_KEY]].to(torch.float64))
             noise = torch.randn(obs.shape, generator=generator, dtype=torch.float64)
             out.append(obs + jitter * noise)
         return out
@@ -193,7 +195,7 @@ def task_returns(env_name: str, rollouts: TensorDictBase) -> TensorDict:
 
     Args:
         env_name: the env.
-        rollouts: ``[M, n, T]`` reward-free steps with ``"mask"`` (e.g. from
+        rollouts: ``[M, n, T]`` reward-free steps with ``("collector", "mask")`` (e.g. from
             :func:`rollout_policies`).
 
     Returns:
@@ -203,7 +205,7 @@ def task_returns(env_name: str, rollouts: TensorDictBase) -> TensorDict:
     returns = {}
     for task in TASKS[env_name]:
         reward = task_reward(env_name, task, rollouts).squeeze(-1)
-        returns[task] = (reward * rollouts["mask"]).sum(-1).mean(-1)
+        returns[task] = (reward * rollouts[MASK_KEY]).sum(-1).mean(-1)
     return TensorDict(returns, batch_size=rollouts.shape[:1])
 
 

@@ -30,9 +30,9 @@ class GenerationCollector(BaseCollector):
     paper deploys the mean action).
 
     Batches are ``[slots, max_steps]`` TensorDicts with ``("next", "reward")``
-    and ``"mask"`` (valid steps, zero-padded after each episode), the mask
-    also under ``("collector", "mask")`` so that TorchRL's ``Trainer`` counts
-    the valid steps as frames.
+    and TorchRL's ``("collector", "mask")`` (valid steps, zero-padded after
+    each episode), so that TorchRL's ``Trainer`` counts the valid steps as
+    frames.
 
     Args:
         env: a batched env whose ended slots stay frozen until reset (every env
@@ -54,7 +54,7 @@ class GenerationCollector(BaseCollector):
         >>> env = make_env("hopper", "forward", num_envs=4, seed=0)
         >>> collector = GenerationCollector(env, actor, max_steps=1000, generations=2)
         >>> batches = list(collector)
-        >>> len(batches), batches[0].shape[0], bool(batches[0]["mask"][:, 0].all())
+        >>> len(batches), batches[0].shape[0], bool(batches[0]["collector", "mask"][:, 0].all())
         (2, 4, True)
     """
 
@@ -81,7 +81,6 @@ class GenerationCollector(BaseCollector):
             data = rollout_population(
                 self.env, self.policy.population, self.max_steps, keep_reward=True
             )
-            data.set(("collector", "mask"), data["mask"])
             self.generation += 1
             yield data
 

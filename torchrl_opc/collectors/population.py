@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 from torchrl_opc._checks import check_positive_int, check_seed
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc.collectors._ray import check_ray_options, ray_chunks
-from torchrl_opc.data.trajectory_store import META_FILE, TRAJECTORY_KEY, TrajectoryStore
+from torchrl_opc.data.trajectory_store import MASK_KEY, META_FILE, TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
 from torchrl_opc.modules.policy import PolicyPopulation
 
@@ -66,8 +66,8 @@ def rollout_population(
         keep_reward: keep ``("next", "reward")`` (drop it for reward-free envs).
 
     Returns:
-        ``[num_slots, ceil(T / downsample)]`` steps with a boolean ``"mask"`` of
-        valid steps (zero-padded after the episode's end).
+        ``[num_slots, ceil(T / downsample)]`` steps with TorchRL's boolean
+        ``("collector", "mask")`` of valid steps (zero-padded after the episode's end).
     """
     num_slots = env.batch_size[0]
     num_policies = len(population)
@@ -91,7 +91,7 @@ def rollout_population(
         td.set(env.action_key, action)
         td = env.step(td)
         if t % downsample == 0:
-            steps.append(td.exclude(*dropped).set("mask", alive.clone()))
+            steps.append(td.exclude(*dropped).set(MASK_KEY, alive.clone()))
         alive &= ~td["next", "done"].reshape(num_slots)
         if not alive.any():
             break
@@ -102,7 +102,7 @@ def rollout_population(
             slots = (active[:, None] * per_policy + torch.arange(per_policy)).reshape(-1)
         td = step_mdp(td, keep_other=False)
     data = torch.stack(steps, dim=1)
-    data.masked_fill_(~data["mask"], 0)  # frozen steps after the end read as padding
+    data.masked_fill_(~data[MASK_KEY], 0)  # frozen steps after the end read as padding
     length = math.ceil(max_steps / downsample)
     if data.shape[1] < length:
         pad = data[:, :1].expand(num_slots, length - data.shape[1]).clone().zero_()

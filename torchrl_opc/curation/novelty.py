@@ -137,7 +137,7 @@ def sample_states(
     *,
     seed: int = 0,
     observation_key: str | tuple[str, ...] = "observation",
-    mask_key: str | tuple[str, ...] = "mask",
+    mask_key: str | tuple[str, ...] = ("collector", "mask"),
 ) -> torch.Tensor:
     """States of valid steps drawn uniformly, without replacement, from trajectories.
 
@@ -157,7 +157,10 @@ def sample_states(
         >>> from tensordict import TensorDict
         >>> from torchrl_opc.curation import sample_states
         >>> td = TensorDict(
-        ...     {"observation": torch.randn(3, 2, 10, 4), "mask": torch.ones(3, 2, 10, dtype=bool)},
+        ...     {
+        ...         "observation": torch.randn(3, 2, 10, 4),
+        ...         ("collector", "mask"): torch.ones(3, 2, 10, dtype=bool),
+        ...     },
         ...     batch_size=[3, 2, 10],
         ... )
         >>> sample_states(td, 5).shape

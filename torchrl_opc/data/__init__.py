@@ -1,5 +1,5 @@
 """Persistent data: the trajectory store."""
 
-from torchrl_opc.data.trajectory_store import TRAJECTORY_KEY, TrajectoryStore
+from torchrl_opc.data.trajectory_store import MASK_KEY, TRAJECTORY_KEY, TrajectoryStore
 
-__all__ = ["TRAJECTORY_KEY", "TrajectoryStore"]
+__all__ = ["MASK_KEY", "TRAJECTORY_KEY", "TrajectoryStore"]

@@ -8,8 +8,8 @@ collectors write and its ``SliceSampler`` reads; the policy is
 ``traj_ids // trajectories_per_policy``), beside the env's per-step keys
 (``"observation"``, ``"action"``, ``("next", ...)``). The padded ``[num_policies,
 trajectories_per_policy, T]`` view the curation scores and the losses read is
-built on demand by :meth:`TrajectoryStore.trajectories`, with a boolean
-``"mask"`` of valid steps.
+built on demand by :meth:`TrajectoryStore.trajectories`, with TorchRL's
+boolean ``("collector", "mask")`` of valid steps (:data:`MASK_KEY`).
 
 Layout of the directory::
 
@@ -54,7 +54,7 @@ from torchrl_opc._io import (
 )
 from torchrl_opc.envs import task_reward
 
-__all__ = ["TRAJECTORY_KEY", "TrajectoryStore"]
+__all__ = ["MASK_KEY", "TRAJECTORY_KEY", "TrajectoryStore"]
 
 META_FILE = "meta.json"
 STORAGE_DIR = "storage"
@@ -62,6 +62,8 @@ LOCK_FILE = ".lock"
 FORMAT = "torchrl_opc.TrajectoryStore"
 FORMAT_VERSION = 3
 TRAJECTORY_KEY = ("collector", "traj_ids")
+MASK_KEY = ("collector", "mask")
+"""The valid steps of padded trajectories, as TorchRL's collectors mark them."""
 
 _DTYPES = {
     "bool": torch.bool,
@@ -148,7 +150,8 @@ class TrajectoryStore:
         ... ).collect()
         >>> store.trajectories().batch_size  # padded on read
         torch.Size([3, 2, 1000])
-        >>> store.num_steps == int(store.trajectories()["mask"].sum()) == len(store.buffer)
+        >>> mask = store.trajectories()["collector", "mask"]  # the valid steps
+        >>> store.num_steps == int(mask.sum()) == len(store.buffer)
         True
         >>> store.episode_returns("forward").shape
         torch.Size([3, 2])
@@ -528,7 +531,7 @@ class TrajectoryStore:
     ) -> TensorDict:
         """The padded ``[num_policies, trajectories_per_policy, T]`` view, built in memory.
 
-        Steps after a trajectory's end are zeros; ``"mask"`` marks the valid
+        Steps after a trajectory's end are zeros; ``("collector", "mask")`` marks the valid
         ones. The padding is allocated zero-filled by the OS, so it costs RAM
         only where a memory page also holds valid steps: roughly the valid
         steps' size for short episodes, ``M * n * T`` rows for long ones.
@@ -538,7 +541,7 @@ class TrajectoryStore:
         Args:
             keys: the per-step keys to pad (default: all); the int32
                 ``"policy_id"`` and ``"trajectory_id"`` of every step and the
-                ``"mask"`` are always included.
+                ``("collector", "mask")`` (:data:`MASK_KEY`) are always included.
             policies: a subset of the policies (a slice, or indices as
                 ``torch.Tensor.__getitem__`` takes them); default: all.
         """
@@ -566,7 +569,7 @@ class TrajectoryStore:
             out.set(tuple(key), padded)
         mask = torch.zeros(len(items) * length, dtype=torch.bool)
         mask[position] = True
-        out.set("mask", mask)
+        out.set(MASK_KEY, mask)
         out = out.view(len(policy_ids), n, length)
         shape = (len(policy_ids), n, length)
         out.set("policy_id", policy_ids.to(torch.int32)[:, None, None].expand(shape).clone())

@@ -32,6 +32,7 @@ from torch.distributions import kl_divergence
 from torchrl.objectives import LossModule
 
 from torchrl_opc._checks import check_positive_int
+from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.modules.autoencoder import PolicyAutoencoder
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
 from torchrl_opc.objectives.functional import (
@@ -260,8 +261,9 @@ class OccupancyKLLoss(LossModule):
         * ``observation``: ``[P, n, T, obs_dim]`` states ``s_t`` of each policy's
           ``n`` trajectories (padded to ``T`` steps).
         * ``action``: ``[P, n, T, action_dim]`` actions ``a_t`` taken in them.
-        * ``mask``: ``[P, n, T]`` bool, ``True`` on valid (non-padded) steps; the
-          padded steps are never evaluated, so they may hold anything.
+        * ``mask``: ``[P, n, T]`` bool, ``True`` on valid (non-padded) steps
+          (TorchRL's ``("collector", "mask")``); the padded steps are never
+          evaluated, so they may hold anything.
 
     Output entries (``out_keys``):
         * ``loss_occupancy_kl``: the differentiable estimate of eq. 1.
@@ -286,13 +288,13 @@ class OccupancyKLLoss(LossModule):
         ...     params=torch.randn(P, spec.num_params),
         ...     observation=torch.rand(P, n, T, 2) * 2 - 1,
         ...     action=torch.rand(P, n, T, 1) * 2 - 1,
-        ...     mask=torch.ones(P, n, T, dtype=torch.bool),
+        ...     collector=TensorDict(mask=torch.ones(P, n, T, dtype=torch.bool)),
         ...     batch_size=[P],
         ... )
         >>> ae = PolicyAutoencoder(spec.num_params, latent_dim=2)
         >>> loss_fn = OccupancyKLLoss(ae, spec, k=5, particle_stride=2)
         >>> loss_fn.in_keys
-        ['params', 'observation', 'action', 'mask']
+        ['params', 'observation', 'action', ('collector', 'mask')]
         >>> td = loss_fn.prepare(td)  # neighbours and original likelihoods, once per batch
         >>> for _ in range(2):  # the I inner steps of Alg. 1
         ...     out = loss_fn(td)
@@ -309,7 +311,7 @@ class OccupancyKLLoss(LossModule):
         >>> _ = loss_fn.select_out_keys("loss_occupancy_kl")
         >>> loss = loss_fn(
         ...     params=td["params"], observation=td["observation"], action=td["action"],
-        ...     mask=td["mask"],
+        ...     collector_mask=td["collector", "mask"],
         ... )
         >>> torch.equal(loss, out["loss_occupancy_kl"])
         True
@@ -329,7 +331,7 @@ class OccupancyKLLoss(LossModule):
         params: NestedKey = "params"
         observation: NestedKey = "observation"
         action: NestedKey = "action"
-        mask: NestedKey = "mask"
+        mask: NestedKey = MASK_KEY
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -673,8 +675,8 @@ class ActionKLLoss(LossModule):
           with ``mask``: then every policy is compared at all the valid states
           of the mini-batch, pooled (the states its trajectories visited), so
           both losses train on the same data.
-        * ``mask``: ``[P, n, T]`` bool valid steps, read only with the
-          trajectory layout.
+        * ``mask``: ``[P, n, T]`` bool valid steps (TorchRL's
+          ``("collector", "mask")``), read only with the trajectory layout.
 
     Output entries (``out_keys``):
         * ``loss_action_kl``: the differentiable mean KL.
@@ -694,7 +696,7 @@ class ActionKLLoss(LossModule):
         ... )
         >>> loss_fn = ActionKLLoss(PolicyAutoencoder(spec.num_params, latent_dim=2), spec)
         >>> loss_fn.in_keys, loss_fn.out_keys
-        (['params', 'observation', 'mask'], ['loss_action_kl'])
+        (['params', 'observation', ('collector', 'mask')], ['loss_action_kl'])
         >>> out = loss_fn(td)
         >>> out["loss_action_kl"].backward()
         >>> bool(out["loss_action_kl"] >= 0)
@@ -717,7 +719,7 @@ class ActionKLLoss(LossModule):
 
         params: NestedKey = "params"
         observation: NestedKey = "observation"
-        mask: NestedKey = "mask"
+        mask: NestedKey = MASK_KEY
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys

@@ -17,6 +17,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_opc._checks import check_positive_int
+from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.optim.pgpe import PGPE
 
 __all__ = ["PGPELoss", "episode_returns"]
@@ -25,7 +26,7 @@ __all__ = ["PGPELoss", "episode_returns"]
 def episode_returns(
     batch: TensorDictBase,
     reward_key: NestedKey = ("next", "reward"),
-    mask_key: NestedKey = "mask",
+    mask_key: NestedKey = MASK_KEY,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Return and length of each env slot's episode in a ``[slots, T]`` generation batch.
 
@@ -33,7 +34,7 @@ def episode_returns(
         batch: one episode per slot, as :class:`~torchrl_opc.collectors.GenerationCollector`
             and :func:`~torchrl_opc.collectors.rollout_population` return it.
         reward_key: per-step rewards ``[slots, T, 1]``.
-        mask_key: valid steps ``[slots, T]``.
+        mask_key: valid steps ``[slots, T]`` (TorchRL's ``("collector", "mask")``).
 
     Returns:
         ``(returns [slots], lengths [slots])``.
@@ -44,7 +45,7 @@ def episode_returns(
         >>> from torchrl_opc.objectives import episode_returns
         >>> mask = torch.tensor([[1, 1, 0, 0], [1, 1, 1, 1]], dtype=torch.bool)
         >>> batch = TensorDict(
-        ...     {("next", "reward"): torch.ones(2, 4, 1), "mask": mask}, batch_size=[2, 4]
+        ...     {("next", "reward"): torch.ones(2, 4, 1), ("collector", "mask"): mask}, [2, 4]
         ... )
         >>> episode_returns(batch)
         (tensor([2., 4.]), tensor([2, 4]))
@@ -112,7 +113,7 @@ class PGPELoss(LossModule):
         """
 
         reward: NestedKey = ("next", "reward")
-        mask: NestedKey = ("collector", "mask")
+        mask: NestedKey = MASK_KEY
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys

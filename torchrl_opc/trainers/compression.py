@@ -33,12 +33,15 @@ from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_opc._checks import check_positive_int, find_non_finite
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
-from torchrl_opc.data.trajectory_store import TrajectoryStore
+from torchrl_opc.data.trajectory_store import MASK_KEY, TrajectoryStore
 
 __all__ = ["CompressionTrainer", "DistinctRandomSampler", "coverage_iterations", "policy_dataset"]
 
 _LOSS_HYPERPARAMETERS = ("k", "action_std", "bandwidth", "particle_stride")
 """Attributes of a loss module recorded in a checkpoint's fingerprint, where present."""
+
+POLICIES_KEY = "policies"
+"""Where the mini-batch sits in each batch :class:`CompressionTrainer`'s loop collects."""
 
 
 def _params_sha1(params: torch.Tensor) -> str:
@@ -147,7 +150,7 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
 
     Returns:
         A ``TensorDict`` of batch size ``[M]`` with ``params`` ``[M, num_params]``
-        and ``observation``, ``action``, ``mask`` ``[M, n, T, ...]``: the input
+        and ``observation``, ``action``, ``("collector", "mask")`` ``[M, n, T, ...]``: the input
         of :class:`~torchrl_opc.objectives.OccupancyKLLoss` and
         :class:`~torchrl_opc.objectives.ActionKLLoss`.
 
@@ -207,10 +210,12 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
             f"{int((~finite).nonzero()[0, 0])}."
         )
     return TensorDict(
-        params=params,
-        observation=steps["observation"],
-        action=steps["action"],
-        mask=steps["mask"],
+        {
+            "params": params,
+            "observation": steps["observation"],
+            "action": steps["action"],
+            MASK_KEY: steps[MASK_KEY],
+        },
         batch_size=params.shape[:1],
     )
 
@@ -257,11 +262,14 @@ def _deterministic_algorithms():
 class _MiniBatchCollector(BaseCollector):
     """The data source of :class:`CompressionTrainer`: one uniform mini-batch per iteration.
 
-    Yields ``replay_buffer.sample()`` until the trainer's ``iteration`` reaches
-    its ``iterations``, each with batch size ``[]`` (it holds ``P`` policies):
-    TorchRL's ``Trainer`` counts one frame per collected item, so its
-    ``collected_frames`` is the number of mini-batches drawn. Its state is the
-    replay buffer's generator, saved by the trainer.
+    Yields ``replay_buffer.sample()`` (``[P]`` policies) under
+    :data:`POLICIES_KEY` of a batch of size ``[]``, until the trainer's
+    ``iteration`` reaches its ``iterations``. TorchRL's ``Trainer`` counts the
+    ``("collector", "mask")`` valid steps of a batch as its frames, else its
+    items; the mini-batch's trajectories carry that mask, so wrapped as one
+    item it counts one frame per mini-batch and ``collected_frames`` is the
+    number of mini-batches drawn. Its state is the replay buffer's generator,
+    saved by the trainer.
     """
 
     def __init__(self, replay_buffer: TensorDictReplayBuffer, trainer: CompressionTrainer) -> None:
@@ -273,9 +281,7 @@ class _MiniBatchCollector(BaseCollector):
     def iterator(self) -> Iterator[TensorDictBase]:
         """Yield the remaining mini-batches."""
         while self.trainer.iteration < self.trainer.iterations:
-            batch = self.replay_buffer.sample()
-            batch.batch_size = torch.Size([])
-            yield batch
+            yield TensorDict({POLICIES_KEY: self.replay_buffer.sample()}, batch_size=[])
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
         """Seed the mini-batch draws."""
@@ -293,6 +299,11 @@ class _MiniBatchCollector(BaseCollector):
         self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True
     ) -> None:
         """Nothing to release."""
+
+
+def _mini_batch(batch: TensorDictBase) -> TensorDictBase:
+    """``process_optim_batch``: the ``[P]`` mini-batch each inner step trains on."""
+    return batch.get(POLICIES_KEY)
 
 
 class _InnerStepper(OptimizationStepper):
@@ -340,13 +351,15 @@ class CompressionTrainer(Trainer):
     drawn uniformly, independently of the other iterations (a TorchRL replay
     buffer with :class:`DistinctRandomSampler` over a
     :class:`~torchrl.data.TensorStorage` that wraps the dataset without a
-    copy), yielded as one item (batch size ``[]``), so TorchRL's
-    :attr:`collected_frames` counts the iterations. At ``batch_process`` the
-    loss precomputes what does not depend on the autoencoder
-    (``loss_module.prepare(batch)`` when the loss has it: the neighbour search
-    of :class:`~torchrl_opc.objectives.OccupancyKLLoss`), then
-    ``optim_steps_per_batch = inner_steps`` gradient steps run on that batch
-    (an ``OptimizationStepper``); the loss, and so the importance weights, is
+    copy), collected as one item (batch size ``[]``, the ``[P]`` mini-batch
+    under :data:`POLICIES_KEY`), so TorchRL's :attr:`collected_frames` counts
+    the iterations rather than the trajectories' valid steps. At
+    ``batch_process`` the loss precomputes what does not depend on the
+    autoencoder (``loss_module.prepare(mini_batch)`` when the loss has it: the
+    neighbour search of :class:`~torchrl_opc.objectives.OccupancyKLLoss`),
+    then ``optim_steps_per_batch = inner_steps`` gradient steps run on the
+    mini-batch (``process_optim_batch`` takes it out; an
+    ``OptimizationStepper`` steps); the loss, and so the importance weights, is
     re-evaluated at every step. Training stops after ``iterations``
     mini-batches, by default :func:`coverage_iterations` (the paper's rule:
     every policy drawn with probability ``>= 0.99``).
@@ -420,7 +433,7 @@ class CompressionTrainer(Trainer):
         ...     params=torch.randn(D, spec.num_params),
         ...     observation=torch.rand(D, n, T, 2) * 2 - 1,
         ...     action=torch.rand(D, n, T, 1) * 2 - 1,
-        ...     mask=torch.ones(D, n, T, dtype=torch.bool),
+        ...     collector=TensorDict(mask=torch.ones(D, n, T, dtype=torch.bool)),
         ...     batch_size=[D],
         ... )
         >>> ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
@@ -532,9 +545,10 @@ class CompressionTrainer(Trainer):
             log_interval=0,  # the hooks below decide when
             auto_log_optim_steps=False,
         )
-        prepare = getattr(loss_module, "prepare", None)
-        if prepare is not None:
-            self.register_op("batch_process", prepare)
+        self._prepare = getattr(loss_module, "prepare", None)
+        if self._prepare is not None:
+            self.register_op("batch_process", self._prepare_mini_batch)
+        self.register_op("process_optim_batch", _mini_batch)
         self.register_op("post_steps", self._end_iteration)
         self.register_op("post_steps_log", self._log_window)
         if self.eval_batch is not None:
@@ -586,6 +600,10 @@ class CompressionTrainer(Trainer):
     def fingerprint(self) -> dict:
         """The run's fingerprint (see ``_make_fingerprint``), stored in every checkpoint."""
         return copy.deepcopy(self._fingerprint)
+
+    def _prepare_mini_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        """``batch_process``: the loss's ``prepare`` on the collected mini-batch."""
+        return batch.set(POLICIES_KEY, self._prepare(batch.get(POLICIES_KEY)))
 
     def _end_iteration(self) -> None:
         """``post_steps``: the iteration is done; its mean loss outputs join the history."""
