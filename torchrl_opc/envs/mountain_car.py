@@ -215,6 +215,7 @@ class MountainCarEnv(EnvBase):
     """
 
     MAX_STEPS: int = MAX_STEPS
+    EXTRA_KEYS: tuple[str, ...] = ("left_visited",)
     OBSERVATION_LOW: tuple[float, ...] = OBSERVATION_LOW
     OBSERVATION_HIGH: tuple[float, ...] = OBSERVATION_HIGH
     batch_locked = True

@@ -111,7 +111,10 @@ class BatchedMujocoEnv(EnvBase):
     Subclasses set the class constants and implement :meth:`_initial_state`,
     :meth:`_observation` and, where needed, :meth:`_terminal` and
     :meth:`_extras` (per-step ``[N, 1]`` quantities named in ``EXTRA_KEYS``,
-    declared in the observation spec).
+    declared in the observation spec): vectorised over the slots. A subclass
+    that runs code per slot instead (gymnasium's own step, in
+    :class:`~torchrl_opc.envs.gymnasium_mujoco.GymnasiumMujocoEnv`) overrides
+    :meth:`_load_model`, :meth:`_advance` and :meth:`_start`.
 
     Args:
         task: a key of ``TASK_REWARDS``, or ``None`` for the reward-free env
@@ -143,6 +146,7 @@ class BatchedMujocoEnv(EnvBase):
     OBSERVATION_HIGH: ClassVar[tuple[float, ...]]
     TASK_REWARDS: ClassVar[dict[str, RewardFn]]
     EXTRA_KEYS: ClassVar[tuple[str, ...]] = ()
+    PERSISTENT: ClassVar[bool] = False
 
     batch_locked = True
     _supports_set_state = True
@@ -165,14 +169,16 @@ class BatchedMujocoEnv(EnvBase):
         self.task = task
         self.max_steps = self.MAX_STEPS
         self._reward_fn = self.TASK_REWARDS[task] if task is not None else None
-        self.model = gymnasium_model(self.XML_FILE)
+        self.model = self._load_model()
         self.dt = self.model.opt.timestep * self.FRAME_SKIP
-        self.obs_dim = len(self.OBSERVATION_LOW)
+        self.obs_dim = self._observation_dim()
         self.action_dim = self.model.nu
         if num_threads is None:
             num_threads = _default_num_threads()
         self.num_threads = max(1, min(num_threads, num_envs))
-        self._sims = mujoco.batch.Batch(self.model, num_envs, nthread=self.num_threads)
+        self._sims = mujoco.batch.Batch(
+            self.model, num_envs, nthread=self.num_threads, persistent=self.PERSISTENT
+        )
         self._sims.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
         # Live [N, nq] / [N, nv] / [N, nu] views of the simulations' state rows.
         self._qpos = self._sims.bind("qpos")
@@ -189,15 +195,26 @@ class BatchedMujocoEnv(EnvBase):
         self._make_specs()
 
     # ----------------------------------------------------------------- subclass hooks
+    def _load_model(self) -> mujoco.MjModel:
+        """The model every slot simulates (by default gymnasium's ``XML_FILE``)."""
+        return gymnasium_model(self.XML_FILE)
+
+    def _observation_dim(self) -> int:
+        """Length of the observation (by default that of ``OBSERVATION_LOW``)."""
+        return len(self.OBSERVATION_LOW)
+
     @abc.abstractmethod
     def _initial_state(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Draw ``n`` gymnasium initial states ``(qpos [n, nq], qvel [n, nv])``, float64."""
         raise NotImplementedError
 
-    @abc.abstractmethod
     def _observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-        """Gymnasium's observation ``[N, obs_dim]`` (float64) of the states."""
-        raise NotImplementedError
+        """Gymnasium's observation ``[N, obs_dim]`` (float64) of the states.
+
+        Needed by the default :meth:`_advance` and :meth:`_start`; a subclass that
+        observes otherwise overrides those instead.
+        """
+        raise NotImplementedError(f"{type(self).__name__} must implement _observation.")
 
     def _terminal(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         """Bool ``[N]``: whether each state ends its episode (never, by default)."""
@@ -208,6 +225,24 @@ class BatchedMujocoEnv(EnvBase):
     ) -> dict[str, np.ndarray]:
         """Per-step quantities ``[N]`` named in ``EXTRA_KEYS`` (zero state change gives 0)."""
         return {}
+
+    def _advance(self, sel: slice | np.ndarray, action: np.ndarray) -> None:
+        """Step the live slots ``sel`` with their actions ``[n, nu]``.
+
+        Writes the clipped actions to ``ctrl``, advances the simulations by
+        ``FRAME_SKIP`` substeps and updates the slots' observation, extras and
+        ``terminated`` flag.
+        """
+        # MuJoCo clamps ctrl to ctrlrange ([-1, 1] in both models) exactly like this.
+        self._ctrl[sel] = np.clip(action, -1.0, 1.0)
+        qpos_before = self._qpos[sel].copy()
+        self._sims.step(None if isinstance(sel, slice) else sel, nstep=self.FRAME_SKIP)
+        qpos, qvel = self._refresh(sel, qpos_before)
+        self._terminated[sel] = self._terminal(qpos, qvel)
+
+    def _start(self, ids: np.ndarray) -> None:
+        """Observation and extras of the slots ``ids``, just reset (extras of no motion)."""
+        self._refresh(ids, self._qpos[ids])
 
     # ----------------------------------------------------------------------- specs
     def _make_specs(self) -> None:
@@ -291,7 +326,7 @@ class BatchedMujocoEnv(EnvBase):
             self._steps[ids] = 0
             self._terminated[ids] = False
             self._truncated[ids] = False
-            self._refresh(ids, qpos)
+            self._start(ids)
         return self._output()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -303,16 +338,11 @@ class BatchedMujocoEnv(EnvBase):
         # Work on the live slots only: a slice when all are live, else their indices.
         everyone = bool(active.all())
         sel = slice(None) if everyone else np.flatnonzero(active)
-        # MuJoCo clamps ctrl to ctrlrange ([-1, 1] in both models) exactly like this.
-        self._ctrl[sel] = np.clip(action.detach().cpu().numpy()[sel], -1.0, 1.0)
         for extra in self._extra.values():
             extra[~active] = 0.0  # a slot that does not move has no velocity
         if everyone or sel.size:
-            qpos_before = self._qpos[sel].copy()
-            self._sims.step(None if everyone else sel, nstep=self.FRAME_SKIP)
-            qpos, qvel = self._refresh(sel, qpos_before)
+            self._advance(sel, action.detach().cpu().numpy()[sel])
             self._steps[sel] += 1
-            self._terminated[sel] = self._terminal(qpos, qvel)
             self._truncated[sel] = self._steps[sel] >= self.MAX_STEPS
         out = self._output()
         reward = self._tensor(np.zeros((self.batch_size[0], 1)))
