@@ -7,6 +7,7 @@ from sklearn.mixture import GaussianMixture
 from tensordict import TensorDict
 from threadpoolctl import threadpool_limits
 
+from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import (
     CuratedDataset,
     action_novelty,
@@ -19,6 +20,7 @@ from torchrl_opc.curation import (
     select_top,
     uniqueness_from_gmms,
 )
+from torchrl_opc.data import MASK_KEY
 from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
 BACKENDS = ["torch", "sklearn"]
@@ -82,7 +84,7 @@ def random_covs(m, d, seed=0):
 def trajectories(obs, mask=None):
     if mask is None:
         mask = torch.ones(obs.shape[:3], dtype=torch.bool)
-    return TensorDict({"observation": obs, "mask": mask}, batch_size=obs.shape[:3])
+    return TensorDict({"observation": obs, MASK_KEY: mask}, batch_size=obs.shape[:3])
 
 
 def hopper_like(num_policies=12, seed=0):
@@ -150,7 +152,9 @@ def test_torch_em_matches_sklearn_log_likelihood(covariance_type):
 @pytest.mark.parametrize("covariance_type", COVARIANCES)
 def test_fit_degenerate_states_gives_finite_mixtures(backend, covariance_type):
     td = hopper_like()
-    gmms = fit_gmms(td["observation"], td["mask"], backend=backend, covariance_type=covariance_type)
+    gmms = fit_gmms(
+        td["observation"], td[MASK_KEY], backend=backend, covariance_type=covariance_type
+    )
     for value in gmms.values():
         assert torch.isfinite(value).all()
     torch.testing.assert_close(gmms["weights"].sum(-1), torch.ones(12, dtype=torch.float64))
@@ -166,8 +170,8 @@ def test_fit_degenerate_states_gives_finite_mixtures(backend, covariance_type):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_fit_is_seeded(backend):
     td = hopper_like()
-    a = fit_gmms(td["observation"], td["mask"], backend=backend, seed=3)
-    b = fit_gmms(td["observation"], td["mask"], backend=backend, seed=3)
+    a = fit_gmms(td["observation"], td[MASK_KEY], backend=backend, seed=3)
+    b = fit_gmms(td["observation"], td[MASK_KEY], backend=backend, seed=3)
     assert (a == b).all()
 
 
@@ -278,7 +282,7 @@ def test_kl_limits_identical_and_separated_policies():
 
 def test_kl_is_bounded_by_the_reference_size():
     td = hopper_like(30, seed=4)
-    gmms = fit_gmms(td["observation"], td["mask"])
+    gmms = fit_gmms(td["observation"], td[MASK_KEY])
     out = uniqueness_from_gmms(gmms, reference=8, num_particles=128)
     member = out["in_reference"]
     assert member.sum() == 8
@@ -377,11 +381,11 @@ def test_uniqueness_rejects_bad_input():
         occupancy_uniqueness(td, observation_key="obs")
     with pytest.raises(ValueError, match="mask"):
         occupancy_uniqueness(
-            td.exclude("mask").set("mask", td["mask"][..., None].expand(12, 3, 40, 2))
+            td.exclude(MASK_KEY).set(MASK_KEY, td[MASK_KEY][..., None].expand(12, 3, 40, 2))
         )
     with pytest.raises(ValueError, match="stride"):
         occupancy_uniqueness(td, stride=0)
-    gmms = fit_gmms(td["observation"], td["mask"])
+    gmms = fit_gmms(td["observation"], td[MASK_KEY])
     for bad in (0, -3, 2.5, True, torch.tensor([0, 0]), torch.tensor([20]), torch.tensor([0.5])):
         with pytest.raises(ValueError, match="reference"):
             uniqueness_from_gmms(gmms, reference=bad)
@@ -447,10 +451,12 @@ def test_novelty_rejects_bad_input():
 
 def test_sample_states_draws_valid_steps_without_replacement():
     td = hopper_like(20)
-    obs, mask = td["observation"], td["mask"]
+    obs, mask = td["observation"], td[MASK_KEY]
     for num in (5, 50):  # the rejection path, then the exact one (valid steps <= 4 * num)
         states = sample_states(td, num, seed=3)
         assert torch.equal(states, sample_states(td, num, seed=3))
+        own_key = td.clone().rename_key_(MASK_KEY, "valid")  # a user's own mask key
+        assert torch.equal(states, sample_states(own_key, num, seed=3, mask_key="valid"))
         valid = obs[mask]
         assert states.shape == (min(num, len(valid)), 11)
         hits = (states[:, None] == valid[None]).all(-1)
@@ -513,3 +519,51 @@ def test_curated_dataset_round_trip_and_bad_scores(tmp_path):
         CuratedDataset.from_scores(pop, scores[:5], [0], name="OPC")
     with pytest.raises(ValueError, match="not a curated dataset"):
         CuratedDataset.load(tmp_path)
+
+
+@pytest.mark.parametrize("backend", ["torch", "sklearn"])
+def test_mixtures_fitted_in_pieces_equal_the_population_fitted_whole(backend):
+    gen = torch.Generator().manual_seed(3)
+    states = torch.randn(23, 40, 3, generator=gen).cumsum(1)
+    mask = torch.rand(23, 40, generator=gen) < 0.8
+    mask[:, 0] = True
+    whole = fit_gmms(states, mask, seed=4, backend=backend)
+    pieces = torch.cat(
+        [
+            fit_gmms(states[i : i + 5], mask[i : i + 5], seed=4, first_policy=i, backend=backend)
+            for i in range(0, 23, 5)
+        ]
+    )
+    assert (whole == pieces).all()  # bitwise: each mixture depends on its own policy only
+
+
+def test_scores_do_not_depend_on_how_the_particles_are_chunked():
+    gen = torch.Generator().manual_seed(5)
+    gmms = fit_gmms(torch.randn(30, 50, 2, generator=gen).cumsum(1), seed=0)
+    scores = [
+        uniqueness_from_gmms(gmms, reference=8, num_particles=64, seed=2, chunk_rows=rows)
+        for rows in (64, 640, 2**20)
+    ]
+    for other in scores[1:]:
+        assert torch.equal(other["score"], scores[0]["score"])
+
+
+def test_a_store_scored_chunk_by_chunk_equals_its_padded_trajectories(tmp_path):
+    spec = PolicySpec.for_env("hopper")
+    pop = PolicyPopulation.uniform(spec, 9, generator=torch.Generator().manual_seed(0))
+    store = PolicyPopulationCollector(
+        "hopper",
+        pop,
+        trajectories_per_policy=2,
+        policies_per_chunk=4,
+        storage_dir=tmp_path,
+        progress=False,
+    ).collect()
+    kwargs = dict(reference=5, num_particles=32, entropy_particles=64, stride=2, seed=3)
+    padded = occupancy_uniqueness(store.trajectories(["observation"]), **kwargs)
+    chunked = occupancy_uniqueness(store, **kwargs)
+    assert (padded == chunked).all()
+    with pytest.raises(ValueError, match="executor must be"):
+        occupancy_uniqueness(store, executor="dask", **kwargs)
+    with pytest.raises(ValueError, match="pass the store"):
+        occupancy_uniqueness(store.trajectories(["observation"]), executor="ray", **kwargs)

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.curation import occupancy_uniqueness, uniqueness, uniqueness_from_gmms
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
@@ -142,3 +143,19 @@ def test_bad_backend_arguments_are_refused():
         PolicyPopulationCollector(
             "reacher", pop, backend="ray", backend_options={"remote_config": 1}
         )
+
+
+def test_ray_fitted_scores_equal_the_local_ones(tmp_path, monkeypatch):
+    store = collect(
+        tmp_path, population("hopper", 9), trajectories_per_policy=2, policies_per_chunk=3
+    )
+    kwargs = dict(reference=5, num_particles=32, entropy_particles=64, stride=2, seed=1)
+    local = occupancy_uniqueness(store, **kwargs)
+    remote = occupancy_uniqueness(
+        store, executor="ray", executor_options={"max_inflight": 2}, **kwargs
+    )
+    assert (local == remote).all()
+    gmms = local["gmm"]
+    monkeypatch.setattr(uniqueness, "RAY_SCORE_BLOCK", 4)  # three scoring tasks
+    scored = uniqueness_from_gmms(gmms, reference=4, seed=2, executor="ray")
+    assert (scored == uniqueness_from_gmms(gmms, reference=4, seed=2)).all()

@@ -12,7 +12,7 @@ collectors, not this population-sized work, hence a farm of our own.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 import torch
@@ -71,11 +71,7 @@ def check_ray_options(options: dict[str, Any] | None) -> dict[str, Any]:
 
 
 def _collect_chunk_task(
-    env_name: str,
-    params: torch.Tensor,
-    spec: Any,
-    kwargs: dict[str, Any],
-    num_cpus: float,
+    env_name: str, params: torch.Tensor, spec: Any, kwargs: dict[str, Any], num_cpus: float
 ) -> dict[str, Any]:
     """A Ray task: one chunk's steps, as plain tensors (``TensorDict.to_dict``)."""
     from torchrl_opc.collectors.population import collect_chunk
@@ -87,55 +83,80 @@ def _collect_chunk_task(
     return collect_chunk(env_name, population, num_threads=threads, **kwargs).to_dict()
 
 
-def ray_chunks(
-    collector: Any, chunks: range, options: dict[str, Any]
-) -> Iterator[tuple[int, TensorDictBase]]:
-    """Collect ``chunks`` of ``collector`` as Ray tasks; yield ``(chunk, steps)`` in order.
+def run_in_order(
+    function: Callable[..., Any], arguments: Iterable[tuple], options: dict[str, Any]
+) -> Iterator[Any]:
+    """``function(*args, num_cpus)`` for each ``args`` as stateless Ray tasks; results in order.
 
-    Holds at most ``max_inflight`` tasks submitted and not yet yielded; on
-    exit (a commit failed, the driver is interrupted) the tasks still running
-    are cancelled, and a Ray started here is shut down.
+    At most ``max_inflight`` tasks are submitted and not yet yielded; on exit
+    (the caller failed or stopped, the driver is interrupted) the tasks still
+    running are cancelled, and a Ray started here is shut down.
+
+    Args:
+        function: a module-level function (what each task runs); it receives
+            the CPUs of its task last.
+        arguments: the tasks' positional arguments, in the order of the results.
+        options: checked by :func:`check_ray_options`.
     """
     ray = import_ray()
     started = not ray.is_initialized()
     if started:
         ray.init(**options["ray_init_config"])
-    inflight: dict[Any, int] = {}  # task -> chunk
+    inflight: dict[Any, int] = {}  # task -> its position
     try:
         remote_config = options["remote_config"]
         num_cpus = remote_config.get("num_cpus", 1)
-        task = ray.remote(max_retries=options["max_retries"], **remote_config)(_collect_chunk_task)
+        task = ray.remote(max_retries=options["max_retries"], **remote_config)(function)
         max_inflight = options["max_inflight"] or max(
             1, int(ray.cluster_resources().get("CPU", 1) // max(num_cpus, 1e-9))
         )
-        spec = collector.population.policy_spec
-        n, per_chunk = collector.trajectories_per_policy, collector.policies_per_chunk
-        kwargs = {
-            "task": collector.task,
-            "trajectories_per_policy": n,
-            "num_slots": collector.num_slots,
-            "downsample": collector.downsample,
-            "seed": collector.seed,
-        }
-        todo, done = list(chunks), {}
-        for chunk in chunks:
-            # Submit while fewer than max_inflight chunks are submitted or waiting to commit.
-            while todo and len(inflight) + len(done) < max_inflight:
-                c = todo.pop(0)
-                first = c * per_chunk
-                params = collector.population.params[first : first + per_chunk].detach().cpu()
-                ref = task.remote(
-                    collector.env_name, params, spec, {**kwargs, "first_policy": first}, num_cpus
-                )
-                inflight[ref] = c
-            while chunk not in done:
+        todo, done = enumerate(arguments), {}
+        position, submitted = 0, 0
+        while True:
+            # Submit while fewer than max_inflight tasks are running or waiting to be yielded.
+            while len(inflight) + len(done) < max_inflight:
+                item = next(todo, None)
+                if item is None:
+                    break
+                inflight[task.remote(*item[1], num_cpus)] = item[0]
+                submitted += 1
+            if position == submitted:
+                return
+            while position not in done:
                 ready, _ = ray.wait(list(inflight), num_returns=1)
                 for ref in ready:
                     done[inflight.pop(ref)] = ray.get(ref)
-            steps = done.pop(chunk)
-            yield chunk, TensorDict.from_dict(steps, batch_dims=1)
+            yield done.pop(position)
+            position += 1
     finally:
         for ref in inflight:
             ray.cancel(ref, force=True)
         if started:
             ray.shutdown()
+
+
+def ray_chunks(
+    collector: Any, chunks: range, options: dict[str, Any]
+) -> Iterator[tuple[int, TensorDictBase]]:
+    """Collect ``chunks`` of ``collector`` as Ray tasks; yield ``(chunk, steps)`` in order."""
+    per_chunk = collector.policies_per_chunk
+    kwargs = {
+        "task": collector.task,
+        "trajectories_per_policy": collector.trajectories_per_policy,
+        "num_slots": collector.num_slots,
+        "downsample": collector.downsample,
+        "seed": collector.seed,
+    }
+    arguments = (
+        (
+            collector.env_name,
+            collector.population.params[c * per_chunk : (c + 1) * per_chunk].detach().cpu(),
+            collector.population.policy_spec,
+            {**kwargs, "first_policy": c * per_chunk},
+        )
+        for c in chunks
+    )
+    for chunk, steps in zip(
+        chunks, run_in_order(_collect_chunk_task, arguments, options), strict=True
+    ):
+        yield chunk, TensorDict.from_dict(steps, batch_dims=1)

@@ -11,12 +11,14 @@ Carlo averages over particles drawn from ``d_i`` (App. B.2).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_opc._checks import check_positive_int
 from torchrl_opc._seeding import derive_seed
+from torchrl_opc.collectors._ray import check_ray_options, run_in_order
 from torchrl_opc.curation.gmm import (
     Backend,
     CovarianceType,
@@ -28,10 +30,12 @@ from torchrl_opc.curation.gmm import (
     gmm_log_prob,
     gmm_sample,
 )
+from torchrl_opc.data import TrajectoryStore
 
 __all__ = ["DEFAULT_REFERENCE_SIZE", "occupancy_uniqueness", "uniqueness_from_gmms"]
 
 DEFAULT_REFERENCE_SIZE = 256
+RAY_SCORE_BLOCK = 1024  # policies per Ray scoring task
 """Policies in the reference mixture by default: ``KL <= log 256 = 5.5`` nats (App. B.3)."""
 
 
@@ -86,6 +90,8 @@ def uniqueness_from_gmms(
     include_self: bool = True,
     seed: int = 0,
     chunk_rows: int = 4096,
+    executor: str = "local",
+    executor_options: dict[str, Any] | None = None,
 ) -> TensorDict:
     """Eq. 5 for fitted occupancy mixtures, by Monte Carlo integration (App. B.2, B.3).
 
@@ -134,6 +140,10 @@ def uniqueness_from_gmms(
         seed: seed of the reference subset and of the particles.
         chunk_rows: particles evaluated at once against the reference, at most
             (fewer when ``R * K`` is large: the buffer stays under ~64 MiB).
+        executor: ``"local"``, or ``"ray"``: ``d_Psi`` is broadcast and blocks
+            of policies are scored as Ray tasks (the same numbers: each policy's
+            particles are keyed by its index).
+        executor_options: the Ray options (see :func:`occupancy_uniqueness`).
 
     Returns:
         A TensorDict ``[M]`` (indexed like the population) of float64
@@ -160,17 +170,67 @@ def uniqueness_from_gmms(
         raise TypeError(f"include_self must be a bool, got {type(include_self).__name__}.")
     num = gmms.batch_size[0]
     ref = _reference_indices(reference, num, torch.Generator().manual_seed(derive_seed(seed, 0)))
-    num_ref = len(ref)
     position = torch.full((num,), -1, dtype=torch.long)
-    position[ref] = torch.arange(num_ref)
-    # d_Psi's log density is one matrix product with the particles' quadratic features
-    # (shifted to the reference's centre, which keeps float64 cancellation negligible)
-    weights, means, prec = (gmms[key][ref] for key in ("weights", "means", "precisions_cholesky"))
+    position[ref] = torch.arange(len(ref))
+    mixture = _reference_mixture(gmms[ref], covariance_type == "full")
+    terms = {
+        "num_particles": num_particles,
+        "entropy_particles": entropy_particles,
+        "include_self": include_self,
+        "seed": seed,
+        "chunk_rows": chunk_rows,
+    }
+    if executor == "ray":
+        # d_Psi goes with every task; each task scores a block of policies
+        blocks = [(a, min(a + RAY_SCORE_BLOCK, num)) for a in range(0, num, RAY_SCORE_BLOCK)]
+        arguments = ((mixture, gmms[a:b].to_dict(), a, position[a:b], terms) for a, b in blocks)
+        parts = run_in_order(_score_task, arguments, check_ray_options(executor_options))
+        entropy, kl = (torch.cat(part) for part in zip(*parts, strict=True))
+    elif executor == "local":
+        if executor_options:
+            raise ValueError("executor_options are options of executor='ray'.")
+        entropy, kl = _score_policies(mixture, gmms, 0, position, **terms)
+    else:
+        raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}.")
+    return TensorDict(
+        {"entropy": entropy, "kl": kl, "score": entropy + kl, "in_reference": position >= 0},
+        batch_size=[num],
+    )
+
+
+def _reference_mixture(reference: TensorDictBase, full: bool) -> dict[str, Any]:
+    """``d_Psi``'s log density as one matrix product with the particles' quadratic features.
+
+    Centred on the reference's mean, which keeps float64 cancellation negligible.
+    """
+    weights, means, prec = (reference[key] for key in ("weights", "means", "precisions_cholesky"))
     centre = (weights.unsqueeze(-1) * means).sum(1).mean(0)
-    full = covariance_type == "full"
     coef = _log_density_coefficients(weights, means - centre, prec)  # [R, F, K]
-    k = coef.shape[-1]
+    num_ref, k = coef.shape[0], coef.shape[-1]
     coef = coef.permute(1, 0, 2).reshape(coef.shape[1], num_ref * k)
+    return {"centre": centre, "coef": coef, "num_ref": num_ref, "k": k, "full": full}
+
+
+def _score_policies(
+    mixture: dict[str, Any],
+    gmms: TensorDictBase,
+    first_policy: int,
+    position: torch.Tensor,
+    *,
+    num_particles: int,
+    entropy_particles: int,
+    include_self: bool,
+    seed: int,
+    chunk_rows: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(H_i, KL_i)`` of the policies ``first_policy, ...`` whose mixtures are ``gmms``.
+
+    ``position[i]`` is policy ``i``'s place in the reference (``-1``: outside).
+    Each policy's particles come from its own generator, keyed by its index:
+    how the population is split changes no number.
+    """
+    centre, coef, num_ref, k = (mixture[key] for key in ("centre", "coef", "num_ref", "k"))
+    num = gmms.batch_size[0]
     own_count = torch.where(position >= 0, num_ref, num_ref + 1 if include_self else num_ref)
     entropy = torch.empty(num, dtype=torch.float64)
     kl = torch.empty(num, dtype=torch.float64)
@@ -178,15 +238,18 @@ def uniqueness_from_gmms(
     rows = min(chunk_rows, 2**23 // (num_ref * k))
     per_chunk = max(1, rows // num_particles)
     buffer = torch.empty(min(per_chunk, num) * num_particles, num_ref * k, dtype=torch.float64)
-    for chunk, start in enumerate(range(0, num, per_chunk)):
+    for start in range(0, num, per_chunk):
         idx = torch.arange(start, min(start + per_chunk, num))
-        gen = torch.Generator().manual_seed(derive_seed(seed, 1, chunk))
+        gens = [
+            torch.Generator().manual_seed(derive_seed(seed, 1, first_policy + i))
+            for i in idx.tolist()
+        ]
         sub = gmms[idx]
-        cheap = gmm_sample(sub, entropy_particles, generator=gen)  # only d_i is evaluated here
+        cheap = gmm_sample(sub, entropy_particles, generator=gens)  # only d_i is evaluated here
         entropy[idx] = -gmm_log_prob(sub, cheap).mean(-1)
-        particles = gmm_sample(sub, num_particles, generator=gen)  # [B, N, d]
+        particles = gmm_sample(sub, num_particles, generator=gens)  # [B, N, d]
         log_own = gmm_log_prob(sub, particles)  # [B, N]
-        phi = _quadratic_features(particles - centre, full).flatten(0, 1)
+        phi = _quadratic_features(particles - centre, mixture["full"]).flatten(0, 1)
         log_ref = torch.mm(phi, coef, out=buffer[: len(phi)])  # one buffer for all chunks
         log_ref = log_ref.view(len(idx), num_particles, num_ref * k)  # [B, N, R * K]
         # a reference policy's own components are left out here and enter as log_own below
@@ -201,15 +264,81 @@ def uniqueness_from_gmms(
         )
         log_mix = log_sum - own_count[idx].to(torch.float64).log().unsqueeze(-1)
         kl[idx] = (log_own - log_mix).mean(-1)
-    in_reference = position >= 0
-    return TensorDict(
-        {"entropy": entropy, "kl": kl, "score": entropy + kl, "in_reference": in_reference},
-        batch_size=[num],
-    )
+    return entropy, kl
+
+
+def _score_task(
+    mixture: dict[str, Any],
+    gmms: dict[str, Any],
+    first_policy: int,
+    position: torch.Tensor,
+    terms: dict[str, Any],
+    num_cpus: float = 1,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A Ray task: :func:`_score_policies` of one block of policies."""
+    torch.set_num_threads(max(1, int(num_cpus)))
+    gmms = TensorDict.from_dict(gmms, batch_dims=1)
+    return _score_policies(mixture, gmms, first_policy, position, **terms)
+
+
+def _fit_padded(
+    trajectories: TensorDictBase, keys: tuple, fit: dict[str, Any], first_policy: int
+) -> TensorDict:
+    """The mixtures of padded trajectories ``[M, n, T]`` (policies ``first_policy, ...``)."""
+    observation_key, mask_key, stride = keys
+    for name, key in (("observation_key", observation_key), ("mask_key", mask_key)):
+        if key not in trajectories.keys(include_nested=True):
+            raise ValueError(f"trajectories has no entry {key!r} ({name}).")
+    obs, mask = trajectories.get(observation_key), trajectories.get(mask_key)
+    if obs.ndim != 4 or mask.shape != obs.shape[:3]:
+        raise ValueError(
+            f"trajectories[{observation_key!r}] must be [M, n, T, d] and "
+            f"trajectories[{mask_key!r}] [M, n, T], got {list(obs.shape)} and {list(mask.shape)}."
+        )
+    return fit_gmms(obs[:, :, ::stride], mask[:, :, ::stride], first_policy=first_policy, **fit)
+
+
+def _fit_store_chunk(
+    path: str, policies: tuple[int, int], keys: tuple, fit: dict[str, Any], num_cpus: float = 1
+) -> dict[str, Any]:
+    """The mixtures of the policies ``[start, stop)`` of the store in ``path`` (a Ray task)."""
+    torch.set_num_threads(max(1, int(num_cpus)))
+    store = TrajectoryStore.load(path)
+    padded = store.trajectories([keys[0]], policies=slice(*policies))
+    return _fit_padded(padded, keys, fit, first_policy=policies[0]).to_dict()
+
+
+def _fit_store_chunks(
+    store: TrajectoryStore,
+    keys: tuple,
+    fit: dict[str, Any],
+    executor: str,
+    executor_options: dict[str, Any] | None,
+) -> TensorDict:
+    """The mixtures of every policy of ``store``, fitted chunk by chunk.
+
+    Only one chunk's trajectories are padded at a time; with
+    ``executor="ray"`` each chunk is a Ray task that reads the store from its
+    path (a filesystem every worker sees) and returns its mixtures only.
+    """
+    per_chunk, num = store.meta["policies_per_chunk"], store.meta["num_policies"]
+    chunks = [(start, min(start + per_chunk, num)) for start in range(0, num, per_chunk)]
+    if executor == "ray":
+        arguments = ((str(store.path), chunk, keys, fit) for chunk in chunks)
+        fitted = run_in_order(_fit_store_chunk, arguments, check_ray_options(executor_options))
+        parts = [TensorDict.from_dict(part, batch_dims=1) for part in fitted]
+    else:
+        if executor_options:
+            raise ValueError("executor_options are options of executor='ray'.")
+        parts = [
+            _fit_padded(store.trajectories([keys[0]], policies=slice(*c)), keys, fit, c[0])
+            for c in chunks
+        ]
+    return torch.cat(parts)
 
 
 def occupancy_uniqueness(
-    trajectories: TensorDictBase,
+    trajectories: TensorDictBase | TrajectoryStore,
     *,
     num_components: int = 3,
     covariance_type: CovarianceType = "full",
@@ -225,7 +354,9 @@ def occupancy_uniqueness(
     seed: int = 0,
     n_jobs: int = 1,
     observation_key: str | tuple[str, ...] = "observation",
-    mask_key: str | tuple[str, ...] = "mask",
+    mask_key: str | tuple[str, ...] = ("collector", "mask"),
+    executor: str = "local",
+    executor_options: dict[str, Any] | None = None,
 ) -> TensorDict:
     """The OPC score ``rho = H(d_i) + KL(d_i || d_Psi)`` of every policy (eq. 5, App. B).
 
@@ -234,12 +365,17 @@ def occupancy_uniqueness(
     score is estimated from them by :func:`uniqueness_from_gmms` (Monte Carlo in
     the sum form ``H + KL``, the lower-variance one; reference subset of App.
     B.3). Degenerate policies (a few states, all states identical) get finite
-    scores.
+    scores. Every random draw is keyed by the policy's index, so the scores do
+    not depend on how the work is split: a
+    :class:`~torchrl_opc.data.TrajectoryStore` is fitted chunk by chunk (one
+    chunk padded in memory at a time), here or as Ray tasks
+    (``executor="ray"``), with the same scores as its padded trajectories.
 
     Args:
         trajectories: batch ``[M, n, T]`` (``M`` policies, ``n`` trajectories
             each, ``T`` padded steps) with float ``observation_key``
-            ``[M, n, T, d]`` and boolean ``mask_key`` ``[M, n, T]`` (valid steps).
+            ``[M, n, T, d]`` and boolean ``mask_key`` ``[M, n, T]`` (valid steps);
+            or a complete :class:`~torchrl_opc.data.TrajectoryStore`.
         num_components: Gaussian components per policy.
         covariance_type: ``"full"`` or ``"diag"``.
         backend: ``"torch"`` (batched EM, fast) or ``"sklearn"`` (reference).
@@ -258,6 +394,12 @@ def occupancy_uniqueness(
         n_jobs: worker processes of the sklearn backend.
         observation_key: key of the states.
         mask_key: key of the valid-step mask.
+        executor: where a store's chunks are fitted: ``"local"`` or ``"ray"``
+            (stateless tasks that read the store from its path and return
+            mixtures only; the reference and the scores are computed here).
+        executor_options: the Ray options, as the population collector's
+            ``backend_options`` (``ray_init_config``, ``remote_config``,
+            ``max_inflight``, ``max_retries``).
 
     Returns:
         A TensorDict ``[M]`` of float64 ``"entropy"``, ``"kl"``, ``"score"``,
@@ -271,37 +413,40 @@ def occupancy_uniqueness(
         >>> obs = torch.randn(6, 2, 30, 3, generator=gen).cumsum(2)  # random walks
         >>> mask = torch.ones(6, 2, 30, dtype=torch.bool)
         >>> mask[0, :, 3:] = False  # policy 0 falls after 3 steps
-        >>> td = TensorDict({"observation": obs, "mask": mask}, batch_size=[6, 2, 30])
+        >>> td = TensorDict({"observation": obs, ("collector", "mask"): mask}, [6, 2, 30])
         >>> scores = occupancy_uniqueness(td, reference=4, num_particles=64)
         >>> scores.batch_size, bool(scores["score"].isfinite().all())
         (torch.Size([6]), True)
         >>> 0 in select_top(scores["score"], 0.5).tolist()
         False
     """
-    if not isinstance(trajectories, TensorDictBase):
-        raise TypeError(f"trajectories must be a TensorDict, got {type(trajectories).__name__}.")
-    for name, key in (("observation_key", observation_key), ("mask_key", mask_key)):
-        if key not in trajectories.keys(include_nested=True):
-            raise ValueError(f"trajectories has no entry {key!r} ({name}).")
-    obs, mask = trajectories.get(observation_key), trajectories.get(mask_key)
-    if obs.ndim != 4 or mask.shape != obs.shape[:3]:
-        raise ValueError(
-            f"trajectories[{observation_key!r}] must be [M, n, T, d] and "
-            f"trajectories[{mask_key!r}] [M, n, T], got {list(obs.shape)} and {list(mask.shape)}."
-        )
     check_positive_int("stride", stride)
-    gmms = fit_gmms(
-        obs[:, :, ::stride],
-        mask[:, :, ::stride],
-        num_components=num_components,
-        covariance_type=covariance_type,
-        backend=backend,
-        reg_covar=reg_covar,
-        max_iter=max_iter,
-        tol=tol,
-        seed=seed,
-        n_jobs=n_jobs,
-    )
+    fit = {
+        "num_components": num_components,
+        "covariance_type": covariance_type,
+        "backend": backend,
+        "reg_covar": reg_covar,
+        "max_iter": max_iter,
+        "tol": tol,
+        "seed": seed,
+        "n_jobs": n_jobs,
+    }
+    keys = (observation_key, mask_key, stride)
+    if isinstance(trajectories, TrajectoryStore):
+        if executor not in ("local", "ray"):
+            raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}.")
+        gmms = _fit_store_chunks(trajectories, keys, fit, executor, executor_options)
+    elif isinstance(trajectories, TensorDictBase):
+        if executor != "local":
+            raise ValueError(
+                f"executor={executor!r} fits the chunks of a TrajectoryStore; pass the store."
+            )
+        gmms = _fit_padded(trajectories, keys, fit, first_policy=0)
+    else:
+        raise TypeError(
+            "trajectories must be a TensorDict or a TrajectoryStore, got "
+            f"{type(trajectories).__name__}."
+        )
     scores = uniqueness_from_gmms(
         gmms,
         reference=reference,
@@ -309,6 +454,8 @@ def occupancy_uniqueness(
         entropy_particles=entropy_particles,
         include_self=include_self,
         seed=seed,
+        executor=executor,
+        executor_options=executor_options,
     )
     scores.set("gmm", gmms)
     return scores
