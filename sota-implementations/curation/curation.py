@@ -58,7 +58,6 @@ def score_env(cfg: DictConfig, env_name: str, work_dir: Path) -> dict:
         storage_dir=work_dir / "trajectories",
         seed=cfg.seed,
     ).collect()
-    trajectories = store.trajectories(["observation"])  # what both scores read
     print(f"[{env_name}] {len(store)} trajectories ({time.perf_counter() - start:.0f} s)")
 
     scores = {}
@@ -70,7 +69,7 @@ def score_env(cfg: DictConfig, env_name: str, work_dir: Path) -> dict:
         start = time.perf_counter()
         if name == "OPC":
             score = occupancy_uniqueness(
-                trajectories,
+                store,  # fitted chunk by chunk
                 num_components=cfg.opc.num_components,
                 covariance_type=cfg.opc.covariance_type,
                 backend=cfg.opc.backend,
@@ -80,7 +79,8 @@ def score_env(cfg: DictConfig, env_name: str, work_dir: Path) -> dict:
                 seed=cfg.seed,
             )["score"]
         else:
-            states = sample_states(trajectories, cfg.apc.num_states, seed=cfg.seed)
+            padded = store.trajectories(["observation"])
+            states = sample_states(padded, cfg.apc.num_states, seed=cfg.seed)
             score = action_novelty(population, states, k=cfg.apc.k)
         ids = select_top(score, cfg.curation.fraction)
         CuratedDataset.from_scores(population, score, ids, name=name).save(path)
