@@ -146,3 +146,35 @@ def test_single_policy_runs_in_torchrl_collector():
     obs = batches[0]["observation"].reshape(-1, 6)
     expected = pop.to_module(0)(obs)[0]
     torch.testing.assert_close(batches[0]["action"].reshape(-1, 2), expected, atol=1e-4, rtol=1e-4)
+
+
+def test_for_env_of_any_env_from_specs_or_a_seeded_pilot(tmp_path, monkeypatch):
+    from torchrl.envs import GymEnv
+
+    from torchrl_opc.envs import make_env
+    from torchrl_opc.modules.policy import pilot_bounds
+
+    monkeypatch.chdir(tmp_path)  # MuJoCo's MUJOCO_LOG.TXT
+    # Finite observation bounds come from the spec, no pilot.
+    spec = PolicySpec.for_env("Pendulum-v1")
+    assert (spec.obs_low, spec.obs_high, spec.action_dim) == (
+        (-1.0, -1.0, -8.0),
+        (1.0, 1.0, 8.0),
+        1,
+    )
+    assert PolicySpec.for_env(make_env("Pendulum-v1", num_envs=2)) == spec
+    # Unbounded observations: a seeded pilot, the same bounds every time, rounded outwards.
+    env = make_env("hopper", num_envs=8, seed=3)
+    low, high = pilot_bounds(env, action_dim=3)
+    again = pilot_bounds(make_env("hopper", num_envs=8), action_dim=3)
+    assert torch.equal(low, again[0]) and torch.equal(high, again[1])
+    assert (low < high).all() and low[0] < 1.25 < high[0]
+    spec = PolicySpec.for_env("Walker2d-v5")
+    assert spec.obs_dim == 17 and spec.action_dim == 6 and spec is PolicySpec.for_env("Walker2d-v5")
+    # What is refused, and why.
+    with pytest.raises(ValueError, match=r"act in \[-1, 1\]"):
+        PolicySpec.for_env(GymEnv("Pendulum-v1"))  # bounds [-2, 2]: make_env maps them
+    with pytest.raises(TypeError, match="discrete"):
+        PolicySpec.for_env(GymEnv("CartPole-v1"))
+    with pytest.raises(TypeError, match="env name or a torchrl EnvBase"):
+        PolicySpec.for_env(3)

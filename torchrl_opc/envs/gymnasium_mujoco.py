@@ -169,9 +169,9 @@ class GymnasiumMujocoEnv(BatchedMujocoEnv):
     Examples:
         >>> import torch
         >>> from torchrl_opc.envs.gymnasium_mujoco import gymnasium_mujoco_class
-        >>> cls = gymnasium_mujoco_class("HalfCheetah-v5", {})
+        >>> cls = gymnasium_mujoco_class("Walker2d-v5", {})
         >>> cls.MAX_STEPS, cls.FRAME_SKIP, "x_velocity" in cls.EXTRA_KEYS
-        (1000, 5, True)
+        (1000, 4, True)
         >>> env = cls(num_envs=3, num_threads=1)
         >>> _ = env.set_seed(0)
         >>> td = env.rollout(4)
@@ -202,8 +202,9 @@ class GymnasiumMujocoEnv(BatchedMujocoEnv):
         self._unit_actions = bool(
             (self.ACTION_LOW == -1.0).all() and (self.ACTION_HIGH == 1.0).all()
         )
-        self._stepping: int | None = None  # the slot whose Gymnasium step is running
-        self._simulated = 0
+        # [the slot whose Gymnasium step is running, its do_simulation calls]: a list,
+        # as setting an attribute of a TorchRL env (an nn.Module) costs microseconds.
+        self._stepping: list[int] = [-1, 0]
         # Gymnasium's do_simulation now loads the state the batch computed.
         self._gym._step_mujoco_simulation = self._load_stepped
 
@@ -240,7 +241,10 @@ class GymnasiumMujocoEnv(BatchedMujocoEnv):
             low, high = self.ACTION_LOW, self.ACTION_HIGH
             action = low + (action + np.float32(1)) * ((high - low) / np.float32(2))
         self._ctrl[ids] = action
-        gym, sims, scratch = self._gym, self._sims, self._scratch
+        gym, sims, scratch, stepping = self._gym, self._sims, self._scratch, self._stepping
+        obs_rows, terminated_rows = self._obs, self._terminated
+        extras = [(key, self._extra[key]) for key in self.INFO_KEYS]
+        env_reward = self._extra[ENV_REWARD_KEY]
         for start in range(0, ids.size, self.chunk_size):
             chunk = ids[start : start + self.chunk_size]
             for k, i in enumerate(chunk.tolist()):
@@ -248,25 +252,24 @@ class GymnasiumMujocoEnv(BatchedMujocoEnv):
             sims.step(chunk, nstep=self.FRAME_SKIP)
             for k, i in enumerate(chunk.tolist()):
                 gym.data = scratch[k]
-                self._stepping, self._simulated = i, 0
+                stepping[0], stepping[1] = i, 0
                 obs, reward, terminated, truncated, info = gym.step(action[start + k])
-                if self._simulated != 1 or truncated:
+                if stepping[1] != 1 or truncated:
                     raise ValueError(
                         f"env {self.GYM_ID!r}: its step called do_simulation "
-                        f"{self._simulated} times and returned truncated={truncated}; "
+                        f"{stepping[1]} times and returned truncated={truncated}; "
                         "supported: one do_simulation per step, time limits from the "
                         "registration's max_episode_steps only."
                     )
-                self._obs[i] = obs
-                self._terminated[i] = terminated
-                self._extra[ENV_REWARD_KEY][i] = reward
-                for key in self.INFO_KEYS:
-                    self._extra[key][i] = info[key]
-        self._stepping = None
+                obs_rows[i] = obs
+                terminated_rows[i] = terminated
+                env_reward[i] = reward
+                for key, values in extras:
+                    values[i] = info[key]
 
     def _load_stepped(self, ctrl: np.ndarray, n_frames: int) -> None:
         """Gymnasium's ``_step_mujoco_simulation``, with the physics already done by the batch."""
-        i = self._stepping
+        i = self._stepping[0]
         if n_frames != self.FRAME_SKIP or not np.array_equal(
             np.asarray(ctrl, dtype=np.float64), self._ctrl[i]
         ):
@@ -275,7 +278,7 @@ class GymnasiumMujocoEnv(BatchedMujocoEnv):
                 f"another frame count ({n_frames}) than its action and frame_skip "
                 f"({self.FRAME_SKIP}); that is not supported."
             )
-        self._simulated += 1
+        self._stepping[1] += 1
         self._sims.get_data(i, self._gym.data)
         mujoco.mj_rnePostConstraint(self._gym.model, self._gym.data)
 

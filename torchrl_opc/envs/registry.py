@@ -36,7 +36,11 @@ from torchrl.envs import EnvBase
 
 from torchrl_opc._checks import check_positive_int
 from torchrl_opc.envs import hopper, mountain_car, reacher
-from torchrl_opc.envs.gymnasium_mujoco import gymnasium_mujoco_class, standard_reward
+from torchrl_opc.envs.gymnasium_mujoco import (
+    check_gymnasium_spaces,
+    gymnasium_mujoco_class,
+    standard_reward,
+)
 from torchrl_opc.envs.serial_fallback import EnvFactory, fallback_class, gymnasium_factory
 
 __all__ = [
@@ -88,6 +92,7 @@ def _resolve(name: str) -> type[EnvBase]:
     rewards: dict[str, RewardFn] = {"standard": standard_reward}
     probe = gymnasium.make(name, disable_env_checker=True)
     try:
+        check_gymnasium_spaces(name, probe)
         native = isinstance(probe.unwrapped, MujocoEnv)
         max_steps = probe.spec.max_episode_steps
     finally:
@@ -190,12 +195,12 @@ def register_task(env: str | EnvBase, name: str, fn: RewardFn, *, keys: Sequence
 
     Examples:
         >>> from torchrl_opc.envs import TASKS, make_env, register_task, task_reward
-        >>> register_task("HalfCheetah-v5", "doc_backward",
+        >>> register_task("Walker2d-v5", "doc_backward",
         ...               lambda td: -td["next", "x_velocity"], keys=["x_velocity"])
-        >>> "doc_backward" in TASKS["HalfCheetah-v5"]
+        >>> "doc_backward" in TASKS["Walker2d-v5"]
         True
-        >>> env = make_env("HalfCheetah-v5", num_envs=2, seed=0, num_threads=1)
-        >>> task_reward("HalfCheetah-v5", "doc_backward", env.rollout(3)).shape
+        >>> env = make_env("Walker2d-v5", num_envs=2, seed=0, num_threads=1)
+        >>> task_reward("Walker2d-v5", "doc_backward", env.rollout(3)).shape
         torch.Size([2, 3, 1])
     """
     env_name = env if isinstance(env, str) else getattr(env, "ENV_NAME", None)

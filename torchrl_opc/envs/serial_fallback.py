@@ -145,7 +145,8 @@ class SerialFallbackEnv(EnvBase):
         self._envs = [type(self).FACTORY() for _ in range(num_envs)]
         low, high = check_continuous_specs(self.ENV_NAME, self._envs[0])
         self._action_low, self._half_range = low, (high - low) / 2
-        self.obs_dim = self._envs[0].observation_spec["observation"].shape[-1]
+        self._slot_obs_spec = self._envs[0].observation_spec["observation"]
+        self.obs_dim = self._slot_obs_spec.shape[-1]
         self.action_dim = low.numel()
         self._obs = torch.zeros(num_envs, self.obs_dim)
         self._env_reward = torch.zeros(num_envs, 1)
@@ -160,8 +161,20 @@ class SerialFallbackEnv(EnvBase):
         shape, dev = self.batch_size, self.device
         flag = Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=dev)
         scalar = Unbounded(shape=(*shape, 1), dtype=torch.float32, device=dev)
+        obs_shape = (*shape, self.obs_dim)
+        if isinstance(self._slot_obs_spec, Bounded):  # keep the env's bounds (Pendulum's)
+            space = self._slot_obs_spec.space
+            observation = Bounded(
+                low=space.low.to(torch.float32).expand(obs_shape),
+                high=space.high.to(torch.float32).expand(obs_shape),
+                shape=obs_shape,
+                dtype=torch.float32,
+                device=dev,
+            )
+        else:
+            observation = Unbounded(shape=obs_shape, dtype=torch.float32, device=dev)
         self.observation_spec = Composite(
-            observation=Unbounded(shape=(*shape, self.obs_dim), dtype=torch.float32, device=dev),
+            observation=observation,
             **{ENV_REWARD_KEY: scalar.clone()},
             shape=shape,
         )

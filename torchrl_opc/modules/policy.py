@@ -11,20 +11,32 @@ autoencoder consumes and produces.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torch.distributions import Independent, Normal
+from torchrl.envs.utils import step_mdp
 
 from torchrl_opc._checks import check_positive_int
 
-__all__ = ["PolicyMLP", "PolicyPopulation", "PolicySpec"]
+if TYPE_CHECKING:
+    from torchrl.envs import EnvBase
+
+__all__ = ["PolicyMLP", "PolicyPopulation", "PolicySpec", "pilot_bounds"]
+
+# The pilot rollout that sets the bounds of envs without finite observation bounds.
+PILOT_SLOTS = 32  # a quarter random actions, the rest random policies
+PILOT_SEED = 0
+PILOT_QUANTILES = (0.01, 0.99)
+PILOT_STEPS = 500  # each slot's episode, cut at the env's max_steps if shorter
 
 
 @dataclass(frozen=True)
@@ -92,20 +104,55 @@ class PolicySpec:
             )
 
     @classmethod
-    def for_env(cls, name: str) -> PolicySpec:
-        """The paper's policy for env ``name`` (1,218 / 1,412 / 1,638 parameters).
+    def for_env(cls, env: str | EnvBase) -> PolicySpec:
+        """The paper's policy for an env (App. E), from its name or the env itself.
+
+        * The paper's envs (``"mountain_car"``, ``"reacher"``, ``"hopper"``):
+          the paper's state bounds (1,218 / 1,412 / 1,638 parameters).
+        * Any other env: the observation and action dimensions from its specs.
+          The normaliser's bounds are the observation spec's where they are
+          finite; the others come from a pilot rollout (:func:`pilot_bounds`:
+          random actions, then random policies of the paper's initialisation,
+          robust quantiles of the visited states, rounded outwards), seeded, so
+          every call (every stage, every process) gets the same bounds, which
+          the returned spec then holds (``dataclasses.asdict(spec)`` stores
+          them). A name's spec is computed once per process; for a name the
+          pilot runs on ``make_env(name, num_envs=32, seed=0)``.
 
         Args:
-            name: ``"mountain_car"``, ``"reacher"`` or ``"hopper"``.
-        """
-        from torchrl_opc.envs import check_env_name
+            env: an env name accepted by :func:`torchrl_opc.envs.make_env`, or a
+                TorchRL env (batched or not) with a flat float ``"observation"``
+                and actions bounded in ``[-1, 1]`` (an env given by instance is
+                reset and stepped by the pilot).
 
-        module = importlib.import_module(f"torchrl_opc.envs.{check_env_name(name)}")
-        return cls(
-            obs_low=tuple(module.OBSERVATION_LOW),
-            obs_high=tuple(module.OBSERVATION_HIGH),
-            action_dim=module.ACTION_DIM,
-        )
+        Raises:
+            TypeError: for discrete actions, or ``env`` neither a name nor an env.
+            ValueError: for image observations, unbounded actions, action bounds
+                other than ``[-1, 1]`` (the policies' ``tanh`` range: build the
+                env with ``make_env``, which maps its bounds onto it) or an
+                unknown name.
+
+        Examples:
+            >>> from torchrl_opc.modules import PolicySpec
+            >>> PolicySpec.for_env("Pendulum-v1").obs_high  # Pendulum's finite bounds
+            (1.0, 1.0, 8.0)
+        """
+        from torchrl.envs import EnvBase
+
+        from torchrl_opc.envs import ENV_NAMES, check_env_name
+
+        if isinstance(env, str):
+            if check_env_name(env) in ENV_NAMES:
+                module = importlib.import_module(f"torchrl_opc.envs.{env}")
+                return cls(
+                    obs_low=tuple(module.OBSERVATION_LOW),
+                    obs_high=tuple(module.OBSERVATION_HIGH),
+                    action_dim=module.ACTION_DIM,
+                )
+            return _spec_for_name(env)
+        if not isinstance(env, EnvBase):
+            raise TypeError(f"env must be an env name or a torchrl EnvBase, got {type(env)}.")
+        return _spec_from_env(cls, env)
 
     @property
     def obs_dim(self) -> int:
@@ -443,3 +490,126 @@ class PolicyPopulation(TensorDictModuleBase):
             out_keys=self.out_keys,
             policy_id_key=self.policy_id_key,
         )
+
+
+@functools.cache
+def _spec_for_name(name: str) -> PolicySpec:
+    """The spec of a non-paper env name, computed once per process (a seeded pilot)."""
+    from torchrl_opc.envs import make_env
+
+    env = make_env(name, num_envs=PILOT_SLOTS, seed=PILOT_SEED)
+    try:
+        return _spec_from_env(PolicySpec, env)
+    finally:
+        env.close()
+
+
+def _spec_from_env(cls: type[PolicySpec], env: EnvBase) -> PolicySpec:
+    """A spec from an env's specs, the non-finite observation bounds from :func:`pilot_bounds`."""
+    from torchrl.data import Bounded
+
+    from torchrl_opc.envs.serial_fallback import check_continuous_specs
+
+    name = getattr(env, "ENV_NAME", type(env).__name__)
+    low, high = check_continuous_specs(name, env)
+    if not (bool((low == -1).all()) and bool((high == 1).all())):
+        raise ValueError(
+            f"env {name!r} has action bounds [{low.tolist()}, {high.tolist()}]; the policies "
+            "act in [-1, 1] (tanh): build the env with torchrl_opc.envs.make_env (or "
+            "register_env), which maps its bounds onto [-1, 1]."
+        )
+    spec = env.observation_spec["observation"]
+    obs_dim = spec.shape[-1]
+    obs_low = torch.full((obs_dim,), -math.inf, dtype=torch.float64)
+    obs_high = torch.full((obs_dim,), math.inf, dtype=torch.float64)
+    if isinstance(spec, Bounded):
+        obs_low = spec.space.low.reshape(-1, obs_dim)[0].to(torch.float64)
+        obs_high = spec.space.high.reshape(-1, obs_dim)[0].to(torch.float64)
+    finite = torch.isfinite(obs_low) & torch.isfinite(obs_high)
+    if not finite.all():
+        pilot_low, pilot_high = pilot_bounds(env, action_dim=low.numel())
+        obs_low = torch.where(finite, obs_low, pilot_low)
+        obs_high = torch.where(finite, obs_high, pilot_high)
+    return cls(
+        obs_low=tuple(obs_low.tolist()), obs_high=tuple(obs_high.tolist()), action_dim=low.numel()
+    )
+
+
+def pilot_bounds(
+    env: EnvBase, *, action_dim: int, seed: int = PILOT_SEED
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Observation bounds of an env from a pilot rollout of random behaviours.
+
+    A quarter of the env's slots (at least one) act uniformly at random in
+    ``[-1, 1]``; the others follow random policies of the paper's
+    initialisation (:meth:`PolicyPopulation.uniform`) normalised with the
+    bounds of a first pass of random actions. Every slot runs one episode, up
+    to 500 steps (or the env's ``max_steps``). The bounds are the 1% and 99% quantiles of
+    all states visited, per dimension, widened where they (nearly) coincide
+    and rounded outwards to two significant digits of their range, so that
+    tiny numerical differences between machines do not move them.
+
+    Args:
+        env: a TorchRL env (batched or not) with a flat ``"observation"``.
+        action_dim: the action's dimension.
+        seed: seeds the env, the random actions and the random policies.
+
+    Returns:
+        ``(low, high)``, float64 ``[obs_dim]``.
+
+    Examples:
+        >>> from torchrl_opc.envs import make_env
+        >>> from torchrl_opc.modules.policy import pilot_bounds
+        >>> env = make_env("hopper", num_envs=8, seed=0)
+        >>> low, high = pilot_bounds(env, action_dim=3)
+        >>> bool(low[0] < 1.25 < high[0])  # the torso's height starts at 1.25
+        True
+    """
+    generator = torch.Generator().manual_seed(seed)
+    steps = min(PILOT_STEPS, getattr(env, "max_steps", PILOT_STEPS))
+
+    def uniform(td: TensorDictBase) -> torch.Tensor:
+        shape = (*td.batch_size, action_dim)
+        return torch.rand(shape, generator=generator) * 2 - 1
+
+    first = _pilot_states(env, uniform, steps, seed)
+    low, high = _robust_range(first)
+    provisional = PolicySpec(tuple(low.tolist()), tuple(high.tolist()), action_dim)
+    num_slots = max(1, math.prod(env.batch_size))
+    population = PolicyPopulation.uniform(provisional, num_slots, generator=generator)
+    num_random = max(1, num_slots // 4)
+
+    def mixed(td: TensorDictBase) -> torch.Tensor:
+        obs = td["observation"].reshape(num_slots, 1, -1)
+        with torch.no_grad():
+            action = population.mean_action(obs).reshape(num_slots, action_dim)
+        action[:num_random] = torch.rand(num_random, action_dim, generator=generator) * 2 - 1
+        return action.reshape(*td.batch_size, action_dim)
+
+    return _robust_range(torch.cat([first, _pilot_states(env, mixed, steps, seed + 1)]))
+
+
+def _pilot_states(env: EnvBase, act, steps: int, seed: int) -> torch.Tensor:
+    """The states ``[n, obs_dim]`` (float64) of one episode per slot of ``env`` under ``act``."""
+    env.set_seed(seed)
+    td = env.reset()
+    states = []
+    for _ in range(steps):
+        live = ~td["done"].reshape(-1)
+        states.append(td["observation"].reshape(live.numel(), -1)[live].to(torch.float64))
+        td.set(env.action_key, act(td).to(env.action_spec.dtype))
+        td = step_mdp(env.step(td), keep_other=False)
+        if td["done"].all():
+            break
+    return torch.cat(states)
+
+
+def _robust_range(states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Quantile bounds of ``states`` per dimension, widened if degenerate, rounded outwards."""
+    quantiles = torch.tensor(PILOT_QUANTILES, dtype=states.dtype)
+    low, high = torch.quantile(states, quantiles, dim=0)
+    pad = torch.clamp(1e-2 * torch.maximum(low.abs(), high.abs()), min=1e-3)
+    narrow = high - low < pad
+    low, high = torch.where(narrow, low - pad, low), torch.where(narrow, high + pad, high)
+    step = 10.0 ** (torch.floor(torch.log10(high - low)) - 1)
+    return torch.floor(low / step) * step, torch.ceil(high / step) * step
