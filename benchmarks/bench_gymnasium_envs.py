@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from torchrl_opc.collectors import PolicyPopulationCollector
-from torchrl_opc.modules import PolicyMLP, PolicyPopulation, PolicySpec
+from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
 
 def collector_steps_per_s(env_id: str, num_policies: int) -> float:
