@@ -3,13 +3,19 @@ import math
 
 import pytest
 import torch
+from tensordict.nn import TensorDictModuleBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import step_mdp
 
-from torchrl_opc.collectors import PolicyPopulationCollector, trajectory_seed
+from torchrl_opc.collectors import GenerationCollector, PolicyPopulationCollector, trajectory_seed
 from torchrl_opc.data import MASK_KEY, TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import TASKS, make_env
-from torchrl_opc.modules import PolicyPopulation, PolicySpec
+from torchrl_opc.modules import (
+    LatentDecoderActor,
+    PolicyAutoencoder,
+    PolicyPopulation,
+    PolicySpec,
+)
 
 
 def population(env_name, num_policies, seed=0):
@@ -216,3 +222,63 @@ def test_bad_arguments_raise(tmp_path):
         PolicyPopulationCollector("mountain_car", pop.params)
     with pytest.raises(ValueError, match="not a trajectory store"):
         TrajectoryStore.load(tmp_path)
+
+
+class OwnActor(TensorDictModuleBase):
+    """A user's own actor: reads the observation and the slot's policy id, writes the action."""
+
+    in_keys = ["observation", "policy_id"]
+    out_keys = ["action"]
+
+    def __init__(self, population):
+        super().__init__()
+        self.params = population.params  # no PolicyPopulation inside: only the ids select
+        self.spec = population.policy_spec
+
+    def forward(self, td):
+        policies = PolicyPopulation(self.spec, self.params[td["policy_id"]])
+        action = policies.mean_action(td["observation"].unsqueeze(1)).squeeze(1)
+        return td.set("action", action)
+
+
+def test_a_users_own_actor_runs_in_the_population_collector(tmp_path):
+    pop = population("hopper", 7, seed=3)
+    kwargs = dict(trajectories_per_policy=2, policies_per_chunk=3, num_slots=4, seed=2)
+    reference = collect("hopper", pop, tmp_path / "population", **kwargs).steps()
+    own = collect("hopper", OwnActor(pop), tmp_path / "own", num_policies=7, **kwargs)
+    assert (own.steps() == reference).all()  # the same policies, called as a module
+    with pytest.raises(ValueError, match="num_policies is needed"):
+        PolicyPopulationCollector("hopper", OwnActor(pop))
+    with pytest.raises(ValueError, match="num_policies=5, but the policy holds 7"):
+        PolicyPopulationCollector("hopper", pop, num_policies=5)
+
+
+def test_generation_collector_calls_the_actor_stochastic_included():
+    spec = PolicySpec.for_env("reacher")
+    ae = PolicyAutoencoder(spec.num_params, 2)
+    gen = torch.Generator().manual_seed(0)
+    actors = {
+        det: LatentDecoderActor(ae, spec, torch.zeros(3, 2), deterministic=det, generator=gen)
+        for det in (True, False)
+    }
+    batches = {}
+    for det, actor in actors.items():
+        env = make_env("reacher", "speed", num_envs=6, seed=1)
+        batches[det] = next(iter(GenerationCollector(env, actor, max_steps=50, generations=1)))
+    pop = actors[True].population
+    for det, batch in batches.items():
+        mean = pop.mean_action(batch["observation"][:, 0].view(3, 2, -1)).reshape(6, -1)
+        close = torch.allclose(batch["action"][:, 0], mean, atol=1e-5)
+        assert close == det  # the mean, or the sampled actions: the actor is called
+    own = next(
+        iter(
+            GenerationCollector(
+                make_env("reacher", "speed", num_envs=6, seed=1),
+                OwnActor(pop),
+                max_steps=50,
+                generations=1,
+                num_policies=3,
+            )
+        )
+    )
+    assert (own == batches[True]).all()

@@ -71,16 +71,21 @@ def check_ray_options(options: dict[str, Any] | None) -> dict[str, Any]:
 
 
 def _collect_chunk_task(
-    env_name: str, params: torch.Tensor, spec: Any, kwargs: dict[str, Any], num_cpus: float
+    env_name: str, policy: Any, kwargs: dict[str, Any], num_cpus: float
 ) -> dict[str, Any]:
-    """A Ray task: one chunk's steps, as plain tensors (``TensorDict.to_dict``)."""
+    """A Ray task: one chunk's steps, as plain tensors (``TensorDict.to_dict``).
+
+    ``policy`` is the chunk's ``(spec, params)`` for a population (only its
+    rows travel), or the policy module itself.
+    """
     from torchrl_opc.collectors.population import collect_chunk
     from torchrl_opc.modules.policy import PolicyPopulation
 
     threads = max(1, int(num_cpus))
     torch.set_num_threads(threads)
-    population = PolicyPopulation(spec, params)
-    return collect_chunk(env_name, population, num_threads=threads, **kwargs).to_dict()
+    if isinstance(policy, tuple):
+        policy = PolicyPopulation(*policy)
+    return collect_chunk(env_name, policy, num_threads=threads, **kwargs).to_dict()
 
 
 def run_in_order(
@@ -139,7 +144,9 @@ def ray_chunks(
     collector: Any, chunks: range, options: dict[str, Any]
 ) -> Iterator[tuple[int, TensorDictBase]]:
     """Collect ``chunks`` of ``collector`` as Ray tasks; yield ``(chunk, steps)`` in order."""
-    per_chunk = collector.policies_per_chunk
+    from torchrl_opc.modules.policy import PolicyPopulation
+
+    per_chunk, policy = collector.policies_per_chunk, collector.population
     kwargs = {
         "task": collector.task,
         "trajectories_per_policy": collector.trajectories_per_policy,
@@ -147,15 +154,19 @@ def ray_chunks(
         "downsample": collector.downsample,
         "seed": collector.seed,
     }
-    arguments = (
-        (
-            collector.env_name,
-            collector.population.params[c * per_chunk : (c + 1) * per_chunk].detach().cpu(),
-            collector.population.policy_spec,
-            {**kwargs, "first_policy": c * per_chunk},
-        )
-        for c in chunks
-    )
+
+    def task_arguments(chunk: int) -> tuple:
+        first = chunk * per_chunk
+        size = min(per_chunk, collector.num_policies - first)
+        if isinstance(policy, PolicyPopulation):  # the chunk's rows only
+            rows = policy.params[first : first + size].detach().cpu()
+            policy_arg = (policy.policy_spec, rows)
+        else:
+            policy_arg = policy
+        chunk_kwargs = {**kwargs, "first_policy": first, "num_policies": size}
+        return collector.env_name, policy_arg, chunk_kwargs
+
+    arguments = (task_arguments(c) for c in chunks)
     for chunk, steps in zip(
         chunks, run_in_order(_collect_chunk_task, arguments, options), strict=True
     ):

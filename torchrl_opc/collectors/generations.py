@@ -6,6 +6,7 @@ from collections import OrderedDict
 from collections.abc import Iterator
 
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 
@@ -25,9 +26,11 @@ class GenerationCollector(BaseCollector):
     :func:`~torchrl_opc.collectors.rollout_population` stops a generation when
     all its episodes have ended and stops evaluating the solutions whose slots
     have all ended (random Hopper policies fall after a median of 9 steps). The
-    policy is the :class:`~torchrl_opc.modules.LatentDecoderActor` whose codes a
-    trainer hook replaces between batches; its actions are deterministic (the
-    paper deploys the mean action).
+    policy is called as a TorchRL module on the acting slots' ``"observation"``
+    and ``"policy_id"``: PGPE's is the
+    :class:`~torchrl_opc.modules.LatentDecoderActor` whose codes a trainer hook
+    replaces between batches (deterministic by default: the paper deploys the
+    mean action; a stochastic one samples), and any actor with these keys works.
 
     Batches are ``[slots, max_steps]`` TensorDicts with ``("next", "reward")``
     and TorchRL's ``("collector", "mask")`` (valid steps, zero-padded after
@@ -37,11 +40,15 @@ class GenerationCollector(BaseCollector):
     Args:
         env: a batched env whose ended slots stay frozen until reset (every env
             of :func:`~torchrl_opc.envs.make_env`).
-        policy: the actor.
+        policy: the actor: a :class:`~torchrl_opc.modules.LatentDecoderActor`,
+            a :class:`~torchrl_opc.modules.PolicyPopulation`, or any
+            TensorDictModule reading ``"observation"`` and ``"policy_id"``.
 
     Keyword Args:
         max_steps: the env's episode limit.
         generations: batches to yield.
+        num_policies: the policies a generation evaluates (the env's slots are
+            split evenly among them); read from the actor's population if ``None``.
 
     Examples:
         >>> import torch
@@ -59,15 +66,27 @@ class GenerationCollector(BaseCollector):
     """
 
     def __init__(
-        self, env: EnvBase, policy: LatentDecoderActor, *, max_steps: int, generations: int
+        self,
+        env: EnvBase,
+        policy: TensorDictModuleBase,
+        *,
+        max_steps: int,
+        generations: int,
+        num_policies: int | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(env, EnvBase):
             raise TypeError(f"env must be a torchrl EnvBase, got {type(env).__name__}.")
-        if not isinstance(policy, LatentDecoderActor):
-            raise TypeError(f"policy must be a LatentDecoderActor, got {type(policy).__name__}.")
+        if not isinstance(policy, TensorDictModuleBase):
+            raise TypeError(
+                f"policy must be a TensorDictModule (e.g. a LatentDecoderActor), got "
+                f"{type(policy).__name__}."
+            )
+        if num_policies is not None:
+            check_positive_int("num_policies", num_policies)
         self.env = env
         self.policy = policy
+        self.num_policies = num_policies
         self.max_steps = check_positive_int("max_steps", max_steps)
         self.generations = check_positive_int("generations", generations)
         self.generation = 0
@@ -76,10 +95,14 @@ class GenerationCollector(BaseCollector):
     def iterator(self) -> Iterator[TensorDictBase]:
         """Yield the remaining generations."""
         while self.generation < self.generations:
-            if self.policy.population is None:
+            if isinstance(self.policy, LatentDecoderActor) and self.policy.population is None:
                 raise RuntimeError("the policy has no codes: call policy.set_latent first.")
             data = rollout_population(
-                self.env, self.policy.population, self.max_steps, keep_reward=True
+                self.env,
+                self.policy,
+                self.max_steps,
+                num_policies=self.num_policies,
+                keep_reward=True,
             )
             self.generation += 1
             yield data

@@ -38,30 +38,72 @@ DEFAULT_SLOTS = 8192
 BACKENDS = ("local", "ray")
 
 
-def _population_digest(population: PolicyPopulation) -> str:
-    """SHA-1 of the population's parameters: a resumed run must roll the same policies."""
-    params = population.params.detach().to("cpu", torch.float32).contiguous()
-    return hashlib.sha1(params.numpy().tobytes()).hexdigest()
+def _population_digest(policy: TensorDictModuleBase) -> str:
+    """SHA-1 of the policies: a resumed run must roll the same ones.
+
+    A :class:`PolicyPopulation`'s float32 parameters; another module's class
+    and ``state_dict`` (names and bytes).
+    """
+    if isinstance(policy, PolicyPopulation):
+        params = policy.params.detach().to("cpu", torch.float32).contiguous()
+        return hashlib.sha1(params.numpy().tobytes()).hexdigest()
+    digest = hashlib.sha1(type(policy).__qualname__.encode())
+    for name, value in sorted(policy.state_dict().items()):
+        digest.update(name.encode())
+        if isinstance(value, torch.Tensor):
+            digest.update(value.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _count_policies(policy: object, num_policies: int | None) -> int:
+    """How many policies ``policy`` holds: its length, its population's, or ``num_policies``."""
+    if not isinstance(policy, TensorDictModuleBase):
+        raise TypeError(
+            "policy must be a PolicyPopulation or a TensorDictModule reading "
+            f'"observation" and "policy_id", got {type(policy).__name__}.'
+        )
+    held = policy if isinstance(policy, PolicyPopulation) else getattr(policy, "population", None)
+    if num_policies is not None:
+        check_positive_int("num_policies", num_policies)
+        if isinstance(held, PolicyPopulation) and len(held) != num_policies:
+            raise ValueError(
+                f"num_policies={num_policies}, but the policy holds {len(held)} policies."
+            )
+        return num_policies
+    if not isinstance(held, PolicyPopulation):
+        raise ValueError(
+            f"num_policies is needed for a {type(policy).__name__} (it holds no "
+            "PolicyPopulation to count): how many policies its policy_id selects among."
+        )
+    return len(held)
 
 
 def rollout_population(
     env: EnvBase,
-    population: PolicyPopulation,
+    population: TensorDictModuleBase,
     max_steps: int,
     *,
+    num_policies: int | None = None,
     downsample: int = 1,
     keep_reward: bool = False,
 ) -> TensorDictBase:
     """Roll every slot of ``env`` once from a reset until all episodes have ended.
 
     Slots are policy-major: slot ``j`` is acted on by policy
-    ``j // (env.batch_size[0] // len(population))``. A policy whose slots have all
-    ended is no longer evaluated (Hopper episodes end at very different times).
+    ``j // (env.batch_size[0] // num_policies)``. The policy is called as a
+    TorchRL module, ``population(td)``, on the acting slots' ``"observation"``
+    and ``"policy_id"``; a policy whose slots have all ended is no longer
+    evaluated (Hopper episodes end at very different times).
 
     Args:
         env: a batched env whose done slots stay frozen until reset.
-        population: the policies, ``len(population)`` dividing the env batch.
+        population: the policies: a :class:`PolicyPopulation`, a module holding
+            one as ``.population`` (a :class:`~torchrl_opc.modules.LatentDecoderActor`),
+            or any TensorDictModule reading ``"observation"`` and ``"policy_id"``
+            and writing ``"action"`` (give ``num_policies`` then).
         max_steps: the env's episode limit (the padded length ``T``).
+        num_policies: the number of policies (dividing the env batch); read
+            from the population if ``None``.
         downsample: keep every ``downsample``-th step (``t = 0, k, 2k, ...``).
         keep_reward: keep ``("next", "reward")`` (drop it for reward-free envs).
 
@@ -70,7 +112,7 @@ def rollout_population(
         ``("collector", "mask")`` of valid steps (zero-padded after the episode's end).
     """
     num_slots = env.batch_size[0]
-    num_policies = len(population)
+    num_policies = _count_policies(population, num_policies)
     if num_slots % num_policies:
         raise ValueError(
             f"the env's {num_slots} slots cannot be split evenly among {num_policies} policies."
@@ -79,15 +121,18 @@ def rollout_population(
     action_spec = env.full_action_spec[env.action_key]
     td = env.reset()
     active = torch.arange(num_policies)
-    acting = population
     slots = torch.arange(num_slots)  # the slots of the acting policies
     dropped = DONE_KEYS if keep_reward else (*DONE_KEYS, ("next", "reward"))
     steps, alive = [], torch.ones(num_slots, dtype=torch.bool)
     for t in range(max_steps):
         action = action_spec.zero()
+        acting = TensorDict(
+            observation=td["observation"][slots],
+            policy_id=slots // per_policy,
+            batch_size=[len(slots)],
+        )
         with torch.no_grad():
-            obs = td["observation"][slots].view(len(active), per_policy, -1)
-            action[slots] = acting.mean_action(obs).reshape(len(slots), -1).to(action.dtype)
+            action[slots] = population(acting)["action"].to(action.dtype)
         td.set(env.action_key, action)
         td = env.step(td)
         if t % downsample == 0:
@@ -98,7 +143,6 @@ def rollout_population(
         still = alive.view(num_policies, per_policy).any(-1)
         if still.sum() * 2 <= len(active):  # re-gather the acting policies when half have ended
             active = still.nonzero().squeeze(-1)
-            acting = population[active]
             slots = (active[:, None] * per_policy + torch.arange(per_policy)).reshape(-1)
         td = step_mdp(td, keep_other=False)
     data = torch.stack(steps, dim=1)
@@ -212,17 +256,18 @@ def _in_trajectory_order(steps: TensorDictBase) -> TensorDictBase:
 
 def collect_chunk(
     env_name: str,
-    population: PolicyPopulation,
+    population: TensorDictModuleBase,
     *,
     task: str | None = None,
     first_policy: int = 0,
+    num_policies: int | None = None,
     trajectories_per_policy: int = 1,
     num_slots: int = 8192,
     downsample: int = 1,
     seed: int = 0,
     num_threads: int | None = None,
 ) -> TensorDictBase:
-    """Every trajectory of the policies ``first_policy, first_policy + 1, ...``, flat.
+    """Every trajectory of the policies ``first_policy, ..., first_policy + num_policies - 1``.
 
     What one chunk of :class:`PolicyPopulationCollector` holds, collected on
     its own by continuous batching in a fresh env (what a Ray task of the
@@ -231,11 +276,15 @@ def collect_chunk(
 
     Args:
         env_name: ``"mountain_car"``, ``"reacher"`` or ``"hopper"``.
-        population: the chunk's policies (policy ``first_policy + i`` is row ``i``).
+        population: a :class:`PolicyPopulation` of the chunk's policies only
+            (policy ``first_policy + i`` is row ``i``), or another policy
+            module, which is given the population-wide ``"policy_id"``.
 
     Keyword Args:
         task: a task name (rewards are then recorded) or ``None``.
-        first_policy: the index of ``population``'s first policy in the whole population.
+        first_policy: the population index of the chunk's first policy.
+        num_policies: the chunk's policies (default: ``len(population)`` of a
+            ``PolicyPopulation``; needed for another module).
         trajectories_per_policy: episodes per policy.
         num_slots: env slots at most.
         downsample: temporal stride of the recorded steps.
@@ -245,8 +294,13 @@ def collect_chunk(
     Returns:
         The valid steps, trajectory after trajectory, with ``("collector", "traj_ids")``.
     """
+    chunk = isinstance(population, PolicyPopulation)
+    if num_policies is None:
+        if not chunk:
+            raise ValueError(f"num_policies is needed for a {type(population).__name__}.")
+        num_policies = len(population)
     n = trajectories_per_policy
-    todo = torch.arange(first_policy * n, (first_policy + len(population)) * n)
+    todo = torch.arange(first_policy * n, (first_policy + num_policies) * n)
     env = make_env(env_name, task, num_envs=min(num_slots, len(todo)), num_threads=num_threads)
     rollout = _ContinuousRollout(
         env,
@@ -256,10 +310,10 @@ def collect_chunk(
         seed=seed,
         downsample=downsample,
         keep_reward=task is not None,
-        first_policy=first_policy,
+        first_policy=first_policy if chunk else 0,
     )
     steps = []
-    while rollout.busy_below(len(todo) + first_policy * n):
+    while rollout.busy_below(int(todo[-1]) + 1):
         steps.append(rollout.step())
     return _in_trajectory_order(torch.cat(steps))
 
@@ -293,9 +347,15 @@ class PolicyPopulationCollector(BaseCollector):
 
     Args:
         env_name: ``"mountain_car"``, ``"reacher"`` or ``"hopper"``.
-        population: the policies to roll out.
+        population: the policies to roll out: a :class:`PolicyPopulation`, or
+            any TensorDictModule that reads ``"observation"`` and the int64
+            ``"policy_id"`` of each slot and writes ``"action"`` (a stochastic
+            actor, a user's own); give ``num_policies`` for one that holds no
+            ``PolicyPopulation``.
 
     Keyword Args:
+        num_policies: how many policies ``population`` selects among (read from
+            a ``PolicyPopulation``, or a module's ``.population``, if ``None``).
         task: a task name (rewards are then stored too) or ``None`` (reward-free).
         trajectories_per_policy: episodes per policy.
         policies_per_chunk: policies per committed chunk; defaults to chunks of
@@ -344,8 +404,9 @@ class PolicyPopulationCollector(BaseCollector):
     def __init__(
         self,
         env_name: str,
-        population: PolicyPopulation,
+        population: TensorDictModuleBase,
         *,
+        num_policies: int | None = None,
         task: str | None = None,
         trajectories_per_policy: int = 1,
         policies_per_chunk: int | None = None,
@@ -368,10 +429,7 @@ class PolicyPopulationCollector(BaseCollector):
             )
         self.backend = backend
         self.backend_options = check_ray_options(backend_options) if backend == "ray" else {}
-        if not isinstance(population, PolicyPopulation):
-            raise TypeError(
-                f"population must be a PolicyPopulation, got {type(population).__name__}."
-            )
+        self.num_policies = _count_policies(population, num_policies)
         check_positive_int("trajectories_per_policy", trajectories_per_policy)
         check_positive_int("downsample", downsample)
         if policies_per_chunk is not None:
@@ -384,8 +442,10 @@ class PolicyPopulationCollector(BaseCollector):
         self.task = task
         self.population = population
         self.trajectories_per_policy = trajectories_per_policy
-        self.policies_per_chunk = min(policies_per_chunk, len(population))
-        self.num_slots = min(num_slots or DEFAULT_SLOTS, len(population) * trajectories_per_policy)
+        self.policies_per_chunk = min(policies_per_chunk, self.num_policies)
+        self.num_slots = min(
+            num_slots or DEFAULT_SLOTS, self.num_policies * trajectories_per_policy
+        )
         self.downsample = downsample
         self.seed = check_seed("seed", seed)
         self.progress = progress
@@ -404,14 +464,18 @@ class PolicyPopulationCollector(BaseCollector):
     @property
     def num_chunks(self) -> int:
         """Number of chunks the population is split into."""
-        return math.ceil(len(self.population) / self.policies_per_chunk)
+        return math.ceil(self.num_policies / self.policies_per_chunk)
 
     def _expected_meta(self) -> dict[str, Any]:
         return {
             "env_name": self.env_name,
             "task": self.task,
-            "num_policies": len(self.population),
-            "num_params": self.population.policy_spec.num_params,
+            "num_policies": self.num_policies,
+            "num_params": (
+                self.population.policy_spec.num_params
+                if isinstance(self.population, PolicyPopulation)
+                else sum(p.numel() for p in self.population.parameters())
+            ),
             "population_sha1": _population_digest(self.population),
             "trajectories_per_policy": self.trajectories_per_policy,
             "policies_per_chunk": self.policies_per_chunk,
@@ -473,8 +537,8 @@ class PolicyPopulationCollector(BaseCollector):
     def _collect_missing(self, store: TrajectoryStore) -> Iterator[TensorDictBase]:
         first = store.num_complete_chunks
         with tqdm(
-            total=len(self.population),
-            initial=min(first * self.policies_per_chunk, len(self.population)),
+            total=self.num_policies,
+            initial=min(first * self.policies_per_chunk, self.num_policies),
             desc=f"collecting {self.env_name}",
             unit="policy",
             disable=not self.progress,
@@ -493,7 +557,7 @@ class PolicyPopulationCollector(BaseCollector):
         """Chunks ``first, ...`` by continuous batching in one env kept full across chunks."""
         n = self.trajectories_per_policy
         start = first * self.policies_per_chunk * n
-        todo = torch.arange(start, len(self.population) * n)
+        todo = torch.arange(start, self.num_policies * n)
         env = make_env(self.env_name, self.task, num_envs=min(self.num_slots, len(todo)))
         rollout = _ContinuousRollout(
             env,
@@ -506,7 +570,7 @@ class PolicyPopulationCollector(BaseCollector):
         )
         pending: list[TensorDictBase] = []
         for chunk in range(first, self.num_chunks):
-            stop = min((chunk + 1) * self.policies_per_chunk, len(self.population)) * n
+            stop = min((chunk + 1) * self.policies_per_chunk, self.num_policies) * n
             while rollout.busy_below(stop):
                 pending.append(rollout.step())
             steps = torch.cat(pending)
@@ -520,7 +584,7 @@ class PolicyPopulationCollector(BaseCollector):
 
     def _chunk_size(self, chunk: int) -> int:
         first = chunk * self.policies_per_chunk
-        return min(self.policies_per_chunk, len(self.population) - first)
+        return min(self.policies_per_chunk, self.num_policies - first)
 
     def collect(self) -> TrajectoryStore:
         """Run the collection to the end (resuming if interrupted) and return the store.

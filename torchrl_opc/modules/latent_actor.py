@@ -23,26 +23,27 @@ class LatentDecoderActor(TensorDictModuleBase):
     TorchRL policy (deterministic mean actions by default, as the paper rolls
     out). The codes come from one of two places:
 
-    * :meth:`set_latent` with ``[B, k]`` codes, decoded once and kept until
-      the next call: in a batched env of ``N = B * r`` slots, slot ``j`` is
+    * :meth:`set_latent` with ``[B, latent_dim]`` codes, decoded once and kept until
+      the next call: in a batched env of ``num_slots = B * r`` slots, slot ``j`` is
       acted on by code ``j // r`` (policy-major, as ``PolicyPopulation``). With
       one code it is an ordinary policy for ``env.rollout`` or TorchRL's
       ``Collector``; PGPE writes each new generation here.
-    * an entry ``latent_key`` of the input tensordict, ``[*batch, k]``: every
+    * an entry ``latent_key`` of the input tensordict, ``[*batch, latent_dim]``: every
       slot decodes its own code at every call.
 
     Args:
         decoder: a :class:`~torchrl_opc.modules.PolicyAutoencoder` (its
             :meth:`~torchrl_opc.modules.PolicyAutoencoder.decode` is used) or any
-            ``nn.Module`` mapping ``[B, k]`` codes to ``[B, num_params]``.
+            ``nn.Module`` mapping ``[B, latent_dim]`` codes to ``[B, num_params]``.
         policy_spec: the architecture of the decoded policies.
-        latent: initial codes ``[B, k]`` or ``[k]``, or ``None``.
+        latent: initial codes ``[B, latent_dim]`` or ``[latent_dim]``, or ``None``.
 
     Keyword Args:
         latent_key: key of per-slot codes in the input.
         in_keys: the observation key.
         out_keys: the action key.
         deterministic: mean actions (default) or sampled ones.
+        generator: random generator of the sampled actions.
 
     Examples:
         >>> import torch
@@ -68,6 +69,7 @@ class LatentDecoderActor(TensorDictModuleBase):
         in_keys: Sequence[str | tuple[str, ...]] = ("observation",),
         out_keys: Sequence[str | tuple[str, ...]] = ("action",),
         deterministic: bool = True,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(decoder, nn.Module):
@@ -80,16 +82,17 @@ class LatentDecoderActor(TensorDictModuleBase):
         self.in_keys = list(in_keys)
         self.out_keys = list(out_keys)
         self.deterministic = deterministic
+        self.generator = generator
         self.latent: torch.Tensor | None = None
         self.population: PolicyPopulation | None = None
         if latent is not None:
             self.set_latent(latent)
 
     def decode(self, latent: torch.Tensor) -> torch.Tensor:
-        """Flat parameters ``[B, num_params]`` of the codes ``[B, k]`` (no gradient)."""
+        """Flat parameters ``[B, num_params]`` of the codes ``[B, latent_dim]`` (no gradient)."""
         if not isinstance(latent, torch.Tensor) or latent.ndim != 2:
             raise ValueError(
-                f"latent must be a [B, k] tensor, got {type(latent).__name__} "
+                f"latent must be a [B, latent_dim] tensor, got {type(latent).__name__} "
                 f"{list(getattr(latent, 'shape', []))}."
             )
         decoder = self.decoder
@@ -98,13 +101,13 @@ class LatentDecoderActor(TensorDictModuleBase):
             params = decode(latent.float())
         if params.shape != (latent.shape[0], self.policy_spec.num_params):
             raise ValueError(
-                f"the decoder must map [B, k] codes to [B, {self.policy_spec.num_params}] "
+                f"the decoder must map [B, latent_dim] codes to [B, {self.policy_spec.num_params}] "
                 f"parameters, got {list(params.shape)}."
             )
         return params
 
     def set_latent(self, latent: torch.Tensor) -> None:
-        """Decode ``[B, k]`` (or one ``[k]``) codes; the actor acts with them from now on."""
+        """Decode ``[B, latent_dim]`` (or one ``[latent_dim]``) codes; the actor acts with them."""
         if isinstance(latent, torch.Tensor) and latent.ndim == 1:
             latent = latent.unsqueeze(0)
         self.population = self._population(self.decode(latent))
@@ -115,6 +118,7 @@ class LatentDecoderActor(TensorDictModuleBase):
             self.policy_spec,
             params,
             deterministic=self.deterministic,
+            generator=self.generator,
             in_keys=self.in_keys,
             out_keys=self.out_keys,
         )
