@@ -398,9 +398,6 @@ class PolicyPopulationCollector(BaseCollector):
         True
     """
 
-    trajs_per_batch = None
-    replay_write_mode = None
-
     def __init__(
         self,
         env_name: str,
