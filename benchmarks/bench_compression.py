@@ -1,13 +1,13 @@
-"""Compression speed: one Alg. 1 iteration, neighbour search reused against redone per step.
+"""Compression speed: one Alg. 1 iteration, neighbor search reused against redone per step.
 
 For reacher-, mountain_car- and hopper-size mini-batches (P = 5 policies, 20
 full-length trajectories each, k = 30, the default fixed-kernel likelihood,
 mountain_car particles every 10th state, the curated OPC policies of
 ``runs/curation`` when that folder exists, random policies otherwise), it times
 one iteration of :class:`~torchrl_opc.trainers.CompressionTrainer`
-(``prepare``: the neighbour search and the original policies' likelihoods once,
+(``prepare``: the neighbor search and the original policies' likelihoods once,
 then ``I`` weighted gradient steps) against the plain way (every step
-searching the neighbours and scoring the originals again), averaged over
+searching the neighbors and scoring the originals again), averaged over
 ``--batches`` different mini-batches, and extrapolates the paper-scale training
 (2,500 policies, coverage 0.99: 2,301 iterations).
 

@@ -1,10 +1,10 @@
 """PGPE's own overhead per generation against a whole hopper generation.
 
 A generation of :class:`~torchrl_opc.trainers.PGPETrainer` on hopper (popsize 8,
-k = 8, one episode per solution through the ``GenerationCollector``) is
+latent_dim = 8, one episode per solution through the ``GenerationCollector``) is
 timed end to end; PGPE's own work per generation (``ask``, the decode of the
 codes into policies by ``LatentDecoderActor.set_latent``, the surrogate loss,
-its backward and both optimiser steps) is timed on its own over many
+its backward and both optimizer steps) is timed on its own over many
 generations. The target: under 5 % of the generation's wall time.
 
     python benchmarks/bench_pgpe.py
@@ -61,7 +61,7 @@ def main() -> None:
     own = overhead_per_generation(spec, args.latent_dim, args.popsize, args.reps)
     whole = generation_time(spec, args.latent_dim, args.popsize, args.generations)
     print(
-        f"hopper, k = {args.latent_dim}, popsize {args.popsize}: PGPE's own work "
+        f"hopper, latent_dim = {args.latent_dim}, popsize {args.popsize}: PGPE's own work "
         f"{own * 1e3:.2f} ms per generation, a whole generation {whole:.2f} s: "
         f"{100 * own / whole:.2f} % (target < 5 %)"
     )

@@ -1,4 +1,4 @@
-"""Collect a random policy population and summarise it on every task of its env.
+"""Collect a random policy population and summarize it on every task of its env.
 
 The first stage of the paper's pipeline (Sec. 4, App. E): draw policies with
 weights ~ U(-2.5, 2.5), roll each one out with deterministic actions in a
@@ -63,10 +63,10 @@ def main() -> None:
             done = "nothing left to collect: read from the store"
         kept = storage_dir if args.storage_dir else "a temporary directory (removed at the end)"
         print(f"stored {len(store)} trajectories in {kept}; {done}")
-        summarise(store, args.env)
+        summarize(store, args.env)
 
 
-def summarise(store, env_name: str) -> None:
+def summarize(store, env_name: str) -> None:
     """Episode lengths and per-task returns of the stored trajectories."""
     lengths = store.trajectory_lengths().float()
     print(

@@ -3,8 +3,8 @@
 The compression stage of the paper (Sec. 4 item 2, App. D, Alg. 1) in a few
 lines: a TorchRL replay buffer of policies (their parameters and their stored
 trajectories, ``torchrl_opc.trainers.policy_dataset``), a ``PolicyAutoencoder``,
-the occupancy loss and a ``torch.optim`` optimiser. Each sampled mini-batch
-reuses one neighbour search (``loss_fn.prepare``) for the ``I`` inner steps,
+the occupancy loss and a ``torch.optim`` optimizer. Each sampled mini-batch
+reuses one neighbor search (``loss_fn.prepare``) for the ``I`` inner steps,
 while the importance weights are recomputed at every step.
 
 The loss value is not the verdict: the reconstructions are rolled out from the
@@ -73,7 +73,7 @@ def main() -> None:
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=5)
     buffer.extend(data)
 
-    # 3. the autoencoder (standardised with the policies' statistics) and the loss (k = 30)
+    # 3. the autoencoder (standardized with the policies' statistics) and the loss (k = 30)
     autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
     loss_fn = OccupancyKLLoss(
         autoencoder,
@@ -89,7 +89,7 @@ def main() -> None:
     before = yardstick(autoencoder)["kl_forward"].item()
 
     for iteration in range(args.iterations):
-        batch = loss_fn.prepare(buffer.sample())  # neighbours and original likelihoods, once
+        batch = loss_fn.prepare(buffer.sample())  # neighbors and original likelihoods, once
         for _ in range(args.inner_steps):  # weights re-evaluated at every inner step
             out = loss_fn(batch)
             optimizer.zero_grad()

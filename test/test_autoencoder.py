@@ -14,12 +14,12 @@ def linears(seq: nn.Sequential) -> list[tuple[int, int]]:
     return [(m.in_features, m.out_features) for m in seq if isinstance(m, nn.Linear)]
 
 
-@pytest.mark.parametrize("p,k", [(17, 1), (1000, 8), (3, 5)])
-def test_architecture(p, k):
-    ae = PolicyAutoencoder(p, k)
+@pytest.mark.parametrize("num_params,latent_dim", [(17, 1), (1000, 8), (3, 5)])
+def test_architecture(num_params, latent_dim):
+    ae = PolicyAutoencoder(num_params, latent_dim)
     assert HIDDEN_SIZES == (25, 10)
-    assert linears(ae.encoder) == [(p, 25), (25, 10), (10, k)]
-    assert linears(ae.decoder) == [(k, 10), (10, 25), (25, p)]
+    assert linears(ae.encoder) == [(num_params, 25), (25, 10), (10, latent_dim)]
+    assert linears(ae.decoder) == [(latent_dim, 10), (10, 25), (25, num_params)]
     for seq in (ae.encoder, ae.decoder):
         kinds = [type(m) for m in seq]
         assert kinds == [nn.Linear, nn.ELU, nn.Linear, nn.ELU, nn.Linear]  # outputs not activated
@@ -43,7 +43,7 @@ def test_from_dataset_statistics_and_round_trip():
     torch.testing.assert_close(z.mean(0), torch.zeros(17), atol=1e-5, rtol=0)
     torch.testing.assert_close(z.std(0, correction=0), torch.ones(17), atol=1e-5, rtol=0)
     torch.testing.assert_close(ae.unstandardize(z), data)
-    # the decoder output is unstandardised: decode = unstandardize(decoder(.))
+    # the decoder output is unstandardized: decode = unstandardize(decoder(.))
     latent = torch.randn(5, 2)
     torch.testing.assert_close(ae.decode(latent), ae.decoder(latent) * ae.param_std + ae.param_mean)
     torch.testing.assert_close(ae(data), ae.decode(ae.encoder(z)))

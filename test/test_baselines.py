@@ -79,7 +79,7 @@ def test_same_seed_same_numbers_and_the_global_rng_untouched(algorithm, tmp_path
     )  # the weights come from the seed
 
 
-def test_observation_norm_is_the_policy_normaliser() -> None:
+def test_observation_norm_is_the_policy_normalizer() -> None:
     from tensordict import TensorDict
 
     from torchrl_opc.baselines import observation_norm
@@ -87,8 +87,8 @@ def test_observation_norm_is_the_policy_normaliser() -> None:
 
     spec = PolicySpec.for_env("hopper")
     obs = torch.randn(5, spec.obs_dim) * 3
-    normalised = observation_norm(spec)(TensorDict(observation=obs, batch_size=[5]))
-    assert torch.allclose(normalised["observation"], spec.normalize(obs))
+    normalized = observation_norm(spec)(TensorDict(observation=obs, batch_size=[5]))
+    assert torch.allclose(normalized["observation"], spec.normalize(obs))
 
 
 def test_actor_has_the_compressed_policy_shape() -> None:

@@ -227,7 +227,7 @@ def test_same_seed_same_weights_with_two_threads(reacher_data) -> None:
     torch.set_num_threads(2)
     try:
         runs = []
-        for _ in range(2):  # 3,000 states x 30 neighbours: large enough for parallel kernels
+        for _ in range(2):  # 3,000 states x 30 neighbors: large enough for parallel kernels
             torch.manual_seed(0)
             ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
             loss = OccupancyKLLoss(ae, spec, k=30)
@@ -292,7 +292,7 @@ def test_policy_dataset_warns_on_a_downsampled_store(tmp_path) -> None:
 
 
 def test_runs_on_torchrl_trainer_with_one_search_per_mini_batch(reacher_data, monkeypatch):
-    """TorchRL's loop: I optimisation steps per mini-batch, the search at batch_process."""
+    """TorchRL's loop: I optimization steps per mini-batch, the search at batch_process."""
     from torchrl.trainers import Trainer
 
     from torchrl_opc.objectives import occupancy_kl

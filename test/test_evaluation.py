@@ -47,7 +47,7 @@ def test_rollouts_in_groups(monkeypatch) -> None:
     assert not torch.equal(first["observation"][0, :, 0], first["observation"][2, :, 0])
 
 
-def test_yardstick_identity_vs_other_behaviour() -> None:
+def test_yardstick_identity_vs_other_behavior() -> None:
     params = _params("reacher", 20)
     exact = compression_yardstick("reacher", params, params, trajectories_per_policy=3)
     for task in TASKS["reacher"]:

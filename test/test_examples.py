@@ -23,7 +23,7 @@ def _run(script: str, *args: str, tmp: Path) -> str:
     return out.stdout
 
 
-def test_collect_population_summarises_every_task_and_leaves_nothing(tmp_path):
+def test_collect_population_summarizes_every_task_and_leaves_nothing(tmp_path):
     temp = tmp_path / "tmp"
     temp.mkdir()
     stdout = _run(

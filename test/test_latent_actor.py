@@ -84,7 +84,7 @@ def test_bad_input(autoencoder) -> None:
     actor = LatentDecoderActor(autoencoder, SPEC)
     with pytest.raises(RuntimeError, match="no latent codes"):
         actor(TensorDict(observation=torch.zeros(1, 2), batch_size=[1]))
-    with pytest.raises(ValueError, match=r"latent must be a \[B, k\] tensor"):
+    with pytest.raises(ValueError, match=r"latent must be a \[B, latent_dim\] tensor"):
         actor.set_latent(torch.zeros(2, 2, 3))
     with pytest.raises(ValueError, match="the decoder must map"):
         LatentDecoderActor(nn.Linear(3, 10), SPEC, torch.zeros(3))

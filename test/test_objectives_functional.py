@@ -27,7 +27,7 @@ def brute_knn(x: np.ndarray, k: int) -> np.ndarray:
 
 
 def reference_kl(x: np.ndarray, log_w: np.ndarray, k: int) -> float:
-    """Eq. 1 literally: exponentiate, normalise, loop."""
+    """Eq. 1 literally: exponentiate, normalize, loop."""
     n = len(x)
     wbar = [math.exp(v) for v in log_w]
     w = [v / sum(wbar) for v in wbar]
@@ -163,7 +163,7 @@ def test_kl_gradient_through_trajectory_weights():
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_kl_finite_for_hopper_scale_log_likelihoods(dtype):
-    # 4 behaviour / 4 target policies, 6 trajectories of up to 1,000 steps:
+    # 4 behavior / 4 target policies, 6 trajectories of up to 1,000 steps:
     # per-trajectory log-likelihoods in the thousands, differing by hundreds.
     lengths = torch.tensor([1000, 400, 1000, 20, 700, 1000])
     behavior = -3000.0 + 300 * torch.randn(4, 6, generator=gen(10), dtype=dtype)
@@ -179,12 +179,12 @@ def test_kl_finite_for_hopper_scale_log_likelihoods(dtype):
     assert torch.isfinite(ess) and 1.0 - 1e-5 <= ess.item() <= 6.0 + 1e-5
 
 
-def test_kl_zero_when_neighbourhoods_cover_everything():
-    # k = N: every neighbourhood holds all the mass, whatever the weights
+def test_kl_zero_when_neighborhoods_cover_everything():
+    # k = N: every neighborhood holds all the mass, whatever the weights
     x = torch.randn(30, 2, generator=gen(13), dtype=torch.float64)
     log_w = torch.full((30,), -1e4, dtype=torch.float64)
     log_w[0] = 0.0
-    nbrs = knn_indices(x, 30)  # every neighbourhood is everything
+    nbrs = knn_indices(x, 30)  # every neighborhood is everything
     assert knn_kl_divergence(None, log_w, neighbors=nbrs).item() == pytest.approx(0.0, abs=1e-12)
 
 

@@ -191,7 +191,7 @@ def test_action_kl_matches_direct_computation() -> None:
 
 @pytest.mark.parametrize("action_std", ["fixed", "original"])
 def test_prepared_batch_same_loss_and_gradient(action_std, monkeypatch) -> None:
-    """``prepare`` keeps the neighbours on the loss: bit-equal outputs, the batch untouched."""
+    """``prepare`` keeps the neighbors on the loss: bit-equal outputs, the batch untouched."""
     td = make_batch()
     torch.manual_seed(0)
     ae = PolicyAutoencoder(SPEC.num_params, 2)
@@ -200,7 +200,7 @@ def test_prepared_batch_same_loss_and_gradient(action_std, monkeypatch) -> None:
     grads = torch.autograd.grad(computed["loss_occupancy_kl"], list(ae.parameters()))
     nbrs = loss_fn.neighbors(td)
     assert nbrs.shape == (int(td[MASK_KEY].sum()), 5)
-    normalized = SPEC.normalize(td["observation"][td[MASK_KEY]])  # the policies' normaliser
+    normalized = SPEC.normalize(td["observation"][td[MASK_KEY]])  # the policies' normalizer
     torch.testing.assert_close(nbrs, knn_indices(normalized, 5))
     keys = set(td.keys())
     assert loss_fn.prepare(td) is td and set(td.keys()) == keys  # nothing rides in the batch
@@ -365,14 +365,14 @@ def _reconstructions(params: torch.Tensor, spec: PolicySpec) -> dict[tuple[str, 
     zero = params.clone()
     zero[:, mean_head] = 0
     outside = torch.empty(spec.num_params).uniform_(-2.5, 2.5, generator=torch.Generator())
-    behaviours = {
+    behaviors = {
         "exact": params,
         "zero": zero,
         "other": outside.expand_as(params),
         "collapsed": params[:1].expand_as(params),
     }
     out = {}
-    for name, theta in behaviours.items():
+    for name, theta in behaviors.items():
         for std_name, bias in (("own", None), ("max", 50.0), ("min", -50.0)):
             recon = theta.clone()
             if bias is not None:  # log-std head: weights 0, bias saturating the squashing
@@ -382,7 +382,7 @@ def _reconstructions(params: torch.Tensor, spec: PolicySpec) -> dict[tuple[str, 
     return out
 
 
-def test_default_loss_is_behaviour_sensitive() -> None:
+def test_default_loss_is_behavior_sensitive() -> None:
     """Exact mean actions beat zero actions and other policies' actions, whatever the stds."""
     spec = PolicySpec.for_env("reacher")
     td = make_batch(spec, num_policies=4, num_traj=3, horizon=50, low=-2.5, high=2.5, seed=3)
@@ -465,7 +465,7 @@ def test_gradient_equals_the_full_computation(action_std: str) -> None:
 def test_self_normalized_fixed_kernel_is_gamed_by_equally_wrong_actions() -> None:
     """Saturated actions (random policies are): zero actions are equally wrong everywhere.
 
-    With self-normalised weights (eq. 1) every trajectory then gets the same
+    With self-normalized weights (eq. 1) every trajectory then gets the same
     weight and the loss nearly vanishes; with the mixture ratios it stays of the
     order of the per-trajectory action error.
     """

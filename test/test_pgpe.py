@@ -1,4 +1,4 @@
-"""Tests of PGPE: gradient estimator (eq. 4, symmetric sampling), optimiser behaviour, resume."""
+"""Tests of PGPE: gradient estimator (eq. 4, symmetric sampling), optimizer behavior, resume."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def test_center_gradient_of_a_linear_fitness() -> None:
 
 @pytest.mark.parametrize("sign", [-1.0, 1.0])
 def test_stdev_gradient_of_a_quadratic(sign) -> None:
-    # f = sign * ||x||^2 at the centre 0: pair mean - baseline = sign * (||eps||^2 - E||eps||^2),
+    # f = sign * ||x||^2 at the center 0: pair mean - baseline = sign * (||eps||^2 - E||eps||^2),
     # E[(||eps||^2 - E||eps||^2)(eps_d^2 - s_d^2)] / s_d = Var(eps_d^2) / s_d = 2 s_d^3
     stdev = torch.tensor([0.5, 1.0], dtype=torch.float64)
     _, g_stdev = _mc_gradients(
@@ -94,7 +94,7 @@ def test_stdev_change_is_capped_and_learning_rates_decay() -> None:
         assert pgpe.stdev_optimizer.param_groups[0]["lr"] == pytest.approx(100 * 0.9**generation)
 
 
-def test_centre_uses_adam_with_low_first_moment_decay() -> None:
+def test_center_uses_adam_with_low_first_moment_decay() -> None:
     pgpe = PGPE(3, 4)
     assert isinstance(pgpe.center_optimizer, torch.optim.Adam)
     assert pgpe.center_optimizer.param_groups[0]["betas"] == (0.1, 0.999)

@@ -155,7 +155,7 @@ def test_resume_after_interruption_is_exact(tmp_path) -> None:
 
 
 def test_checkpoint_holds_the_optimizer_state_once_and_reads_older_ones(tmp_path) -> None:
-    """No trainer ``optimizer`` entry (PGPE's optimisers are in the loss module's state)."""
+    """No trainer ``optimizer`` entry (PGPE's optimizers are in the loss module's state)."""
     straight, straight_pgpe = _trainer(4)
     straight.train()
     path = tmp_path / "ckpt"
@@ -165,7 +165,7 @@ def test_checkpoint_holds_the_optimizer_state_once_and_reads_older_ones(tmp_path
     state = unpack_checked(path, record, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "a", "b")
     assert "optimizer" not in state and "episode_steps_log" not in state
     assert set(state["loss_module"]["pgpe._extra_state"]) >= {"center_optimizer"}
-    # a checkpoint of the previous layout: the centre's Adam also under "optimizer",
+    # a checkpoint of the previous layout: the center's Adam also under "optimizer",
     # and the env steps in an "episode_steps_log" hook
     state["optimizer"] = first_pgpe.center_optimizer.state_dict()
     state["episode_steps_log"] = {"env_steps": first.collected_frames}

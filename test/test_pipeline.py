@@ -27,6 +27,21 @@ def test_compression_loss_by_name() -> None:
         compression_loss("mse", ae, spec)
 
 
+def test_british_names_are_deprecated_aliases(monkeypatch) -> None:
+    from torchrl_opc import pipeline
+
+    with pytest.warns(DeprecationWarning, match="optimization=") as caught:
+        with pytest.raises(ValueError, match="generations"):  # checked as optimization=
+            pipeline.check_pipeline("reacher", "speed", optimisation={"generations": 0})
+    assert caught[0].filename == __file__  # reported at the caller
+    with pytest.raises(TypeError, match="optimization only"), pytest.warns(DeprecationWarning):
+        pipeline.check_pipeline("reacher", "speed", optimization={}, optimisation={})
+    monkeypatch.setattr(pipeline, "optimize", lambda *args, **kwargs: (args, kwargs))
+    with pytest.warns(DeprecationWarning, match="use optimize") as caught:
+        assert pipeline.optimise("reacher", "speed", seed=3) == (("reacher", "speed"), {"seed": 3})
+    assert caught[0].filename == __file__
+
+
 def test_curate_refuses_an_unknown_score(tmp_path) -> None:
     with pytest.raises(ValueError, match="score must be 'OPC' or 'APC'"):
         curate("mountain_car", tmp_path, num_policies=4, score="novelty", progress=False)
@@ -109,7 +124,7 @@ def test_compress_logs_the_rollout_yardstick(tmp_path) -> None:
 
 
 def test_stages_leave_the_global_rng_alone_and_a_seed_repeats_them(tmp_path) -> None:
-    from torchrl_opc.pipeline import compress, optimise
+    from torchrl_opc.pipeline import compress, optimize
 
     def untouched(stage):
         state = torch.get_rng_state()
@@ -126,9 +141,9 @@ def test_stages_leave_the_global_rng_alone_and_a_seed_repeats_them(tmp_path) -> 
     again = compress("reacher", curated, tmp_path / "b", seed=3, progress=False, **kwargs)
     assert torch.equal(first[1]["latent"], again[1]["latent"])
     run = dict(generations=2, popsize=4, warm_start_codes=4, seed=1, progress=False)
-    result = untouched(lambda: optimise("reacher", "speed", first[0], first[1]["latent"], **run))
+    result = untouched(lambda: optimize("reacher", "speed", first[0], first[1]["latent"], **run))
     torch.manual_seed(7)
-    repeated = optimise("reacher", "speed", first[0], first[1]["latent"], **run)
+    repeated = optimize("reacher", "speed", first[0], first[1]["latent"], **run)
     assert [h["fitness_mean"] for h in result["history"]] == [
         h["fitness_mean"] for h in repeated["history"]
     ]
@@ -143,8 +158,8 @@ def test_driver_logs_one_wandb_run_per_stage(tmp_path) -> None:
         "curation.num_policies=200",
         "compression.trajectories_per_policy=1",
         "compression.iterations=3",
-        "optimisation.generations=2",
-        "optimisation.warm_start_codes=4",
+        "optimization.generations=2",
+        "optimization.warm_start_codes=4",
         "logger.backend=wandb",
         f"paths.work_dir={work}",
         f"paths.results_dir={tmp_path / 'results'}",

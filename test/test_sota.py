@@ -141,14 +141,14 @@ def test_pipeline_tiny_reaches_the_goal(tmp_path, run_python):
     overrides = [
         "curation.num_policies=2000",  # the main command at 2/5 of its scale
         "compression.trajectories_per_policy=2",
-        "optimisation.generations=10",
-        "optimisation.warm_start_codes=16",
+        "optimization.generations=10",
+        "optimization.warm_start_codes=16",
         f"paths.work_dir={tmp_path / 'work'}",
         f"paths.results_dir={tmp_path / 'results'}",
     ]
     stdout = run_python("sota-implementations/pipeline/pipeline.py", *overrides)
     assert "[1/3 curation] kept 100" in stdout and "[2/3 compression]" in stdout
-    assert "[3/3 optimisation] 10 generations" in stdout
+    assert "[3/3 optimization] 10 generations" in stdout
     assert (tmp_path / "results" / "pipeline_mountain_car_standard.png").stat().st_size > 10_000
     result = torch.load(tmp_path / "work" / "pgpe_standard" / "result.pt", weights_only=True)
     history = result["history"]
@@ -158,10 +158,10 @@ def test_pipeline_tiny_reaches_the_goal(tmp_path, run_python):
     assert history[-1]["fitness_mean"] > 80
     assert history[-1]["env_steps"] > result["warm_start_steps"] > 0
     again = run_python("sota-implementations/pipeline/pipeline.py", *overrides)
-    assert "[3/3 optimisation] 10 generations" in again  # resumed from the saved result
+    assert "[3/3 optimization] 10 generations" in again  # resumed from the saved result
 
 
-def test_optimisation_tiny(tmp_path, run_python):
+def test_optimization_tiny(tmp_path, run_python):
     """Q3 on the latent spaces of a tiny Q2 run: every method runs and lands in the table."""
     curation, compression = tiny_curation(run_python, "mountain_car", tmp_path), tmp_path / "comp"
     run_python(
@@ -186,8 +186,8 @@ def test_optimisation_tiny(tmp_path, run_python):
         f"paths.compression_dir={compression}",
         f"paths.work_dir={tmp_path / 'work'}",
     ]
-    before = _digests(_committed("optimisation"))
-    stdout = run_python("sota-implementations/optimisation/optimisation.py", *overrides)
+    before = _digests(_committed("optimization"))
+    stdout = run_python("sota-implementations/optimization/optimization.py", *overrides)
     results = tmp_path / "work" / "results"  # a non-default run never writes over results/
     table = (results / "q3_mountain_car.md").read_text()
     assert table.startswith("Made at: mountain_car, seeds [0]")
@@ -195,12 +195,12 @@ def test_optimisation_tiny(tmp_path, run_python):
         assert f"| standard | {method} | 1 |" in table
         assert f"{method} seed 0: final return" in stdout
     assert (results / "q3_mountain_car_standard.png").stat().st_size > 10_000
-    again = run_python("sota-implementations/optimisation/optimisation.py", *overrides)
+    again = run_python("sota-implementations/optimization/optimization.py", *overrides)
     assert "seed 0: final return" not in again  # every run is cached
     more_seeds = ["seeds=[0,1]" if o == "seeds=[0]" else o for o in overrides]
     report = run_python(
-        "sota-implementations/optimisation/optimisation.py", *more_seeds, "report_only=true"
+        "sota-implementations/optimization/optimization.py", *more_seeds, "report_only=true"
     )
     assert "seed 1:" not in report and "| standard | sac | 1 |" in report  # nothing new ran
     assert "7 configured runs are not finished" in report
-    assert _digests(_committed("optimisation")) == before
+    assert _digests(_committed("optimization")) == before

@@ -1088,7 +1088,7 @@ def test_compress_cache_is_fingerprinted(tmp_path):
     assert (work / "checkpoint.pt").read_text() == "my notes"
 
 
-def test_optimise_cache_is_fingerprinted(tmp_path, monkeypatch):
+def test_optimize_cache_is_fingerprinted(tmp_path, monkeypatch):
     from torchrl_opc import pipeline
 
     spec = PolicySpec.for_env(ENV)
@@ -1096,25 +1096,25 @@ def test_optimise_cache_is_fingerprinted(tmp_path, monkeypatch):
     encoded = torch.rand(6, 2, generator=torch.Generator().manual_seed(0))
     path = tmp_path / "pgpe" / "trainer"
     args = dict(generations=2, popsize=4, warm_start_codes=None, save_trainer_file=path)
-    first = pipeline.optimise(ENV, "speed", decoder, encoded, progress=False, **args)
+    first = pipeline.optimize(ENV, "speed", decoder, encoded, progress=False, **args)
     assert len(first["history"]) == 2
     train = PGPETrainer.train
     monkeypatch.setattr(PGPETrainer, "train", lambda self: pytest.fail("ran again"))
-    again = pipeline.optimise(ENV, "speed", decoder, encoded, progress=False, **args)
+    again = pipeline.optimize(ENV, "speed", decoder, encoded, progress=False, **args)
     assert [h["fitness_mean"] for h in again["history"]] == [
         h["fitness_mean"] for h in first["history"]
     ]
     with pytest.raises(ValueError, match="task: found 'speed', requested 'radial'"):
-        pipeline.optimise(ENV, "radial", decoder, encoded, progress=False, **args)
+        pipeline.optimize(ENV, "radial", decoder, encoded, progress=False, **args)
     with pytest.raises(ValueError, match=r"encoded\.sha256"):
-        pipeline.optimise(ENV, "speed", decoder, encoded + 1, progress=False, **args)
+        pipeline.optimize(ENV, "speed", decoder, encoded + 1, progress=False, **args)
     with pytest.raises(ValueError, match="generations: found 2, requested 3"):
-        pipeline.optimise(
+        pipeline.optimize(
             ENV, "speed", decoder, encoded, progress=False, **{**args, "generations": 3}
         )
     monkeypatch.setattr(PGPETrainer, "train", train)
     (path.parent / "notes.txt").write_text("mine")
-    other = pipeline.optimise(
+    other = pipeline.optimize(
         ENV, "radial", decoder, encoded, progress=False, **args, overwrite=True
     )
     assert len(other["history"]) == 2
@@ -1332,7 +1332,7 @@ def test_pipeline_checks_arguments_before_collecting(tmp_path, monkeypatch):
         ("speed", dict(seed=2**63 - 1), r"seed \+ generations"),
     ):
         with pytest.raises(ValueError, match=match):
-            pipeline.optimise(ENV, task, decoder, codes, progress=False, **kwargs)
+            pipeline.optimize(ENV, task, decoder, codes, progress=False, **kwargs)
     with pytest.raises(ValueError, match="Unknown task 'flying'"):
         pipeline.check_pipeline(ENV, "flying", curation={"num_policies": 10})
     with pytest.raises(ValueError, match="loss must be"):

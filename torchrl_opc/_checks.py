@@ -73,7 +73,7 @@ def find_non_finite(value: object, path: str = "") -> str | None:
     """The path of the first NaN or infinite float in a nested state, or ``None``.
 
     Walks dicts, lists and tuples; checks Python floats and floating-point
-    tensors (a ``state_dict`` of modules, optimisers and schedulers).
+    tensors (a ``state_dict`` of modules, optimizers and schedulers).
 
     Examples:
         >>> import torch

@@ -10,7 +10,7 @@
 * :func:`damaged_error`, :func:`check_format_version`: the errors of files that
   are damaged or of another format version, worded alike everywhere;
 * :func:`pack_checked`, :func:`unpack_checked`: a ``torch.save``-able record of a
-  value serialised with its size and SHA-256, and its checked reading;
+  value serialized with its size and SHA-256, and its checked reading;
 * :func:`safe_torch_load`: ``torch.load(weights_only=True)`` (tensors and plain
   containers only, never arbitrary pickled objects), its errors naming the file;
 * :class:`DirectoryLock`: an advisory, non-blocking ``flock`` on a file of a directory.

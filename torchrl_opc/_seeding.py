@@ -35,9 +35,9 @@ def derive_seed(seed: int, *keys: int) -> int:
 
 
 def init_linear_layers_(module: nn.Module, generator: torch.Generator) -> nn.Module:
-    """Redraw every ``nn.Linear`` of ``module`` as PyTorch initialises it, from ``generator``.
+    """Redraw every ``nn.Linear`` of ``module`` as PyTorch initializes it, from ``generator``.
 
-    PyTorch's default initialisation (Kaiming-uniform weights with
+    PyTorch's default initialization (Kaiming-uniform weights with
     ``a = sqrt(5)``, biases uniform in ``+-1 / sqrt(fan_in)``), layer by layer in
     ``module.modules()`` order; from a generator seeded with ``s`` this gives the
     weights that constructing ``module`` right after ``torch.manual_seed(s)``

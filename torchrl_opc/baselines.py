@@ -5,7 +5,7 @@
 the generic :class:`~torchrl.trainers.Trainer` with its replay-buffer and
 target-update hooks) with TorchRL's losses, collector, replay buffer and target
 updater, on one of the paper's envs and tasks. The actor has the shape of the
-compressed policy: the env's fixed-bound normaliser (:func:`observation_norm`,
+compressed policy: the env's fixed-bound normalizer (:func:`observation_norm`,
 an ``ObservationNorm`` on the env), 2 x 32 ELU, ``tanh`` actions; the critics
 are ``ValueOperator(MLP(...))``. The deterministic actor is evaluated by
 :class:`~torchrl.trainers.LogValidationReward` (``total_r_evaluation``: one
@@ -74,7 +74,7 @@ _WEIGHTS_SEED, _REPLAY_SEED, _EVALUATION_ENV_SEED = 0, 1, 2
 
 
 def observation_norm(spec: PolicySpec) -> ObservationNorm:
-    """The paper policy's fixed normaliser as a TorchRL transform: state bounds onto ``[-1, 1]``.
+    """The paper policy's fixed normalizer as a TorchRL transform: state bounds onto ``[-1, 1]``.
 
     Same map as :meth:`~torchrl_opc.modules.PolicySpec.normalize`.
 
@@ -115,7 +115,7 @@ def _mlp(
 
 
 def _critic(spec: PolicySpec, cells: int, generator: torch.Generator) -> ValueOperator:
-    """``Q(s, a)`` on the normalised observation and the action (concatenated by the MLP)."""
+    """``Q(s, a)`` on the normalized observation and the action (concatenated by the MLP)."""
     net = _mlp(spec.obs_dim + spec.action_dim, 1, [cells] * CRITIC_LAYERS, nn.ReLU, generator)
     return ValueOperator(net, in_keys=["observation", "action"])
 
@@ -204,7 +204,7 @@ def make_baseline_trainer(
     draw from it while training (the random initial frames, SAC's action
     samples, TD3 / DDPG exploration noise and TD3's target smoothing): seed it
     (``torch.manual_seed``) before ``trainer.train()`` for a reproducible run,
-    as ``sota-implementations/optimisation`` does.
+    as ``sota-implementations/optimization`` does.
 
     Returns:
         The trainer; ``trainer.train()`` runs it.

@@ -1,6 +1,6 @@
 """The rollout yardstick of compression: what the reconstructed policies actually do.
 
-A compression loss can be lowered without reproducing behaviour (the importance
+A compression loss can be lowered without reproducing behavior (the importance
 weights of eq. 1 score likelihoods, not visits), so every compression result is
 judged here by rollouts, with no importance weight involved:
 
@@ -130,7 +130,7 @@ def occupancy_divergences(
 ) -> TensorDict:
     """Occupancy KLs between two sets of rollouts, estimated from their states alone.
 
-    The states are taken in the policies' normalised units (the bounds map to
+    The states are taken in the policies' normalized units (the bounds map to
     ``[-1, 1]``). Deterministic rollouts repeat states exactly (the shared
     initial states, saturated actions, cars at rest), which the k-NN estimator
     cannot take, so both sets are smoothed by an independent isotropic Gaussian
@@ -143,10 +143,10 @@ def occupancy_divergences(
     Args:
         original: ``[M, n, T]`` rollouts of the original policies (with ``("collector", "mask")``).
         reconstructed: ``[M, n', T']`` rollouts of their reconstructions, same ``M``.
-        spec: the policies' architecture (its normaliser).
-        k: neighbour rank of the estimator (per policy it is capped by the
+        spec: the policies' architecture (its normalizer).
+        k: neighbor rank of the estimator (per policy it is capped by the
             number of states there are).
-        jitter: std of the smoothing, in normalised state units.
+        jitter: std of the smoothing, in normalized state units.
         max_particles: states per set (a uniform subsample) for the mixture KLs.
         seed: seed of the jitter and the subsample.
 
@@ -256,7 +256,7 @@ def compression_yardstick(
         >>> exact["return_error", "speed"].item()  # the same policies from the same states
         0.0
         >>> zero = params.clone()
-        >>> zero[:, :-66] = 0  # every weight but the log-std head's: other behaviour
+        >>> zero[:, :-66] = 0  # every weight but the log-std head's: other behavior
         >>> worse = compression_yardstick("reacher", params, zero, trajectories_per_policy=2)
         >>> bool(worse["kl_forward"] > exact["kl_forward"] + 1)
         True

@@ -4,7 +4,7 @@
   top fraction (Sec. 4 item 1);
 * :func:`compress`: trajectories of the curated policies and an autoencoder
   trained by Alg. 1 (Sec. 4 item 2);
-* :func:`optimise`: latent warm start and PGPE on a task (Sec. 4 item 3);
+* :func:`optimize`: latent warm start and PGPE on a task (Sec. 4 item 3);
 * :func:`check_pipeline`: the cheap checks of all three, before any of them runs.
 
 The sota driver ``sota-implementations/pipeline/`` (the README's main command)
@@ -30,7 +30,7 @@ Where each stage keeps them:
 * :func:`compress`: ``work_dir/compression.fingerprint.json`` beside
   ``trajectories/`` and ``checkpoint.pt`` (whose own fingerprint
   :class:`~torchrl_opc.trainers.CompressionTrainer` checks too);
-* :func:`optimise` (with ``save_trainer_file``):
+* :func:`optimize` (with ``save_trainer_file``):
   ``{save_trainer_file}.fingerprint.json`` beside the trainer checkpoint and
   the finished run's result ``{save_trainer_file}.result.pt``.
 """
@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal
@@ -90,7 +91,7 @@ from torchrl_opc.trainers import (
 )
 from torchrl_opc.trainers.compression import _differences
 
-__all__ = ["check_pipeline", "compress", "compression_loss", "curate", "optimise"]
+__all__ = ["check_pipeline", "compress", "compression_loss", "curate", "optimize"]
 
 FINGERPRINT_VERSION = 1
 """Version of the stage fingerprints' layout (a change makes old caches differ)."""
@@ -379,7 +380,7 @@ def _compress_arguments(
     return arguments
 
 
-def _optimise_arguments(
+def _optimize_arguments(
     env_name: str,
     task: str,
     dim: int,
@@ -393,7 +394,7 @@ def _optimise_arguments(
     lr_decay: float = 1.0,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """Check :func:`optimise`'s arguments; return those that determine its output."""
+    """Check :func:`optimize`'s arguments; return those that determine its output."""
     check_task(check_env_name(env_name), task)
     if task is None:
         raise ValueError(
@@ -442,8 +443,9 @@ def check_pipeline(
     seed: int = 0,
     curation: Mapping[str, Any] | None = None,
     compression: Mapping[str, Any] | None = None,
-    optimisation: Mapping[str, Any] | None = None,
+    optimization: Mapping[str, Any] | None = None,
     work_dir: str | Path | None = None,
+    optimisation: Mapping[str, Any] | None = None,
 ) -> None:
     """Run the cheap checks of all three stages at once, before any expensive work.
 
@@ -452,18 +454,31 @@ def check_pipeline(
 
     Args:
         env_name: the env.
-        task: the task of :func:`optimise`.
+        task: the task of :func:`optimize`.
         seed: the seed every stage gets.
         curation: keyword arguments of :func:`curate` (its checked ones, and
             ``progress`` / ``overwrite``, which are ignored here).
         compression: keyword arguments of :func:`compress` (likewise;
             ``logger`` is ignored).
-        optimisation: keyword arguments of :func:`optimise` (likewise).
+        optimization: keyword arguments of :func:`optimize` (likewise).
         work_dir: the driver's work directory (must not be a file).
+        optimisation: deprecated spelling of ``optimization`` (warns; removed
+            in the next release).
 
     Raises:
         ValueError: naming the first bad argument.
+        TypeError: if both ``optimization`` and ``optimisation`` are given.
     """
+    if optimisation is not None:
+        warnings.warn(
+            "check_pipeline(optimisation=...) is deprecated: pass optimization=... "
+            "(American spelling, as TorchRL); the old name goes in the next release.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        if optimization is not None:
+            raise TypeError("pass optimization only, not also its deprecated optimisation.")
+        optimization = optimisation
     ignored = {"progress", "overwrite", "logger", "save_trainer_file", "yardstick_interval"}
 
     def kwargs(values: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -472,7 +487,7 @@ def check_pipeline(
     check_task(check_env_name(env_name), task)
     _curate_arguments(env_name, seed=seed, **kwargs(curation))
     latent_dim = _compress_arguments(env_name, seed=seed, **kwargs(compression))["latent_dim"]
-    _optimise_arguments(env_name, task, latent_dim, seed=seed, **kwargs(optimisation))
+    _optimize_arguments(env_name, task, latent_dim, seed=seed, **kwargs(optimization))
     if work_dir is not None:
         _work_dir(work_dir)
 
@@ -644,7 +659,7 @@ def compress(
     fingerprint, the collection and the training resume from ``work_dir`` (a
     finished training is loaded, not rerun). The autoencoder's initial weights
     are drawn from a generator seeded with ``seed`` (PyTorch's default
-    initialisation), its mini-batches from the trainer's own: torch's global
+    initialization), its mini-batches from the trainer's own: torch's global
     RNG is neither seeded nor drawn from, and the same seed gives the same
     weights.
 
@@ -653,15 +668,15 @@ def compress(
         curated: the dataset of :func:`curate`.
         work_dir: trajectory store and checkpoint (training resumes from it).
         loss: ``"occupancy_kl"`` (OPC) or ``"action_kl"`` (APC).
-        latent_dim: ``k``.
+        latent_dim: the size of the latent codes.
         trajectories_per_policy: paper: 20. Every step is stored: the
             trajectory likelihoods of the occupancy loss sum over all of them.
-        batch_size: ``P`` (paper: 5).
+        batch_size: policies per mini-batch, ``P`` in Alg. 1 (paper: 5).
         inner_steps: ``I``.
-        k: neighbours of the estimator (paper: 30).
+        k: neighbors of the estimator (paper: 30).
         action_std: the likelihood of :class:`OccupancyKLLoss`.
         bandwidth: its kernel std with ``action_std="fixed"``.
-        self_normalized: its importance weights self-normalised (eq. 1) or not.
+        self_normalized: its importance weights self-normalized (eq. 1) or not.
         yardstick_interval: log the rollout yardstick
             (:class:`~torchrl_opc.evaluation.CompressionYardstick`, 50 dataset
             policies x 2 episodes) every that many iterations; ``None``: never.
@@ -669,14 +684,14 @@ def compress(
         lr: Adam learning rate.
         iterations: ``None`` for the coverage rule.
         logger: a TorchRL logger.
-        seed: seed of the collection, the initialisation and the batches.
+        seed: seed of the collection, the initialization and the batches.
         progress: progress bars.
         overwrite: replace a checkpoint (and a trajectory store) of other
             arguments in ``work_dir`` instead of raising; only files this
             stage wrote are removed.
 
     Returns:
-        The trained autoencoder and the ``[D, k]`` codes of the dataset (under
+        The trained autoencoder and the ``[D, latent_dim]`` codes of the dataset (under
         ``"latent"``, with the policies' ``"params"``).
 
     Raises:
@@ -808,7 +823,7 @@ def _yardstick_kwargs(
     return {"yardstick": yardstick, "yardstick_interval": interval}
 
 
-def optimise(
+def optimize(
     env_name: str,
     task: str,
     decoder: nn.Module,
@@ -830,7 +845,7 @@ def optimise(
     """Stage 3: latent warm start, then PGPE on ``task`` with TorchRL's Trainer.
 
     The defaults are the paper's warm-start PGPE settings for mountain_car
-    (App. E): centre learning rate 0.01, initial stdev 0.1, stdev learning
+    (App. E): center learning rate 0.01, initial stdev 0.1, stdev learning
     rate 0.05, population 8.
 
     The arguments are checked first (the task, PGPE's hyperparameters, the
@@ -846,14 +861,14 @@ def optimise(
         decoder: the trained autoencoder of :func:`compress` (its decoder is
             used), or any module mapping codes to policy parameters
             (``nn.Identity()`` searches the parameter space: P-PGPE).
-        encoded: ``[D, k]`` codes of its dataset: the warm start draws in
-            their box, and without a warm start PGPE starts at its centre.
+        encoded: ``[D, latent_dim]`` codes of its dataset: the warm start draws in
+            their box, and without a warm start PGPE starts at its center.
         generations: PGPE generations (one episode per solution each).
         popsize: solutions per generation.
         warm_start_codes: codes of the warm start, or ``None`` to start at the
-            centre of the box (plain O-PGPE).
+            center of the box (plain O-PGPE).
         stdev_init: initial stdev of the hyper-policy.
-        center_lr: Adam learning rate of the centre.
+        center_lr: Adam learning rate of the center.
         stdev_lr: stdev learning rate.
         lr_decay: exponential decay of both learning rates per generation.
         logger: a TorchRL logger.
@@ -865,11 +880,11 @@ def optimise(
             wrote are removed.
 
     Returns:
-        ``{"warm_start_returns": [S] or None, "warm_start_steps": int, "start": [k],
+        ``{"warm_start_returns": [S] or None, "warm_start_steps": int, "start": [latent_dim],
         "history": list of dicts}``, one history entry per generation run by
         this call (by the finished run, for a saved result), with
         ``env_steps`` (warm start included), ``fitness_mean``, ``fitness_max``
-        and the centre after the update.
+        and the center after the update.
 
     Raises:
         ValueError: on a bad argument (before any episode), or if
@@ -885,13 +900,13 @@ def optimise(
         or min(encoded.shape) < 1
     ):
         raise ValueError(
-            "encoded must be a float tensor [D, k] with D, k >= 1, got "
+            "encoded must be a float tensor [D, latent_dim] with D, latent_dim >= 1, got "
             f"{getattr(encoded, 'dtype', type(encoded).__name__)} "
             f"{list(getattr(encoded, 'shape', []))}."
         )
     if not torch.isfinite(encoded).all():
         raise ValueError("encoded must be finite, got NaN or infinite codes.")
-    arguments = _optimise_arguments(
+    arguments = _optimize_arguments(
         env_name,
         task,
         encoded.shape[1],
@@ -911,7 +926,7 @@ def optimise(
         result_file = save_trainer_file.with_name(save_trainer_file.name + ".result.pt")
         fingerprint_file = save_trainer_file.with_name(save_trainer_file.name + ".fingerprint.json")
         expected = {
-            "stage": "optimise",
+            "stage": "optimise",  # as stored before the American rename: caches stay valid
             "version": FINGERPRINT_VERSION,
             **arguments,
             "decoder": {"class": type(decoder).__name__, "sha256": _module_digest(decoder)},
@@ -998,3 +1013,21 @@ def optimise(
     if result_file is not None:
         torch_save_atomic(result_file, result)
     return result
+
+
+def optimise(*args: Any, **kwargs: Any) -> dict:
+    """Deprecated alias of :func:`optimize` (warns; removed in the next release).
+
+    Examples:
+        >>> import pytest
+        >>> from torchrl_opc import pipeline
+        >>> with pytest.warns(DeprecationWarning, match="use optimize"), pytest.raises(TypeError):
+        ...     pipeline.optimise("reacher", "speed", decoder=None, encoded=None)  # as optimize
+    """
+    warnings.warn(
+        "torchrl_opc.pipeline.optimise is deprecated: use optimize (American spelling, "
+        "as TorchRL); the old name goes in the next release.",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return optimize(*args, **kwargs)

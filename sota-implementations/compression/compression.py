@@ -1,9 +1,9 @@
-"""Q2 of the paper: does occupancy matching give a more behaviourally meaningful latent space?
+"""Q2 of the paper: does occupancy matching give a more behaviorally meaningful latent space?
 
 Per env (Sec. 5.2, Fig. 2, App. F.2): for each curated dataset of the Q1 script
 (top 5 % by the APC novelty and by the OPC uniqueness), collect 20 trajectories
 per policy, and for each seed (888, 999) train a ``PolicyAutoencoder`` with
-latent size 2 by Alg. 1 with the APC loss (``ActionKLLoss``) and with the OPC
+latent_dim = 2 by Alg. 1 with the APC loss (``ActionKLLoss``) and with the OPC
 loss (``OccupancyKLLoss``). Each latent space is judged by
 
 * the rollout yardstick (:func:`torchrl_opc.evaluation.compression_yardstick`):

@@ -3,7 +3,7 @@
 # judged by rollouts of the reconstructed policies (the yardstick) and by latent grids.
 envs: [reacher, mountain_car, hopper]
 seed: 0                      # the data: Q1's curation and the trajectory collection
-seeds: [888, 999]            # App. E: the ablation's latent spaces (initialisation, batches)
+seeds: [888, 999]            # App. E: the ablation's latent spaces (initialization, batches)
 torch_threads: null          # e.g. 1 when running one process per score side by side
 scores: [APC, OPC]           # curated datasets of sota-implementations/curation
 losses: [action_kl, occupancy_kl]
@@ -19,7 +19,7 @@ train:                       # Alg. 1, App. E
   lr: 0.001                  # Adam (the paper does not give it)
   action_std: fixed          # OccupancyKLLoss likelihood: fixed | original | policy (paper-literal)
   bandwidth: 0.1             # its kernel std with action_std=fixed, in action units
-  self_normalized: false     # true: eq. 1's self-normalised weights; false: mixture ratios / N
+  self_normalized: false     # true: eq. 1's self-normalized weights; false: mixture ratios / N
   particle_stride_per_env: {mountain_car: 10}   # particles: every s-th valid state (default 1)
   coverage: 0.99             # iterations: every policy drawn with probability >= 0.99
   iterations_per_env: {}     # e.g. +train.iterations_per_env.hopper=1000 caps the coverage rule

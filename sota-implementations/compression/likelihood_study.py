@@ -2,7 +2,7 @@
 
 For each env: curate the top 5 % of ``--num-policies`` random policies by the
 OPC score, collect ``--trajectories`` deterministic episodes of each, train an
-autoencoder (latent size 2, Alg. 1) with every candidate loss for
+autoencoder (latent_dim = 2, Alg. 1) with every candidate loss for
 ``--iterations`` mini-batches, and judge each by the rollout yardstick
 (:func:`torchrl_opc.evaluation.compression_yardstick`) on a seeded subset of the
 dataset: the mixture-occupancy KL in both directions, the mean per-policy KL
@@ -158,7 +158,7 @@ def table(all_results: dict, args) -> str:
     lines = [
         f"Scale: top 5 % of {args.num_policies} random policies ({args.score} score), "
         f"{args.trajectories} trajectories each, {args.iterations} mini-batches of 5 x "
-        f"{args.inner_steps} inner steps, k = {args.k}, Adam {args.lr}, latent size 2, seed "
+        f"{args.inner_steps} inner steps, k = {args.k}, Adam {args.lr}, latent_dim 2, seed "
         f"{args.seed}; yardstick on {args.eval_policies} dataset policies x 3 trajectories.",
         "",
         "| env | reconstruction | KL fwd | KL rev | KL per policy | mean return error "

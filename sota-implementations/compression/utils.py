@@ -152,9 +152,9 @@ def _fmt(value) -> str:
 
 
 def plot_env(env_name: str, results: dict, seed: int, box: str, results_dir: Path) -> None:
-    """Fig. 2 / App. F.2 for one env, seed and box: latent maps coloured by return.
+    """Fig. 2 / App. F.2 for one env, seed and box: latent maps colored by return.
 
-    One row per (dataset, loss), one column per task; the colour scale of a task
+    One row per (dataset, loss), one column per task; the color scale of a task
     is shared by all rows; the black dots are the encoded dataset.
     """
     combos = [combo for combo in results if combo[2] == seed]
@@ -190,8 +190,7 @@ def plot_env(env_name: str, results: dict, seed: int, box: str, results_dir: Pat
             ax.tick_params(labelsize=6)
             fig.colorbar(image, ax=ax, fraction=0.046, label="return")
     fig.suptitle(
-        f"{env_name}: latent maps (latent_dim = 2, seed {seed}, {BOX_NAMES[box]}) "
-        "coloured by return"
+        f"{env_name}: latent maps (latent_dim = 2, seed {seed}, {BOX_NAMES[box]}) colored by return"
     )
     fig.tight_layout()
     fig.savefig(results_dir / f"q2_{env_name}_seed{seed}_{box}.png", dpi=110)

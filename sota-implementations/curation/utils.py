@@ -84,7 +84,7 @@ def plot_env(env_name: str, returns: dict, scores: dict, curated: dict, results_
             cut = norm[curated[name]].min().item()
             ax.scatter(norm.numpy(), ret.numpy(), s=2, alpha=0.3, color=COLORS[name])
             ax.axvline(cut, color="k", linestyle="--", linewidth=1, label="5 % cut-off")
-            ax.set_xlabel(f"{name} score (min-max normalised)")
+            ax.set_xlabel(f"{name} score (min-max normalized)")
             ax.set_ylabel(f"{task} return")
             ax.legend(fontsize=7)
     fig.tight_layout()

@@ -25,7 +25,7 @@ compression:                 # stage 2, Alg. 1 (paper: 20 trajectories, P = 5, k
   iterations: null           # null: every policy drawn with probability >= 0.99
   yardstick_interval: null   # e.g. 100: log the rollout yardstick every 100 iterations
 
-optimisation:                # stage 3: warm start + PGPE (App. E, mountain_car warm start)
+optimization:                # stage 3: warm start + PGPE (App. E, mountain_car warm start)
   warm_start_codes: 40
   generations: 25
   popsize: 8

@@ -25,7 +25,7 @@ from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
 from torchrl_opc.data import TrajectoryStore
-from torchrl_opc.pipeline import check_pipeline, compress, curate, optimise
+from torchrl_opc.pipeline import check_pipeline, compress, curate, optimize
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -47,7 +47,7 @@ def plot_curve(cfg: DictConfig, result: dict, dataset_best: float, path: Path) -
     ax.axhline(dataset_best, color="0.5", linestyle="--", label="best curated policy")
     ax.set_xlabel("env steps")
     ax.set_ylabel(f"return ({cfg.task})")
-    ax.set_title(f"{cfg.env}: warm start + PGPE in a k = {cfg.compression.latent_dim} latent space")
+    ax.set_title(f"{cfg.env}: warm start + PGPE, latent_dim = {cfg.compression.latent_dim}")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -90,7 +90,7 @@ def run(cfg: DictConfig) -> None:
         seed=cfg.seed,
         curation=cfg.curation,
         compression=cfg.compression,
-        optimisation=cfg.optimisation,
+        optimization=cfg.optimization,
         work_dir=work_dir,
     )
     if results_dir.exists() and not results_dir.is_dir():
@@ -111,7 +111,7 @@ def run(cfg: DictConfig) -> None:
     )
 
     start = time.perf_counter()
-    print(f"[2/3 compression] {cfg.compression.loss}, latent size {cfg.compression.latent_dim}")
+    print(f"[2/3 compression] {cfg.compression.loss}, latent_dim {cfg.compression.latent_dim}")
     with closing(logger_for(cfg, work_dir, "compression")) as logger:  # one run per stage
         autoencoder, codes = compress(
             cfg.env,
@@ -130,10 +130,10 @@ def run(cfg: DictConfig) -> None:
     )
 
     start = time.perf_counter()
-    print(f"[3/3 optimisation] warm start + PGPE on {cfg.task}")
+    print(f"[3/3 optimization] warm start + PGPE on {cfg.task}")
     # a finished run of the same fingerprint returns its saved result without running
     with closing(logger_for(cfg, work_dir, f"pgpe_{cfg.task}")) as logger:
-        result = optimise(
+        result = optimize(
             cfg.env,
             cfg.task,
             autoencoder,
@@ -142,7 +142,7 @@ def run(cfg: DictConfig) -> None:
             save_trainer_file=work_dir / f"pgpe_{cfg.task}" / "trainer",
             seed=cfg.seed,
             overwrite=overwrite,
-            **cfg.optimisation,
+            **cfg.optimization,
         )
     result_file = work_dir / f"pgpe_{cfg.task}" / "result.pt"  # a copy for the user
     torch_save_atomic(result_file, result)
@@ -150,18 +150,18 @@ def run(cfg: DictConfig) -> None:
     history = result["history"]
     if result["warm_start_returns"] is not None:
         print(
-            f"[3/3 optimisation] warm start: best of {len(result['warm_start_returns'])} codes "
+            f"[3/3 optimization] warm start: best of {len(result['warm_start_returns'])} codes "
             f"{result['warm_start_returns'].max():.1f}"
         )
     best = max(h["fitness_max"] for h in history)
     print(
-        f"[3/3 optimisation] {len(history)} generations, {history[-1]['env_steps']} env "
+        f"[3/3 optimization] {len(history)} generations, {history[-1]['env_steps']} env "
         f"steps: last generation mean {history[-1]['fitness_mean']:.1f}, best ever "
         f"{best:.1f} (best curated policy {kept.max():.1f}) ({time.perf_counter() - start:.0f} s)"
     )
     path = results_dir / f"pipeline_{cfg.env}_{cfg.task}.png"
     plot_curve(cfg, result, kept.max().item(), path)
-    print(f"[3/3 optimisation] learning curve: {path}")
+    print(f"[3/3 optimization] learning curve: {path}")
 
 
 if __name__ == "__main__":

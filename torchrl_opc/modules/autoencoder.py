@@ -1,9 +1,10 @@
 """The policy-parameter autoencoder of latent behavior compression (App. E).
 
-The encoder ``f_xi`` maps a standardised ``P``-dimensional policy parameter
-vector through fully connected layers of 25 and 10 units to a ``k``-dimensional
-latent code; the decoder ``g_zeta`` mirrors it (``k -> 10 -> 25 -> P``) and
-undoes the standardisation. Hidden layers use ELU; both output layers are linear.
+The encoder ``f_xi`` maps a standardized policy parameter vector (``num_params``
+entries) through fully connected layers of 25 and 10 units to a latent code
+of ``latent_dim`` entries; the decoder ``g_zeta`` mirrors it
+(``latent_dim -> 10 -> 25 -> num_params``) and
+undoes the standardization. Hidden layers use ELU; both output layers are linear.
 """
 
 from __future__ import annotations
@@ -37,23 +38,24 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 class PolicyAutoencoder(nn.Module):
     """Symmetric MLP autoencoder of policy parameter vectors (App. E).
 
-    Parameters are standardised per coordinate with the dataset's mean and
+    Parameters are standardized per coordinate with the dataset's mean and
     standard deviation (buffers ``param_mean`` and ``param_std``, saved in the
-    ``state_dict``), encoded ``P -> 25 -> 10 -> k`` and decoded ``k -> 10 -> 25 -> P``
+    ``state_dict``), encoded ``num_params -> 25 -> 10 -> latent_dim`` and decoded
+    ``latent_dim -> 10 -> 25 -> num_params``
     with ELU between layers and no activation on either output; :meth:`decode`
-    returns parameters in the original, unstandardised space. Without statistics
-    the standardisation is the identity (mean 0, std 1); set them from a dataset
+    returns parameters in the original, unstandardized space. Without statistics
+    the standardization is the identity (mean 0, std 1); set them from a dataset
     with :meth:`from_dataset` or :meth:`set_standardization`.
 
     Args:
-        num_params: ``P``, the size of a flat policy parameter vector.
-        latent_dim: ``k``, the bottleneck size (the paper uses 1, 2, 3, 5 or 8).
-        param_mean: ``[P]`` per-coordinate mean of the dataset (default zeros).
-        param_std: ``[P]`` per-coordinate positive standard deviation (default ones).
+        num_params: the size of a flat policy parameter vector.
+        latent_dim: the bottleneck size (the paper uses 1, 2, 3, 5 or 8).
+        param_mean: ``[num_params]`` per-coordinate mean of the dataset (default zeros).
+        param_std: ``[num_params]`` per-coordinate positive standard deviation (default ones).
 
     Raises:
         TypeError: if a size is not an int or a statistic not a tensor.
-        ValueError: if a size is below 1 or a statistic is not a finite ``[P]``
+        ValueError: if a size is below 1 or a statistic is not a finite ``[num_params]``
             float tensor (``param_std`` also strictly positive).
 
     Examples:
@@ -114,14 +116,14 @@ class PolicyAutoencoder(nn.Module):
 
     @classmethod
     def from_dataset(cls, params: torch.Tensor, latent_dim: int) -> PolicyAutoencoder:
-        """An autoencoder standardising with the statistics of a ``[D, P]`` dataset.
+        """An autoencoder standardizing with the statistics of a ``[D, num_params]`` dataset.
 
         Args:
-            params: ``[D, P]`` flat parameters of the ``D`` dataset policies.
-            latent_dim: ``k``, the bottleneck size.
+            params: ``[D, num_params]`` flat parameters of the ``D`` dataset policies.
+            latent_dim: the bottleneck size.
 
         Returns:
-            A new :class:`PolicyAutoencoder` with ``num_params = P`` and its
+            A new :class:`PolicyAutoencoder` with ``num_params = params.shape[1]`` and its
             statistics set by :meth:`set_standardization`.
 
         Examples:
@@ -135,7 +137,8 @@ class PolicyAutoencoder(nn.Module):
             raise TypeError(f"params must be a torch.Tensor, got {type(params).__name__}.")
         if params.ndim != 2 or not params.is_floating_point():
             raise ValueError(
-                f"params must be a float tensor [D, P], got {params.dtype} {list(params.shape)}."
+                "params must be a float tensor [D, num_params], got "
+                f"{params.dtype} {list(params.shape)}."
             )
         if params.shape[1] < 1:
             raise ValueError(f"params must have at least one column, got {list(params.shape)}.")
@@ -147,18 +150,18 @@ class PolicyAutoencoder(nn.Module):
         """Set ``param_mean`` / ``param_std`` to the per-coordinate statistics of a dataset.
 
         The standard deviation is the population one (``correction=0``, unit
-        variance after standardisation); constant coordinates get ``std = 1``, so
-        they are only centred.
+        variance after standardization); constant coordinates get ``std = 1``, so
+        they are only centered.
 
         Args:
-            params: ``[D, P]`` flat parameters of ``D >= 1`` dataset policies.
+            params: ``[D, num_params]`` flat parameters of ``D >= 1`` dataset policies.
 
         Returns:
             ``self``.
 
         Raises:
             TypeError: if ``params`` is not a tensor.
-            ValueError: if ``params`` is not a finite float ``[D, P]`` tensor with
+            ValueError: if ``params`` is not a finite float ``[D, num_params]`` tensor with
                 ``D >= 1``.
 
         Examples:
@@ -206,10 +209,10 @@ class PolicyAutoencoder(nn.Module):
         """``(params - param_mean) / param_std``, coordinate-wise.
 
         Args:
-            params: ``[..., P]`` parameters in the original space.
+            params: ``[..., num_params]`` parameters in the original space.
 
         Returns:
-            ``[..., P]`` standardised parameters.
+            ``[..., num_params]`` standardized parameters.
 
         Examples:
             >>> import torch
@@ -226,10 +229,10 @@ class PolicyAutoencoder(nn.Module):
         """``params * param_std + param_mean``, the inverse of :meth:`standardize`.
 
         Args:
-            params: ``[..., P]`` standardised parameters.
+            params: ``[..., num_params]`` standardized parameters.
 
         Returns:
-            ``[..., P]`` parameters in the original space.
+            ``[..., num_params]`` parameters in the original space.
 
         Examples:
             >>> import torch
@@ -246,10 +249,10 @@ class PolicyAutoencoder(nn.Module):
         """The latent code ``f_xi(params)`` of parameters in the original space.
 
         Args:
-            params: ``[..., P]`` flat policy parameters.
+            params: ``[..., num_params]`` flat policy parameters.
 
         Returns:
-            ``[..., k]`` latent codes.
+            ``[..., latent_dim]`` latent codes.
 
         Examples:
             >>> import torch
@@ -260,13 +263,13 @@ class PolicyAutoencoder(nn.Module):
         return self.encoder(self.standardize(params))
 
     def decode(self, latent: torch.Tensor) -> torch.Tensor:
-        """The parameters ``g_zeta(latent)``, in the original (unstandardised) space.
+        """The parameters ``g_zeta(latent)``, in the original (unstandardized) space.
 
         Args:
-            latent: ``[..., k]`` latent codes.
+            latent: ``[..., latent_dim]`` latent codes.
 
         Returns:
-            ``[..., P]`` flat policy parameters.
+            ``[..., num_params]`` flat policy parameters.
 
         Examples:
             >>> import torch
@@ -281,10 +284,10 @@ class PolicyAutoencoder(nn.Module):
         """The reconstruction ``(g_zeta o f_xi)(params)``, in the original space.
 
         Args:
-            params: ``[..., P]`` flat policy parameters.
+            params: ``[..., num_params]`` flat policy parameters.
 
         Returns:
-            ``[..., P]`` reconstructed parameters.
+            ``[..., num_params]`` reconstructed parameters.
 
         Examples:
             >>> import torch

@@ -1,6 +1,6 @@
 """Functional pieces of the OPC compression loss (Sec. 4 item 2, eq. 1, App. C).
 
-* :func:`trajectory_log_weights`: the unnormalised log importance weight of each
+* :func:`trajectory_log_weights`: the unnormalized log importance weight of each
   trajectory, ``lambda_j = LSE_i l'_{i,j} - LSE_i l_{i,j}`` (App. C);
 * :func:`gaussian_log_likelihood`: ``log pi(a | s)`` of a diagonal Gaussian policy,
   the per-step term of the trajectory log-likelihoods (App. C);
@@ -8,7 +8,7 @@
   included, found once with a k-d tree and reusable across gradient steps;
 * :func:`knn_kl_divergence`: the importance sampling k-NN estimator of
   ``KL(f || f')`` (eq. 1, Ajgl & Simandl, 2011), differentiable in the log weights;
-* :func:`effective_sample_size`: ``1 / sum_j w_j^2`` of the self-normalised weights;
+* :func:`effective_sample_size`: ``1 / sum_j w_j^2`` of the self-normalized weights;
 * :func:`two_sample_knn_kl_divergence`: the two-sample k-NN estimator of
   ``KL(p || q)`` from samples of both (Wang, Kulkarni & Verdu, 2009), free of
   importance weights: the yardstick compression is judged by on rollouts.
@@ -56,12 +56,12 @@ def _check_k(k: object, num_particles: int) -> int:
 def trajectory_log_weights(
     log_prob_target: torch.Tensor, log_prob_behavior: torch.Tensor
 ) -> torch.Tensor:
-    """Unnormalised log importance weights of trajectories under two policy mixtures (App. C).
+    """Unnormalized log importance weights of trajectories under two policy mixtures (App. C).
 
     With ``l'_{i,j}`` the log-likelihood of trajectory ``tau_j`` under the ``i``-th
     target (reconstructed) policy and ``l_{i,j}`` the one under the ``i``-th
-    behaviour (original) policy, each ``sum_t log pi(a_t^j | s_t^j)`` over the
-    valid steps of ``tau_j``, the log of the unnormalised weight
+    behavior (original) policy, each ``sum_t log pi(a_t^j | s_t^j)`` over the
+    valid steps of ``tau_j``, the log of the unnormalized weight
     ``w_j = sum_i p(tau_j | theta'_i) / sum_i p(tau_j | theta_i)`` (Sec. 4 item 2) is
 
     ``lambda_j = LSE_i(l'_{i,j}) - LSE_i(l_{i,j})``,
@@ -69,21 +69,38 @@ def trajectory_log_weights(
     computed with :func:`torch.logsumexp`, never leaving log space. The dynamics
     and initial-state terms cancel in the ratio. The sums (not means) over the
     policies differ from the uniform-mixture density ratio by the constant
-    ``P / P'``, which self-normalisation removes.
+    ``P / P'``, which self-normalization removes.
+
+    App. C's computation is spread over three functions; this one is its middle:
+
+    1. ``l_{i,j} = sum_t log pi_i(a_t^j | s_t^j)``: :func:`gaussian_log_likelihood`
+       gives each step's term, and
+       :class:`~torchrl_opc.objectives.OccupancyKLLoss` sums them over the valid
+       steps of each trajectory (``behavior_log_prob`` for the originals, the
+       same sum under the reconstructions for ``l'``);
+    2. ``lambda_j = LSE_i l'_{i,j} - LSE_i l_{i,j}``: here;
+    3. the self-normalization ``w_j = exp(lambda_j - LSE_n lambda_n)``, over
+       the particles, each carrying its trajectory's ``lambda_j``: inside
+       :func:`knn_kl_divergence` (its ``+ LSE_n(lambda_n)`` term with
+       ``self_normalized=True``; the default of ``OccupancyKLLoss`` divides the
+       ratios by the number of particles instead) and
+       :func:`effective_sample_size` (a softmax), so the weights are
+       exponentiated only there, at the very end.
 
     Args:
-        log_prob_target: ``[P', N]`` log-likelihoods of the ``N`` trajectories
-            under the ``P'`` target policies.
-        log_prob_behavior: ``[P, N]`` log-likelihoods of the same trajectories
-            under the ``P`` behaviour policies.
+        log_prob_target: ``[P', num_trajectories]`` log-likelihoods of the
+            trajectories under the ``P'`` target policies.
+        log_prob_behavior: ``[P, num_trajectories]`` log-likelihoods of the same
+            trajectories under the ``P`` behavior policies.
 
     Returns:
-        ``[N]`` log weights ``lambda_j``, differentiable in both inputs.
+        ``[num_trajectories]`` log weights ``lambda_j``, differentiable in both inputs.
 
     Raises:
         TypeError: if an input is not a tensor.
-        ValueError: if an input is not a float ``[*, N]`` matrix with at least one
-            policy, or the two disagree on ``N``, dtype or device.
+        ValueError: if an input is not a float ``[*, num_trajectories]`` matrix
+            with at least one policy, or the two disagree on
+            ``num_trajectories``, dtype or device.
 
     Examples:
         >>> import torch
@@ -93,8 +110,8 @@ def trajectory_log_weights(
         >>> trajectory_log_weights(target, behavior)
         tensor([1., 0.])
     """
-    _check_float_tensor("log_prob_target", log_prob_target, 2, "[P', N]")
-    _check_float_tensor("log_prob_behavior", log_prob_behavior, 2, "[P, N]")
+    _check_float_tensor("log_prob_target", log_prob_target, 2, "[P', num_trajectories]")
+    _check_float_tensor("log_prob_behavior", log_prob_behavior, 2, "[P, num_trajectories]")
     for name, value in (
         ("log_prob_target", log_prob_target),
         ("log_prob_behavior", log_prob_behavior),
@@ -103,7 +120,7 @@ def trajectory_log_weights(
             raise ValueError(f"{name} must hold at least one policy, got {list(value.shape)}.")
     if log_prob_target.shape[1] != log_prob_behavior.shape[1]:
         raise ValueError(
-            "log_prob_target and log_prob_behavior must have the same number of trajectories N, "
+            "log_prob_target and log_prob_behavior must have the same number of trajectories, "
             f"got {list(log_prob_target.shape)} and {list(log_prob_behavior.shape)}."
         )
     if log_prob_target.dtype != log_prob_behavior.dtype:
@@ -149,18 +166,18 @@ def gaussian_log_likelihood(
 def knn_indices(particles: torch.Tensor, k: int, *, workers: int = -1) -> torch.Tensor:
     """The ``k`` nearest particles of every particle, the particle itself included.
 
-    This is the neighbour set ``N_i^k`` of eq. 1 under MEPOL's convention (Mutti
-    et al., 2021): ``x_i`` is its own first neighbour, followed by its ``k - 1``
+    This is the neighbor set ``N_i^k`` of eq. 1 under MEPOL's convention (Mutti
+    et al., 2021): ``x_i`` is its own first neighbor, followed by its ``k - 1``
     nearest other particles in increasing Euclidean distance. The search runs
     once, in float64, with :class:`scipy.spatial.cKDTree` (exact; float32
     :func:`torch.cdist` can be off by several hundredths), and the result can be
     reused by :func:`knn_kl_divergence` for every gradient step on the same
-    particles. The particles carry no gradient through the neighbour choice.
+    particles. The particles carry no gradient through the neighbor choice.
 
     Args:
         particles: ``[N, d]`` float particles (e.g. the states of all trajectories,
             flattened over time).
-        k: neighbours per particle, itself included (``1 <= k <= N``).
+        k: neighbors per particle, itself included (``1 <= k <= N``).
         workers: parallel workers of the tree query (``-1``: all cores).
 
     Returns:
@@ -194,7 +211,7 @@ def knn_indices(particles: torch.Tensor, k: int, *, workers: int = -1) -> torch.
     _, idx = cKDTree(data).query(data, k=k, workers=workers)
     idx = np.asarray(idx, dtype=np.int64).reshape(num, k)
     # Exact duplicates tie with x_i at distance 0 and may push it out of its own row:
-    # make x_i the first neighbour in every row (dropping the farthest one if absent).
+    # make x_i the first neighbor in every row (dropping the farthest one if absent).
     rows = np.arange(num, dtype=np.int64)[:, None]
     is_self = idx == rows
     missing = ~is_self.any(axis=1)
@@ -215,19 +232,19 @@ def knn_kl_divergence(
 ) -> torch.Tensor:
     """Importance sampling k-NN estimator of ``KL(f || f')`` (eq. 1, Ajgl & Simandl, 2011).
 
-    For ``N`` particles ``x_i ~ f`` with self-normalised importance weights
+    For ``N`` particles ``x_i ~ f`` with self-normalized importance weights
     ``w_j = (f'(x_j) / f(x_j)) / sum_n (f'(x_n) / f(x_n))``,
 
     ``D = 1/N sum_i ln[(k / N) / sum_{j in N_i^k} w_j]``,
 
     where ``N_i^k`` holds the ``k`` nearest particles of ``x_i``, ``x_i`` itself
-    included (:func:`knn_indices`). The weights are normalised over the particles
+    included (:func:`knn_indices`). The weights are normalized over the particles
     inside, in log space: ``D = ln k - ln N - mean_i LSE_{j in N_i^k}(lambda_j) +
-    LSE_n(lambda_n)``, so ``log_weights`` may be unnormalised and huge. Each
+    LSE_n(lambda_n)``, so ``log_weights`` may be unnormalized and huge. Each
     particle carries the log weight of the trajectory that produced it (Sec. 4
     item 2), e.g. ``trajectory_log_weights(...).repeat_interleave(lengths)``;
     with all weights equal the estimate is exactly 0, whatever the trajectory
-    lengths. The result is differentiable in ``log_weights`` (the neighbours are
+    lengths. The result is differentiable in ``log_weights`` (the neighbors are
     fixed).
 
     With ``self_normalized=False`` the weights are the density ratios themselves
@@ -235,19 +252,19 @@ def knn_kl_divergence(
     be the exact log ratios ``ln f'(x_j) / f(x_j)``), which gives
     ``D = ln k - mean_i LSE_{j in N_i^k}(lambda_j)``: still exactly 0 when every
     ratio is 1, but no longer invariant to a common shift of the log weights.
-    Self-normalisation cannot tell a target that matches ``f`` from one that
+    Self-normalization cannot tell a target that matches ``f`` from one that
     is *equally far* from every particle (every weight equally small), and a
-    loss built on it can be lowered that way; the unnormalised form cannot.
+    loss built on it can be lowered that way; the unnormalized form cannot.
 
     Args:
-        particles: ``[N, d]`` particles, used to find the neighbours when
+        particles: ``[N, d]`` particles, used to find the neighbors when
             ``neighbors`` is not given; may be ``None`` otherwise.
-        log_weights: ``[N]`` unnormalised log importance weights, one per particle.
-        k: neighbours per particle, itself included; inferred from ``neighbors``
+        log_weights: ``[N]`` unnormalized log importance weights, one per particle.
+        k: neighbors per particle, itself included; inferred from ``neighbors``
             when omitted, and required without it.
         neighbors: ``[N, k]`` int64 indices from :func:`knn_indices`, computed once
             and reused across steps.
-        self_normalized: normalise the weights over the particles (eq. 1), or
+        self_normalized: normalize the weights over the particles (eq. 1), or
             divide the ratios by ``N``.
 
     Returns:
@@ -325,19 +342,20 @@ def knn_kl_divergence(
 
 
 def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
-    """Effective sample size ``1 / sum_j w_j^2`` of self-normalised importance weights.
+    """Effective sample size ``1 / sum_j w_j^2`` of self-normalized importance weights.
 
     With ``w = softmax(log_weights)`` it is computed in log space as
-    ``exp(2 LSE(lambda) - LSE(2 lambda))``: ``N`` for equal weights, ``1`` when one
-    weight dominates. A diagnostic of how far the target mixture has drifted from
-    the behaviour one (MEPOL stops reusing a batch when it drops too low).
+    ``exp(2 LSE(lambda) - LSE(2 lambda))``: the number of weights when they are
+    equal, ``1`` when one weight dominates. A diagnostic of how far the target
+    mixture has drifted from the behavior one (MEPOL stops reusing a batch when
+    it drops too low).
 
     Args:
-        log_weights: ``[..., N]`` unnormalised log weights, normalised over the
-            last dimension.
+        log_weights: ``[..., num_weights]`` unnormalized log weights (e.g. one per
+            trajectory), normalized over the last dimension.
 
     Returns:
-        ``[...]`` effective sample sizes, in ``[1, N]``.
+        ``[...]`` effective sample sizes, in ``[1, num_weights]``.
 
     Raises:
         TypeError: if ``log_weights`` is not a tensor.
@@ -356,7 +374,7 @@ def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
         raise TypeError(f"log_weights must be a torch.Tensor, got {type(log_weights).__name__}.")
     if log_weights.ndim < 1 or not log_weights.is_floating_point() or not log_weights.shape[-1]:
         raise ValueError(
-            f"log_weights must be a float tensor [..., N] with N >= 1, "
+            f"log_weights must be a float tensor [..., num_weights] with num_weights >= 1, "
             f"got {log_weights.dtype} {list(log_weights.shape)}."
         )
     shifted = log_weights - log_weights.detach().amax(dim=-1, keepdim=True)
@@ -369,25 +387,25 @@ def two_sample_knn_kl_divergence(
     """Two-sample k-NN estimator of ``KL(p || q)`` (Wang, Kulkarni & Verdu, 2009, eq. 5).
 
     With ``n`` samples ``x_i ~ p`` and ``m`` samples ``y_j ~ q`` in ``R^d``, let
-    ``rho_k(i)`` be the distance from ``x_i`` to its ``k``-th nearest neighbour
+    ``rho_k(i)`` be the distance from ``x_i`` to its ``k``-th nearest neighbor
     among the other ``x``'s and ``nu_k(i)`` the distance to its ``k``-th nearest
-    neighbour among the ``y``'s; then
+    neighbor among the ``y``'s; then
 
     ``D = d / n * sum_i ln(nu_k(i) / rho_k(i)) + ln(m / (n - 1))``
 
     is a consistent estimate of ``KL(p || q)``. Unlike eq. 1 it needs samples of
     both distributions and no density ratio, so it measures what rollouts of two
     policy populations actually visit. The estimator assumes continuous
-    densities: an exactly repeated sample (a neighbour at distance 0) has no
+    densities: an exactly repeated sample (a neighbor at distance 0) has no
     finite log ratio and is refused, so smooth samples with ties first
     (:func:`~torchrl_opc.evaluation.occupancy_divergences` adds a small
-    Gaussian jitter). Neighbours are found in float64 with
+    Gaussian jitter). Neighbors are found in float64 with
     :class:`scipy.spatial.cKDTree`.
 
     Args:
         samples_p: ``[n, d]`` samples of ``p`` (``n > k``).
         samples_q: ``[m, d]`` samples of ``q`` (``m >= k``).
-        k: the neighbour rank.
+        k: the neighbor rank.
         workers: parallel workers of the tree queries (``-1``: all cores).
 
     Returns:
@@ -396,7 +414,7 @@ def two_sample_knn_kl_divergence(
     Raises:
         TypeError: if a sample set is not a tensor or ``k`` not an int.
         ValueError: if the sample sets are not finite float ``[*, d]`` matrices
-            of the same ``d``, ``k`` is out of range, or a ``k``-th neighbour
+            of the same ``d``, ``k`` is out of range, or a ``k``-th neighbor
             lies at distance 0 (repeated samples).
 
     Examples:
@@ -429,7 +447,7 @@ def two_sample_knn_kl_divergence(
     for name, dist in (("samples_p", rho), ("samples_q", nu)):
         if not (dist > 0).all():
             raise ValueError(
-                f"{int((dist <= 0).sum())} samples of samples_p have their {k}-th neighbour in "
+                f"{int((dist <= 0).sum())} samples of samples_p have their {k}-th neighbor in "
                 f"{name} at distance 0 (repeated samples): the estimator needs continuous "
                 "samples; jitter them or raise k."
             )

@@ -11,7 +11,7 @@
 Both follow TorchRL's :class:`~torchrl.objectives.LossModule` conventions: the
 input keys are configurable with :meth:`set_keys` and listed in ``in_keys``,
 ``forward`` returns a ``TensorDict`` whose ``loss_*`` entries are to be
-optimised (summed) and whose other entries are detached diagnostics, all
+optimized (summed) and whose other entries are detached diagnostics, all
 listed in ``out_keys`` (so ``select_out_keys`` works), and ``forward`` can be
 called with keyword tensors instead of a ``TensorDict`` (``@dispatch``).
 """
@@ -52,9 +52,9 @@ class _Trajectories(NamedTuple):
     params: torch.Tensor  # [P, num_params]
     states: torch.Tensor  # [S, obs_dim], S valid steps, trajectory-major
     actions: torch.Tensor  # [S, action_dim]
-    traj_ids: torch.Tensor  # [S] trajectory of each step, in [0, N)
+    traj_ids: torch.Tensor  # [S] trajectory of each step, in [0, num_traj)
     is_particle: torch.Tensor  # [S] bool, the steps kept as particles
-    num_traj: int  # N = P * n
+    num_traj: int  # P * n
 
 
 class _BatchCache(NamedTuple):
@@ -64,7 +64,7 @@ class _BatchCache(NamedTuple):
     versions: tuple[int, ...]  # their version counters: an in-place change misses
     settings: tuple  # the hyperparameters the entries depend on
     neighbors: torch.Tensor  # [num_particles, k]
-    behavior_log_prob: torch.Tensor | None  # [P, N], None with action_std="original"
+    behavior_log_prob: torch.Tensor | None  # [P, num_trajectories], None with action_std="original"
 
 
 def _get(tensordict: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
@@ -166,17 +166,17 @@ class OccupancyKLLoss(LossModule):
     """OPC's mixture-occupancy loss ``KL(d_psi || d_psi_hat)`` (Sec. 4 item 2, eq. 1, Alg. 1).
 
     For a mini-batch of ``P`` original policies ``psi`` with ``n`` trajectories
-    each (``N = P * n`` trajectories in all), the reconstructions are
+    each (``num_trajectories = P * n`` in all), the reconstructions are
     ``psi_hat = autoencoder(psi)``. Every trajectory ``tau_j`` is scored by every
     policy: ``l_{i,j} = sum_t log pi_{psi_i}(a_t | s_t)`` over *all* its valid
     steps (original policies, no gradient) and ``l'_{i,j}`` the same under
-    ``psi_hat_i`` (with gradient into the autoencoder), both ``[P, N]``. The
+    ``psi_hat_i`` (with gradient into the autoencoder), both ``[P, num_trajectories]``. The
     trajectory log weights ``lambda = trajectory_log_weights(l', l)`` (App. C)
     are given to every particle of their trajectory, and ``knn_kl_divergence``
     over the particles gives the estimate of eq. 1. The particles are the valid
     states, every ``particle_stride``-th step of each trajectory, in the
-    policies' normalised units (the fixed-bound normaliser: raw reacher or
-    hopper neighbours would be dominated by joint velocities). With a perfect
+    policies' normalized units (the fixed-bound normalizer: raw reacher or
+    hopper neighbors would be dominated by joint velocities). With a perfect
     reconstruction all weights are equal and the loss is exactly 0.
 
     **The likelihood** (``action_std``). The trajectories are collected with the
@@ -198,7 +198,7 @@ class OccupancyKLLoss(LossModule):
       another policy's mean actions all scored 165.6 with log-std +2, while the
       exact means + 0.05 with the original stds scored 646).
 
-    **The weights** (``self_normalized``). Eq. 1 self-normalises the importance
+    **The weights** (``self_normalized``). Eq. 1 self-normalizes the importance
     weights, which makes the estimate blind to a common factor: a
     reconstruction that is *equally wrong* on every trajectory gets equal
     weights and a loss near 0. Random policies' actions are saturated at +-1
@@ -215,7 +215,7 @@ class OccupancyKLLoss(LossModule):
     (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs;
     the numbers are in ``sota-implementations/compression/README.md``.
 
-    The neighbour search and the original policies' likelihoods depend on the
+    The neighbor search and the original policies' likelihoods depend on the
     batch only, not on the autoencoder, so in Alg. 1 they are computed once per
     mini-batch and reused across the ``I`` inner gradient steps:
     :meth:`prepare` computes them and keeps them on the loss, keyed to the
@@ -243,7 +243,7 @@ class OccupancyKLLoss(LossModule):
         policy_spec: the architecture of the policies.
 
     Keyword Args:
-        k: neighbours per particle, itself included (the paper uses 30). Must
+        k: neighbors per particle, itself included (the paper uses 30). Must
             not exceed the number of particles of a batch.
         action_std: ``"fixed"``, ``"original"`` or ``"policy"`` (above).
         bandwidth: the kernel std of ``"fixed"``, in action units (the
@@ -251,7 +251,7 @@ class OccupancyKLLoss(LossModule):
         particle_stride: keep every ``particle_stride``-th valid step of each
             trajectory as a particle (``t = 0, s, 2s, ...``); the likelihoods
             always sum over every valid step.
-        self_normalized: self-normalise the importance weights over the
+        self_normalized: self-normalize the importance weights over the
             particles (eq. 1, paper-literal), or (default) use the mixture
             density ratios divided by the number of particles (see
             :func:`~torchrl_opc.objectives.knn_kl_divergence` and above).
@@ -267,8 +267,8 @@ class OccupancyKLLoss(LossModule):
 
     Output entries (``out_keys``):
         * ``loss_occupancy_kl``: the differentiable estimate of eq. 1.
-        * ``effective_sample_size``: ``1 / sum_j w_j^2`` of the ``N`` trajectory
-          weights (detached).
+        * ``effective_sample_size``: ``1 / sum_j w_j^2`` of the ``P * n``
+          trajectory weights (detached).
         * ``num_particles``: the number of particles (detached).
         * ``mean_action_error``: root mean square of ``mean_hat_i(s_t) - a_t``
           over the valid steps of each reconstruction's own policy (detached).
@@ -295,7 +295,7 @@ class OccupancyKLLoss(LossModule):
         >>> loss_fn = OccupancyKLLoss(ae, spec, k=5, particle_stride=2)
         >>> loss_fn.in_keys
         ['params', 'observation', 'action', ('collector', 'mask')]
-        >>> td = loss_fn.prepare(td)  # neighbours and original likelihoods, once per batch
+        >>> td = loss_fn.prepare(td)  # neighbors and original likelihoods, once per batch
         >>> for _ in range(2):  # the I inner steps of Alg. 1
         ...     out = loss_fn(td)
         ...     out["loss_occupancy_kl"].backward()
@@ -450,14 +450,14 @@ class OccupancyKLLoss(LossModule):
         )
 
     def _particles(self, data: _Trajectories) -> torch.Tensor:
-        """The particles: every ``particle_stride``-th valid state, normalised."""
+        """The particles: every ``particle_stride``-th valid state, normalized."""
         return self.policy_spec.normalize(data.states[data.is_particle])
 
     def neighbors(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The ``k`` nearest particles of every particle, for reuse across steps.
 
         The states do not change across the ``I`` inner steps of Alg. 1, so
-        neither do their neighbours (:meth:`prepare` keeps them).
+        neither do their neighbors (:meth:`prepare` keeps them).
 
         Args:
             tensordict: the input of :meth:`forward`.
@@ -474,7 +474,7 @@ class OccupancyKLLoss(LossModule):
         mean: torch.Tensor,
         log_std: torch.Tensor | None,
     ) -> torch.Tensor:
-        """``[P, N]`` trajectory log-likelihoods from per-step means ``[P, S, A]``."""
+        """``[P, num_trajectories]`` log-likelihoods from per-step means ``[P, S, A]``."""
         if log_std is None:  # the fixed kernel
             log_std = mean.new_tensor(math.log(self.bandwidth)).expand_as(mean)
         step = gaussian_log_likelihood(data.actions.to(mean.dtype), mean, log_std)  # [P, S]
@@ -482,7 +482,7 @@ class OccupancyKLLoss(LossModule):
         return out.index_add(1, data.traj_ids, step.to(torch.float64))  # sum over each trajectory
 
     def _behavior(self, data: _Trajectories) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The original policies' means, log-stds (``[P, S, A]``) and ``l`` (``[P, N]``)."""
+        """The originals' means, log-stds (``[P, S, A]``) and ``l`` (``[P, num_trajectories]``)."""
         with torch.no_grad():
             population = PolicyPopulation(self.policy_spec, data.params.detach())
             mean, log_std = population.distribution_params(data.states)
@@ -498,7 +498,7 @@ class OccupancyKLLoss(LossModule):
     def _target(
         self, data: _Trajectories, recon: torch.Tensor, behavior_log_std: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``l'`` (``[P, N]``, differentiable) and the reconstructions' means and log-stds.
+        """``l'`` (``[P, num_trajectories]``, differentiable), the reconstructions' means, log-stds.
 
         Every reconstruction scores every trajectory, but ``lambda_j =
         LSE_i l'_{i,j} - ...`` passes to ``l'_{i,j}`` the gradient weight
@@ -513,7 +513,9 @@ class OccupancyKLLoss(LossModule):
         with torch.no_grad():
             mean, log_std = PolicyPopulation(spec, recon).distribution_params(data.states)
             full = self._log_likelihoods(data, mean, self._kernel(log_std, behavior_log_std))
-            weighted = torch.softmax(full, dim=0) > 0  # [P, N]: the pairs that get a gradient
+            weighted = (
+                torch.softmax(full, dim=0) > 0
+            )  # [P, num_trajectories]: the pairs that get a gradient
         rows = []
         for i in range(len(recon)):
             steps = weighted[i][data.traj_ids]  # [S]: the steps of those trajectories
@@ -535,13 +537,13 @@ class OccupancyKLLoss(LossModule):
         return torch.stack(rows), mean, log_std
 
     def behavior_log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``[P, N]`` log-likelihoods ``l_{i,j}`` of the trajectories under the originals.
+        """``[P, num_trajectories]`` log-likelihoods ``l_{i,j}`` under the original policies.
 
         Args:
             tensordict: the input of :meth:`forward`.
 
         Returns:
-            float64 ``[P, N]``, trajectories ordered policy-major as in the input.
+            float64 ``[P, num_trajectories]``, trajectories ordered policy-major as in the input.
         """
         return self._behavior(self._trajectories(tensordict))[2]
 
@@ -620,7 +622,9 @@ class OccupancyKLLoss(LossModule):
             _, behavior_log_std, log_prob_behavior = self._behavior(data)
         recon = _reconstruct(self.autoencoder, data.params)
         log_prob_target, mean, log_std = self._target(data, recon, behavior_log_std)
-        log_weights = trajectory_log_weights(log_prob_target, log_prob_behavior)  # [N]
+        log_weights = trajectory_log_weights(
+            log_prob_target, log_prob_behavior
+        )  # [num_trajectories]
         particle_traj = data.traj_ids[data.is_particle]
         loss = knn_kl_divergence(
             None,

@@ -64,10 +64,10 @@ class PGPELoss(LossModule):
     evaluates solution ``j // episodes_per_solution`` of the last ``pgpe.ask()``),
     takes each solution's fitness as the mean return of its slots' episodes,
     and returns :meth:`PGPE.surrogate_loss` of it. :meth:`PGPE.update` (one
-    optimisation step of both the centre and the stdev) applies it.
+    optimization step of both the center and the stdev) applies it.
 
     Args:
-        pgpe: the optimiser whose ``center`` and ``stdev`` this loss trains.
+        pgpe: the optimizer whose ``center`` and ``stdev`` this loss trains.
 
     Keyword Args:
         episodes_per_solution: env slots per solution.

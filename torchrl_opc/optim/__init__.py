@@ -1,4 +1,4 @@
-"""Latent behavior optimisation: PGPE (Sec. 3 eq. 4)."""
+"""Latent behavior optimization: PGPE (Sec. 3 eq. 4)."""
 
 from torchrl_opc.optim.pgpe import PGPE, fitness_shaping, pgpe_gradients
 

@@ -1,8 +1,8 @@
 """PGPE: policy gradients with parameter-based exploration (Sec. 3 eq. 4, App. E).
 
-* :func:`fitness_shaping`: centred ranks or z-scores of a population's fitnesses;
+* :func:`fitness_shaping`: centered ranks or z-scores of a population's fitnesses;
 * :func:`pgpe_gradients`: the symmetric-sampling estimate of eq. 4's gradient;
-* :class:`PGPE`: the ask/tell optimiser the paper runs in the latent space.
+* :class:`PGPE`: the ask/tell optimizer the paper runs in the latent space.
 """
 
 from __future__ import annotations
@@ -55,8 +55,8 @@ def fitness_shaping(fitness: torch.Tensor, method: FitnessShaping) -> torch.Tens
         if magnitude > 0:
             scaled = scaled / magnitude  # z-scores are scale-free: this only avoids overflow
         std = scaled.std()
-        centred = scaled - scaled.mean()
-        shaped = centred / std if std > 0 else torch.zeros_like(scaled)
+        centered = scaled - scaled.mean()
+        shaped = centered / std if std > 0 else torch.zeros_like(scaled)
         return shaped.to(fitness.dtype)
     if method == "none":
         return fitness
@@ -76,7 +76,7 @@ def pgpe_gradients(
     samples ``z = mu +- eps`` (Sehnke et al. 2010, "Parameter-exploring policy
     gradients", eqs. 8-9; pgpelib; EvoTorch), the per-pair estimates are
 
-    * centre: ``eps * (f+ - f-) / 2``,
+    * center: ``eps * (f+ - f-) / 2``,
     * stdev: ``((f+ + f-) / 2 - b) * (eps^2 - sigma^2) / sigma``, with the
       baseline ``b`` the mean fitness of the population,
 
@@ -103,12 +103,12 @@ def pgpe_gradients(
 
 
 class PGPE(nn.Module):
-    """PGPE with a Gaussian hyper-policy, symmetric sampling and Adam on the centre.
+    """PGPE with a Gaussian hyper-policy, symmetric sampling and Adam on the center.
 
-    The optimiser of the paper's latent behavior optimisation (Sec. 3 eq. 4,
+    The optimizer of the paper's latent behavior optimization (Sec. 3 eq. 4,
     App. E): :meth:`ask` draws ``popsize`` solutions ``mu +- eps``,
     ``eps ~ N(0, diag sigma^2)``; :meth:`tell` shapes their fitnesses, forms
-    :func:`pgpe_gradients`, and steps the centre with ``torch.optim.Adam``
+    :func:`pgpe_gradients`, and steps the center with ``torch.optim.Adam``
     (``betas=(0.1, 0.999)``: the paper lowers the first-moment decay "to prevent
     overshooting high-reward regions") and the stdev with plain gradient ascent
     (``torch.optim.SGD``), each with its own learning rate and an
@@ -121,16 +121,16 @@ class PGPE(nn.Module):
     ``LossModule`` or any ``torch.optim`` loop can drive them too.
 
     Args:
-        dim: dimension of the search space (latent size ``k``, or the number of
+        dim: dimension of the search space (``latent_dim``, or the number of
             policy parameters for P-PGPE).
         popsize: solutions per generation, even (paper: 8).
 
     Keyword Args:
-        center_init: initial centre, a finite float or ``[dim]`` tensor.
+        center_init: initial center, a finite float or ``[dim]`` tensor.
         stdev_init: initial ``sigma``, a finite float or ``[dim]`` tensor, ``> 0``.
-        center_lr: Adam learning rate of the centre, finite and ``> 0``.
+        center_lr: Adam learning rate of the center, finite and ``> 0``.
         stdev_lr: learning rate of the stdev, finite and ``> 0``.
-        betas: Adam betas of the centre, each in ``[0, 1)``.
+        betas: Adam betas of the center, each in ``[0, 1)``.
         lr_decay: ``gamma`` of the exponential decay of both learning rates,
             applied after every :meth:`tell`, in ``(0, 1]``.
         max_stdev_change: cap on the relative stdev change per step, finite and ``> 0``.
@@ -146,7 +146,7 @@ class PGPE(nn.Module):
         >>> import torch
         >>> from torchrl_opc.optim import PGPE
         >>> pgpe = PGPE(2, 8, center_init=3.0, center_lr=0.1, stdev_lr=0.1, seed=0)
-        >>> for _ in range(300):  # maximise -||x - (1, -2)||^2
+        >>> for _ in range(300):  # maximize -||x - (1, -2)||^2
         ...     x = pgpe.ask()
         ...     pgpe.tell(-((x - torch.tensor([1.0, -2.0])) ** 2).sum(-1))
         >>> torch.allclose(pgpe.center, torch.tensor([1.0, -2.0]), atol=0.1)
@@ -265,7 +265,7 @@ class PGPE(nn.Module):
             grad_center, grad_stdev = pgpe_gradients(
                 self._noise.double(), shaped[:, 0], shaped[:, 1], self.stdev.detach().double()
             )
-            # Adam squares the centre's gradient in float32
+            # Adam squares the center's gradient in float32
             limit = torch.finfo(torch.float32).max
             if not (grad_center.abs().max() < limit**0.5 and grad_stdev.abs().max() < limit):
                 raise ValueError(
@@ -282,7 +282,7 @@ class PGPE(nn.Module):
         return -(grad_center @ self.center + grad_stdev @ self.stdev)
 
     def tell(self, fitness: torch.Tensor) -> None:
-        """Update the centre and stdev from the fitnesses of the last :meth:`ask`.
+        """Update the center and stdev from the fitnesses of the last :meth:`ask`.
 
         Args:
             fitness: ``[popsize]`` fitnesses (higher is better).
@@ -292,7 +292,7 @@ class PGPE(nn.Module):
     def update(self, loss: torch.Tensor) -> None:
         """One PGPE step from :meth:`surrogate_loss` of the last :meth:`ask`'s fitnesses.
 
-        Steps the centre with its Adam, and ``stdev`` along its gradient within
+        Steps the center with its Adam, and ``stdev`` along its gradient within
         the relative cap and the floor, decays both learning rates and ends the
         generation (the next :meth:`ask` draws a new population). :meth:`tell`
         calls it; so does the ``OptimizationStepper`` of
@@ -320,7 +320,7 @@ class PGPE(nn.Module):
         self._noise = None
 
     def get_extra_state(self) -> dict:
-        """Optimisers, schedulers, generator, generation and pending noise.
+        """Optimizers, schedulers, generator, generation and pending noise.
 
         ``state_dict`` holds them beside ``center`` and ``stdev``.
         """
@@ -334,7 +334,7 @@ class PGPE(nn.Module):
         }
 
     def _check_state(self, state_dict: dict, prefix: str = "") -> None:
-        """Refuse a state whose weights are not finite or do not fit this optimiser."""
+        """Refuse a state whose weights are not finite or do not fit this optimizer."""
         for name, positive in (("center", False), ("stdev", True)):
             value = state_dict.get(prefix + name)
             if value is None:

@@ -5,7 +5,7 @@
 * :func:`policy_dataset`: one TensorDict item per policy, its parameters and its
   stored trajectories, the data both compression losses train on;
 * :class:`CompressionTrainer`: Alg. 1 on TorchRL's :class:`~torchrl.trainers.Trainer`:
-  uniform mini-batches from a TorchRL replay buffer, the neighbour search at
+  uniform mini-batches from a TorchRL replay buffer, the neighbor search at
   ``batch_process``, ``I`` inner gradient steps per batch
   (``optim_steps_per_batch``), TorchRL logging, checkpoints that resume.
 """
@@ -246,7 +246,7 @@ def _deterministic_algorithms():
     """Run torch's deterministic kernels inside, restoring the caller's setting after.
 
     With two CPU threads the accumulating backward of indexing with repeated
-    indices (the neighbour gathers of eq. 1) sums in a varying order, and runs
+    indices (the neighbor gathers of eq. 1) sums in a varying order, and runs
     with the same seed drifted apart by ~1e-5 per step, which training
     amplified; the deterministic kernels were not slower here.
     """
@@ -309,8 +309,8 @@ def _mini_batch(batch: TensorDictBase) -> TensorDictBase:
 class _InnerStepper(OptimizationStepper):
     """One inner gradient step of Alg. 1, refusing a non-finite loss or parameter.
 
-    The sum of the loss's ``loss_*`` entries is optimised with the trainer's
-    optimiser, under torch's deterministic algorithms; the detached float
+    The sum of the loss's ``loss_*`` entries is optimized with the trainer's
+    optimizer, under torch's deterministic algorithms; the detached float
     outputs of the iteration's steps are kept for their mean.
     """
 
@@ -356,7 +356,7 @@ class CompressionTrainer(Trainer):
     the iterations rather than the trajectories' valid steps. At
     ``batch_process`` the loss precomputes what does not depend on the
     autoencoder (``loss_module.prepare(mini_batch)`` when the loss has it: the
-    neighbour search of :class:`~torchrl_opc.objectives.OccupancyKLLoss`),
+    neighbor search of :class:`~torchrl_opc.objectives.OccupancyKLLoss`),
     then ``optim_steps_per_batch = inner_steps`` gradient steps run on the
     mini-batch (``process_optim_batch`` takes it out; an
     ``OptimizationStepper`` steps); the loss, and so the importance weights, is
@@ -364,7 +364,7 @@ class CompressionTrainer(Trainer):
     mini-batches, by default :func:`coverage_iterations` (the paper's rule:
     every policy drawn with probability ``>= 0.99``).
 
-    The optimised quantity is the sum of the loss's ``loss_*`` entries, as in
+    The optimized quantity is the sum of the loss's ``loss_*`` entries, as in
     TorchRL; the other entries are averaged over each logging window and
     logged through the trainer (``post_steps_log``) to ``logger`` (any
     :class:`torchrl.record.loggers.Logger`: CSV, or wandb offline) with the
@@ -380,7 +380,7 @@ class CompressionTrainer(Trainer):
     Compression is judged by the yardstick, not by the loss value.
 
     With ``checkpoint_path``, the trainer writes the loss module, the
-    optimiser, the sampling generator and the iteration every
+    optimizer, the sampling generator and the iteration every
     ``checkpoint_interval`` iterations and at the end (the trainer's
     ``save_trainer_file``, atomically: a temporary file moved into place), and
     :meth:`train` starts from that file when it exists, so an interrupted run
@@ -403,7 +403,7 @@ class CompressionTrainer(Trainer):
 
     Keyword Args:
         optimizer: defaults to ``Adam(loss_module.parameters(), lr)``.
-        lr: learning rate of the default optimiser (the paper does not give it).
+        lr: learning rate of the default optimizer (the paper does not give it).
         batch_size: ``P``, policies per mini-batch (paper: 5).
         inner_steps: ``I``, gradient steps per mini-batch.
         iterations: mini-batches to train on; ``None`` for :func:`coverage_iterations`.
@@ -563,9 +563,9 @@ class CompressionTrainer(Trainer):
 
         The loss class and its hyperparameters (``k``, ``action_std``,
         ``bandwidth``, ``particle_stride`` where present), the mini-batch
-        schedule, the optimiser and its learning rates, the seed, the dataset
+        schedule, the optimizer and its learning rates, the seed, the dataset
         (size, per-item shapes and the SHA-256 of its parameters) and the
-        autoencoder's latent size and ``state_dict`` shapes. Plain values only.
+        autoencoder's ``latent_dim`` and ``state_dict`` shapes. Plain values only.
         """
         loss = self.loss_module
         params_key = getattr(getattr(loss, "tensor_keys", None), "params", "params")
@@ -720,8 +720,8 @@ class CompressionTrainer(Trainer):
         """Restore a :meth:`state_dict`; refuses one of another run before loading anything.
 
         The state's fingerprint (loss and hyperparameters, batch size, inner
-        steps, iterations, optimiser and learning rates, seed, dataset size,
-        shapes and parameter digest, latent size and weight shapes) must equal
+        steps, iterations, optimizer and learning rates, seed, dataset size,
+        shapes and parameter digest, ``latent_dim`` and weight shapes) must equal
         this trainer's; a state without one (written by an older torchrl_opc) is
         accepted only with this trainer's ``iterations`` and weight shapes.
         NaN or infinite values are refused too.

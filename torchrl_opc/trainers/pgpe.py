@@ -2,11 +2,11 @@
 
 * :class:`PGPEPopulationHook`: writes each new generation into the collector's
   :class:`~torchrl_opc.modules.LatentDecoderActor`;
-* :class:`PGPEOptimizationStepper`: the trainer's optimisation step, one PGPE
+* :class:`PGPEOptimizationStepper`: the trainer's optimization step, one PGPE
   update (:meth:`~torchrl_opc.optim.PGPE.update`) of the
   :class:`~torchrl_opc.objectives.PGPELoss` surrogate;
 * :class:`PGPETrainer`: the ``Trainer`` wiring them: one generation per
-  collected batch, one optimisation step per generation;
+  collected batch, one optimization step per generation;
 * :func:`evaluate_latents`, :func:`latent_warm_start`: the paper's warm start.
 
 :class:`~torchrl_opc.objectives.PGPELoss` and
@@ -77,7 +77,7 @@ class PGPEPopulationHook(TrainerHookBase):
     only on the seed and the generation (what makes a resumed run exact).
 
     Args:
-        pgpe: the optimiser.
+        pgpe: the optimizer.
         actor: the collector's policy.
         collector: the collector (its ``set_seed`` seeds the env).
         seed: base seed of the episodes.
@@ -117,18 +117,18 @@ class PGPEPopulationHook(TrainerHookBase):
 
 
 class PGPEOptimizationStepper(OptimizationStepper):
-    """The optimisation step of :class:`PGPETrainer`: one PGPE update per generation.
+    """The optimization step of :class:`PGPETrainer`: one PGPE update per generation.
 
-    TorchRL's mechanism for algorithms whose update is not one optimiser's
+    TorchRL's mechanism for algorithms whose update is not one optimizer's
     step: the loss module's ``loss_*`` entries (the
     :class:`~torchrl_opc.objectives.PGPELoss` surrogate) go to
     :meth:`PGPE.update <torchrl_opc.optim.PGPE.update>`, which steps the
-    centre's Adam and the capped stdev, decays both learning rates and ends
-    the generation. Stateless: the optimisers' states live in the loss
+    center's Adam and the capped stdev, decays both learning rates and ends
+    the generation. Stateless: the optimizers' states live in the loss
     module's ``pgpe`` (saved once, in its ``state_dict``).
 
     Args:
-        pgpe: the optimiser the loss module trains.
+        pgpe: the optimizer the loss module trains.
     """
 
     def __init__(self, pgpe: PGPE) -> None:
@@ -153,7 +153,7 @@ class PGPETrainer(Trainer):
     episodes_per_solution`` slots of ``env``; :class:`PGPELoss` turns the
     returns into the surrogate loss; :class:`PGPEOptimizationStepper` (TorchRL's
     ``OptimizationStepper``: the trainer has no ``optimizer`` of its own) applies
-    the whole PGPE update, centre and stdev; :class:`PGPEPopulationHook` writes
+    the whole PGPE update, center and stdev; :class:`PGPEPopulationHook` writes
     the next generation into the actor. The run ends when the collector has
     yielded its ``generations`` batches: ``total_frames`` is no bound (the
     number of valid env steps is not known in advance).
@@ -174,7 +174,7 @@ class PGPETrainer(Trainer):
     a checkpoint is never overwritten.
 
     Args:
-        pgpe: the optimiser (its ``dim`` is the actor's latent size).
+        pgpe: the optimizer (its ``dim`` is the actor's ``latent_dim``).
         actor: the policy of the collector.
         env: a batched env of ``popsize * episodes_per_solution`` slots.
         generations: generations to run.
@@ -452,12 +452,12 @@ class PGPETrainer(Trainer):
 def evaluate_latents(
     actor: LatentDecoderActor, env: EnvBase, latent: torch.Tensor, max_steps: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Return and length of one episode of each code ``[S, k]``, in an env of ``S`` slots.
+    """Return and length of one episode of each code ``[S, latent_dim]``, in an env of ``S`` slots.
 
     Args:
         actor: the actor (its codes are replaced by ``latent``).
         env: a batched env with ``S`` slots (the rewards of the task to score).
-        latent: ``[S, k]`` codes.
+        latent: ``[S, latent_dim]`` codes.
         max_steps: the env's episode limit.
 
     Returns:
@@ -478,18 +478,18 @@ def latent_warm_start(
     """The paper's latent warm start (Sec. 4 item 3, App. E): the best of random codes.
 
     Draws one code per env slot uniformly in the box the encoded dataset covers
-    (the paper uses 40, 56, 80 codes for k = 3, 5, 8), evaluates each for one
+    (the paper uses 40, 56, 80 codes for latent_dim = 3, 5, 8), evaluates each for one
     episode, and returns the best: PGPE then starts from it.
 
     Args:
         actor: the actor of the decoder.
         env: a batched env; its number of slots is the number of codes.
-        encoded: ``[D, k]`` codes of the training dataset.
+        encoded: ``[D, latent_dim]`` codes of the training dataset.
         max_steps: the env's horizon.
         generator: random generator of the draw.
 
     Returns:
-        ``(best_code [k], codes [S, k], returns [S], env_steps)``, ``env_steps``
+        ``(best_code [latent_dim], codes [S, latent_dim], returns [S], env_steps)``, ``env_steps``
         the steps of the evaluated episodes.
     """
     low, high = encoded.min(0).values, encoded.max(0).values

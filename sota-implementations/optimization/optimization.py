@@ -3,12 +3,12 @@
 Per task and seed (Sec. 5.3, Fig. 3, App. F.3): PGPE in the OPC latent space
 (O-PGPE), with the latent warm start (WS-O-PGPE), in the APC latent space
 (A-PGPE), in the raw parameter space (P-PGPE), and TorchRL's SAC / TD3 / DDPG
-with an actor of the compressed policy's shape. The latent spaces are the k = 2
+with an actor of the compressed policy's shape. The latent spaces are the latent_dim = 2
 autoencoders the Q2 script trained (``sota-implementations/compression``).
 
     python sota-implementations/compression/compression.py envs=[mountain_car]   # first
-    python sota-implementations/optimisation/optimisation.py
-    python sota-implementations/optimisation/optimisation.py methods=[O-PGPE,sac] seeds=[0]
+    python sota-implementations/optimization/optimization.py
+    python sota-implementations/optimization/optimization.py methods=[O-PGPE,sac] seeds=[0]
 
 Every run writes its learning curve atomically under ``paths.work_dir`` and is
 skipped when rerun; the figure and the table cover every finished run
@@ -39,7 +39,7 @@ from torchrl_opc.baselines import make_baseline_trainer
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
-from torchrl_opc.pipeline import compression_loss, optimise
+from torchrl_opc.pipeline import compression_loss, optimize
 
 
 def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.Tensor]:
@@ -82,7 +82,7 @@ def run_pgpe(cfg: DictConfig, method: str, task: str, seed: int) -> dict:
         **(cfg.warm_start.per_env[cfg.env] if warm else cfg.pgpe.per_env[cfg.env]),
         "warm_start_codes": cfg.warm_start.codes if warm else None,
     }
-    result = optimise(cfg.env, task, decoder, encoded, seed=seed, progress=False, **hyper)
+    result = optimize(cfg.env, task, decoder, encoded, seed=seed, progress=False, **hyper)
     history = result["history"]
     return {
         "env_steps": torch.tensor([h["env_steps"] for h in history], dtype=torch.float64),

@@ -1,4 +1,4 @@
-"""Helpers of the Q3 optimisation experiment: aggregating seeds, figures and tables."""
+"""Helpers of the Q3 optimization experiment: aggregating seeds, figures and tables."""
 
 from __future__ import annotations
 

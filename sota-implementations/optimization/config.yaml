@@ -1,5 +1,5 @@
 # Q3 of the paper (Sec. 5.3, Fig. 3, App. F.3) at the budget of a 2-core CPU: PGPE in the
-# OPC and APC latent spaces (k = 2, the autoencoders of sota-implementations/compression),
+# OPC and APC latent spaces (latent_dim = 2, the autoencoders of sota-implementations/compression),
 # with and without warm start, PGPE in the parameter space, and SAC / TD3 / DDPG.
 env: mountain_car
 seeds: [0, 1, 2]
@@ -11,7 +11,7 @@ latents:                     # method -> (curated dataset, compression loss, see
   O: {dataset: OPC, loss: occupancy_kl, seed: 888}
   A: {dataset: APC, loss: action_kl, seed: 888}
 
-tasks_per_env:               # the task(s) each env is optimised on (one each fits the budget)
+tasks_per_env:               # the task(s) each env is optimized on (one each fits the budget)
   mountain_car: [standard]
   reacher: [speed]
   hopper: [forward]
@@ -24,7 +24,7 @@ pgpe:                        # App. E: learning rates per env; popsize 8
     mountain_car: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}   # standard / left
     reacher: {stdev_init: 1.0, center_lr: 0.1, stdev_lr: 0.05}
     hopper: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}         # stdev lr not given
-warm_start:                  # App. E: 40 codes (k = 3; used for k = 2 too)
+warm_start:                  # App. E: 40 codes (latent_dim = 3; used for 2 too)
   codes: 40
   per_env:
     mountain_car: {stdev_init: 0.1, center_lr: 0.01, stdev_lr: 0.05}
@@ -45,7 +45,7 @@ torch_threads: null          # e.g. 1 on a shared machine; null: torch's default
 paths:
   curation_dir: runs/curation
   compression_dir: runs/compression
-  work_dir: runs/optimisation
+  work_dir: runs/optimization
   results_dir: null
 
 hydra:
