@@ -7,7 +7,12 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import step_mdp
 
-from torchrl_opc.collectors import GenerationCollector, PolicyPopulationCollector, trajectory_seed
+from torchrl_opc.collectors import (
+    GenerationCollector,
+    PolicyPopulationCollector,
+    rollout_population,
+    trajectory_seed,
+)
 from torchrl_opc.data import MASK_KEY, TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import TASKS, make_env
 from torchrl_opc.modules import (
@@ -282,3 +287,23 @@ def test_generation_collector_calls_the_actor_stochastic_included():
         )
     )
     assert (own == batches[True]).all()
+
+
+def test_the_step_loops_run_on_one_torch_thread_and_restore_the_callers(tmp_path, monkeypatch):
+    seen = []
+    original = PolicyPopulation.forward
+
+    def spy(self, td):
+        seen.append(torch.get_num_threads())
+        return original(self, td)
+
+    monkeypatch.setattr(PolicyPopulation, "forward", spy)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        collect("reacher", population("reacher", 2), tmp_path)
+        rollout_population(make_env("reacher", num_envs=2), population("reacher", 2), 50)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert seen and set(seen) == {1}

@@ -21,6 +21,7 @@ from tqdm.auto import tqdm
 
 from torchrl_opc._checks import check_positive_int, check_seed
 from torchrl_opc._seeding import derive_seed
+from torchrl_opc._threads import loop_threads
 from torchrl_opc.collectors._ray import check_ray_options, ray_chunks
 from torchrl_opc.data.trajectory_store import MASK_KEY, META_FILE, TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
@@ -78,6 +79,7 @@ def _count_policies(policy: object, num_policies: int | None) -> int:
     return len(held)
 
 
+@loop_threads()
 def rollout_population(
     env: EnvBase,
     population: TensorDictModuleBase,
@@ -93,7 +95,8 @@ def rollout_population(
     ``j // (env.batch_size[0] // num_policies)``. The policy is called as a
     TorchRL module, ``population(td)``, on the acting slots' ``"observation"``
     and ``"policy_id"``; a policy whose slots have all ended is no longer
-    evaluated (Hopper episodes end at very different times).
+    evaluated (Hopper episodes end at very different times). Runs on one torch
+    thread, the caller's count restored after.
 
     Args:
         env: a batched env whose done slots stay frozen until reset.
@@ -313,8 +316,9 @@ def collect_chunk(
         first_policy=first_policy if chunk else 0,
     )
     steps = []
-    while rollout.busy_below(int(todo[-1]) + 1):
-        steps.append(rollout.step())
+    with loop_threads():
+        while rollout.busy_below(int(todo[-1]) + 1):
+            steps.append(rollout.step())
     return _in_trajectory_order(torch.cat(steps))
 
 
@@ -330,7 +334,10 @@ class PolicyPopulationCollector(BaseCollector):
     (their ``"observation"`` and ``"policy_id"``). Each trajectory starts from
     an initial state seeded from ``(seed, policy id, trajectory index)``
     alone, so the stored trajectories are bit-identical whatever the chunk
-    size, the number of slots or the order in which episodes end.
+    size, the number of slots or the order in which episodes end (for
+    deterministic policies). The stepping runs on one torch thread (the
+    caller's thread count is restored between chunks; see
+    :mod:`torchrl_opc._threads`); MuJoCo's native threads are the env's own.
 
     Only valid steps are stored, flat, in a
     :class:`~torchrl_opc.data.TrajectoryStore`; a chunk of
@@ -568,8 +575,9 @@ class PolicyPopulationCollector(BaseCollector):
         pending: list[TensorDictBase] = []
         for chunk in range(first, self.num_chunks):
             stop = min((chunk + 1) * self.policies_per_chunk, self.num_policies) * n
-            while rollout.busy_below(stop):
-                pending.append(rollout.step())
+            with loop_threads():  # not around the yield: the caller keeps its threads
+                while rollout.busy_below(stop):
+                    pending.append(rollout.step())
             steps = torch.cat(pending)
             ours = steps.get(TRAJECTORY_KEY) < stop
             pending = [steps[~ours]]
