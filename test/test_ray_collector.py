@@ -159,3 +159,13 @@ def test_ray_fitted_scores_equal_the_local_ones(tmp_path, monkeypatch):
     monkeypatch.setattr(uniqueness, "RAY_SCORE_BLOCK", 4)  # three scoring tasks
     scored = uniqueness_from_gmms(gmms, reference=4, seed=2, executor="ray")
     assert (scored == uniqueness_from_gmms(gmms, reference=4, seed=2)).all()
+
+
+def test_curate_through_ray_gives_the_local_dataset(tmp_path):
+    from torchrl_opc.pipeline import curate
+
+    kwargs = dict(num_policies=60, fraction=0.1, stride=2, seed=4, progress=False)
+    local = curate("hopper", tmp_path / "local", **kwargs)
+    remote = curate("hopper", tmp_path / "ray", backend="ray", **kwargs)
+    assert torch.equal(local.policy_ids, remote.policy_ids)
+    assert torch.equal(local.all_scores, remote.all_scores)

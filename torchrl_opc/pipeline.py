@@ -506,6 +506,8 @@ def curate(
     seed: int = 0,
     progress: bool = True,
     overwrite: bool = False,
+    backend: str = "local",
+    backend_options: dict | None = None,
 ) -> CuratedDataset:
     """Stage 1: the top ``fraction`` of ``num_policies`` random policies by ``score``.
 
@@ -529,6 +531,10 @@ def curate(
             arguments in ``work_dir`` instead of raising; a store of another
             population takes along the datasets curated from it. Only files
             this stage wrote are removed.
+        backend: ``"local"`` or ``"ray"``: the collection's chunks and the OPC
+            score's mixture fits run as Ray tasks (the same dataset, bit for bit).
+        backend_options: the Ray options of
+            :class:`~torchrl_opc.collectors.PolicyPopulationCollector`.
 
     Returns:
         The curated dataset.
@@ -558,6 +564,8 @@ def curate(
         storage_dir=work_dir / "trajectories",
         seed=seed,
         progress=progress,
+        backend=backend,
+        backend_options=backend_options,
     )
     expected = {
         "stage": "curate",
@@ -594,10 +602,12 @@ def curate(
     work_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(fingerprint_file, expected)
     store = collector.collect()
-    trajectories = store.trajectories(["observation"])  # what both scores read
     if score == "OPC":
-        scores = occupancy_uniqueness(trajectories, stride=stride, seed=seed)["score"]
+        scores = occupancy_uniqueness(
+            store, stride=stride, seed=seed, executor=backend, executor_options=backend_options
+        )["score"]
     else:
+        trajectories = store.trajectories(["observation"])
         scores = action_novelty(population, sample_states(trajectories, 100, seed=seed))
     curated = CuratedDataset.from_scores(population, scores, select_top(scores, fraction), score)
     curated.save(path)
