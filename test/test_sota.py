@@ -134,31 +134,26 @@ def test_compression_tiny(tmp_path, run_python):
     assert other.returncode != 0 and "train.bandwidth" in other.stderr
 
 
-def test_pipeline_tiny_reaches_the_goal(tmp_path, run_python):
+def test_pipeline_reaches_the_goal(tmp_path, run_python):
     """Curate, compress, warm start + PGPE on mountain_car: PGPE keeps reaching the goal."""
     import torch
 
-    overrides = [
-        "curation.num_policies=2000",  # the main command at 2/5 of its scale
-        "compression.trajectories_per_policy=2",
-        "optimization.generations=10",
-        "optimization.warm_start_codes=16",
-        f"paths.work_dir={tmp_path / 'work'}",
-        f"paths.results_dir={tmp_path / 'results'}",
-    ]
+    # the main command at its own scale (the README's quickstart, about a minute): smaller
+    # populations reach the goal or not depending on the seed's draws
+    overrides = [f"paths.work_dir={tmp_path / 'work'}", f"paths.results_dir={tmp_path / 'results'}"]
     stdout = run_python("sota-implementations/pipeline/pipeline.py", *overrides)
-    assert "[1/3 curation] kept 100" in stdout and "[2/3 compression]" in stdout
-    assert "[3/3 optimization] 10 generations" in stdout
+    assert "[1/3 curation] kept 250" in stdout and "[2/3 compression]" in stdout
+    assert "[3/3 optimization] 25 generations" in stdout
     assert (tmp_path / "results" / "pipeline_mountain_car_standard.png").stat().st_size > 10_000
     result = torch.load(tmp_path / "work" / "pgpe_standard" / "result.pt", weights_only=True)
     history = result["history"]
-    assert len(history) == 10
+    assert len(history) == 25
     # the standard task pays +100 at the goal, minus the action cost: > 80 means every
     # solution of the generation reached it
     assert history[-1]["fitness_mean"] > 80
     assert history[-1]["env_steps"] > result["warm_start_steps"] > 0
     again = run_python("sota-implementations/pipeline/pipeline.py", *overrides)
-    assert "[3/3 optimization] 10 generations" in again  # resumed from the saved result
+    assert "[3/3 optimization] 25 generations" in again  # resumed from the saved result
 
 
 def test_optimization_tiny(tmp_path, run_python):
