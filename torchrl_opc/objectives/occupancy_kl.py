@@ -35,6 +35,7 @@ from torchrl_opc._checks import check_positive_int
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.modules.autoencoder import PolicyAutoencoder
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
+from torchrl_opc.objectives._keys import LossKeysMixin
 from torchrl_opc.objectives.functional import (
     effective_sample_size,
     gaussian_log_likelihood,
@@ -162,7 +163,7 @@ DEFAULT_BANDWIDTH = 0.1
 """Default kernel std of ``action_std="fixed"``, in the policies' action units (``[-1, 1]``)."""
 
 
-class OccupancyKLLoss(LossModule):
+class OccupancyKLLoss(LossKeysMixin, LossModule):
     """OPC's mixture-occupancy loss ``KL(d_psi || d_psi_hat)`` (Sec. 4 item 2, eq. 1, Alg. 1).
 
     For a mini-batch of ``P`` original policies ``psi`` with ``n`` trajectories
@@ -335,6 +336,13 @@ class OccupancyKLLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    DEFAULT_OUT_KEYS = (
+        "loss_occupancy_kl",
+        "effective_sample_size",
+        "num_particles",
+        "mean_action_error",
+        "log_std_at_bound",
+    )
 
     def __init__(
         self,
@@ -374,41 +382,11 @@ class OccupancyKLLoss(LossModule):
                 f"self_normalized must be a bool, got {type(self_normalized).__name__}."
             )
         self.self_normalized = self_normalized
-        self._in_keys: list[NestedKey] | None = None
-        self._out_keys: list[NestedKey] | None = None
         self._cache: _BatchCache | None = None
 
-    def _set_in_keys(self) -> None:
+    def _input_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
-        self._in_keys = [keys.params, keys.observation, keys.action, keys.mask]
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        """The input entries ``forward`` reads (follows :meth:`set_keys`)."""
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values: list[NestedKey]) -> None:
-        self._in_keys = values
-
-    @property
-    def out_keys(self) -> list[NestedKey]:
-        """The entries of ``forward``'s output (narrowed by ``select_out_keys``)."""
-        if self._out_keys is None:
-            self._out_keys = [
-                "loss_occupancy_kl",
-                "effective_sample_size",
-                "num_particles",
-                "mean_action_error",
-                "log_std_at_bound",
-            ]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values: list[NestedKey]) -> None:
-        self._out_keys = values
+        return [keys.params, keys.observation, keys.action, keys.mask]
 
     def _trajectories(self, tensordict: TensorDictBase) -> _Trajectories:
         """Validated ``params`` and the valid steps of the batch, flattened."""
@@ -655,7 +633,7 @@ class OccupancyKLLoss(LossModule):
         )
 
 
-class ActionKLLoss(LossModule):
+class ActionKLLoss(LossKeysMixin, LossModule):
     """APC's action-matching loss ``E_theta[KL(pi_theta || pi_g(f(theta)))]`` (Sec. 3 item 2).
 
     At each sampled state, the diagonal Gaussian action distribution of every
@@ -727,6 +705,7 @@ class ActionKLLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    DEFAULT_OUT_KEYS = ("loss_action_kl",)
 
     def __init__(self, autoencoder: PolicyAutoencoder | nn.Module, policy_spec: PolicySpec) -> None:
         super().__init__()
@@ -736,34 +715,10 @@ class ActionKLLoss(LossModule):
             raise TypeError(f"policy_spec must be a PolicySpec, got {type(policy_spec).__name__}.")
         self.autoencoder = autoencoder
         self.policy_spec = policy_spec
-        self._in_keys: list[NestedKey] | None = None
-        self._out_keys: list[NestedKey] | None = None
 
-    def _set_in_keys(self) -> None:
+    def _input_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
-        self._in_keys = [keys.params, keys.observation, keys.mask]
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        """The input entries ``forward`` reads (follows :meth:`set_keys`)."""
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values: list[NestedKey]) -> None:
-        self._in_keys = values
-
-    @property
-    def out_keys(self) -> list[NestedKey]:
-        """The entries of ``forward``'s output."""
-        if self._out_keys is None:
-            self._out_keys = ["loss_action_kl"]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values: list[NestedKey]) -> None:
-        self._out_keys = values
+        return [keys.params, keys.observation, keys.mask]
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

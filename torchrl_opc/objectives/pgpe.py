@@ -18,6 +18,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_opc._checks import check_positive_int
 from torchrl_opc.data.trajectory_store import MASK_KEY
+from torchrl_opc.objectives._keys import LossKeysMixin
 from torchrl_opc.optim.pgpe import PGPE
 
 __all__ = ["PGPELoss", "episode_returns"]
@@ -57,7 +58,7 @@ def episode_returns(
     return (reward * mask).sum(1), mask.sum(1)
 
 
-class PGPELoss(LossModule):
+class PGPELoss(LossKeysMixin, LossModule):
     """The PGPE update as a TorchRL loss: ``loss_pgpe``'s gradient is minus eq. 4's ascent step.
 
     Reads a batch of ``popsize * episodes_per_solution`` env slots (slot ``j``
@@ -117,6 +118,7 @@ class PGPELoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    DEFAULT_OUT_KEYS = ("loss_pgpe", "fitness_mean", "fitness_max", "stdev_mean", "episode_steps")
 
     def __init__(self, pgpe: PGPE, *, episodes_per_solution: int = 1) -> None:
         super().__init__()
@@ -126,39 +128,9 @@ class PGPELoss(LossModule):
         self.episodes_per_solution = check_positive_int(
             "episodes_per_solution", episodes_per_solution
         )
-        self._in_keys: list[NestedKey] | None = None
-        self._out_keys: list[NestedKey] | None = None
 
-    def _set_in_keys(self) -> None:
-        self._in_keys = [self.tensor_keys.reward, self.tensor_keys.mask]
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        """The input entries ``forward`` reads (follows :meth:`set_keys`)."""
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values: list[NestedKey]) -> None:
-        self._in_keys = values
-
-    @property
-    def out_keys(self) -> list[NestedKey]:
-        """The entries of ``forward``'s output (narrowed by ``select_out_keys``)."""
-        if self._out_keys is None:
-            self._out_keys = [
-                "loss_pgpe",
-                "fitness_mean",
-                "fitness_max",
-                "stdev_mean",
-                "episode_steps",
-            ]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values: list[NestedKey]) -> None:
-        self._out_keys = values
+    def _input_keys(self) -> list[NestedKey]:
+        return [self.tensor_keys.reward, self.tensor_keys.mask]
 
     def fitness(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Each solution's fitness ``[popsize]`` and the batch's episode lengths ``[slots]``."""
