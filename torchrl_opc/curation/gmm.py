@@ -605,30 +605,9 @@ def fit_gmms(
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
             raise ValueError(f"{name} must be a positive float, got {value!r}.")
     full = covariance_type == "full"
+    common = (states, mask, num_components, full, reg_covar, max_iter, tol, seed, first_policy)
     if backend == "torch":
-        fitted = _fit_torch(
-            states,
-            mask,
-            num_components,
-            full,
-            reg_covar,
-            max_iter,
-            tol,
-            seed,
-            first_policy,
-            chunk_points,
-        )
+        fitted = _fit_torch(*common, chunk_points)
     else:
-        fitted = _fit_sklearn(
-            states,
-            mask,
-            num_components,
-            full,
-            reg_covar,
-            max_iter,
-            tol,
-            seed,
-            first_policy,
-            n_jobs,
-        )
+        fitted = _fit_sklearn(*common, n_jobs)
     return TensorDict(fitted, batch_size=[states.shape[0]])
