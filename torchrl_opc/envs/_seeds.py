@@ -1,4 +1,4 @@
-"""Validation of the per-slot seeds that ``reset(td, seeds=...)`` takes."""
+"""Validation shared by the envs: per-slot seeds and task names."""
 
 from __future__ import annotations
 
@@ -30,3 +30,12 @@ def check_seeds(seeds: object, num_reset: int) -> np.ndarray:
     if array.size and array.min() < 0:
         raise ValueError(f"seeds must be non-negative, got {int(array.min())}.")
     return array
+
+
+def check_env_task(env_name: str, task: str | None, tasks: object) -> None:
+    """Refuse a ``task`` that is neither ``None`` (reward-free) nor one of ``tasks``."""
+    if task is not None and task not in tasks:
+        raise ValueError(
+            f"Unknown {env_name} task {task!r}: expected None (reward-free) "
+            f"or one of {list(tasks)}."
+        )

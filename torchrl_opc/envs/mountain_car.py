@@ -35,7 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_opc.envs._seeds import check_seeds
+from torchrl_opc.envs._seeds import check_env_task, check_seeds
 
 MAX_STEPS: int = 999
 OBSERVATION_LOW: tuple[float, ...] = (-1.2, -0.07)
@@ -224,11 +224,7 @@ class MountainCarEnv(EnvBase):
     def __init__(
         self, task: str | None = None, *, num_envs: int = 1, device: torch.device | str = "cpu"
     ) -> None:
-        if task is not None and task not in TASK_REWARDS:
-            raise ValueError(
-                f"Unknown mountain_car task {task!r}: expected None (reward-free) "
-                f"or one of {list(TASK_REWARDS)}."
-            )
+        check_env_task("mountain_car", task, TASK_REWARDS)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task = task
         self.max_steps = MAX_STEPS

@@ -26,7 +26,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_opc._checks import check_positive_int
-from torchrl_opc.envs._seeds import check_seeds as _check_seeds
+from torchrl_opc.envs._seeds import check_env_task, check_seeds
 
 __all__ = ["BatchedMujocoEnv", "gymnasium_model"]
 
@@ -159,11 +159,7 @@ class BatchedMujocoEnv(EnvBase):
         device: torch.device | str = "cpu",
         num_threads: int | None = None,
     ) -> None:
-        if task is not None and task not in self.TASK_REWARDS:
-            raise ValueError(
-                f"Unknown {self.ENV_NAME} task {task!r}: expected None (reward-free) "
-                f"or one of {list(self.TASK_REWARDS)}."
-            )
+        check_env_task(self.ENV_NAME, task, self.TASK_REWARDS)
         check_positive_int("num_envs", num_envs)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task = task
@@ -317,7 +313,7 @@ class BatchedMujocoEnv(EnvBase):
                 qpos = tensordict["qpos"].cpu().to(torch.float64).numpy()[ids]
                 qvel = tensordict["qvel"].cpu().to(torch.float64).numpy()[ids]
             elif kwargs.get("seeds") is not None:
-                qpos, qvel = self._seeded_initial_states(_check_seeds(kwargs["seeds"], ids.size))
+                qpos, qvel = self._seeded_initial_states(check_seeds(kwargs["seeds"], ids.size))
             else:
                 qpos, qvel = self._initial_state(ids.size)
             self._sims.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)

@@ -22,7 +22,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_opc._checks import check_positive_int
-from torchrl_opc.envs._seeds import check_seeds
+from torchrl_opc.envs._seeds import check_env_task, check_seeds
 from torchrl_opc.envs.gymnasium_mujoco import ENV_REWARD_KEY
 
 __all__ = ["SerialFallbackEnv", "check_continuous_specs", "fallback_class"]
@@ -132,11 +132,7 @@ class SerialFallbackEnv(EnvBase):
         device: torch.device | str = "cpu",
         num_threads: int | None = None,
     ) -> None:
-        if task is not None and task not in self.TASK_REWARDS:
-            raise ValueError(
-                f"Unknown {self.ENV_NAME} task {task!r}: expected None (reward-free) "
-                f"or one of {list(self.TASK_REWARDS)}."
-            )
+        check_env_task(self.ENV_NAME, task, self.TASK_REWARDS)
         check_positive_int("num_envs", num_envs)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task = task
