@@ -34,7 +34,7 @@ with tempfile.TemporaryDirectory() as path:
 def spin(stop: float) -> None:
     """Keep one core busy until ``stop`` (time.time())."""
     while time.time() < stop:
-        pass
+        sum(range(10_000))
 
 
 def collect_seconds(env: str, num_policies: int, threads: int) -> float:

@@ -19,11 +19,8 @@ class LossKeysMixin:
     _in_keys: list[NestedKey] | None = None
     _out_keys: list[NestedKey] | None = None
 
-    def _input_keys(self) -> list[NestedKey]:
-        raise NotImplementedError
-
     def _set_in_keys(self) -> None:
-        self._in_keys = self._input_keys()
+        self._in_keys = self._input_keys()  # each loss defines _input_keys
 
     @property
     def in_keys(self) -> list[NestedKey]:
