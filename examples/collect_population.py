@@ -26,7 +26,11 @@ from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="mountain_car", choices=ENV_NAMES)
+    parser.add_argument(
+        "--env",
+        default="mountain_car",
+        help=f"one of {ENV_NAMES}, or any registered Gymnasium id (e.g. HalfCheetah-v5)",
+    )
     parser.add_argument("--num-policies", type=int, default=5000)
     parser.add_argument("--trajectories-per-policy", type=int, default=1)
     parser.add_argument("--storage-dir", default=None, help="store directory (resumable)")
