@@ -130,10 +130,10 @@ def test_torch_em_matches_sklearn_log_likelihood(covariance_type):
     # separated clusters: both reach the same optimum, log-likelihood per point within 1e-3
     g = gen(1)
     m, length, d = 10, 300, 5
-    centres = torch.randn(m, 3, d, generator=g) * 10
+    centers = torch.randn(m, 3, d, generator=g) * 10
     labels = torch.randint(3, (m, length), generator=g)
     spread = torch.rand(m, 1, 1, generator=g) + 0.1
-    x = centres.gather(1, labels[..., None].expand(-1, -1, d))
+    x = centers.gather(1, labels[..., None].expand(-1, -1, d))
     x = x + spread * torch.randn(m, length, d, generator=g)
     kwargs = {"covariance_type": covariance_type}
     ll_torch = gmm_log_prob(fit_gmms(x, **kwargs), x.double()).mean(1)
@@ -353,9 +353,9 @@ def test_degenerate_trajectories_score_finite(backend):
 
 def test_backends_agree_on_a_population():
     g = gen(6)
-    centres = torch.randn(8, 1, 1, 3, generator=g) * 5
+    centers = torch.randn(8, 1, 1, 3, generator=g) * 5
     spread = torch.linspace(0.1, 2.0, 8).view(8, 1, 1, 1)
-    td = trajectories(centres + spread * torch.randn(8, 2, 100, 3, generator=g))
+    td = trajectories(centers + spread * torch.randn(8, 2, 100, 3, generator=g))
     kwargs = {"reference": None, "num_particles": 2000, "num_components": 2}
     a = occupancy_uniqueness(td, backend="torch", **kwargs)["score"]
     b = occupancy_uniqueness(td, backend="sklearn", **kwargs)["score"]

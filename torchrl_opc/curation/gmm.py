@@ -13,7 +13,7 @@ scikit-learn's parameterisation:
 
 Two backends fit them. ``"sklearn"`` runs scikit-learn's ``GaussianMixture``
 (the reference) policy after policy. ``"torch"`` runs the same EM on
-thousands of mixtures at once: k-means initialisation (k-means++ seeding and
+thousands of mixtures at once: k-means initialization (k-means++ seeding and
 10 Lloyd steps, where scikit-learn runs ``KMeans`` to convergence),
 ``reg_covar`` on the covariance diagonals, the same stopping rule (the mean
 log-likelihood changes by less than ``tol``), and each E- and M-step one batched
@@ -354,15 +354,15 @@ def _em_batch(
 ) -> dict[str, torch.Tensor]:
     """EM on ``B`` padded point sets ``x [B, L, d]`` with 0/1 weights ``w [B, L]``.
 
-    Set ``i``'s initialisation draws from ``generators[i]`` only.
+    Set ``i``'s initialization draws from ``generators[i]`` only.
 
-    The points are centred per set (the means are shifted back at the end), so
+    The points are centered per set (the means are shifted back at the end), so
     the moment form of the covariance loses nothing to cancellation in float64.
     """
     d = x.shape[-1]
     n = w.sum(-1)
-    centre = (w.unsqueeze(-1) * x).sum(1) / n.unsqueeze(-1)
-    x = (x - centre.unsqueeze(1)) * w.unsqueeze(-1)
+    center = (w.unsqueeze(-1) * x).sum(1) / n.unsqueeze(-1)
+    x = (x - center.unsqueeze(1)) * w.unsqueeze(-1)
     phi = _quadratic_features(x, full) * w.unsqueeze(-1)  # [B, L, F], padding rows zero
     total = phi.sum(1)
     resp = _kmeans_responsibilities(x, w, k, generators)
@@ -397,7 +397,7 @@ def _em_batch(
         for dst, src in zip(out, params, strict=True):
             dst[active[~finished]] = src[~finished]
     weights, means, prec = out
-    return {"weights": weights, "means": means + centre.unsqueeze(1), "precisions_cholesky": prec}
+    return {"weights": weights, "means": means + center.unsqueeze(1), "precisions_cholesky": prec}
 
 
 def _pack(states: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -546,7 +546,7 @@ def fit_gmms(
     """Fit one Gaussian mixture to the valid states of each policy (App. B.2).
 
     Policy ``i`` (row ``i``, policy ``first_policy + i`` of the population) is
-    initialised from a seed of ``(seed, first_policy + i)`` alone, so a mixture
+    initialized from a seed of ``(seed, first_policy + i)`` alone, so a mixture
     does not depend on which policies are fitted with it: fitting a population
     in pieces (chunks, workers) gives its mixtures fitted whole.
 
@@ -566,8 +566,8 @@ def fit_gmms(
         reg_covar: added to the covariance diagonals (scikit-learn's default).
         max_iter: EM iterations at most.
         tol: convergence threshold on the change of the mean log-likelihood.
-        seed: seed of the k-means initialisations (same seed, same mixtures).
-        first_policy: the population index of row 0 (keys the initialisations).
+        seed: seed of the k-means initializations (same seed, same mixtures).
+        first_policy: the population index of row 0 (keys the initializations).
         chunk_points: the torch backend fits as many mixtures at once as fit
             this many padded states (memory ~ ``chunk_points * K * d * 24`` bytes).
         n_jobs: worker processes of the sklearn backend (one thread each).

@@ -1,4 +1,4 @@
-"""The APC novelty score (eq. 2): k-nearest-neighbour distance in action space.
+"""The APC novelty score (eq. 2): k-nearest-neighbor distance in action space.
 
 APC (Tenedini et al., 2025) scores a policy by its mean divergence to its
 ``k_n`` nearest policies, comparing their immediate actions on a fixed set of
@@ -6,7 +6,7 @@ sampled states; the paper's baseline (App. F.1) uses the Euclidean distance
 between the deterministic (mean) actions on all the states, concatenated. For
 Gaussian policies sharing one fixed standard deviation ``sigma`` that distance is
 the eq. 2 KL up to a monotone map (``KL = |mu - mu'|^2 / (2 sigma^2)``), so the
-neighbours are the same.
+neighbors are the same.
 """
 
 from __future__ import annotations
@@ -34,16 +34,16 @@ def knn_novelty(
 ) -> torch.Tensor:
     """Eq. 2: each point's mean distance to its ``k`` nearest other points.
 
-    The neighbours come from scikit-learn's ``NearestNeighbors`` (a k-d or
+    The neighbors come from scikit-learn's ``NearestNeighbors`` (a k-d or
     ball tree in few dimensions, blocked BLAS distances otherwise). A point is
-    never its own neighbour; exact duplicates of it are (at distance 0).
+    never its own neighbor; exact duplicates of it are (at distance 0).
 
     Args:
         features: ``[M, F]`` one row per policy.
-        k: ``k_n``, neighbours averaged (``1 <= k < M``).
+        k: ``k_n``, neighbors averaged (``1 <= k < M``).
         metric: any metric name ``sklearn.neighbors.NearestNeighbors`` accepts
             (``"euclidean"``, ``"manhattan"``, ``"chebyshev"``, ``"cosine"``, ...).
-        n_jobs: parallel jobs of the neighbour search (scikit-learn's meaning).
+        n_jobs: parallel jobs of the neighbor search (scikit-learn's meaning).
 
     Returns:
         ``[M]`` float64 novelty scores.
@@ -72,7 +72,7 @@ def knn_novelty(
         raise ValueError(f"metric must be one of {sorted(known)}, got {metric!r}.")
     data = features.detach().cpu().numpy()
     search = NearestNeighbors(n_neighbors=k, metric=metric, n_jobs=n_jobs).fit(data)
-    distances, _ = search.kneighbors()  # X=None: each point's neighbours other than itself
+    distances, _ = search.kneighbors()  # X=None: each point's neighbors other than itself
     return torch.from_numpy(distances.astype(np.float64).mean(1))
 
 
@@ -98,7 +98,7 @@ def action_novelty(
         k: ``k_n`` (default :data:`DEFAULT_NUM_NEIGHBORS`).
         metric: distance between action vectors (default Euclidean, as App. F.1).
         batch_size: policies evaluated at once.
-        n_jobs: parallel jobs of the neighbour search.
+        n_jobs: parallel jobs of the neighbor search.
 
     Returns:
         ``[M]`` float64 novelty scores.

@@ -153,8 +153,8 @@ def uniqueness_from_gmms(
         >>> import torch
         >>> from torchrl_opc.curation import fit_gmms, uniqueness_from_gmms
         >>> gen = torch.Generator().manual_seed(0)
-        >>> centres = torch.tensor([0.0, 0.0, 0.0, 50.0]).view(4, 1, 1)
-        >>> gmms = fit_gmms(torch.randn(4, 500, 1, generator=gen) + centres, num_components=1)
+        >>> centers = torch.tensor([0.0, 0.0, 0.0, 50.0]).view(4, 1, 1)
+        >>> gmms = fit_gmms(torch.randn(4, 500, 1, generator=gen) + centers, num_components=1)
         >>> out = uniqueness_from_gmms(gmms, reference=None, num_particles=1000)
         >>> out["kl"].round(decimals=1).tolist()  # log 4/3 for the three alike, log 4 alone
         [0.3, 0.3, 0.3, 1.4]
@@ -201,14 +201,14 @@ def uniqueness_from_gmms(
 def _reference_mixture(reference: TensorDictBase, full: bool) -> dict[str, Any]:
     """``d_Psi``'s log density as one matrix product with the particles' quadratic features.
 
-    Centred on the reference's mean, which keeps float64 cancellation negligible.
+    Centered on the reference's mean, which keeps float64 cancellation negligible.
     """
     weights, means, prec = (reference[key] for key in ("weights", "means", "precisions_cholesky"))
-    centre = (weights.unsqueeze(-1) * means).sum(1).mean(0)
-    coef = _log_density_coefficients(weights, means - centre, prec)  # [R, F, K]
+    center = (weights.unsqueeze(-1) * means).sum(1).mean(0)
+    coef = _log_density_coefficients(weights, means - center, prec)  # [R, F, K]
     num_ref, k = coef.shape[0], coef.shape[-1]
     coef = coef.permute(1, 0, 2).reshape(coef.shape[1], num_ref * k)
-    return {"centre": centre, "coef": coef, "num_ref": num_ref, "k": k, "full": full}
+    return {"center": center, "coef": coef, "num_ref": num_ref, "k": k, "full": full}
 
 
 def _score_policies(
@@ -229,7 +229,7 @@ def _score_policies(
     Each policy's particles come from its own generator, keyed by its index:
     how the population is split changes no number.
     """
-    centre, coef, num_ref, k = (mixture[key] for key in ("centre", "coef", "num_ref", "k"))
+    center, coef, num_ref, k = (mixture[key] for key in ("center", "coef", "num_ref", "k"))
     num = gmms.batch_size[0]
     own_count = torch.where(position >= 0, num_ref, num_ref + 1 if include_self else num_ref)
     entropy = torch.empty(num, dtype=torch.float64)
@@ -249,7 +249,7 @@ def _score_policies(
         entropy[idx] = -gmm_log_prob(sub, cheap).mean(-1)
         particles = gmm_sample(sub, num_particles, generator=gens)  # [B, N, d]
         log_own = gmm_log_prob(sub, particles)  # [B, N]
-        phi = _quadratic_features(particles - centre, mixture["full"]).flatten(0, 1)
+        phi = _quadratic_features(particles - center, mixture["full"]).flatten(0, 1)
         log_ref = torch.mm(phi, coef, out=buffer[: len(phi)])  # one buffer for all chunks
         log_ref = log_ref.view(len(idx), num_particles, num_ref * k)  # [B, N, R * K]
         # a reference policy's own components are left out here and enter as log_own below
@@ -390,7 +390,7 @@ def occupancy_uniqueness(
         reg_covar: added to every covariance diagonal.
         max_iter: EM iterations at most.
         tol: EM convergence threshold on the mean log-likelihood.
-        seed: seed of the EM initialisations, the reference subset and the particles.
+        seed: seed of the EM initializations, the reference subset and the particles.
         n_jobs: worker processes of the sklearn backend.
         observation_key: key of the states.
         mask_key: key of the valid-step mask.

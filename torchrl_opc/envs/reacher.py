@@ -13,7 +13,7 @@ observations. Write the fingertip, relative to the arm's base in the plane, as
 counter-clockwise tangent (seen from above, MuJoCo's ``+z``). The paper leaves
 the units open; they were chosen from the kinematics of the paper's random
 policies (MLP 6-32-32-2, ELU, ``tanh`` output, weights ``U(-2.5, 2.5)``,
-observations normalised with the bounds below, deterministic actions), which
+observations normalized with the bounds below, deterministic actions), which
 spin the arm fast (median ``|qdot0|`` about 40 rad/s) with the elbow mostly
 folded against its joint limit:
 

@@ -1,6 +1,6 @@
 """The paper's policy network (App. E) and populations of them evaluated at once.
 
-A policy is a fixed normalisation layer (the env's state bounds mapped to
+A policy is a fixed normalization layer (the env's state bounds mapped to
 ``[-1, 1]``), two hidden layers of 32 units with ELU, a mean head squashed by
 ``tanh`` and a state-dependent log-std head read from the last hidden layer.
 Its parameters are one flat vector laid out exactly as
@@ -44,7 +44,7 @@ class PolicySpec:
     """Architecture of the paper's policy for one env (App. E, "Policy Networks").
 
     Args:
-        obs_low: lower state bounds; the normalisation layer maps them to -1.
+        obs_low: lower state bounds; the normalization layer maps them to -1.
         obs_high: upper state bounds; mapped to +1.
         action_dim: number of action dimensions.
         hidden: sizes of the hidden layers (ELU after each).
@@ -110,9 +110,9 @@ class PolicySpec:
         * The paper's envs (``"mountain_car"``, ``"reacher"``, ``"hopper"``):
           the paper's state bounds (1,218 / 1,412 / 1,638 parameters).
         * Any other env: the observation and action dimensions from its specs.
-          The normaliser's bounds are the observation spec's where they are
+          The normalizer's bounds are the observation spec's where they are
           finite; the others come from a pilot rollout (:func:`pilot_bounds`:
-          random actions, then random policies of the paper's initialisation,
+          random actions, then random policies of the paper's initialization,
           robust quantiles of the visited states, rounded outwards), seeded, so
           every call (every stage, every process) gets the same bounds, which
           the returned spec then holds (``dataclasses.asdict(spec)`` stores
@@ -173,7 +173,7 @@ class PolicySpec:
         return sum(out * inp + out for out, inp in self.layer_shapes)
 
     def normalize(self, observation: torch.Tensor) -> torch.Tensor:
-        """The fixed normalisation layer: maps ``[obs_low, obs_high]`` to ``[-1, 1]``."""
+        """The fixed normalization layer: maps ``[obs_low, obs_high]`` to ``[-1, 1]``."""
         low = observation.new_tensor(self.obs_low)
         high = observation.new_tensor(self.obs_high)
         return (observation - (high + low) / 2) / ((high - low) / 2)
@@ -313,7 +313,7 @@ class PolicyPopulation(TensorDictModuleBase):
         generator: torch.Generator | None = None,
         **kwargs,
     ) -> PolicyPopulation:
-        """The paper's random initialisation: every weight ~ ``U(low, high)`` (App. E).
+        """The paper's random initialization: every weight ~ ``U(low, high)`` (App. E).
 
         Args:
             spec: the architecture.
@@ -549,11 +549,11 @@ def _spec_from_env(cls: type[PolicySpec], env: EnvBase) -> PolicySpec:
 def pilot_bounds(
     env: EnvBase, *, action_dim: int, seed: int = PILOT_SEED
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Observation bounds of an env from a pilot rollout of random behaviours.
+    """Observation bounds of an env from a pilot rollout of random behaviors.
 
     A quarter of the env's slots (at least one) act uniformly at random in
     ``[-1, 1]``; the others follow random policies of the paper's
-    initialisation (:meth:`PolicyPopulation.uniform`) normalised with the
+    initialization (:meth:`PolicyPopulation.uniform`) normalized with the
     bounds of a first pass of random actions. Every slot runs one episode, up
     to 500 steps (or the env's ``max_steps``). The bounds are the 1% and 99% quantiles of
     all states visited, per dimension, widened where they (nearly) coincide
