@@ -81,16 +81,9 @@ class BatchedMujocoEnv(EnvBase):
     of ``ctrl`` to the models' ``ctrlrange`` that gymnasium relies on; the reward
     functions receive the raw action, as gymnasium's rewards do.
 
-    Speed (Hopper, 50,000 slots, 2 threads, machine shared with other jobs so
-    that about one core was free; steps per CPU-second in brackets): the env
-    with the paper's random policies in the loop ran 12.4-15.6k env-steps/s
-    (12.4-13.9k), open-loop ``mujoco.rollout`` on the same model and states, the
-    ceiling, 13.1-16.2k (13.8-14.8k), interleaved in one process: 0.83-1.19x the
-    ceiling. Python threads over one ``MjData`` per slot reached ~0.85x the
-    batch, and ``rollout`` once per step matched it but is not bitwise. A whole
-    50,000-slot Hopper collection (episodes until termination or 1,000 steps)
-    took 65 s. Per step, the env does O(live slots) work only: done slots cost
-    no physics and ~0.7 ms per step in all for 50,000 slots.
+    Per step, the env does O(live slots) work only: done slots cost no
+    physics. Speed against the open-loop ceiling and against Python threads
+    over one ``MjData`` per slot: ``benchmarks/README.md``.
 
     A slot that is done (terminated or truncated) is frozen: it is not
     simulated, keeps its observation, pays reward 0 and stays done until it is
