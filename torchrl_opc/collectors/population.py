@@ -172,29 +172,34 @@ class _ContinuousRollout:
     Trajectory ``i`` is policy ``i // n``'s ``(i % n)``-th episode, started from
     the initial state seeded by :func:`trajectory_seed`; every valid step
     (every ``downsample``-th of each episode) is recorded with its trajectory's
-    index. Policies are called as TorchRL modules, ``policy(td)``, on a
-    TensorDict of the acting slots' ``"observation"`` and ``"policy_id"``
+    index. It builds its own env of ``min(num_slots, len(trajectories))``
+    slots; rewards are recorded when ``task`` is given. Policies are called as
+    TorchRL modules, ``policy(td)``, on a TensorDict of the acting slots'
+    ``"observation"`` and ``"policy_id"``
     (``i // n - first_policy``: the population may hold a chunk's policies only).
     """
 
     def __init__(
         self,
-        env: EnvBase,
+        env_name: str,
+        task: str | None,
         policy: TensorDictModuleBase,
         trajectories: torch.Tensor,
         *,
+        num_slots: int,
         trajectories_per_policy: int,
         seed: int,
         downsample: int,
-        keep_reward: bool,
         first_policy: int = 0,
+        num_threads: int | None = None,
     ) -> None:
-        self.env, self.policy, self.first_policy = env, policy, first_policy
+        num_slots = min(num_slots, len(trajectories))
+        self.env = make_env(env_name, task, num_envs=num_slots, num_threads=num_threads)
+        self.policy, self.first_policy = policy, first_policy
         self.todo = trajectories.tolist()  # pending trajectory indices, in order
         self.next = 0
         self.n, self.seed, self.downsample = trajectories_per_policy, seed, downsample
-        self.dropped = DONE_KEYS if keep_reward else (*DONE_KEYS, ("next", "reward"))
-        num_slots = env.batch_size[0]
+        self.dropped = DONE_KEYS if task is not None else (*DONE_KEYS, ("next", "reward"))
         self.slot_trajectory = torch.full((num_slots,), -1, dtype=torch.int64)
         self.slot_step = torch.zeros(num_slots, dtype=torch.int64)
         self.acting = torch.arange(num_slots)  # the slots the policy is evaluated on
@@ -304,16 +309,17 @@ def collect_chunk(
         num_policies = len(population)
     n = trajectories_per_policy
     todo = torch.arange(first_policy * n, (first_policy + num_policies) * n)
-    env = make_env(env_name, task, num_envs=min(num_slots, len(todo)), num_threads=num_threads)
     rollout = _ContinuousRollout(
-        env,
+        env_name,
+        task,
         population,
         todo,
+        num_slots=num_slots,
         trajectories_per_policy=n,
         seed=seed,
         downsample=downsample,
-        keep_reward=task is not None,
         first_policy=first_policy if chunk else 0,
+        num_threads=num_threads,
     )
     steps = []
     with loop_threads():
@@ -562,15 +568,15 @@ class PolicyPopulationCollector(BaseCollector):
         n = self.trajectories_per_policy
         start = first * self.policies_per_chunk * n
         todo = torch.arange(start, self.num_policies * n)
-        env = make_env(self.env_name, self.task, num_envs=min(self.num_slots, len(todo)))
         rollout = _ContinuousRollout(
-            env,
+            self.env_name,
+            self.task,
             self.population,
             todo,
+            num_slots=self.num_slots,
             trajectories_per_policy=n,
             seed=self.seed,
             downsample=self.downsample,
-            keep_reward=self.task is not None,
         )
         pending: list[TensorDictBase] = []
         for chunk in range(first, self.num_chunks):
