@@ -18,7 +18,6 @@ Measured in the same run on the same machine, valid env-steps per second:
 
 import argparse
 import os
-import tempfile
 import time
 
 import gymnasium as gym
@@ -26,24 +25,9 @@ import mujoco
 import mujoco.batch
 import numpy as np
 import torch
+from bench_collection import collector_steps_per_s  # the same measurement as the paper's envs
 
-from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.modules import PolicyPopulation, PolicySpec
-
-
-def collector_steps_per_s(env_id: str, num_policies: int) -> float:
-    """Valid env-steps per second of the population collector on ``env_id``."""
-    spec = PolicySpec.for_env(env_id)
-    population = PolicyPopulation.uniform(
-        spec, num_policies, generator=torch.Generator().manual_seed(0)
-    )
-    with tempfile.TemporaryDirectory() as path:
-        start = time.perf_counter()
-        store = PolicyPopulationCollector(
-            env_id, population, storage_dir=path, progress=False
-        ).collect()
-        seconds = time.perf_counter() - start
-    return store.num_steps / seconds
 
 
 def plain_steps_per_s(env_id: str, num_policies: int, action_scale: float) -> float:
@@ -89,11 +73,11 @@ def main() -> None:
     args = parser.parse_args()
     threads = len(os.sched_getaffinity(0))
     rows = []
-    collector = collector_steps_per_s("HalfCheetah-v5", args.cheetah_policies)
+    collector = collector_steps_per_s("HalfCheetah-v5", args.cheetah_policies, seed=0)
     plain = plain_steps_per_s("HalfCheetah-v5", args.plain_policies, 1.0)
     ceiling = ceiling_steps_per_s("HalfCheetah-v5", args.cheetah_policies, 1000, threads)
     rows.append(("HalfCheetah-v5 (native)", collector, plain, ceiling))
-    collector = collector_steps_per_s("Pendulum-v1", args.pendulum_policies)
+    collector = collector_steps_per_s("Pendulum-v1", args.pendulum_policies, seed=0)
     plain = plain_steps_per_s("Pendulum-v1", 4 * args.plain_policies, 2.0)
     rows.append(("Pendulum-v1 (fallback)", collector, plain, None))
     print(f"{threads} CPUs")
