@@ -189,6 +189,24 @@ def test_action_kl_matches_direct_computation() -> None:
     )
 
 
+@pytest.mark.parametrize("stride", [1, 3])
+def test_action_kl_trajectory_layout_compares_at_the_particles(stride: int) -> None:
+    """Pooled valid states, every stride-th step of each trajectory: the particles' states."""
+    torch.manual_seed(0)
+    td = make_batch(num_policies=3, num_traj=2, horizon=12)
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    mask = td[MASK_KEY]
+    time = torch.arange(mask.shape[-1]).expand_as(mask)
+    states = td["observation"][mask & (time % stride == 0)]  # by hand, trajectory by trajectory
+    expected = ActionKLLoss(ae, SPEC)(TensorDict(params=td["params"], observation=states))
+    out = ActionKLLoss(ae, SPEC, particle_stride=stride)(td)
+    torch.testing.assert_close(out["loss_action_kl"], expected["loss_action_kl"])
+    particles = OccupancyKLLoss(ae, SPEC, k=5, particle_stride=stride)(td)["num_particles"]
+    assert particles.item() == len(states)
+    with pytest.raises(ValueError, match="particle_stride"):
+        ActionKLLoss(ae, SPEC, particle_stride=0)
+
+
 @pytest.mark.parametrize("action_std", ["fixed", "original"])
 def test_prepared_batch_same_loss_and_gradient(action_std, monkeypatch) -> None:
     """``prepare`` keeps the neighbors on the loss: bit-equal outputs, the batch untouched."""
@@ -423,6 +441,10 @@ def test_diagnostics() -> None:
     exact = OccupancyKLLoss(Fixed(recon["exact", "max"]), spec, k=5)(td)
     assert exact["mean_action_error"].item() < 1e-6
     assert exact["log_std_at_bound"].item() == 1.0
+    assert exact["own_match_fraction"].item() == 1.0
+    permuted = OccupancyKLLoss(Fixed(td["params"].roll(1, dims=0)), spec, k=5)(td)
+    assert permuted["loss_occupancy_kl"].item() == pytest.approx(0.0, abs=1e-6)
+    assert permuted["own_match_fraction"].item() == 0.0  # the mixture matched, no policy
     zero = OccupancyKLLoss(Fixed(recon["zero", "own"]), spec, k=5)(td)
     actions = td["action"][td[MASK_KEY]]
     torch.testing.assert_close(zero["mean_action_error"], actions.pow(2).mean().sqrt())

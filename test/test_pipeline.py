@@ -22,7 +22,8 @@ def test_compression_loss_by_name() -> None:
     ae = PolicyAutoencoder(spec.num_params, 2)
     occupancy = compression_loss("occupancy_kl", ae, spec, k=7)
     assert isinstance(occupancy, OccupancyKLLoss) and occupancy.k == 7
-    assert isinstance(compression_loss("action_kl", ae, spec), ActionKLLoss)
+    action = compression_loss("action_kl", ae, spec, k=7, particle_stride=4)
+    assert isinstance(action, ActionKLLoss) and action.particle_stride == 4  # its states
     with pytest.raises(ValueError, match="loss must be 'occupancy_kl' or 'action_kl'"):
         compression_loss("mse", ae, spec)
 

@@ -359,6 +359,7 @@ def _compress_arguments(
         "lr": check_finite_float("lr", lr, positive=True),
         "iterations": None if iterations is None else check_positive_int("iterations", iterations),
         "seed": check_seed("seed", seed),
+        "particle_stride": check_positive_int("particle_stride", particle_stride),
     }
     check_positive_int("k", k)
     if action_std not in ACTION_STD_CHOICES:
@@ -366,16 +367,11 @@ def _compress_arguments(
             f"action_std must be one of {list(ACTION_STD_CHOICES)}, got {action_std!r}."
         )
     bandwidth = check_finite_float("bandwidth", bandwidth, positive=True)
-    check_positive_int("particle_stride", particle_stride)
     if not isinstance(self_normalized, bool):
         raise TypeError(f"self_normalized must be a bool, got {type(self_normalized).__name__}.")
     if loss == "occupancy_kl":  # the action loss does not use them
         arguments.update(
-            k=k,
-            action_std=action_std,
-            bandwidth=bandwidth,
-            particle_stride=particle_stride,
-            self_normalized=self_normalized,
+            k=k, action_std=action_std, bandwidth=bandwidth, self_normalized=self_normalized
         )
     return arguments
 
@@ -628,13 +624,15 @@ def compression_loss(
         spec: the policy architecture.
         **occupancy_kwargs: keyword arguments of :class:`OccupancyKLLoss`
             (``k``, ``action_std``, ``bandwidth``, ``particle_stride``,
-            ``self_normalized``); ignored
-            by the action loss.
+            ``self_normalized``); the action loss takes ``particle_stride``
+            (the states it compares at) and ignores the others.
     """
     if name == "occupancy_kl":
         return OccupancyKLLoss(autoencoder, spec, **occupancy_kwargs)
     if name == "action_kl":
-        return ActionKLLoss(autoencoder, spec)
+        return ActionKLLoss(
+            autoencoder, spec, particle_stride=occupancy_kwargs.get("particle_stride", 1)
+        )
     raise ValueError(f"loss must be 'occupancy_kl' or 'action_kl', got {name!r}.")
 
 
@@ -690,7 +688,8 @@ def compress(
         yardstick_interval: log the rollout yardstick
             (:class:`~torchrl_opc.evaluation.CompressionYardstick`, 50 dataset
             policies x 2 episodes) every that many iterations; ``None``: never.
-        particle_stride: every ``particle_stride``-th valid state is a particle.
+        particle_stride: every ``particle_stride``-th valid state is a particle (the
+            occupancy loss) or a compared state (the action loss).
         lr: Adam learning rate.
         iterations: ``None`` for the coverage rule.
         logger: a TorchRL logger.

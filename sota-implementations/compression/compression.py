@@ -72,7 +72,7 @@ def run_config(cfg: DictConfig, env_name: str, loss_name: str) -> dict:
     """What determines a run's results: its data, training and evaluation settings."""
     train = OmegaConf.to_container(cfg.train)
     if loss_name != "occupancy_kl":  # the occupancy loss's own settings
-        for key in ("k", "action_std", "bandwidth", "particle_stride_per_env", "self_normalized"):
+        for key in ("k", "action_std", "bandwidth", "self_normalized"):
             train.pop(key, None)
     train["particle_stride_per_env"] = train.get("particle_stride_per_env", {}).get(env_name, 1)
     train["iterations_per_env"] = train["iterations_per_env"].get(env_name)

@@ -85,6 +85,11 @@ def _get_mask(tensordict: TensorDictBase, key: NestedKey, shape: torch.Size) -> 
     return mask
 
 
+def _on_stride(mask: torch.Tensor, stride: int) -> torch.Tensor:
+    """``[..., T]`` bool: the steps ``t = 0, stride, 2 stride, ...`` of each trajectory."""
+    return (torch.arange(mask.shape[-1], device=mask.device) % stride == 0).expand_as(mask)
+
+
 def _check_params(params: torch.Tensor, key: NestedKey, spec: PolicySpec) -> None:
     if params.ndim != 2 or params.shape[1] != spec.num_params or not params.is_floating_point():
         raise ValueError(
@@ -275,6 +280,12 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
           over the valid steps of each reconstruction's own policy (detached).
         * ``log_std_at_bound``: the fraction of those steps' reconstructed
           log-stds within 1 % of the log-std range of a bound (detached).
+        * ``own_match_fraction``: the fraction of the ``P * n`` trajectories
+          whose most likely reconstruction (``argmax_i l'_{i,j}``) is their own
+          policy's (detached): 1 at a perfect reconstruction, about ``1 / P``
+          when the reconstructions cover the batch as a set but not policy by
+          policy, which the mixture objective allows (a permutation of the
+          batch scores 0).
 
     Examples:
         >>> import torch
@@ -342,6 +353,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         "num_particles",
         "mean_action_error",
         "log_std_at_bound",
+        "own_match_fraction",
     )
 
     def __init__(
@@ -417,13 +429,12 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         if not flat_mask.any():
             raise ValueError(f"{keys.mask!r} marks no valid step.")
         traj_ids = torch.arange(num_traj, device=mask.device)[:, None].expand_as(flat_mask)
-        time = torch.arange(flat_mask.shape[1], device=mask.device).expand_as(flat_mask)
         return _Trajectories(
             params=params,
             states=obs.reshape(num_traj, -1, spec.obs_dim)[flat_mask],
             actions=action.reshape(num_traj, -1, spec.action_dim)[flat_mask],
             traj_ids=traj_ids[flat_mask],
-            is_particle=(time[flat_mask] % self.particle_stride) == 0,
+            is_particle=_on_stride(flat_mask, self.particle_stride)[flat_mask],
             num_traj=num_traj,
         )
 
@@ -612,7 +623,11 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         )
         with torch.no_grad():
             # each reconstruction on the valid steps of its own policy's trajectories
-            own = data.traj_ids // (data.num_traj // num_policies)
+            traj_policy = torch.arange(data.num_traj, device=recon.device) // (
+                data.num_traj // num_policies
+            )
+            own_match = (log_prob_target.detach().argmax(0) == traj_policy).double().mean()
+            own = traj_policy[data.traj_ids]
             steps = torch.arange(len(own), device=own.device)
             own_error = mean[own, steps] - data.actions.to(mean.dtype)
             own_log_std = log_std[own, steps]
@@ -628,6 +643,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
                 "num_particles": torch.tensor(num_particles),
                 "mean_action_error": own_error.pow(2).mean().sqrt(),
                 "log_std_at_bound": at_bound.float().mean(),
+                "own_match_fraction": own_match.to(recon.dtype),
             },
             batch_size=[],
         )
@@ -647,6 +663,12 @@ class ActionKLLoss(LossKeysMixin, LossModule):
             ``[P, num_params]`` to ``[P, num_params]`` works.
         policy_spec: the architecture of the policies.
 
+    Keyword Args:
+        particle_stride: with the trajectory layout, compare at every
+            ``particle_stride``-th valid step of each trajectory
+            (``t = 0, s, 2s, ...``), as :class:`OccupancyKLLoss` keeps its
+            particles; 1 (default) compares at every valid state.
+
     Input keys (configurable with :meth:`set_keys`; input batch size ``[P]``):
         * ``params``: ``[P, num_params]`` flat parameters of the original policies.
         * ``observation``: ``[P, B, obs_dim]``, the ``B`` states at which policy
@@ -654,9 +676,10 @@ class ActionKLLoss(LossKeysMixin, LossModule):
           shared by all policies (then the input's batch size must be ``[]``,
           since a ``[B, obs_dim]`` entry does not fit a ``[P]`` batch), or the
           trajectory layout of :class:`OccupancyKLLoss`, ``[P, n, T, obs_dim]``
-          with ``mask``: then every policy is compared at all the valid states
-          of the mini-batch, pooled (the states its trajectories visited), so
-          both losses train on the same data.
+          with ``mask``: then every policy is compared at the valid states
+          of the mini-batch, pooled (the states its trajectories visited),
+          every ``particle_stride``-th step of each trajectory: the occupancy
+          loss's particles, so both losses train on the same states.
         * ``mask``: ``[P, n, T]`` bool valid steps (TorchRL's
           ``("collector", "mask")``), read only with the trajectory layout.
 
@@ -707,7 +730,13 @@ class ActionKLLoss(LossKeysMixin, LossModule):
     tensor_keys: _AcceptedKeys
     DEFAULT_OUT_KEYS = ("loss_action_kl",)
 
-    def __init__(self, autoencoder: PolicyAutoencoder | nn.Module, policy_spec: PolicySpec) -> None:
+    def __init__(
+        self,
+        autoencoder: PolicyAutoencoder | nn.Module,
+        policy_spec: PolicySpec,
+        *,
+        particle_stride: int = 1,
+    ) -> None:
         super().__init__()
         if not isinstance(autoencoder, nn.Module):
             raise TypeError(f"autoencoder must be an nn.Module, got {type(autoencoder).__name__}.")
@@ -715,6 +744,7 @@ class ActionKLLoss(LossKeysMixin, LossModule):
             raise TypeError(f"policy_spec must be a PolicySpec, got {type(policy_spec).__name__}.")
         self.autoencoder = autoencoder
         self.policy_spec = policy_spec
+        self.particle_stride = check_positive_int("particle_stride", particle_stride)
 
     def _input_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
@@ -740,8 +770,9 @@ class ActionKLLoss(LossKeysMixin, LossModule):
         _check_params(params, keys.params, spec)
         obs = _get(tensordict, keys.observation, "observation")
         if obs.ndim == 4 and obs.shape[0] == params.shape[0]:  # trajectory layout
-            # [num_valid, obs_dim]: the pooled valid states, shared by all policies
-            obs = obs[_get_mask(tensordict, keys.mask, obs.shape[:3])]
+            # [num_states, obs_dim]: the pooled valid states at the stride, shared by all
+            mask = _get_mask(tensordict, keys.mask, obs.shape[:3])
+            obs = obs[mask & _on_stride(mask, self.particle_stride)]
         shape_ok = obs.ndim == 2 or (obs.ndim == 3 and obs.shape[0] == params.shape[0])
         if not shape_ok or obs.shape[-1] != spec.obs_dim or obs.shape[-2] < 1:
             raise ValueError(
