@@ -86,6 +86,7 @@ def main() -> None:
     args = parser.parse_args()
     import torch
 
+    from torchrl_opc._io import safe_torch_load
     from torchrl_opc.data import TrajectoryStore
 
     results = {}
@@ -96,7 +97,7 @@ def main() -> None:
         local, ray = (TrajectoryStore.load(f"{root}/{b}") for b in ("local", "ray"))
         same_store = bool((local.steps() == ray.steps()).all())
         same_scores = torch.equal(
-            *(torch.load(f"{root}/{b}/scores.pt", weights_only=True) for b in ("local", "ray"))
+            *(safe_torch_load(f"{root}/{b}/scores.pt", "scores") for b in ("local", "ray"))
         )
     print(
         f"\n{args.num_policies:,} reacher policies; same store: {same_store}, same scores: "

@@ -55,7 +55,7 @@ def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.T
     )
     autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=cfg.latent_dim)
     loss = compression_loss(latent.loss, autoencoder, PolicySpec.for_env(cfg.env))
-    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    checkpoint = safe_torch_load(run_dir / "checkpoint.pt", "Q2 compression checkpoint")
     if checkpoint["iteration"] != checkpoint["iterations"]:
         raise RuntimeError(
             f"the compression run {run_dir} stopped at iteration {checkpoint['iteration']} of "
