@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_opc.data import MASK_KEY
 from torchrl_opc.envs import TASKS
@@ -74,6 +75,36 @@ def test_occupancy_divergences_grow_with_the_shift() -> None:
         occupancy_divergences(rollouts, rollouts[:3], spec)
     with pytest.raises(ValueError, match="jitter"):
         occupancy_divergences(rollouts, rollouts, spec, jitter=0.0)
+
+
+def test_mixtures_give_every_policy_an_equal_share() -> None:
+    """d_Psi = 1/M sum_i d_i: a policy's weight in the mixture does not grow with its steps.
+
+    Policy 0 lives near -0.5, policy 1 near +0.5 (normalized units); the
+    reconstructions swap their episode lengths (200 and 50 steps) but not where
+    they live, so their mixture is the same (pooled steps would put 80 % of one
+    mixture and 20 % of the other near -0.5: a KL of 0.6 ln 4 = 0.83).
+    """
+    spec = PolicySpec.for_env("mountain_car")
+    gen = torch.Generator().manual_seed(0)
+    half_width = (torch.tensor(spec.obs_high) - torch.tensor(spec.obs_low)) / 2
+    mid = (torch.tensor(spec.obs_high) + torch.tensor(spec.obs_low)) / 2
+
+    def rollouts(lengths: list[int], centers: list[float]) -> TensorDict:
+        center = torch.tensor(centers)[:, None, None, None]
+        normalized = center + 0.1 * torch.randn(2, 1, 200, 2, generator=gen)
+        mask = torch.arange(200) < torch.tensor(lengths)[:, None, None]
+        return TensorDict(
+            {"observation": mid + half_width * normalized, MASK_KEY: mask}, batch_size=[2, 1, 200]
+        )
+
+    original = rollouts([200, 50], [-0.5, 0.5])
+    swapped = rollouts([50, 200], [-0.5, 0.5])
+    out = occupancy_divergences(original, swapped, spec, jitter=0.05, max_particles=4000)
+    assert abs(out["kl_forward"].item()) < 0.3 and abs(out["kl_reverse"].item()) < 0.3
+    collapsed = rollouts([200, 50], [-0.5, -0.5])  # both where policy 0 lives
+    out = occupancy_divergences(original, collapsed, spec, jitter=0.05, max_particles=4000)
+    assert out["kl_forward"].item() > 1.0
 
 
 def test_yardstick_callable_and_bad_input() -> None:

@@ -360,3 +360,59 @@ def test_unnormalized_estimator_is_not_shift_invariant() -> None:
     torch.testing.assert_close(
         knn_kl_divergence(None, lam, neighbors=nbrs, self_normalized=False), expected
     )
+
+
+def reference_weighted_kl(x, log_w, v, k, self_normalized) -> float:
+    """The weighted estimator literally: sum_i vbar_i ln(sum_N v_j / sum_N v_j w_j), a loop."""
+    vbar = [vi / sum(v) for vi in v]
+    w = [math.exp(lw) for lw in log_w]
+    if self_normalized:
+        norm = sum(vb * wj for vb, wj in zip(vbar, w, strict=True))
+        w = [wj / norm for wj in w]
+    nbrs = brute_knn(x, k)
+    return sum(
+        vbar[i] * math.log(sum(v[j] for j in nbrs[i]) / sum(v[j] * w[j] for j in nbrs[i]))
+        for i in range(len(x))
+    )
+
+
+@pytest.mark.parametrize("self_normalized", [True, False])
+@pytest.mark.parametrize("seed,n,d,k", [(0, 20, 2, 3), (1, 35, 4, 1), (2, 50, 3, 10)])
+def test_weighted_kl_matches_reference(seed, n, d, k, self_normalized):
+    x = torch.randn(n, d, generator=gen(seed), dtype=torch.float64)
+    log_w = torch.randn(n, generator=gen(seed + 100), dtype=torch.float64)
+    v = torch.rand(n, generator=gen(seed + 200), dtype=torch.float64) + 0.1
+    got = knn_kl_divergence(x, log_w, k, particle_weights=v, self_normalized=self_normalized)
+    expected = reference_weighted_kl(x.numpy(), log_w.tolist(), v.tolist(), k, self_normalized)
+    assert got.item() == pytest.approx(expected, rel=1e-10, abs=1e-12)
+    # equal particle weights are the unweighted estimator
+    equal = knn_kl_divergence(
+        x, log_w, k, particle_weights=torch.full_like(v, 3.0), self_normalized=self_normalized
+    )
+    plain = knn_kl_divergence(x, log_w, k, self_normalized=self_normalized)
+    assert equal.item() == pytest.approx(plain.item(), rel=1e-10, abs=1e-12)
+    # exactly 0 at equal log weights (zero ones without self-normalization), any v
+    flat = torch.zeros(n, dtype=torch.float64) - (1234.5 if self_normalized else 0.0)
+    assert knn_kl_divergence(x, flat, k, particle_weights=v, self_normalized=self_normalized) == 0
+
+
+def test_weighted_kl_estimates_gaussian_kl_from_reweighted_samples():
+    """Samples of N(0, 1) weighted by N(0.5, 1)/N(0, 1) represent f = N(0.5, 1).
+
+    With the exact ratios w = N(0, 1)/N(0.5, 1) to f' = N(0, 1), KL(f || f') = 0.5^2 / 2.
+    """
+    x = torch.randn(20_000, 1, generator=gen(7), dtype=torch.float64)
+    v = torch.exp(0.5 * x[:, 0] - 0.125)  # N(x; 0.5, 1) / N(x; 0, 1)
+    log_w = -(0.5 * x[:, 0] - 0.125)
+    got = knn_kl_divergence(x, log_w, 50, particle_weights=v, self_normalized=False)
+    assert got.item() == pytest.approx(0.125, abs=0.02)
+
+
+def test_weighted_kl_refuses_bad_weights():
+    x = torch.randn(10, 2, generator=gen(0), dtype=torch.float64)
+    log_w = torch.zeros(10, dtype=torch.float64)
+    for bad in (torch.zeros(10), torch.ones(9), torch.full((10,), float("nan")), -torch.ones(10)):
+        with pytest.raises(ValueError, match="particle_weights"):
+            knn_kl_divergence(x, log_w, 3, particle_weights=bad)
+    with pytest.raises(TypeError, match="particle_weights"):
+        knn_kl_divergence(x, log_w, 3, particle_weights=[1.0] * 10)

@@ -101,7 +101,12 @@ def direct_occupancy_kl(
     )
     lam = lam.repeat_interleave(torch.tensor(lengths))
     particles = torch.cat(particles)
-    return knn_kl_divergence(particles, lam, k=k, self_normalized=self_normalized).float()
+    # d_Psi, the uniform mixture of the policies' occupancies: 1/P per policy's particles
+    per_policy = torch.tensor(lengths).view(num_policies, num_traj).sum(1)
+    share = (1.0 / per_policy).repeat_interleave(per_policy).double()
+    return knn_kl_divergence(
+        particles, lam, k=k, self_normalized=self_normalized, particle_weights=share
+    ).float()
 
 
 def test_set_keys_renamed_and_unknown() -> None:

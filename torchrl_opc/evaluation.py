@@ -112,10 +112,18 @@ def seeded_subset(params: torch.Tensor, num_policies: int, seed: int) -> torch.T
     return params[order[:num_policies]]
 
 
-def _subsample(states: torch.Tensor, max_particles: int, generator: torch.Generator):
-    if len(states) <= max_particles:
-        return states
-    return states[torch.randperm(len(states), generator=generator)[:max_particles]]
+def _uniform_mixture(
+    per_policy: list[torch.Tensor], max_particles: int, jitter: float, generator: torch.Generator
+) -> torch.Tensor:
+    """Samples of the jittered uniform mixture ``1/M sum_i d_i``: an equal share per policy.
+
+    ``max_particles // M`` (at least 1) states are drawn with replacement from
+    each policy's states and jittered independently, so a policy that stands for
+    1,000 steps weighs as much as one that falls after 20.
+    """
+    share = max(1, max_particles // len(per_policy))
+    drawn = torch.cat([x[torch.randint(len(x), (share,), generator=generator)] for x in per_policy])
+    return drawn + jitter * torch.randn(drawn.shape, generator=generator, dtype=drawn.dtype)
 
 
 def occupancy_divergences(
@@ -147,7 +155,10 @@ def occupancy_divergences(
         k: neighbor rank of the estimator (per policy it is capped by the
             number of states there are).
         jitter: std of the smoothing, in normalized state units.
-        max_particles: states per set (a uniform subsample) for the mixture KLs.
+        max_particles: states per set for the mixture KLs, an equal share of
+            each policy's (drawn with replacement): the mixtures are the uniform
+            mixtures of the policies' occupancies (``d_Psi``, Sec. 3), whatever
+            their episode lengths.
         seed: seed of the jitter and the subsample.
 
     Returns:
@@ -167,16 +178,18 @@ def occupancy_divergences(
     generator = torch.Generator().manual_seed(seed)
 
     def states(rollouts: TensorDictBase) -> list[torch.Tensor]:
-        out = []
-        for policy in rollouts.unbind(0):
-            obs = spec.normalize(policy["observation"][policy[MASK_KEY]].to(torch.float64))
-            noise = torch.randn(obs.shape, generator=generator, dtype=torch.float64)
-            out.append(obs + jitter * noise)
-        return out
+        return [
+            spec.normalize(policy["observation"][policy[MASK_KEY]].to(torch.float64))
+            for policy in rollouts.unbind(0)
+        ]
 
-    per_p, per_q = states(original), states(reconstructed)
-    p = _subsample(torch.cat(per_p), max_particles, generator)
-    q = _subsample(torch.cat(per_q), max_particles, generator)
+    def jittered(x: torch.Tensor) -> torch.Tensor:
+        return x + jitter * torch.randn(x.shape, generator=generator, dtype=x.dtype)
+
+    states_p, states_q = states(original), states(reconstructed)
+    p = _uniform_mixture(states_p, max_particles, jitter, generator)
+    q = _uniform_mixture(states_q, max_particles, jitter, generator)
+    per_p, per_q = [jittered(x) for x in states_p], [jittered(y) for y in states_q]
     per_policy = []
     for x, y in zip(per_p, per_q, strict=True):
         rank = min(k, len(x) - 1, len(y))

@@ -229,6 +229,7 @@ def knn_kl_divergence(
     neighbors: torch.Tensor | None = None,
     *,
     self_normalized: bool = True,
+    particle_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Importance sampling k-NN estimator of ``KL(f || f')`` (eq. 1, Ajgl & Simandl, 2011).
 
@@ -256,6 +257,18 @@ def knn_kl_divergence(
     is *equally far* from every particle (every weight equally small), and a
     loss built on it can be lowered that way; the unnormalized form cannot.
 
+    With ``particle_weights`` ``v`` (positive, normalized inside to
+    ``vbar``) the particles represent ``f`` with those weights instead of
+    ``1/N`` each, and the k-NN densities weigh their neighbors the same way:
+    ``D = sum_i vbar_i ln[sum_{j in N_i^k} v_j / sum_{j in N_i^k} v_j w_j]``
+    (``w_j = exp(lambda_j)`` unnormalized, or normalized to
+    ``sum_n vbar_n w_n = 1``). Equal ``v`` give the estimate above; any ``v``
+    gives exactly 0 with equal log weights (unnormalized: with zero ones).
+    :class:`~torchrl_opc.objectives.OccupancyKLLoss` weighs each policy's
+    particles by ``1 / (P x its number of particles)``: the uniform mixture of
+    the policies' occupancies, ``d_Psi = 1/M sum_i d_pi_i`` (Sec. 3), whatever
+    their episode lengths.
+
     Args:
         particles: ``[N, d]`` particles, used to find the neighbors when
             ``neighbors`` is not given; may be ``None`` otherwise.
@@ -266,6 +279,8 @@ def knn_kl_divergence(
             and reused across steps.
         self_normalized: normalize the weights over the particles (eq. 1), or
             divide the ratios by ``N``.
+        particle_weights: ``[N]`` positive finite weights of the particles as
+            samples of ``f`` (not differentiated); ``None``: ``1/N`` each.
 
     Returns:
         A scalar tensor, the estimate of ``KL(f || f')``, in the dtype of
@@ -328,6 +343,8 @@ def knn_kl_divergence(
         if neighbors.numel() and (neighbors.min() < 0 or neighbors.max() >= num):
             raise ValueError(f"neighbors must hold indices in [0, {num}).")
         neighbors = neighbors.to(log_weights.device)
+    if particle_weights is not None:
+        return _weighted_knn_kl(log_weights, neighbors, particle_weights, self_normalized)
     # ln k and ln N as logsumexp computes them, so that zero log weights give exactly 0
     zeros = log_weights.new_zeros(num)
     log_k, log_n = torch.logsumexp(zeros[:k], dim=0), torch.logsumexp(zeros, dim=0)
@@ -339,6 +356,37 @@ def knn_kl_divergence(
     log_norm = torch.logsumexp(shifted, dim=0)  # ln sum_n wbar_n
     log_mass = torch.logsumexp(shifted[neighbors], dim=1)  # ln sum_{j in N_i^k} wbar_j
     return (log_k - log_mass).mean() - (log_n - log_norm)
+
+
+def _weighted_knn_kl(
+    log_weights: torch.Tensor,
+    neighbors: torch.Tensor,
+    particle_weights: torch.Tensor,
+    self_normalized: bool,
+) -> torch.Tensor:
+    """:func:`knn_kl_divergence` with particles weighted by ``particle_weights``."""
+    if not isinstance(particle_weights, torch.Tensor):
+        raise TypeError(
+            f"particle_weights must be a torch.Tensor, got {type(particle_weights).__name__}."
+        )
+    if particle_weights.shape != log_weights.shape or not (
+        torch.isfinite(particle_weights).all() and (particle_weights > 0).all()
+    ):
+        raise ValueError(
+            f"particle_weights must be positive finite [{log_weights.shape[0]}], "
+            f"got {particle_weights.dtype} {list(particle_weights.shape)}."
+        )
+    log_v = particle_weights.detach().to(log_weights.device, log_weights.dtype).log()
+    weight = torch.softmax(log_v, dim=0)  # vbar
+    # Both log-sum-exps of a neighborhood run on the same tensors, so equal (zero) log
+    # weights give exactly 0; the detached maximum changes nothing mathematically.
+    shifted = log_weights - log_weights.detach().max() if self_normalized else log_weights
+    log_mass_f = torch.logsumexp(log_v[neighbors], dim=1)  # ln sum_{N_i} v_j
+    log_mass_g = torch.logsumexp((log_v + shifted)[neighbors], dim=1)  # ln sum_{N_i} v_j w_j
+    out = (weight * (log_mass_f - log_mass_g)).sum()
+    if self_normalized:  # w normalized to sum_n vbar_n w_n = 1
+        out = out + (torch.logsumexp(log_v + shifted, dim=0) - torch.logsumexp(log_v, dim=0))
+    return out
 
 
 def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:

@@ -90,6 +90,12 @@ def _on_stride(mask: torch.Tensor, stride: int) -> torch.Tensor:
     return (torch.arange(mask.shape[-1], device=mask.device) % stride == 0).expand_as(mask)
 
 
+def _policy_particle_weights(particle_policy: torch.Tensor, num_policies: int) -> torch.Tensor:
+    """``1 / (its policy's number of particles)`` per particle: ``d_Psi``'s equal policy shares."""
+    counts = torch.bincount(particle_policy, minlength=num_policies).to(torch.float64)
+    return counts[particle_policy].reciprocal()
+
+
 def _check_params(params: torch.Tensor, key: NestedKey, spec: PolicySpec) -> None:
     if params.ndim != 2 or params.shape[1] != spec.num_params or not params.is_floating_point():
         raise ValueError(
@@ -182,8 +188,13 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     over the particles gives the estimate of eq. 1. The particles are the valid
     states, every ``particle_stride``-th step of each trajectory, in the
     policies' normalized units (the fixed-bound normalizer: raw reacher or
-    hopper neighbors would be dominated by joint velocities). With a perfect
-    reconstruction all weights are equal and the loss is exactly 0.
+    hopper neighbors would be dominated by joint velocities). Each policy's
+    particles share the weight ``1 / P`` (``particle_weights`` of
+    ``knn_kl_divergence``): ``d_psi`` is the uniform mixture of the policies'
+    occupancies (Sec. 3), so a hopper that stands for 1,000 steps counts as
+    much as one that falls after 20 (pooling the steps would let the long
+    episodes dominate the loss). With a perfect reconstruction all weights
+    are equal and the loss is exactly 0.
 
     **The likelihood** (``action_std``). The trajectories are collected with the
     deterministic (mean) actions of the original policies and scored with a
@@ -242,6 +253,11 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     yardstick's ``kl_forward`` far below the untrained autoencoder's
     (10.3 -> 2.8). With ``"policy"``, a ``log_std_at_bound`` near 1 and a loss
     that stops depending on the actions is the gamed plateau described above.
+    ``own_match_fraction`` tells whether the reconstructions cover the batch
+    policy by policy or only as a set: on 2-dim latent spaces of the 2,500
+    curated hoppers it stayed at chance (0.15-0.24 with ``P = 5``, for both
+    losses, the untrained autoencoder 0.22), so there no reconstruction
+    reproduces its own policy, and only the mixture is matched.
 
     Args:
         autoencoder: the policy autoencoder ``g o f``; any ``nn.Module`` mapping
@@ -620,6 +636,9 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             log_weights[particle_traj],
             neighbors=neighbors,
             self_normalized=self.self_normalized,
+            particle_weights=_policy_particle_weights(
+                particle_traj // (data.num_traj // num_policies), num_policies
+            ),
         )
         with torch.no_grad():
             # each reconstruction on the valid steps of its own policy's trajectories
