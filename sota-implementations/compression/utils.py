@@ -89,6 +89,11 @@ def yardstick_rows(env_name: str, results: dict, references: dict) -> list[dict]
             "kl_reverse": float(values["kl_reverse"]),
             "kl_per_policy": float(values["kl_per_policy"]),
             **{f"return_error_{task}": float(value) for task, value in errors.items()},
+            **{
+                f"return_{which}_{task}": float(value)
+                for which in ("original", "reconstructed")
+                for task, value in values[f"return_{which}"].items()
+            },
         }
 
     for score, refs in references.items():
@@ -133,17 +138,21 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: 
         lines.append(cells)
     (results_dir / "q2_table.md").write_text(scale + "\n\n" + _markdown(header, lines))
     header = ["env", "dataset", "reconstruction", "seed", "KL fwd", "KL rev", "KL per policy"]
-    header += ["mean return error per task"]
+    header += ["mean return error per task", "mean return per task: originals -> reconstructions"]
     lines = []
     for row in ruler:
-        errors = ", ".join(
-            f"{key.removeprefix('return_error_')} {_fmt(value)}"
-            for key, value in row.items()
-            if key.startswith("return_error_")
+        tasks = [
+            key.removeprefix("return_error_") for key in row if key.startswith("return_error_")
+        ]
+        errors = ", ".join(f"{task} {_fmt(row[f'return_error_{task}'])}" for task in tasks)
+        means = ", ".join(
+            f"{task} {_fmt(row[f'return_original_{task}'])} -> "
+            f"{_fmt(row[f'return_reconstructed_{task}'])}"
+            for task in tasks
         )
         cells = [row["env"], row["dataset"], row["reconstruction"], str(row["seed"])]
         cells += [_fmt(row[c]) for c in ("kl_forward", "kl_reverse", "kl_per_policy")]
-        lines.append([*cells, errors])
+        lines.append([*cells, errors, means])
     (results_dir / "q2_yardstick.md").write_text(scale + "\n\n" + _markdown(header, lines))
 
 
