@@ -112,7 +112,7 @@ def test_short_training_beats_the_untrained_autoencoder_in_rollouts(
     )
     trainer.train()
     after = yardstick(autoencoder)
-    assert after["kl_forward"] < before["kl_forward"] - 0.5, (before, after)
+    assert after["kl_forward"] < 0.75 * before["kl_forward"], (before, after)
 
 
 def test_action_kl_training_on_trajectory_layout(reacher_data) -> None:
