@@ -229,8 +229,11 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
 
     The default (``"fixed"``, ``bandwidth=0.1``, ``self_normalized=False``) was
     chosen by the rollout yardstick
-    (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs;
-    the numbers are in ``sota-implementations/compression/README.md``.
+    (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs
+    at a tenth of the paper's scale; at paper scale it is not yet better than
+    the untrained autoencoder on hopper, whose reconstructions stand where
+    most originals fall. The numbers are in
+    ``sota-implementations/compression/README.md``.
 
     The neighbor search and the original policies' likelihoods depend on the
     batch only, not on the autoencoder, so in Alg. 1 they are computed once per
