@@ -634,20 +634,18 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             log_prob_target, log_prob_behavior
         )  # [num_trajectories]
         particle_traj = data.traj_ids[data.is_particle]
+        traj_policy = torch.arange(data.num_traj, device=recon.device) // (
+            data.num_traj // num_policies
+        )  # [num_trajectories]: the policy of each trajectory
         loss = knn_kl_divergence(
             None,
             log_weights[particle_traj],
             neighbors=neighbors,
             self_normalized=self.self_normalized,
-            particle_weights=_policy_particle_weights(
-                particle_traj // (data.num_traj // num_policies), num_policies
-            ),
+            particle_weights=_policy_particle_weights(traj_policy[particle_traj], num_policies),
         )
         with torch.no_grad():
             # each reconstruction on the valid steps of its own policy's trajectories
-            traj_policy = torch.arange(data.num_traj, device=recon.device) // (
-                data.num_traj // num_policies
-            )
             own_match = (log_prob_target.detach().argmax(0) == traj_policy).double().mean()
             own = traj_policy[data.traj_ids]
             steps = torch.arange(len(own), device=own.device)
