@@ -73,6 +73,7 @@ def direct_occupancy_kl(
     bandwidth: float = 0.1,
     particle_stride: int = 1,
     self_normalized: bool = False,
+    length_normalized: bool = False,
 ) -> torch.Tensor:
     """Eq. 1 computed trajectory by trajectory, step by step, with the functional core."""
     params, obs, action, mask = td["params"], td["observation"], td["action"], td[MASK_KEY]
@@ -88,7 +89,7 @@ def direct_occupancy_kl(
         dist = torch.distributions.Normal(mean[0], log_std[0].exp())
         return dist.log_prob(a).double().sum()  # every valid step, summed in float64
 
-    log_p, log_q, particles, lengths = [], [], [], []
+    log_p, log_q, particles, lengths, steps = [], [], [], [], []
     for p in range(num_policies):
         for j in range(num_traj):
             s, a = obs[p, j][mask[p, j]], action[p, j][mask[p, j]]
@@ -96,8 +97,13 @@ def direct_occupancy_kl(
             log_q.append(torch.stack([log_lik(recon[i], s, a, params[i]) for i in range(3)]))
             particles.append(spec.normalize(s[::particle_stride]))
             lengths.append(len(particles[-1]))
+            steps.append(len(s))
+    scale = torch.ones(len(steps), dtype=torch.float64)
+    if length_normalized:  # every trajectory's log-likelihoods tempered to the mean length
+        steps = torch.tensor(steps, dtype=torch.float64)
+        scale = steps.mean() / steps
     lam = trajectory_log_weights(
-        torch.stack(log_q, 1).double(), torch.stack(log_p, 1).detach().double()
+        torch.stack(log_q, 1).double() * scale, torch.stack(log_p, 1).detach().double() * scale
     )
     lam = lam.repeat_interleave(torch.tensor(lengths))
     particles = torch.cat(particles)
@@ -141,17 +147,19 @@ def test_perfect_reconstruction_gives_zero(self_normalized: bool) -> None:
 
 
 @pytest.mark.parametrize(
-    "action_std, bandwidth, stride, self_normalized",
+    "action_std, bandwidth, stride, self_normalized, length_normalized",
     [
-        ("fixed", 0.1, 1, True),
-        ("fixed", 0.5, 3, False),
-        ("original", 0.1, 1, True),
-        ("original", 0.1, 1, False),
-        ("policy", 0.1, 2, True),
+        ("fixed", 0.1, 1, True, False),
+        ("fixed", 0.5, 3, False, False),
+        ("fixed", 0.1, 2, False, True),
+        ("original", 0.1, 1, True, False),
+        ("original", 0.1, 1, False, False),
+        ("original", 0.1, 1, False, True),
+        ("policy", 0.1, 2, True, False),
     ],
 )
 def test_matches_direct_computation(
-    action_std: str, bandwidth: float, stride: int, self_normalized: bool
+    action_std: str, bandwidth: float, stride: int, self_normalized: bool, length_normalized: bool
 ) -> None:
     torch.manual_seed(0)
     spec = PolicySpec(
@@ -160,7 +168,7 @@ def test_matches_direct_computation(
     td = make_batch(spec, num_policies=3, num_traj=2, horizon=15)
     ae = PolicyAutoencoder(spec.num_params, 2)
     kwargs = {"action_std": action_std, "bandwidth": bandwidth, "particle_stride": stride}
-    kwargs["self_normalized"] = self_normalized
+    kwargs |= {"self_normalized": self_normalized, "length_normalized": length_normalized}
     out = OccupancyKLLoss(ae, spec, k=7, **kwargs)(td)
     expected = direct_occupancy_kl(ae, spec, td, 7, **kwargs)
     torch.testing.assert_close(out["loss_occupancy_kl"], expected, rtol=1e-4, atol=1e-4)
@@ -419,6 +427,64 @@ def test_default_loss_is_behavior_sensitive() -> None:
     assert worst_exact == 0.0  # the fixed kernel ignores the reconstructed stds
 
 
+def _constant_policies(means: torch.Tensor, spec: PolicySpec = SPEC) -> torch.Tensor:
+    """Policies whose mean action is ``means[i]`` in every state (mean-head weights 0)."""
+    mean_head, _ = _heads(spec)
+    params = torch.zeros(len(means), spec.num_params)
+    params[:, mean_head.stop - spec.action_dim : mean_head.stop] = torch.atanh(means)
+    return params
+
+
+@pytest.mark.parametrize("self_normalized", [False, True])
+def test_length_normalized_gives_every_policy_its_share(self_normalized: bool) -> None:
+    """The same per-step error costs in proportion to the trajectory length, unless normalized.
+
+    Two constant policies in separate state regions, with trajectories of 40 and
+    10 steps; a reconstruction off by 0.1 in both action dims (1 nat per step
+    with the 0.1 kernel) on one of them. With the default sums, each particle of
+    the wrong policy costs its trajectory's whole gap (40 or 10 nats: the weights
+    of the right policy stay 1) times the policy's share 1/2; normalized, both
+    gaps are the mean length's, 25 nats.
+    """
+    num_traj, horizon = 3, 40
+    means = torch.tensor([[0.5, 0.5], [-0.5, -0.5]])
+    gen = torch.Generator().manual_seed(0)
+    low = torch.tensor([-1.0, 0.6]).view(2, 1, 1, 1)  # policy 0 near -1, policy 1 near +1
+    obs = low + 0.4 * torch.rand(2, num_traj, horizon, SPEC.obs_dim, generator=gen)
+    mask = torch.arange(horizon) < torch.tensor([40, 10]).view(2, 1, 1)
+    td = TensorDict(
+        {
+            "params": _constant_policies(means),
+            "observation": obs,
+            "action": means.view(2, 1, 1, 2).expand(2, num_traj, horizon, 2),
+            MASK_KEY: mask.expand(2, num_traj, horizon),
+        },
+        batch_size=[2],
+    )
+    wrong = {p: _constant_policies(means + 0.1 * (torch.arange(2) == p)[:, None]) for p in (0, 1)}
+
+    def loss(recon: torch.Tensor, **kwargs) -> float:
+        loss_fn = OccupancyKLLoss(Fixed(recon), SPEC, k=10, **kwargs)
+        return loss_fn(td)["loss_occupancy_kl"].item()
+
+    if self_normalized:  # a common factor is invisible: only the ordering is asserted
+        assert loss(wrong[0], self_normalized=True) > loss(wrong[1], self_normalized=True)
+        return
+    assert loss(wrong[0]) == pytest.approx(0.5 * 40, rel=1e-4)
+    assert loss(wrong[1]) == pytest.approx(0.5 * 10, rel=1e-4)
+    for p in (0, 1):
+        assert loss(wrong[p], length_normalized=True) == pytest.approx(0.5 * 25, rel=1e-4)
+    exact = OccupancyKLLoss(Identity(), SPEC, k=10, length_normalized=True)(td)
+    assert exact["loss_occupancy_kl"].item() == 0.0
+    equal = make_batch(horizon=12).apply(lambda x: x[:, :, :6] if x.ndim > 2 else x)
+    assert equal[MASK_KEY].all()  # equal lengths: normalizing changes nothing
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    torch.testing.assert_close(
+        OccupancyKLLoss(ae, SPEC, k=5, length_normalized=True)(equal)["loss_occupancy_kl"],
+        OccupancyKLLoss(ae, SPEC, k=5)(equal)["loss_occupancy_kl"],
+    )
+
+
 def test_paper_literal_likelihood_can_be_gamed() -> None:
     """With each policy's own std, zero actions at the top std beat a near-exact reconstruction.
 
@@ -464,6 +530,8 @@ def test_bad_options_raise() -> None:
             OccupancyKLLoss(ae, SPEC, bandwidth=bad)
     with pytest.raises(ValueError, match="particle_stride"):
         OccupancyKLLoss(ae, SPEC, particle_stride=0)
+    with pytest.raises(TypeError, match="length_normalized"):
+        OccupancyKLLoss(ae, SPEC, length_normalized=1)
 
 
 @pytest.mark.parametrize("action_std", ["fixed", "original", "policy"])

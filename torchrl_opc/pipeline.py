@@ -624,7 +624,7 @@ def compression_loss(
         spec: the policy architecture.
         **occupancy_kwargs: keyword arguments of :class:`OccupancyKLLoss`
             (``k``, ``action_std``, ``bandwidth``, ``particle_stride``,
-            ``self_normalized``); the action loss takes ``particle_stride``
+            ``self_normalized``, ``length_normalized``); the action loss takes ``particle_stride``
             (the states it compares at) and ignores the others.
     """
     if name == "occupancy_kl":

@@ -56,6 +56,7 @@ class _Trajectories(NamedTuple):
     traj_ids: torch.Tensor  # [S] trajectory of each step, in [0, num_traj)
     is_particle: torch.Tensor  # [S] bool, the steps kept as particles
     num_traj: int  # P * n
+    length_scale: torch.Tensor  # [num_traj] float64: the mean valid length / each one's
 
 
 class _BatchCache(NamedTuple):
@@ -235,6 +236,19 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     most originals fall. The numbers are in
     ``sota-implementations/compression/README.md``.
 
+    **Trajectory lengths** (``length_normalized``). Once the weights are
+    degenerate (a trajectory is far more likely under its own policy than
+    under any other), a particle's term ``ln(sum v_j / sum v_j w_j)`` is about
+    minus the largest log weight among its neighbors: linear in a
+    log-likelihood gap, which grows with the trajectory's length. So with the
+    sums over all steps, a policy whose hopper stands for 1,000 steps pulls
+    about 25 times harder on the autoencoder than one that falls after 40,
+    whatever the particle shares; ``length_normalized=True`` scales each
+    trajectory's log-likelihoods by ``mean_length / length`` (the likelihood
+    tempered to the batch's mean length) so that each policy's pull is its
+    share. This is no longer the importance weight of eq. 1, and it is not
+    the default.
+
     The neighbor search and the original policies' likelihoods depend on the
     batch only, not on the autoencoder, so in Alg. 1 they are computed once per
     mini-batch and reused across the ``I`` inner gradient steps:
@@ -280,6 +294,11 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             particles (eq. 1, paper-literal), or (default) use the mixture
             density ratios divided by the number of particles (see
             :func:`~torchrl_opc.objectives.knn_kl_divergence` and above).
+        length_normalized: scale each trajectory's log-likelihoods ``l_{i,j}``
+            and ``l'_{i,j}`` by ``mean_length / length_j`` (the batch's mean valid
+            length over the trajectory's): every trajectory's likelihood gap on
+            the scale of a trajectory of mean length (below). Off by default; with
+            trajectories of equal length it changes nothing.
 
     Input keys (configurable with :meth:`set_keys`; input batch size ``[P]``):
         * ``params``: ``[P, num_params]`` flat parameters of the original policies.
@@ -385,6 +404,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         bandwidth: float = DEFAULT_BANDWIDTH,
         particle_stride: int = 1,
         self_normalized: bool = False,
+        length_normalized: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(autoencoder, nn.Module):
@@ -413,6 +433,11 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
                 f"self_normalized must be a bool, got {type(self_normalized).__name__}."
             )
         self.self_normalized = self_normalized
+        if not isinstance(length_normalized, bool):
+            raise TypeError(
+                f"length_normalized must be a bool, got {type(length_normalized).__name__}."
+            )
+        self.length_normalized = length_normalized
         self._cache: _BatchCache | None = None
 
     def _input_keys(self) -> list[NestedKey]:
@@ -448,6 +473,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         if not flat_mask.any():
             raise ValueError(f"{keys.mask!r} marks no valid step.")
         traj_ids = torch.arange(num_traj, device=mask.device)[:, None].expand_as(flat_mask)
+        lengths = flat_mask.sum(1).to(torch.float64)
         return _Trajectories(
             params=params,
             states=obs.reshape(num_traj, -1, spec.obs_dim)[flat_mask],
@@ -455,6 +481,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             traj_ids=traj_ids[flat_mask],
             is_particle=_on_stride(flat_mask, self.particle_stride)[flat_mask],
             num_traj=num_traj,
+            length_scale=lengths[lengths > 0].mean() / lengths.clamp(min=1),
         )
 
     def _particles(self, data: _Trajectories) -> torch.Tensor:
@@ -482,12 +509,17 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         mean: torch.Tensor,
         log_std: torch.Tensor | None,
     ) -> torch.Tensor:
-        """``[P, num_trajectories]`` log-likelihoods from per-step means ``[P, S, A]``."""
+        """``[P, num_trajectories]`` log-likelihoods from per-step means ``[P, S, A]``.
+
+        Each is the sum over the trajectory's valid steps, scaled by
+        ``length_scale`` with ``length_normalized``.
+        """
         if log_std is None:  # the fixed kernel
             log_std = mean.new_tensor(math.log(self.bandwidth)).expand_as(mean)
         step = gaussian_log_likelihood(data.actions.to(mean.dtype), mean, log_std)  # [P, S]
         out = step.new_zeros(step.shape[0], data.num_traj, dtype=torch.float64)
-        return out.index_add(1, data.traj_ids, step.to(torch.float64))  # sum over each trajectory
+        out = out.index_add(1, data.traj_ids, step.to(torch.float64))  # sum over each trajectory
+        return out * data.length_scale if self.length_normalized else out
 
     def _behavior(self, data: _Trajectories) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The originals' means, log-stds (``[P, S, A]``) and ``l`` (``[P, num_trajectories]``)."""
@@ -559,7 +591,14 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         return tuple(tensordict.get(key, None) for key in self.in_keys)
 
     def _settings(self) -> tuple:
-        return self.k, self.particle_stride, self.action_std, self.bandwidth, self.policy_spec
+        return (
+            self.k,
+            self.particle_stride,
+            self.action_std,
+            self.bandwidth,
+            self.length_normalized,
+            self.policy_spec,
+        )
 
     def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Compute what does not depend on the autoencoder, once per mini-batch (Alg. 1).

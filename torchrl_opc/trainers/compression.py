@@ -37,7 +37,14 @@ from torchrl_opc.data.trajectory_store import MASK_KEY, TrajectoryStore
 
 __all__ = ["CompressionTrainer", "DistinctRandomSampler", "coverage_iterations", "policy_dataset"]
 
-_LOSS_HYPERPARAMETERS = ("k", "action_std", "bandwidth", "particle_stride")
+_LOSS_HYPERPARAMETERS = (
+    "k",
+    "action_std",
+    "bandwidth",
+    "particle_stride",
+    "self_normalized",
+    "length_normalized",
+)
 """Attributes of a loss module recorded in a checkpoint's fingerprint, where present."""
 
 POLICIES_KEY = "policies"
@@ -562,7 +569,8 @@ class CompressionTrainer(Trainer):
         """What determines this run's weights, recorded in (and checked against) checkpoints.
 
         The loss class and its hyperparameters (``k``, ``action_std``,
-        ``bandwidth``, ``particle_stride`` where present), the mini-batch
+        ``bandwidth``, ``particle_stride``, ``self_normalized``,
+        ``length_normalized`` where present), the mini-batch
         schedule, the optimizer and its learning rates, the seed, the dataset
         (size, per-item shapes and the SHA-256 of its parameters) and the
         autoencoder's ``latent_dim`` and ``state_dict`` shapes. Plain values only.
