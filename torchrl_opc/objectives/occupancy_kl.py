@@ -231,9 +231,10 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     The default (``"fixed"``, ``bandwidth=0.1``, ``self_normalized=False``) was
     chosen by the rollout yardstick
     (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs
-    at a tenth of the paper's scale; at paper scale it is not yet better than
-    the untrained autoencoder on hopper, whose reconstructions stand where
-    most originals fall. The numbers are in
+    at a tenth of the paper's scale; at paper scale it beats every reference
+    on reacher's and mountain_car's OPC-curated policies, but not the
+    untrained autoencoder on hopper's, whose reconstructions stand where most
+    originals fall (``length_normalized`` below). The numbers are in
     ``sota-implementations/compression/README.md``.
 
     **Trajectory lengths** (``length_normalized``). Once the weights are
@@ -247,7 +248,12 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     trajectory's log-likelihoods by ``mean_length / length`` (the likelihood
     tempered to the batch's mean length) so that each policy's pull is its
     share. This is no longer the importance weight of eq. 1, and it is not
-    the default.
+    the default (it has not been run on mountain_car, whose episodes last
+    ~100 or 999 steps). On the OPC-curated hoppers at paper scale it is the
+    one setting below every reference in both mixture directions (forward
+    KL 10.40 / 9.48 for seeds 888 / 999 against 12.93 for the untrained
+    autoencoder and 13.94 / 12.51 for the default), and its reconstructions
+    mostly fall as the originals do instead of standing.
 
     The neighbor search and the original policies' likelihoods depend on the
     batch only, not on the autoencoder, so in Alg. 1 they are computed once per
