@@ -1140,7 +1140,12 @@ def _compression_trainer(data, loss="occupancy", latent_dim=2, **kwargs):
     spec = PolicySpec.for_env(ENV)
     ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=latent_dim)
     module = (
-        OccupancyKLLoss(ae, spec, k=kwargs.pop("k", 5))
+        OccupancyKLLoss(
+            ae,
+            spec,
+            k=kwargs.pop("k", 5),
+            length_normalized=kwargs.pop("length_normalized", False),
+        )
         if loss == "occupancy"
         else ActionKLLoss(ae, spec)
     )
@@ -1155,6 +1160,10 @@ def test_compression_checkpoint_of_another_run_is_refused_before_loading(tmp_pat
     for kwargs, field in (
         (dict(loss="action"), "loss='OccupancyKLLoss' in the checkpoint, loss='ActionKLLoss'"),
         (dict(k=6), r"loss_hyperparameters\.k=5 in the checkpoint, loss_hyperparameters\.k=6"),
+        (
+            dict(length_normalized=True),
+            r"loss_hyperparameters\.length_normalized=False in the checkpoint",
+        ),
         (dict(lr=1e-2), r"lr=\[0\.001\] in the checkpoint, lr=\[0\.01\] here"),
         (dict(batch_size=3), "batch_size=2 in the checkpoint, batch_size=3 here"),
         (dict(inner_steps=2), "inner_steps=1 in the checkpoint"),
