@@ -1326,6 +1326,9 @@ def test_pipeline_checks_arguments_before_collecting(tmp_path, monkeypatch):
     ):
         with pytest.raises(ValueError, match=match):
             pipeline.compress(ENV, curated, work, progress=False, **kwargs)
+    for name in ("self_normalized", "length_normalized"):
+        with pytest.raises(TypeError, match=f"{name} must be a bool, got int"):
+            pipeline.compress(ENV, curated, work, progress=False, **{name: 1})
     with pytest.raises(ValueError, match="curated on another env"):
         pipeline.compress("mountain_car", curated, work, progress=False)
     a_file = tmp_path / "a_file"

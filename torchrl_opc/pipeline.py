@@ -333,6 +333,7 @@ def _compress_arguments(
     bandwidth: float = DEFAULT_BANDWIDTH,
     particle_stride: int = 1,
     self_normalized: bool = False,
+    length_normalized: bool = False,
     lr: float = 1e-3,
     iterations: int | None = None,
     seed: int = 0,
@@ -367,11 +368,19 @@ def _compress_arguments(
             f"action_std must be one of {list(ACTION_STD_CHOICES)}, got {action_std!r}."
         )
     bandwidth = check_finite_float("bandwidth", bandwidth, positive=True)
-    if not isinstance(self_normalized, bool):
-        raise TypeError(f"self_normalized must be a bool, got {type(self_normalized).__name__}.")
+    for name, value in (
+        ("self_normalized", self_normalized),
+        ("length_normalized", length_normalized),
+    ):
+        if not isinstance(value, bool):
+            raise TypeError(f"{name} must be a bool, got {type(value).__name__}.")
     if loss == "occupancy_kl":  # the action loss does not use them
         arguments.update(
-            k=k, action_std=action_std, bandwidth=bandwidth, self_normalized=self_normalized
+            k=k,
+            action_std=action_std,
+            bandwidth=bandwidth,
+            self_normalized=self_normalized,
+            length_normalized=length_normalized,
         )
     return arguments
 
@@ -624,8 +633,8 @@ def compression_loss(
         spec: the policy architecture.
         **occupancy_kwargs: keyword arguments of :class:`OccupancyKLLoss`
             (``k``, ``action_std``, ``bandwidth``, ``particle_stride``,
-            ``self_normalized``, ``length_normalized``); the action loss takes ``particle_stride``
-            (the states it compares at) and ignores the others.
+            ``self_normalized``, ``length_normalized``); the action loss takes
+            ``particle_stride`` (the states it compares at) and ignores the others.
     """
     if name == "occupancy_kl":
         return OccupancyKLLoss(autoencoder, spec, **occupancy_kwargs)
@@ -651,6 +660,7 @@ def compress(
     bandwidth: float = DEFAULT_BANDWIDTH,
     particle_stride: int = 1,
     self_normalized: bool = False,
+    length_normalized: bool = False,
     lr: float = 1e-3,
     iterations: int | None = None,
     logger: Logger | None = None,
@@ -685,6 +695,8 @@ def compress(
         action_std: the likelihood of :class:`OccupancyKLLoss`.
         bandwidth: its kernel std with ``action_std="fixed"``.
         self_normalized: its importance weights self-normalized (eq. 1) or not.
+        length_normalized: its trajectory likelihoods tempered to the batch's
+            mean length (see :class:`OccupancyKLLoss`).
         yardstick_interval: log the rollout yardstick
             (:class:`~torchrl_opc.evaluation.CompressionYardstick`, 50 dataset
             policies x 2 episodes) every that many iterations; ``None``: never.
@@ -720,6 +732,7 @@ def compress(
         bandwidth=bandwidth,
         particle_stride=particle_stride,
         self_normalized=self_normalized,
+        length_normalized=length_normalized,
         lr=lr,
         iterations=iterations,
         seed=seed,
@@ -803,6 +816,7 @@ def compress(
             bandwidth=bandwidth,
             particle_stride=particle_stride,
             self_normalized=self_normalized,
+            length_normalized=length_normalized,
         ),
         data,
         lr=lr,
