@@ -73,7 +73,7 @@ def direct_occupancy_kl(
     bandwidth: float = 0.1,
     particle_stride: int = 1,
     self_normalized: bool = False,
-    length_normalized: bool = False,
+    length_normalized: bool = True,
 ) -> torch.Tensor:
     """Eq. 1 computed trajectory by trajectory, step by step, with the functional core."""
     params, obs, action, mask = td["params"], td["observation"], td["action"], td[MASK_KEY]
@@ -149,12 +149,12 @@ def test_perfect_reconstruction_gives_zero(self_normalized: bool) -> None:
 @pytest.mark.parametrize(
     "action_std, bandwidth, stride, self_normalized, length_normalized",
     [
-        ("fixed", 0.1, 1, True, False),
-        ("fixed", 0.5, 3, False, False),
-        ("fixed", 0.1, 2, False, True),
-        ("original", 0.1, 1, True, False),
-        ("original", 0.1, 1, False, False),
+        ("fixed", 0.1, 1, True, True),
+        ("fixed", 0.5, 3, False, True),
+        ("fixed", 0.1, 2, False, False),
+        ("original", 0.1, 1, True, True),
         ("original", 0.1, 1, False, True),
+        ("original", 0.1, 1, False, False),
         ("policy", 0.1, 2, True, False),
     ],
 )
@@ -441,10 +441,10 @@ def test_length_normalized_gives_every_policy_its_share(self_normalized: bool) -
 
     Two constant policies in separate state regions, with trajectories of 40 and
     10 steps; a reconstruction off by 0.1 in both action dims (1 nat per step
-    with the 0.1 kernel) on one of them. With the default sums, each particle of
+    with the 0.1 kernel) on one of them. With the sums (eq. 1), each particle of
     the wrong policy costs its trajectory's whole gap (40 or 10 nats: the weights
-    of the right policy stay 1) times the policy's share 1/2; normalized, both
-    gaps are the mean length's, 25 nats.
+    of the right policy stay 1) times the policy's share 1/2; normalized (the
+    default), both gaps are the mean length's, 25 nats.
     """
     num_traj, horizon = 3, 40
     means = torch.tensor([[0.5, 0.5], [-0.5, -0.5]])
@@ -467,21 +467,24 @@ def test_length_normalized_gives_every_policy_its_share(self_normalized: bool) -
         loss_fn = OccupancyKLLoss(Fixed(recon), SPEC, k=10, **kwargs)
         return loss_fn(td)["loss_occupancy_kl"].item()
 
+    sums = {"length_normalized": False}
     if self_normalized:  # a common factor is invisible: only the ordering is asserted
-        assert loss(wrong[0], self_normalized=True) > loss(wrong[1], self_normalized=True)
+        assert loss(wrong[0], self_normalized=True, **sums) > loss(
+            wrong[1], self_normalized=True, **sums
+        )
         return
-    assert loss(wrong[0]) == pytest.approx(0.5 * 40, rel=1e-4)
-    assert loss(wrong[1]) == pytest.approx(0.5 * 10, rel=1e-4)
+    assert loss(wrong[0], **sums) == pytest.approx(0.5 * 40, rel=1e-4)
+    assert loss(wrong[1], **sums) == pytest.approx(0.5 * 10, rel=1e-4)
     for p in (0, 1):
-        assert loss(wrong[p], length_normalized=True) == pytest.approx(0.5 * 25, rel=1e-4)
-    exact = OccupancyKLLoss(Identity(), SPEC, k=10, length_normalized=True)(td)
+        assert loss(wrong[p]) == pytest.approx(0.5 * 25, rel=1e-4)  # the default
+    exact = OccupancyKLLoss(Identity(), SPEC, k=10)(td)
     assert exact["loss_occupancy_kl"].item() == 0.0
     equal = make_batch(horizon=12).apply(lambda x: x[:, :, :6] if x.ndim > 2 else x)
     assert equal[MASK_KEY].all()  # equal lengths: normalizing changes nothing
     ae = PolicyAutoencoder(SPEC.num_params, 2)
     torch.testing.assert_close(
-        OccupancyKLLoss(ae, SPEC, k=5, length_normalized=True)(equal)["loss_occupancy_kl"],
         OccupancyKLLoss(ae, SPEC, k=5)(equal)["loss_occupancy_kl"],
+        OccupancyKLLoss(ae, SPEC, k=5, **sums)(equal)["loss_occupancy_kl"],
     )
 
 
@@ -502,7 +505,11 @@ def test_paper_literal_likelihood_can_be_gamed() -> None:
     paper = {"action_std": "policy", "self_normalized": True}
     assert loss(gamed, **paper) < loss(near, **paper)
     assert loss(near) < loss(gamed)  # the default
-    assert loss(near, self_normalized=True) < loss(gamed, self_normalized=True)
+    sums = {"self_normalized": True, "length_normalized": False}
+    assert loss(near, **sums) < loss(gamed, **sums)
+    # eq. 1's weights with lengths normalized: zero actions against saturated ones are
+    # then equally wrong on every trajectory, which self-normalization cannot see
+    assert loss(gamed, self_normalized=True) < loss(near, self_normalized=True)
 
 
 def test_diagnostics() -> None:

@@ -1144,7 +1144,7 @@ def _compression_trainer(data, loss="occupancy", latent_dim=2, **kwargs):
             ae,
             spec,
             k=kwargs.pop("k", 5),
-            length_normalized=kwargs.pop("length_normalized", False),
+            length_normalized=kwargs.pop("length_normalized", True),
         )
         if loss == "occupancy"
         else ActionKLLoss(ae, spec)
@@ -1161,8 +1161,8 @@ def test_compression_checkpoint_of_another_run_is_refused_before_loading(tmp_pat
         (dict(loss="action"), "loss='OccupancyKLLoss' in the checkpoint, loss='ActionKLLoss'"),
         (dict(k=6), r"loss_hyperparameters\.k=5 in the checkpoint, loss_hyperparameters\.k=6"),
         (
-            dict(length_normalized=True),
-            r"loss_hyperparameters\.length_normalized=False in the checkpoint",
+            dict(length_normalized=False),
+            r"loss_hyperparameters\.length_normalized=True in the checkpoint",
         ),
         (dict(lr=1e-2), r"lr=\[0\.001\] in the checkpoint, lr=\[0\.01\] here"),
         (dict(batch_size=3), "batch_size=2 in the checkpoint, batch_size=3 here"),

@@ -161,7 +161,7 @@ def train_autoencoder(
         bandwidth=cfg.train.bandwidth,
         particle_stride=cfg.train.particle_stride_per_env.get(env_name, 1),
         self_normalized=cfg.train.self_normalized,
-        length_normalized=cfg.train.get("length_normalized", False),
+        length_normalized=cfg.train.length_normalized,
     )
     trainer = CompressionTrainer(
         loss,
@@ -301,7 +301,7 @@ def main(cfg: DictConfig) -> None:
         f"lr {train.lr}, coverage {train.coverage} (iterations per env: "
         f"{dict(train.iterations_per_env) or 'the coverage rule'}), occupancy loss k = {train.k}, "
         f"{train.action_std} std (bandwidth {train.bandwidth}), self_normalized "
-        f"{train.self_normalized}, length_normalized {train.get('length_normalized', False)}; "
+        f"{train.self_normalized}, length_normalized {train.length_normalized}; "
         f"yardstick on {cfg.yardstick.policies} policies x "
         f"{cfg.yardstick.trajectories_per_policy} episodes; grids {cfg.grid.size} x "
         f"{cfg.grid.size} x {cfg.grid.trajectories_per_cell} episodes."

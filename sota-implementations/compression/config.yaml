@@ -20,6 +20,7 @@ train:                       # Alg. 1, App. E
   action_std: fixed          # OccupancyKLLoss likelihood: fixed | original | policy (paper-literal)
   bandwidth: 0.1             # its kernel std with action_std=fixed, in action units
   self_normalized: false     # true: eq. 1's self-normalized weights; false: mixture ratios / N
+  length_normalized: true    # each trajectory's likelihood tempered to the batch's mean length
   particle_stride_per_env: {mountain_car: 10}   # particles (and the action loss's states): every s-th valid state (default 1)
   coverage: 0.99             # iterations: every policy drawn with probability >= 0.99
   iterations_per_env: {}     # e.g. +train.iterations_per_env.hopper=1000 caps the coverage rule

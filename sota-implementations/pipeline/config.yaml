@@ -20,7 +20,7 @@ compression:                 # stage 2, Alg. 1 (paper: 20 trajectories, P = 5, k
   action_std: fixed          # the loss's likelihood: one kernel std (see OccupancyKLLoss)
   bandwidth: 0.1             # that std, in action units
   self_normalized: false     # importance weights: mixture ratios / N (true: eq. 1 literal)
-  length_normalized: false   # true: each trajectory's likelihood tempered to the mean length
+  length_normalized: true    # each trajectory's likelihood tempered to the mean length
   particle_stride: 10        # every 10th state is a particle; likelihoods use every step
   lr: 0.001
   iterations: null           # null: every policy drawn with probability >= 0.99

@@ -228,13 +228,13 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     still exactly 0 at a perfect reconstruction, and a reconstruction that
     lowers every trajectory's likelihood raises the loss.
 
-    The default (``"fixed"``, ``bandwidth=0.1``, ``self_normalized=False``) was
-    chosen by the rollout yardstick
-    (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs
-    at a tenth of the paper's scale; at paper scale it beats every reference
-    on reacher's and mountain_car's OPC-curated policies, but not the
-    untrained autoencoder on hopper's, whose reconstructions stand where most
-    originals fall (``length_normalized`` below). The numbers are in
+    The default (``"fixed"``, ``bandwidth=0.1``, ``self_normalized=False``,
+    ``length_normalized=True``) was chosen by the rollout yardstick
+    (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs:
+    the likelihood and the weights at a tenth of the paper's scale, the
+    length normalization at paper scale, where it is the one setting whose
+    autoencoders beat every reference in both mixture directions on the
+    OPC-curated policies of all three envs. The numbers are in
     ``sota-implementations/compression/README.md``.
 
     **Trajectory lengths** (``length_normalized``). Once the weights are
@@ -244,16 +244,20 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     log-likelihood gap, which grows with the trajectory's length. So with the
     sums over all steps, a policy whose hopper stands for 1,000 steps pulls
     about 25 times harder on the autoencoder than one that falls after 40,
-    whatever the particle shares; ``length_normalized=True`` scales each
-    trajectory's log-likelihoods by ``mean_length / length`` (the likelihood
-    tempered to the batch's mean length) so that each policy's pull is its
-    share. This is no longer the importance weight of eq. 1, and it is not
-    the default (it has not been run on mountain_car, whose episodes last
-    ~100 or 999 steps). On the OPC-curated hoppers at paper scale it is the
-    one setting below every reference in both mixture directions (forward
-    KL 10.40 / 9.48 for seeds 888 / 999 against 12.93 for the untrained
-    autoencoder and 13.94 / 12.51 for the default), and its reconstructions
-    mostly fall as the originals do instead of standing.
+    whatever the particle shares, and the autoencoder makes most hoppers
+    stand. ``length_normalized=True`` (default) scales each trajectory's
+    log-likelihoods by ``mean_length / length`` (the likelihood tempered to
+    the batch's mean length) so that each policy's pull is its share; with
+    equal lengths (reacher) it changes nothing. This is no longer eq. 1's
+    importance weight (``False`` gives that). At paper scale on the
+    OPC-curated hoppers it takes the forward KL from 13.94 / 12.51 (seeds
+    888 / 999, the sums) to 10.40 / 9.48 (untrained autoencoder: 12.93), and
+    the reconstructions mostly fall as the originals do instead of standing;
+    on mountain_car, whose episodes last ~100 or 999 steps, it costs a little
+    (forward KL 0.15 -> 0.27; every reference's is above 4). Do not combine it with
+    ``self_normalized=True``: with every trajectory's gap on one scale, zero
+    actions against saturated ones are equally wrong on all of them, the
+    common factor self-normalization cannot see (tested).
 
     The neighbor search and the original policies' likelihoods depend on the
     batch only, not on the autoencoder, so in Alg. 1 they are computed once per
@@ -303,8 +307,9 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         length_normalized: scale each trajectory's log-likelihoods ``l_{i,j}``
             and ``l'_{i,j}`` by ``mean_length / length_j`` (the batch's mean valid
             length over the trajectory's): every trajectory's likelihood gap on
-            the scale of a trajectory of mean length (below). Off by default; with
-            trajectories of equal length it changes nothing.
+            the scale of a trajectory of mean length (default, above); ``False``
+            sums over the steps as eq. 1 does. With trajectories of equal
+            length the two are the same.
 
     Input keys (configurable with :meth:`set_keys`; input batch size ``[P]``):
         * ``params``: ``[P, num_params]`` flat parameters of the original policies.
@@ -410,7 +415,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         bandwidth: float = DEFAULT_BANDWIDTH,
         particle_stride: int = 1,
         self_normalized: bool = False,
-        length_normalized: bool = False,
+        length_normalized: bool = True,
     ) -> None:
         super().__init__()
         if not isinstance(autoencoder, nn.Module):
