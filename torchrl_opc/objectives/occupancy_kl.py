@@ -232,9 +232,9 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     ``length_normalized=True``) was chosen by the rollout yardstick
     (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs:
     the likelihood and the weights at a tenth of the paper's scale, the
-    length normalization at paper scale, where it is the one setting whose
-    autoencoders beat every reference in both mixture directions on the
-    OPC-curated policies of all three envs. The numbers are in
+    length normalization at paper scale, where of the settings run there it
+    is the one whose autoencoders beat every reference in both mixture
+    directions on the OPC-curated policies of all three envs. The numbers are in
     ``sota-implementations/compression/README.md``.
 
     **Trajectory lengths** (``length_normalized``). Once the weights are
