@@ -12,6 +12,7 @@ __all__ = [
     "MAX_SEED",
     "check_finite_float",
     "check_positive_int",
+    "check_bool",
     "check_seed",
     "find_non_finite",
 ]
@@ -24,6 +25,13 @@ def check_positive_int(name: str, value: object) -> int:
     """Return ``value`` if it is an ``int >= 1`` (not a bool), else raise a ``ValueError``."""
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be a positive int, got {value!r}.")
+    return value
+
+
+def check_bool(name: str, value: object) -> bool:
+    """Return ``value`` if it is a ``bool``, else raise a ``TypeError`` naming its type."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__}.")
     return value
 
 

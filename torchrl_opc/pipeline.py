@@ -51,6 +51,7 @@ from torchrl.record.loggers import Logger
 
 from torchrl_opc._checks import (
     MAX_SEED,
+    check_bool,
     check_finite_float,
     check_positive_int,
     check_seed,
@@ -368,12 +369,8 @@ def _compress_arguments(
             f"action_std must be one of {list(ACTION_STD_CHOICES)}, got {action_std!r}."
         )
     bandwidth = check_finite_float("bandwidth", bandwidth, positive=True)
-    for name, value in (
-        ("self_normalized", self_normalized),
-        ("length_normalized", length_normalized),
-    ):
-        if not isinstance(value, bool):
-            raise TypeError(f"{name} must be a bool, got {type(value).__name__}.")
+    check_bool("self_normalized", self_normalized)
+    check_bool("length_normalized", length_normalized)
     if loss == "occupancy_kl":  # the action loss does not use them
         arguments.update(
             k=k,

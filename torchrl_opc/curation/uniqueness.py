@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import check_bool, check_positive_int
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc.collectors._ray import check_ray_options, run_in_order
 from torchrl_opc.curation.gmm import (
@@ -166,8 +166,7 @@ def uniqueness_from_gmms(
     check_positive_int("entropy_particles", entropy_particles)
     check_positive_int("chunk_rows", chunk_rows)
     _check_seed(seed)
-    if not isinstance(include_self, bool):
-        raise TypeError(f"include_self must be a bool, got {type(include_self).__name__}.")
+    check_bool("include_self", include_self)
     num = gmms.batch_size[0]
     ref = _reference_indices(reference, num, torch.Generator().manual_seed(derive_seed(seed, 0)))
     position = torch.full((num,), -1, dtype=torch.long)

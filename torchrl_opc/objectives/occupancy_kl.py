@@ -31,7 +31,7 @@ from torch import nn
 from torch.distributions import kl_divergence
 from torchrl.objectives import LossModule
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import check_bool, check_positive_int
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.modules.autoencoder import PolicyAutoencoder
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
@@ -439,16 +439,8 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         self.action_std = action_std
         self.bandwidth = float(bandwidth)
         self.particle_stride = check_positive_int("particle_stride", particle_stride)
-        if not isinstance(self_normalized, bool):
-            raise TypeError(
-                f"self_normalized must be a bool, got {type(self_normalized).__name__}."
-            )
-        self.self_normalized = self_normalized
-        if not isinstance(length_normalized, bool):
-            raise TypeError(
-                f"length_normalized must be a bool, got {type(length_normalized).__name__}."
-            )
-        self.length_normalized = length_normalized
+        self.self_normalized = check_bool("self_normalized", self_normalized)
+        self.length_normalized = check_bool("length_normalized", length_normalized)
         self._cache: _BatchCache | None = None
 
     def _input_keys(self) -> list[NestedKey]:
