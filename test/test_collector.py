@@ -111,30 +111,66 @@ def test_store_holds_valid_steps_only_and_slices_follow_trajectories(tmp_path):
         assert (slice_ids == slice_ids[0]).all()  # a slice never crosses two trajectories
 
 
+def rolled_out_alone(env_name, pop, p, j, seed):
+    """Trajectory ``j`` of policy ``p`` of a collection of ``seed``, rolled out by itself."""
+    env = make_env(env_name)
+    td = env.reset(seeds=[trajectory_seed(seed, p, j)])
+    observations, actions = [], []
+    while True:
+        td = pop[p](td)
+        observations.append(td["observation"][0])
+        actions.append(td["action"][0])
+        td = env.step(td)
+        if td["next", "done"].all():
+            return torch.stack(observations), torch.stack(actions)
+        td = step_mdp(td)
+
+
+def assert_store_equals_alone(store, alone):
+    data = store.trajectories()
+    for (p, j), (observations, actions) in alone.items():
+        length = int(data[MASK_KEY][p, j].sum())
+        assert length == len(observations)
+        assert torch.equal(data["observation"][p, j, :length], observations), (p, j)
+        assert torch.equal(data["action"][p, j, :length], actions), (p, j)
+
+
 @pytest.mark.parametrize("env_name", ["mountain_car", "reacher", "hopper"])
 def test_continuous_batching_equals_each_trajectory_rolled_out_alone(env_name, tmp_path):
     pop = population(env_name, 5, seed=2)
     n, seed = 2, 7
     # Few slots: most trajectories start in a slot another one has just left.
     store = collect(env_name, pop, tmp_path, trajectories_per_policy=n, num_slots=3, seed=seed)
-    data = store.trajectories()
-    for p in range(5):
-        for j in range(n):
-            env = make_env(env_name)
-            td = env.reset(seeds=[trajectory_seed(seed, p, j)])
-            observations, actions = [], []
-            while True:
-                td = pop[p](td)
-                observations.append(td["observation"][0])
-                actions.append(td["action"][0])
-                td = env.step(td)
-                if td["next", "done"].all():
-                    break
-                td = step_mdp(td)
-            length = int(data[MASK_KEY][p, j].sum())
-            assert length == len(observations)
-            assert torch.equal(data["observation"][p, j, :length], torch.stack(observations))
-            assert torch.equal(data["action"][p, j, :length], torch.stack(actions))
+    alone = {
+        (p, j): rolled_out_alone(env_name, pop, p, j, seed) for p in range(5) for j in range(n)
+    }
+    assert_store_equals_alone(store, alone)
+
+
+@pytest.mark.parametrize("num_threads", [1, 2])
+@pytest.mark.parametrize("scale", [2.5, 0.1])
+def test_hopper_trajectories_equal_alone_whatever_the_slots_and_threads(
+    scale, num_threads, tmp_path
+):
+    # The paper's weights (hoppers fall within ~10 steps, saturated heads) and small ones
+    # (episodes of 20-160 steps, every layer in its sensitive range); the trajectories rolled
+    # out alone on 1 or 2 torch threads, the stores with 1, 3 and 48 slots.
+    spec = PolicySpec.for_env("hopper")
+    gen = torch.Generator().manual_seed(2)
+    pop = PolicyPopulation.uniform(spec, 6, -scale, scale, generator=gen)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(num_threads)
+    try:
+        alone = {
+            (p, j): rolled_out_alone("hopper", pop, p, j, 5) for p in range(6) for j in range(2)
+        }
+    finally:
+        torch.set_num_threads(previous)
+    assert max(len(o) for o, _ in alone.values()) > (10 if scale == 2.5 else 100)
+    for num_slots in (1, 3, 48):
+        path = tmp_path / str(num_slots)
+        store = collect("hopper", pop, path, trajectories_per_policy=2, num_slots=num_slots, seed=5)
+        assert_store_equals_alone(store, alone)
 
 
 def test_trajectories_do_not_depend_on_chunks_or_slots(tmp_path):
@@ -242,7 +278,8 @@ class OwnActor(TensorDictModuleBase):
 
     def forward(self, td):
         policies = PolicyPopulation(self.spec, self.params[td["policy_id"]])
-        action = policies.mean_action(td["observation"].unsqueeze(1)).squeeze(1)
+        # rowwise: the product the population acts with (bit-identical whatever the batch)
+        action = policies.mean_action(td["observation"].unsqueeze(1), rowwise=True).squeeze(1)
         return td.set("action", action)
 
 

@@ -65,6 +65,56 @@ def test_shared_states_are_broadcast_to_every_policy():
     torch.testing.assert_close(pop.mean_action(obs), pop.mean_action(obs.expand(4, 5, 11)))
 
 
+# Specs whose hidden sizes leave tails in the elementwise kernels' vector loops (5, 7), beside
+# the paper's; scales whose weights saturate the heads (the paper's 2.5) or do not (0.3).
+ACTING_SPECS = {
+    "hopper": PolicySpec.for_env("hopper"),
+    "odd_hidden": PolicySpec((-1.0,) * 3, (1.0,) * 3, action_dim=2, hidden=(5, 7)),
+}
+
+
+@pytest.mark.parametrize("num_threads", [1, 2])
+@pytest.mark.parametrize("scale", [2.5, 0.3])
+@pytest.mark.parametrize("spec_name", list(ACTING_SPECS))
+def test_a_policys_action_does_not_depend_on_the_batch_it_acts_in(spec_name, scale, num_threads):
+    # The promise behind bit-identical stores: policy p's action at a state is the same float
+    # alone, among 3 slots or among 1,000, whatever the other slots' policies or the threads.
+    spec = ACTING_SPECS[spec_name]
+    gen = torch.Generator().manual_seed(4)
+    pop = PolicyPopulation.uniform(spec, 40, -scale, scale, generator=gen)
+    low, high = torch.tensor(spec.obs_low), torch.tensor(spec.obs_high)
+    states = (
+        low
+        + (high - low) * torch.rand(1000, spec.obs_dim, generator=gen) * 1.4
+        - 0.2 * (high - low)
+    )
+    ids = torch.randint(0, 40, (1000,), generator=gen)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(num_threads)
+    try:
+        alone = torch.cat(
+            [
+                pop[int(p)](TensorDict(observation=s[None], batch_size=[1]))["action"]
+                for s, p in zip(states[:60], ids[:60], strict=True)
+            ]
+        )
+        for num_slots in (1, 3, 7, 64, 1000):
+            batches = [
+                TensorDict(observation=states[i : i + num_slots], policy_id=ids[i : i + num_slots])
+                for i in range(0, 60, num_slots)
+            ]
+            actions = torch.cat([pop(td.auto_batch_size_())["action"] for td in batches])[:60]
+            assert torch.equal(actions, alone), num_slots
+        # policy-major blocks, no "policy_id": policy p acts on every slot of its block
+        block = pop(TensorDict(observation=states[:1].expand(40, 1, -1).reshape(40, -1)))
+        single = torch.cat(
+            [pop[p](TensorDict(observation=states[:1]))["action"] for p in range(40)]
+        )
+        assert torch.equal(block.auto_batch_size_()["action"], single)
+    finally:
+        torch.set_num_threads(previous)
+
+
 def test_log_prob_matches_torch_distributions_and_is_differentiable():
     pop = population("reacher", 3)
     params = pop.params.clone().double().requires_grad_(True)

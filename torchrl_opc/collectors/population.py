@@ -341,7 +341,11 @@ class PolicyPopulationCollector(BaseCollector):
     an initial state seeded from ``(seed, policy id, trajectory index)``
     alone, so the stored trajectories are bit-identical whatever the chunk
     size, the number of slots or the order in which episodes end (for
-    deterministic policies). The stepping runs on one torch thread (the
+    deterministic policies), on one machine: the population acts with a
+    product whose rows do not depend on the batch
+    (:meth:`~torchrl_opc.modules.PolicyPopulation.mean_action` with
+    ``rowwise=True``); across CPUs the last bits may differ (README,
+    "Development"). The stepping runs on one torch thread (the
     caller's thread count is restored between chunks; see
     :mod:`torchrl_opc._threads`); MuJoCo's native threads are the env's own.
 

@@ -222,10 +222,51 @@ class PolicyMLP(nn.Module):
 def _batched_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """``x [M, B, in] @ weight[M, out, in]^T + bias [M, 1, out]`` for every policy at once.
 
-    The bias is added in place to the fresh product (so is the ELU after it in
-    :meth:`PolicyPopulation._features`); see ``benchmarks/README.md`` for the timings.
+    One batched BLAS product: the fast path for many states per policy
+    (likelihoods, action sets). Which kernel BLAS picks, and so the last bits of
+    a row, may depend on the batch's size and layout; acting uses
+    :func:`_rowwise_linear`. The bias is added in place to the fresh product (so
+    is the ELU after it in :meth:`PolicyPopulation._features`); see
+    ``benchmarks/README.md`` for the timings.
     """
     return torch.einsum("moi,mbi->mbo", weight, x).add_(bias)
+
+
+# Elements of one product tensor of :func:`_rowwise_linear` (1 MiB of float32): larger
+# batches are taken in chunks of policies, which keeps the products in cache.
+ROWWISE_CHUNK = 2**18
+
+
+def _rowwise_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """:func:`_batched_linear` whose every output row depends on that row's inputs only.
+
+    The products are taken elementwise (each exactly rounded), then summed over
+    the input features by one reduction over a fresh contiguous last dim,
+    which reduces every row alike whatever the batch, its layout or the thread
+    count. So a policy's action at a state is the same float whichever other
+    policies and states are evaluated with it: what makes stores bit-identical
+    whatever their chunks, slots or workers. As fast as BLAS for the few states
+    per policy that acting evaluates (``benchmarks/README.md``).
+    """
+    rows = max(1, ROWWISE_CHUNK // max(1, math.prod(x.shape[1:-1]) * weight[0].numel()))
+    if len(x) <= rows:
+        return torch.mul(x.unsqueeze(-2), weight.unsqueeze(1)).sum(-1).add_(bias)
+    return torch.cat(
+        [
+            _rowwise_linear(x[i : i + rows], weight[i : i + rows], bias[i : i + rows])
+            for i in range(0, len(x), rows)
+        ]
+    )
+
+
+def _rowwise_elu(x: torch.Tensor) -> torch.Tensor:
+    """ELU (alpha 1) computed alike at every position of ``x``.
+
+    ``nn.functional.elu`` takes a vectorized ``expm1`` for most elements and
+    the scalar one for a tensor's last few, which differ in the last bit; the
+    ``expm1`` kernel used here is vectorized throughout.
+    """
+    return torch.where(x > 0, x, torch.expm1(x))
 
 
 class PolicyPopulation(TensorDictModuleBase):
@@ -360,8 +401,12 @@ class PolicyPopulation(TensorDictModuleBase):
             layers.append((weight, bias))
         return layers
 
-    def _features(self, observation: torch.Tensor) -> torch.Tensor:
-        """Last hidden layer ``[M, B, hidden[-1]]`` of every policy."""
+    def _features(self, observation: torch.Tensor, *, rowwise: bool = False) -> torch.Tensor:
+        """Last hidden layer ``[M, B, hidden[-1]]`` of every policy.
+
+        ``rowwise=True`` computes every row alike whatever the batch
+        (:func:`_rowwise_linear`, :func:`_rowwise_elu`): the acting path.
+        """
         if observation.ndim not in (2, 3) or observation.shape[-1] != self.policy_spec.obs_dim:
             raise ValueError(
                 f"observation must have shape [M, B, {self.policy_spec.obs_dim}] or "
@@ -376,29 +421,40 @@ class PolicyPopulation(TensorDictModuleBase):
         if x.ndim == 2:
             x = x.expand(len(self), *x.shape)
         for weight, bias in self._layers()[:-2]:
-            x = nn.functional.elu(_batched_linear(x, weight, bias), inplace=True)
+            if rowwise:
+                x = _rowwise_elu(_rowwise_linear(x, weight, bias))
+            else:
+                x = nn.functional.elu(_batched_linear(x, weight, bias), inplace=True)
         return x
 
-    def distribution_params(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def distribution_params(
+        self, observation: torch.Tensor, *, rowwise: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log-std of every policy's action distribution.
 
         Args:
             observation: ``[M, B, obs_dim]`` (policy ``i`` acts on row ``i``) or
                 ``[B, obs_dim]`` (every policy acts on the same states).
+            rowwise: compute every row alike whatever the batch (bit-identical
+                whichever policies and states are evaluated together; what
+                acting uses) instead of by batched BLAS products (faster for
+                many states per policy; the last bits may depend on the batch).
 
         Returns:
             ``mean`` and ``log_std``, each ``[M, B, action_dim]``.
         """
-        x = self._features(observation)
+        x = self._features(observation, rowwise=rowwise)
+        linear = _rowwise_linear if rowwise else _batched_linear
         (w_mean, b_mean), (w_std, b_std) = self._layers()[-2:]
-        mean = torch.tanh(_batched_linear(x, w_mean, b_mean))
-        log_std = self.policy_spec.squash_log_std(_batched_linear(x, w_std, b_std))
+        mean = torch.tanh(linear(x, w_mean, b_mean))
+        log_std = self.policy_spec.squash_log_std(linear(x, w_std, b_std))
         return mean, log_std
 
-    def mean_action(self, observation: torch.Tensor) -> torch.Tensor:
-        """Deterministic actions ``[M, B, action_dim]`` (shapes as :meth:`distribution_params`)."""
+    def mean_action(self, observation: torch.Tensor, *, rowwise: bool = False) -> torch.Tensor:
+        """Deterministic actions ``[M, B, action_dim]`` (as in :meth:`distribution_params`)."""
         weight, bias = self._layers()[-2]
-        return torch.tanh(_batched_linear(self._features(observation), weight, bias))
+        linear = _rowwise_linear if rowwise else _batched_linear
+        return torch.tanh(linear(self._features(observation, rowwise=rowwise), weight, bias))
 
     def distribution(self, observation: torch.Tensor) -> Independent:
         """Every policy's Gaussian action distribution, batch ``[M, B]``."""
@@ -443,9 +499,9 @@ class PolicyPopulation(TensorDictModuleBase):
             policies = self
             obs = observation.reshape(len(self), num_slots // len(self), -1)
         if self.deterministic:
-            action = policies.mean_action(obs)
+            action = policies.mean_action(obs, rowwise=True)
         else:
-            mean, log_std = policies.distribution_params(obs)
+            mean, log_std = policies.distribution_params(obs, rowwise=True)
             noise = torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype)
             action = (mean + log_std.exp() * noise).clamp(-1, 1)
         tensordict.set(self.out_keys[0], action.reshape(*batch, -1).to(observation.dtype))
@@ -478,7 +534,7 @@ class PolicyPopulation(TensorDictModuleBase):
         cached = self._row_cache
         if cached is None or cached[0] != version or cached[1].shape != policy_id.shape:
             slots = self._with_params(self.params[policy_id])
-            # each layer's weights laid out contiguously: the batched products run ~1.5x faster
+            # each layer's weights laid out contiguously: acting runs ~1.3x faster (same floats)
             slots._fixed_layers = [(w.contiguous(), b.contiguous()) for w, b in slots._layers()]
         else:
             slots, changed = cached[2], (cached[1] != policy_id).nonzero().squeeze(-1)
