@@ -6,10 +6,14 @@ from torchrl_opc.collectors.population import (
     rollout_population,
     trajectory_seed,
 )
+from torchrl_opc.collectors.searches import Search, SearchCollector, evaluation_seed
 
 __all__ = [
     "GenerationCollector",
     "PolicyPopulationCollector",
+    "Search",
+    "SearchCollector",
+    "evaluation_seed",
     "rollout_population",
     "trajectory_seed",
 ]

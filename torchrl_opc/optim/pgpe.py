@@ -19,7 +19,7 @@ from torchrl_opc._checks import (
     find_non_finite,
 )
 
-__all__ = ["PGPE", "fitness_shaping", "pgpe_gradients"]
+__all__ = ["PGPE", "PGPESet", "fitness_shaping", "pgpe_gradients"]
 
 FitnessShaping = Literal["centered_ranking", "normalize", "none"]
 FITNESS_SHAPINGS = ("centered_ranking", "normalize", "none")
@@ -423,3 +423,73 @@ class PGPE(nn.Module):
         self.generator.set_state(state["generator"])
         self.generation = state["generation"]
         self._noise = state["noise"]
+
+
+class PGPESet(nn.Module):
+    """``S`` independent PGPE searches of one dimension, asked and told together.
+
+    Each search is a :class:`PGPE` of its own (its Adam state, learning rates,
+    decay, stdev cap and seed), held in :attr:`searches`; :attr:`center` and
+    :attr:`stdev` stack them ``[S, dim]``, :meth:`ask` gives ``[S, popsize,
+    dim]`` and :meth:`tell` takes ``[S, popsize]``. Search ``s`` of a set is
+    the same floats as ``PGPE(**kwargs[s])`` asked and told alone: nothing is
+    shared between searches. Searches that advance at their own pace (as in
+    :class:`~torchrl_opc.collectors.SearchCollector`) are told one by one
+    through ``searches[s].tell``.
+
+    Args:
+        searches: the searches, of one ``dim`` and ``popsize``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.optim import PGPE, PGPESet
+        >>> searches = PGPESet([PGPE(2, 8, center_lr=lr, seed=s) for s, lr in [(0, 0.1), (1, 0.2)]])
+        >>> x = searches.ask()
+        >>> x.shape
+        torch.Size([2, 8, 2])
+        >>> searches.tell(-(x**2).sum(-1))
+        >>> searches.center.shape, [s.generation for s in searches.searches]
+        (torch.Size([2, 2]), [1, 1])
+    """
+
+    def __init__(self, searches: list[PGPE]) -> None:
+        super().__init__()
+        if not isinstance(searches, (list, tuple)) or not searches:
+            raise ValueError(f"searches must be a non-empty list of PGPE, got {searches!r}.")
+        for index, search in enumerate(searches):
+            if not isinstance(search, PGPE):
+                raise TypeError(f"searches[{index}] must be a PGPE, got {type(search).__name__}.")
+        shapes = {(search.dim, search.popsize) for search in searches}
+        if len(shapes) != 1:
+            raise ValueError(
+                f"searches must share dim and popsize, got (dim, popsize) {sorted(shapes)}."
+            )
+        self.searches = nn.ModuleList(searches)
+        self.dim, self.popsize = shapes.pop()
+
+    def __len__(self) -> int:
+        return len(self.searches)
+
+    @property
+    def center(self) -> torch.Tensor:
+        """Centers ``[S, dim]`` (detached)."""
+        return torch.stack([search.center.detach() for search in self.searches])
+
+    @property
+    def stdev(self) -> torch.Tensor:
+        """Stdevs ``[S, dim]`` (detached)."""
+        return torch.stack([search.stdev.detach() for search in self.searches])
+
+    def ask(self) -> torch.Tensor:
+        """Every search's next population, ``[S, popsize, dim]``."""
+        return torch.stack([search.ask() for search in self.searches])
+
+    def tell(self, fitness: torch.Tensor) -> None:
+        """Update every search from its fitnesses ``[S, popsize]`` of the last :meth:`ask`."""
+        fitness = torch.as_tensor(fitness)
+        if fitness.shape != (len(self), self.popsize):
+            raise ValueError(
+                f"fitness must have shape [{len(self)}, {self.popsize}], got {list(fitness.shape)}."
+            )
+        for search, row in zip(self.searches, fitness, strict=True):
+            search.tell(row)
