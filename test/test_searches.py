@@ -1,5 +1,3 @@
-import math
-
 import pytest
 import torch
 from torchrl.envs.utils import step_mdp
@@ -9,6 +7,7 @@ from torchrl_opc.collectors import Search, SearchCollector, evaluation_seed
 from torchrl_opc.envs import make_env
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.optim import PGPE, PGPESet
+from torchrl_opc.trainers import PGPESearchTrainer
 
 SPEC = PolicySpec.for_env("hopper")
 
@@ -92,9 +91,8 @@ def test_searches_sharing_an_env_equal_each_alone_bit_for_bit():
         assert alone[0].curve == together[index].curve
     for search in together:
         assert search.done
-        assert search.curve[0]["env_steps"] == 0 and math.isnan(
-            search.curve[0]["population_return_mean"]
-        )
+        assert search.curve[0]["env_steps"] == 0
+        assert search.curve[0]["population_return_mean"] is None
         assert search.curve[-1]["env_steps"] == search.env_steps_used
         steps = [point["env_steps"] for point in search.curve]
         assert steps == sorted(steps) and len(steps) >= 3
@@ -165,3 +163,85 @@ def test_bad_searches_are_refused():
     wrong = Search(PGPE(2, 8), "forward", env_steps=10, decoder=lambda z: z)
     with pytest.raises(ValueError, match=r"decoder must give \[8, 1638\]"):
         next(iter(SearchCollector("hopper", [wrong])))
+
+
+def trainer_searches(decoder_of):
+    kinds = [(2, "forward", 0), (3, "backward", 1), (2, "standstill", 2)]
+    return make_searches(kinds, decoder_of)
+
+
+def test_the_trainer_runs_the_searches_as_the_plain_loop_does():
+    decoder_of = decoders()
+    plain = trainer_searches(decoder_of)
+    run(plain, num_slots=9)
+    searches = trainer_searches(decoder_of)
+    trainer = PGPESearchTrainer(
+        "hopper",
+        searches,
+        num_slots=9,
+        evaluation_episodes=2,
+        evaluation_interval=150,
+        progress_bar=False,
+    )
+    trainer.train()
+    for a, b in zip(plain, searches, strict=True):
+        assert torch.equal(a.pgpe.center, b.pgpe.center)
+        assert a.curve == b.curve and a.env_steps_used == b.env_steps_used
+    assert trainer.collected_frames == sum(s.env_steps_used for s in searches)
+
+
+@pytest.mark.parametrize("kill_at_batch", [2, 5, 9])
+def test_a_killed_search_trainer_resumes_exactly(kill_at_batch, tmp_path):
+    decoder_of = decoders()
+    kwargs = dict(num_slots=5, evaluation_episodes=2, evaluation_interval=150, progress_bar=False)
+    straight = trainer_searches(decoder_of)
+    straight_trainer = PGPESearchTrainer("hopper", straight, **kwargs)
+    straight_trainer.train()
+
+    path = tmp_path / "searches.pt"
+    crashing = PGPESearchTrainer(
+        "hopper", trainer_searches(decoder_of), save_trainer_file=path, **kwargs
+    )
+    batches = []
+
+    def crash(batch):
+        batches.append(batch)
+        if len(batches) == kill_at_batch:
+            raise KeyboardInterrupt
+
+    crashing.register_op("post_steps_log", crash)  # after the batch's update, before its save
+    with pytest.raises(KeyboardInterrupt):
+        crashing.train()
+
+    resumed_searches = trainer_searches(decoder_of)
+    resumed = PGPESearchTrainer("hopper", resumed_searches, save_trainer_file=path, **kwargs)
+    resumed.load_from_file(path)
+    # the state of the last save: the batch before the kill
+    told = sum(s.pgpe.generation for s in resumed_searches)
+    assert told == sum(len(b) for b in batches[:-1]) > 0
+    assert resumed.collected_frames == sum(int(b["lengths"].sum()) for b in batches[:-1])
+    resumed.train()
+    for a, b in zip(straight, resumed_searches, strict=True):
+        assert torch.equal(a.pgpe.center, b.pgpe.center)
+        assert torch.equal(a.pgpe.stdev, b.pgpe.stdev)
+        assert a.curve == b.curve and a.env_steps_used == b.env_steps_used
+    assert resumed.collected_frames == straight_trainer.collected_frames
+
+
+def test_a_damaged_search_checkpoint_is_refused(tmp_path):
+    decoder_of = decoders()
+    path = tmp_path / "searches.pt"
+    trainer = PGPESearchTrainer(
+        "hopper", trainer_searches(decoder_of), save_trainer_file=path, progress_bar=False
+    )
+    trainer.train()
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    fresh = PGPESearchTrainer("hopper", trainer_searches(decoder_of), progress_bar=False)
+    with pytest.raises(ValueError, match="searches.pt"):
+        fresh.load_from_file(path)
+    other = tmp_path / "weights.pt"
+    torch.save({"w": torch.zeros(2)}, other)
+    with pytest.raises(ValueError, match="not a PGPESearchTrainer checkpoint"):
+        PGPESearchTrainer("hopper", trainer_searches(decoder_of), save_trainer_file=other)

@@ -925,7 +925,7 @@ def test_checkpoint_target_is_checked_cheaply_and_once(tmp_path, monkeypatch):
 
     monkeypatch.setattr(PGPETrainer, "_looks_like_checkpoint", staticmethod(counted))
     monkeypatch.setattr(
-        "torchrl_opc.trainers.pgpe.safe_torch_load",
+        "torchrl_opc.trainers._checkpoint.safe_torch_load",
         lambda *a, **k: pytest.fail("the checkpoint target was loaded to be checked"),
     )
     again, _ = _pgpe_trainer(2, path)

@@ -21,6 +21,11 @@ MAX_SEED = 2**63 - 1
 """Largest seed accepted: seeds are non-negative int64 (what ``torch.Generator`` takes)."""
 
 
+def is_count(value: object) -> bool:
+    """Whether ``value`` is an ``int >= 0`` (bools are not)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
 def check_positive_int(name: str, value: object) -> int:
     """Return ``value`` if it is an ``int >= 1`` (not a bool), else raise a ``ValueError``."""
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:

@@ -14,9 +14,8 @@ same floats whether it runs alone or among any others, in any number of slots.
 
 from __future__ import annotations
 
-import math
 from collections import OrderedDict, deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -24,9 +23,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import BaseCollector
 from torchrl.envs.utils import step_mdp
 
-from torchrl_opc._checks import check_positive_int, check_seed
+from torchrl_opc._checks import check_positive_int, check_seed, is_count
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc._threads import loop_threads
+from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.envs import check_env_name, check_task, make_env, task_reward
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
 from torchrl_opc.optim.pgpe import PGPE
@@ -205,6 +205,8 @@ class SearchCollector(BaseCollector):
         self.max_steps = self._max_steps()
         self.init_random_frames = 0
         self._env = None
+        self._resumed: dict | None = None
+        self._reset_run()
 
     def _max_steps(self) -> int:
         from torchrl_opc.envs import ENV_CLASSES
@@ -266,16 +268,28 @@ class SearchCollector(BaseCollector):
         self._lengths[key] = torch.zeros(len(params), dtype=torch.int64)
         self._left[key] = len(params)
 
-    def _evaluate(self, index: int, population_return_mean: float) -> None:
-        """Queue the evaluation of search ``index``'s decoded center (before its training)."""
+    def _evaluate(
+        self,
+        index: int,
+        population_return_mean: float | None = None,
+        *,
+        point: dict | None = None,
+    ) -> None:
+        """Queue the evaluation of search ``index``'s decoded center (before its training).
+
+        ``point``: a resumed evaluation's curve point (its center included).
+        """
         search = self.searches[index]
-        key = (index, search.pgpe.generation, EVALUATION)
-        self._evaluated[key[:2]] = {
-            "env_steps": search.env_steps_used,
-            "generation": search.pgpe.generation,
-            "population_return_mean": population_return_mean,
-        }
-        params = search.decode(search.pgpe.center.detach()[None]).to(torch.float32)
+        if point is None:
+            point = {
+                "env_steps": search.env_steps_used,
+                "generation": search.pgpe.generation,
+                "population_return_mean": population_return_mean,
+                "center": search.pgpe.center.detach().clone(),
+            }
+        key = (index, point["generation"], EVALUATION)
+        self._evaluated[key[:2]] = point
+        params = search.decode(point["center"][None]).to(torch.float32)
         self._open(key, params.expand(self.evaluation_episodes, -1))
         self._queue.extendleft(  # first in line: a curve point is not held up by training
             (*key, row, evaluation_seed(self.evaluation_seed, row))
@@ -348,6 +362,7 @@ class SearchCollector(BaseCollector):
             returns = self._returns.pop(key)
             del self._params[key], self._lengths[key], self._left[key]
             point = self._evaluated.pop(key[:2])
+            del point["center"]
             search.curve.append({**point, "return_mean": returns.mean().item()})
             return
         search.env_steps_used += int(self._lengths[key].sum())
@@ -357,12 +372,22 @@ class SearchCollector(BaseCollector):
     def iterator(self) -> Iterator[TensorDictBase]:
         """Yield the generations that ended since the last batch, until every budget is spent."""
         self._reset_run()
+        resumed, self._resumed = self._resumed, None
+        if resumed is None:  # a fresh run: every center evaluated at the start
+            for index in range(len(self.searches)):
+                if self.evaluation_episodes:
+                    self._evaluate(index, None)
+        else:  # resumed at a batch boundary: what was running then runs again
+            self._next_evaluation = dict(enumerate(resumed["next_evaluation"]))
+            self._yielded = [tuple(item) for item in resumed["yielded"]]
+            for point in resumed["evaluations"]:
+                point = dict(point)
+                self._evaluate(point.pop("search"), point=point)
+        yielded = {index for index, *_ in self._yielded}
         for index, search in enumerate(self.searches):
-            if self.evaluation_episodes:
-                self._evaluate(index, math.nan)
-            if not search.done:
-                self._ask(index)
-        if not self._queue:
+            if not search.done and index not in yielded:
+                self._ask(index)  # a pending generation is asked again: the same one
+        if not self._queue and not self._yielded:
             return
         with loop_threads():
             self._open_slots()
@@ -395,27 +420,37 @@ class SearchCollector(BaseCollector):
             returns = torch.stack([r[2] for r in rows])
             lengths = torch.stack([r[3] for r in rows])
             return TensorDict(
-                search=torch.tensor([r[0] for r in rows]),
-                generation=torch.tensor([r[1] for r in rows]),
-                fitness=returns.mean(-1).float(),
-                returns=returns,
-                lengths=lengths,
-                env_steps=torch.tensor([r[4] for r in rows]),
+                {
+                    "search": torch.tensor([r[0] for r in rows]),
+                    "generation": torch.tensor([r[1] for r in rows]),
+                    "fitness": returns.mean(-1).float(),
+                    "returns": returns,
+                    "lengths": lengths,
+                    "env_steps": torch.tensor([r[4] for r in rows]),
+                    MASK_KEY: self._valid_steps(lengths),
+                },
                 batch_size=[len(rows)],
             )
         return torch.stack(  # searches of other popsizes: a lazy stack
             [
                 TensorDict(
-                    search=torch.tensor(r[0]),
-                    generation=torch.tensor(r[1]),
-                    fitness=r[2].mean(-1).float(),
-                    returns=r[2],
-                    lengths=r[3],
-                    env_steps=torch.tensor(r[4]),
+                    {
+                        "search": torch.tensor(r[0]),
+                        "generation": torch.tensor(r[1]),
+                        "fitness": r[2].mean(-1).float(),
+                        "returns": r[2],
+                        "lengths": r[3],
+                        "env_steps": torch.tensor(r[4]),
+                        MASK_KEY: self._valid_steps(r[3]),
+                    }
                 )
                 for r in rows
             ]
         )
+
+    def _valid_steps(self, lengths: torch.Tensor) -> torch.Tensor:
+        """TorchRL's ``("collector", "mask")`` of episodes of ``lengths``: ``[..., max_steps]``."""
+        return torch.arange(self.max_steps) < lengths.unsqueeze(-1)
 
     def _continue_yielded(self) -> None:
         """Queue the next generation (and evaluation) of each search of the last batch."""
@@ -445,13 +480,88 @@ class SearchCollector(BaseCollector):
         return seed
 
     def state_dict(self) -> OrderedDict:
-        """The searches' counters (their optimizers save themselves)."""
-        return OrderedDict(env_steps_used=[s.env_steps_used for s in self.searches])
+        """What a resumed collection needs beside the optimizers (which save themselves).
 
-    def load_state_dict(self, state_dict: OrderedDict) -> None:
-        """Restore :meth:`state_dict`."""
-        for search, used in zip(self.searches, state_dict["env_steps_used"], strict=True):
-            search.env_steps_used = int(used)
+        Each search's env steps and curve, the evaluations running (their
+        centers and curve points), when each search is next evaluated, and the
+        generations of the last batch (told, not yet continued). Taken between
+        batches, it resumes exactly: the generations running now run again.
+        """
+        return OrderedDict(
+            searches=[
+                {"env_steps_used": s.env_steps_used, "curve": [dict(p) for p in s.curve]}
+                for s in self.searches
+            ],
+            next_evaluation=[self._next_evaluation.get(i, 0) for i in range(len(self.searches))],
+            evaluations=[
+                {"search": index, **point} for (index, _), point in self._evaluated.items()
+            ],
+            yielded=[list(item) for item in self._yielded],
+        )
+
+    def state_problem(self, state: object) -> str | None:
+        """What is wrong with ``state`` as a :meth:`state_dict` of this collector, or ``None``."""
+        count = len(self.searches)
+        if not isinstance(state, Mapping) or set(state) != {
+            "searches",
+            "next_evaluation",
+            "evaluations",
+            "yielded",
+        }:
+            return "a dict of searches, next_evaluation, evaluations and yielded"
+        searches = state["searches"]
+        if not isinstance(searches, list) or len(searches) != count:
+            return f"one entry per search ({count})"
+        for entry in searches:
+            if (
+                not isinstance(entry, Mapping)
+                or not is_count(entry.get("env_steps_used"))
+                or not isinstance(entry.get("curve"), list)
+            ):
+                return "each search's env_steps_used (an int >= 0) and curve (a list)"
+        next_evaluation = state["next_evaluation"]
+        if not isinstance(next_evaluation, list) or len(next_evaluation) != count:
+            return f"next_evaluation: one int per search ({count})"
+        if not all(is_count(value) for value in next_evaluation):
+            return "next_evaluation: ints >= 0"
+        for point in state["evaluations"]:
+            if (
+                not isinstance(point, Mapping)
+                or not isinstance(point.get("search"), int)
+                or not 0 <= point["search"] < count
+                or not is_count(point.get("generation"))
+                or not isinstance(point.get("center"), torch.Tensor)
+                or point["center"].shape != self.searches[point["search"]].pgpe.center.shape
+            ):
+                return "evaluations: each a search index, generation and center of its dim"
+        for item in state["yielded"]:
+            if (
+                not isinstance(item, list)
+                or len(item) != 3
+                or not isinstance(item[0], int)
+                or not 0 <= item[0] < count
+                or not is_count(item[1])
+            ):
+                return "yielded: [search, generation, population mean] lists"
+        return None
+
+    def load_state_dict(self, state_dict: Mapping) -> None:
+        """Restore :meth:`state_dict`: the next collection resumes where it was taken.
+
+        Raises:
+            ValueError: if ``state_dict`` is not a state of this collector's searches.
+        """
+        problem = self.state_problem(state_dict)
+        if problem is not None:
+            raise ValueError(f"not a SearchCollector state of these searches: expected {problem}.")
+        for search, entry in zip(self.searches, state_dict["searches"], strict=True):
+            search.env_steps_used = int(entry["env_steps_used"])
+            search.curve = [dict(point) for point in entry["curve"]]
+        self._resumed = {
+            "next_evaluation": list(state_dict["next_evaluation"]),
+            "evaluations": [dict(point) for point in state_dict["evaluations"]],
+            "yielded": [list(item) for item in state_dict["yielded"]],
+        }
 
     def shutdown(
         self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True

@@ -1,4 +1,4 @@
-"""Training loops: latent behavior compression (Alg. 1) and PGPE on TorchRL's Trainer.
+"""Training loops: behavior compression (Alg. 1), PGPE (one search or many) on TorchRL's Trainer.
 
 ``PGPELoss`` and ``episode_returns`` are :mod:`torchrl_opc.objectives`'s, importable here too.
 """
@@ -18,6 +18,7 @@ from torchrl_opc.trainers.pgpe import (
     evaluate_latents,
     latent_warm_start,
 )
+from torchrl_opc.trainers.searches import PGPESearchLoss, PGPESearchStepper, PGPESearchTrainer
 
 __all__ = [
     "CompressionTrainer",
@@ -25,6 +26,9 @@ __all__ = [
     "PGPELoss",
     "PGPEOptimizationStepper",
     "PGPEPopulationHook",
+    "PGPESearchLoss",
+    "PGPESearchStepper",
+    "PGPESearchTrainer",
     "PGPETrainer",
     "coverage_iterations",
     "evaluate_latents",

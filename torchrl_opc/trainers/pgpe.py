@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 import os
 import warnings
-import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from types import SimpleNamespace
@@ -31,18 +30,12 @@ from torchrl.record.loggers import Logger
 from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 from tqdm.auto import tqdm
 
-from torchrl_opc._checks import MAX_SEED, check_positive_int, check_seed, find_non_finite
-from torchrl_opc._io import (
-    damaged_error,
-    pack_checked,
-    safe_torch_load,
-    torch_save_atomic,
-    unpack_checked,
-)
+from torchrl_opc._checks import MAX_SEED, check_positive_int, check_seed, is_count
 from torchrl_opc.collectors import GenerationCollector, rollout_population
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
 from torchrl_opc.objectives.pgpe import PGPELoss, episode_returns
 from torchrl_opc.optim.pgpe import PGPE
+from torchrl_opc.trainers._checkpoint import CheckpointedTrainer
 
 __all__ = [
     "PGPELoss",
@@ -56,16 +49,6 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "torchrl_opc.PGPETrainer"
 CHECKPOINT_VERSION = 1
-_WHAT = "a PGPETrainer checkpoint"
-_REMEDY = "delete it to restart the run (or restore it from a backup)"
-_ZIP_MAGIC = b"PK\x03\x04"  # torch.save's zip archive
-_MAX_RECORD_PICKLE = 1 << 16  # the record's pickle (its payload is stored beside it)
-_COUNTERS = ("collected_frames", "_last_log", "_last_save", "_optim_count")
-
-
-def _is_count(value: object) -> bool:
-    """Whether ``value`` is an ``int >= 0`` (bools are not)."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 class PGPEPopulationHook(TrainerHookBase):
@@ -143,7 +126,7 @@ class PGPEOptimizationStepper(OptimizationStepper):
         return losses.detach()
 
 
-class PGPETrainer(Trainer):
+class PGPETrainer(CheckpointedTrainer):
     """PGPE in a latent (or parameter) space, driven by TorchRL's ``Trainer``.
 
     Each collected batch is one generation: the
@@ -268,6 +251,15 @@ class PGPETrainer(Trainer):
         # (inode, size, mtime) of the checkpoint file we checked or wrote last
         self._written: tuple[int, int, int] | None = checked
 
+    CHECKPOINT_FORMAT = CHECKPOINT_FORMAT
+    CHECKPOINT_VERSION = CHECKPOINT_VERSION
+
+    def _collector_state_problem(self, state: object) -> str | None:
+        """A ``GenerationCollector`` state is ``{'generation': int >= 0}``."""
+        if isinstance(state, Mapping) and is_count(state.get("generation")):
+            return None
+        return "{'generation': int}"
+
     def _log_env_steps(self, batch: TensorDictBase) -> dict:
         """The ``env_steps`` log entry: the valid env steps so far (the paper's Fig. 3 x-axis)."""
         return {"env_steps": self.collected_frames}
@@ -295,158 +287,6 @@ class PGPETrainer(Trainer):
             stacklevel=2,
         )
         return SimpleNamespace(env_steps=self.collected_frames)
-
-    @staticmethod
-    def _read_checkpoint(path: Path) -> dict:
-        """The trainer state in checkpoint file ``path``, checked (size and SHA-256)."""
-        if path.is_dir():
-            raise ValueError(
-                f"{str(path)!r} is a directory, not a PGPETrainer checkpoint file (a "
-                "torchrl.checkpoint directory of an older torchrl_opc is not read, because "
-                "loading it could run code): delete it to restart the run, or pass the file."
-            )
-        if not path.is_file():
-            raise ValueError(f"{str(path)!r} does not exist: there is no checkpoint to resume.")
-        record = safe_torch_load(path, "PGPETrainer checkpoint")
-        state = unpack_checked(path, record, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, _WHAT, _REMEDY)
-        if not isinstance(state, dict):
-            raise damaged_error(
-                path, f"holds a {type(state).__name__}, expected a state dict", _WHAT, _REMEDY
-            )
-        return state
-
-    @staticmethod
-    def _looks_like_checkpoint(path: Path) -> bool:
-        """Whether ``path`` is a ``torch.save`` zip whose record names the checkpoint format.
-
-        Cheap: reads the zip magic bytes and the record's small pickle, not the payload.
-        """
-        try:
-            with open(path, "rb") as file:
-                if file.read(len(_ZIP_MAGIC)) != _ZIP_MAGIC:
-                    return False
-            with zipfile.ZipFile(path) as archive:
-                records = [i for i in archive.infolist() if i.filename.endswith("/data.pkl")]
-                if len(records) != 1 or records[0].file_size > _MAX_RECORD_PICKLE:
-                    return False
-                return CHECKPOINT_FORMAT.encode() in archive.read(records[0])
-        except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError):
-            return False
-
-    @classmethod
-    def _check_checkpoint_target(cls, path: Path) -> tuple[int, int, int] | None:
-        """Refuse to overwrite ``path`` unless it is absent or a PGPETrainer checkpoint.
-
-        Returns:
-            ``(inode, size, mtime)`` of the checkpoint found, or ``None`` if ``path`` is absent.
-        """
-        path = Path(path)
-        if not (path.exists() or path.is_symlink()):
-            return None
-        if path.is_symlink() or not path.is_file():
-            problem = "it is not a regular file"
-        elif not cls._looks_like_checkpoint(path):
-            problem = f"it has no {CHECKPOINT_FORMAT!r} record"
-        else:
-            stat = path.stat()
-            return stat.st_ino, stat.st_size, stat.st_mtime_ns
-        raise ValueError(
-            f"save_trainer_file {str(path)!r} exists and is not a PGPETrainer checkpoint "
-            f"({problem}); refusing to overwrite it: choose another path."
-        )
-
-    def _save_trainer(self) -> None:
-        """Write the trainer's ``state_dict`` to :attr:`save_trainer_file`, atomically.
-
-        The file is checked only if it changed since this trainer checked or wrote it.
-        """
-        path = Path(self.save_trainer_file)
-        try:
-            stat = os.lstat(path)
-            found = stat.st_ino, stat.st_size, stat.st_mtime_ns
-        except FileNotFoundError:
-            found = None
-        if found is not None and found != self._written:
-            self._check_checkpoint_target(path)
-        record = pack_checked(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, self.state_dict())
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch_save_atomic(path, record)
-        stat = path.stat()
-        self._written = (stat.st_ino, stat.st_size, stat.st_mtime_ns)
-
-    def _check_loadable(self, path: Path, state: dict) -> None:
-        """Refuse a state this trainer's ``load_state_dict`` could not load whole.
-
-        Checks every entry it reads (components, counters, hook states) and
-        that everything but the loss module is finite;
-        the loss module (PGPE) checks its own state, finite weights included,
-        before it loads anything, and it is loaded first.
-        """
-        modules = list(self._modules)
-        missing = [
-            key for key in ("loss_module", "collector", "state", *modules) if key not in state
-        ]
-        if missing:
-            raise ValueError(
-                f"{str(path)!r} does not hold a PGPETrainer state (missing {missing}): the "
-                "checkpoint is damaged or of another trainer; nothing was loaded."
-            )
-
-        def refuse(problem: str) -> ValueError:
-            return damaged_error(path, problem, _WHAT, f"{_REMEDY}; nothing was loaded")
-
-        loss_state = state["loss_module"]
-        expected = set(self.loss_module.state_dict())
-        if not isinstance(loss_state, Mapping) or set(loss_state) != expected:
-            found = sorted(loss_state) if isinstance(loss_state, Mapping) else loss_state
-            raise refuse(f"holds loss_module entries {found!r}, expected {sorted(expected)}")
-        collector = state["collector"]
-        if not isinstance(collector, Mapping) or not _is_count(collector.get("generation")):
-            raise refuse(f"holds collector state {collector!r}, expected {{'generation': int}}")
-        counters = state["state"]
-        if (
-            not isinstance(counters, Mapping)
-            or any(key not in counters for key in _COUNTERS)
-            or not all(_is_count(counters[key]) for key in _COUNTERS if key != "_last_log")
-            or not isinstance(counters["_last_log"], Mapping)
-            or not all(_is_count(value) for value in counters["_last_log"].values())
-        ):
-            raise refuse(f"holds trainer counters {counters!r}, expected ints >= 0 {_COUNTERS}")
-        for key in modules:
-            item, item_state = self._modules[key], state[key]
-            try:
-                if hasattr(item, "check_state_dict"):
-                    item.check_state_dict(item_state)
-                elif not isinstance(item_state, Mapping):
-                    raise ValueError(f"expected a dict, got {type(item_state).__name__}")
-            except ValueError as error:
-                raise refuse(f"holds a bad {key!r} state ({error})") from None
-        found = find_non_finite(
-            {key: value for key, value in state.items() if key != "loss_module"}
-        )
-        if found is not None:
-            raise refuse(f"holds NaN or infinite values at {found}")
-
-    def load_from_file(self, file: str | os.PathLike) -> PGPETrainer:
-        """Resume from a checkpoint written with ``save_trainer_file``.
-
-        Reads tensors and plain values only, checks the checkpoint's size and
-        SHA-256, every entry the trainer reads and finite weights, and loads
-        nothing unless all hold.
-
-        Raises:
-            ValueError: naming the file, if it is missing, not a PGPETrainer
-                checkpoint, damaged, lacks an entry, or holds NaN or infinite
-                weights (nothing is loaded).
-        """
-        path = Path(file)
-        state = self._read_checkpoint(path)
-        self._check_loadable(path, state)
-        try:
-            self.load_state_dict(state)  # the loss module first: it checks before loading
-        except ValueError as error:
-            raise ValueError(f"{str(path)!r}: {error} Nothing was loaded.") from None
-        return self
 
 
 def evaluate_latents(
