@@ -34,9 +34,12 @@ def test_baseline_trains_and_evaluates(algorithm, env_name, task, tmp_path) -> N
     actor_after = list(trainer.loss_module.actor_network_params.values(True, True))
     assert trainer.collected_frames == 96
     assert any(not torch.equal(a, b) for a, b in zip(actor_before, actor_after, strict=True))
-    evaluations = logger.experiment.scalars["total_r_evaluation"]  # (env steps, return)
+    evaluations = logger.experiment.scalars["evaluation_return_mean"]  # (env steps, return)
     assert [step for step, _ in evaluations] == [32, 64, 96]
     assert all(torch.isfinite(torch.as_tensor(value)) for _, value in evaluations)
+    curve = trainer.evaluation.curve  # the start's evaluation too, before any training
+    assert [point["env_steps"] for point in curve] == [0, 32, 64, 96]
+    assert [point["return_mean"] for point in curve[1:]] == [value for _, value in evaluations]
 
 
 def _train(algorithm: str, seed: int, log_dir) -> tuple[list, list]:
@@ -59,7 +62,7 @@ def _train(algorithm: str, seed: int, log_dir) -> tuple[list, list]:
     torch.manual_seed(seed)  # the script's job: TorchRL's exploration draws from it
     trainer.train()
     params = [p.detach().clone() for p in trainer.loss_module.parameters()]
-    return [float(value) for _, value in logger.experiment.scalars["total_r_evaluation"]], params
+    return [point["return_mean"] for point in trainer.evaluation.curve], params
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)

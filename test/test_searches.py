@@ -8,6 +8,7 @@ from torchrl_opc.envs import make_env
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.optim import PGPE, PGPESet
 from torchrl_opc.trainers import PGPESearchTrainer
+from torchrl_opc.trainers.evaluation import evaluation_returns
 
 SPEC = PolicySpec.for_env("hopper")
 
@@ -143,6 +144,10 @@ def test_every_search_is_evaluated_on_the_same_seeded_episodes():
     center = decoder_of[2](torch.zeros(1, 2)).detach()[0]
     expected = [rolled_out("forward", center, evaluation_seed(0, e))[0] for e in range(2)]
     assert searches[0].curve[0]["return_mean"] == pytest.approx(sum(expected) / 2)
+    # the baselines' measurement (SeededEvaluationHook) gives the same on the same policy
+    env = make_env("hopper", "forward", num_envs=2)
+    shared = evaluation_returns(env, PolicyPopulation(SPEC, center[None]), 0).mean().item()
+    assert shared == pytest.approx(searches[0].curve[0]["return_mean"])
 
 
 def test_a_generation_must_be_told_before_the_next_batch():

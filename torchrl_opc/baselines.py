@@ -8,8 +8,9 @@ updater, on one of the paper's envs and tasks. The actor has the shape of the
 compressed policy: the env's fixed-bound normalizer (:func:`observation_norm`,
 an ``ObservationNorm`` on the env), 2 x 32 ELU, ``tanh`` actions; the critics
 are ``ValueOperator(MLP(...))``. The deterministic actor is evaluated by
-:class:`~torchrl.trainers.LogValidationReward` (``total_r_evaluation``: one
-episode's return).
+:class:`~torchrl_opc.trainers.evaluation.SeededEvaluationHook` (the mean return
+of the seeded evaluation episodes every method's curve is measured on; logged
+as ``evaluation_return_mean``, kept in ``trainer.evaluation.curve``).
 
 TorchRL 0.15 marks ``SACTrainer`` and ``TD3Trainer`` as prototypes; they are
 used knowingly, and their prototype warning is not repeated here.
@@ -26,7 +27,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import Compose, ExplorationType, ObservationNorm, RewardSum, TransformedEnv
+from torchrl.envs import Compose, ObservationNorm, RewardSum, TransformedEnv
 from torchrl.modules import (
     MLP,
     AdditiveGaussianModule,
@@ -37,7 +38,6 @@ from torchrl.modules import (
 from torchrl.objectives import DDPGLoss, SACLoss, SoftUpdate, TD3Loss
 from torchrl.record.loggers import Logger
 from torchrl.trainers import (
-    LogValidationReward,
     ReplayBufferTrainer,
     TargetNetUpdaterHook,
     Trainer,
@@ -47,8 +47,9 @@ from torchrl.trainers.trainers import DefaultOptimizationStepper
 
 from torchrl_opc._checks import check_positive_int, check_seed
 from torchrl_opc._seeding import derive_seed, init_linear_layers_
-from torchrl_opc.envs import ENV_CLASSES, make_env
+from torchrl_opc.envs import make_env
 from torchrl_opc.modules import PolicySpec
+from torchrl_opc.trainers.evaluation import SeededEvaluationHook
 
 __all__ = [
     "ALGORITHMS",
@@ -70,7 +71,7 @@ _ROUNDED_RANDOM_FRAMES = r"init_random_frames \(\d+\) is not exactly a multiple"
 _PROTOTYPE_TRAINER = r"(SAC|TD3)Trainer is an experimental/prototype feature"
 
 # keys of the seeds derived from ``seed`` (torchrl_opc._seeding.derive_seed)
-_WEIGHTS_SEED, _REPLAY_SEED, _EVALUATION_ENV_SEED = 0, 1, 2
+_WEIGHTS_SEED, _REPLAY_SEED = 0, 1
 
 
 def observation_norm(spec: PolicySpec) -> ObservationNorm:
@@ -162,6 +163,8 @@ def make_baseline_trainer(
     exploration_std: float = 0.5,
     critic_cells: int = 256,
     eval_interval: int = 10,
+    evaluation_episodes: int = 10,
+    evaluation_seed: int = 0,
     logger: Logger | None = None,
     seed: int = 0,
     progress_bar: bool = True,
@@ -192,10 +195,14 @@ def make_baseline_trainer(
         alpha: SAC's fixed entropy coefficient.
         exploration_std: Gaussian action noise of TD3 / DDPG.
         critic_cells: hidden units of the critics.
-        eval_interval: collections between evaluations of the deterministic actor.
-        logger: a TorchRL logger (evaluations are logged as ``total_r_evaluation``).
+        eval_interval: collections between evaluations of the deterministic actor
+            (and one at the start).
+        evaluation_episodes: the seeded evaluation episodes of each evaluation
+            (initial states by ``evaluation_seed``: the same for every method).
+        evaluation_seed: seed of the evaluation episodes.
+        logger: a TorchRL logger (evaluations are logged as ``evaluation_return_mean``).
         seed: seed of the weights (drawn from their own generator), the
-            replay sampling, the training and the evaluation envs.
+            replay sampling and the training env.
         progress_bar: TorchRL's tqdm bar.
 
     Torch's global RNG is never seeded here, and what building the trainer
@@ -207,7 +214,8 @@ def make_baseline_trainer(
     as ``sota-implementations/optimization`` does.
 
     Returns:
-        The trainer; ``trainer.train()`` runs it.
+        The trainer; ``trainer.train()`` runs it; ``trainer.evaluation.curve``
+        is its learning curve (``{"env_steps", "return_mean"}`` points).
 
     Examples:
         >>> import torch
@@ -315,15 +323,12 @@ def make_baseline_trainer(
                 progress_bar=progress_bar,
                 log_actions=False,
             )
-        evaluation_env = make_env(
-            env_name, task, num_envs=1, seed=derive_seed(seed, _EVALUATION_ENV_SEED)
+        episodes = check_positive_int("evaluation_episodes", evaluation_episodes)
+        trainer.evaluation = SeededEvaluationHook(
+            TransformedEnv(make_env(env_name, task, num_envs=episodes), observation_norm(spec)),
+            actor,
+            interval=check_positive_int("eval_interval", eval_interval) * frames_per_batch,
+            seed=evaluation_seed,
         )
-        LogValidationReward(
-            record_interval=eval_interval,
-            record_frames=ENV_CLASSES[env_name].MAX_STEPS,
-            record_episodes=1,
-            policy_exploration=actor,
-            environment=TransformedEnv(evaluation_env, observation_norm(spec)),
-            exploration_type=ExplorationType.DETERMINISTIC,
-        ).register(trainer)
+        trainer.evaluation.register(trainer)
     return trainer

@@ -107,10 +107,10 @@ def run_baseline(cfg: DictConfig, method: str, task: str, seed: int, run_dir: Pa
     )
     torch.manual_seed(seed)  # TorchRL's exploration and sampling draw from the global RNG
     trainer.train()
-    evaluations = logger.experiment.scalars["total_r_evaluation"]  # (env steps, return)
+    curve = trainer.evaluation.curve  # the seeded evaluation episodes' mean return
     return {
-        "env_steps": torch.tensor([float(step) for step, _ in evaluations], dtype=torch.float64),
-        "returns": torch.tensor([float(value) for _, value in evaluations]),
+        "env_steps": torch.tensor([float(p["env_steps"]) for p in curve], dtype=torch.float64),
+        "returns": torch.tensor([p["return_mean"] for p in curve]),
     }
 
 
