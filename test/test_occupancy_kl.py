@@ -74,8 +74,13 @@ def direct_occupancy_kl(
     particle_stride: int = 1,
     self_normalized: bool = False,
     length_normalized: bool = True,
+    likelihood_stride: int = 1,
 ) -> torch.Tensor:
-    """Eq. 1 computed trajectory by trajectory, step by step, with the functional core."""
+    """Eq. 1 computed trajectory by trajectory, step by step, with the functional core.
+
+    With ``likelihood_stride``, each trajectory's log-likelihood is its sum over
+    every ``likelihood_stride``-th valid step times its valid steps over those.
+    """
     params, obs, action, mask = td["params"], td["observation"], td["action"], td[MASK_KEY]
     recon = autoencoder(params)
     num_policies, num_traj = obs.shape[:2]
@@ -93,8 +98,16 @@ def direct_occupancy_kl(
     for p in range(num_policies):
         for j in range(num_traj):
             s, a = obs[p, j][mask[p, j]], action[p, j][mask[p, j]]
-            log_p.append(torch.stack([log_lik(params[i], s, a, params[i]) for i in range(3)]))
-            log_q.append(torch.stack([log_lik(recon[i], s, a, params[i]) for i in range(3)]))
+            scored_s, scored_a = s[::likelihood_stride], a[::likelihood_stride]
+            full = len(s) / len(scored_s)  # the sum over every step, estimated
+            log_p.append(
+                torch.stack([log_lik(params[i], scored_s, scored_a, params[i]) for i in range(3)])
+                * full
+            )
+            log_q.append(
+                torch.stack([log_lik(recon[i], scored_s, scored_a, params[i]) for i in range(3)])
+                * full
+            )
             particles.append(spec.normalize(s[::particle_stride]))
             lengths.append(len(particles[-1]))
             steps.append(len(s))
@@ -147,19 +160,28 @@ def test_perfect_reconstruction_gives_zero(self_normalized: bool) -> None:
 
 
 @pytest.mark.parametrize(
-    "action_std, bandwidth, stride, self_normalized, length_normalized",
+    "action_std, bandwidth, stride, self_normalized, length_normalized, likelihood_stride",
     [
-        ("fixed", 0.1, 1, True, True),
-        ("fixed", 0.5, 3, False, True),
-        ("fixed", 0.1, 2, False, False),
-        ("original", 0.1, 1, True, True),
-        ("original", 0.1, 1, False, True),
-        ("original", 0.1, 1, False, False),
-        ("policy", 0.1, 2, True, False),
+        ("fixed", 0.1, 1, True, True, 1),
+        ("fixed", 0.5, 3, False, True, 1),
+        ("fixed", 0.1, 2, False, False, 1),
+        ("original", 0.1, 1, True, True, 1),
+        ("original", 0.1, 1, False, True, 1),
+        ("original", 0.1, 1, False, False, 1),
+        ("policy", 0.1, 2, True, False, 1),
+        ("fixed", 0.1, 1, False, True, 4),
+        ("fixed", 0.1, 3, False, False, 2),
+        ("original", 0.1, 2, False, True, 3),
+        ("policy", 0.1, 1, False, True, 5),
     ],
 )
 def test_matches_direct_computation(
-    action_std: str, bandwidth: float, stride: int, self_normalized: bool, length_normalized: bool
+    action_std: str,
+    bandwidth: float,
+    stride: int,
+    self_normalized: bool,
+    length_normalized: bool,
+    likelihood_stride: int,
 ) -> None:
     torch.manual_seed(0)
     spec = PolicySpec(
@@ -169,6 +191,7 @@ def test_matches_direct_computation(
     ae = PolicyAutoencoder(spec.num_params, 2)
     kwargs = {"action_std": action_std, "bandwidth": bandwidth, "particle_stride": stride}
     kwargs |= {"self_normalized": self_normalized, "length_normalized": length_normalized}
+    kwargs |= {"likelihood_stride": likelihood_stride}
     out = OccupancyKLLoss(ae, spec, k=7, **kwargs)(td)
     expected = direct_occupancy_kl(ae, spec, td, 7, **kwargs)
     torch.testing.assert_close(out["loss_occupancy_kl"], expected, rtol=1e-4, atol=1e-4)
@@ -477,6 +500,12 @@ def test_length_normalized_gives_every_policy_its_share(self_normalized: bool) -
     assert loss(wrong[1], **sums) == pytest.approx(0.5 * 10, rel=1e-4)
     for p in (0, 1):
         assert loss(wrong[p]) == pytest.approx(0.5 * 25, rel=1e-4)  # the default
+        # every step costs alike here: a likelihood stride estimates the sums exactly
+        for stride in (3, 7):
+            assert loss(wrong[p], likelihood_stride=stride) == pytest.approx(0.5 * 25, rel=1e-4)
+            assert loss(wrong[p], likelihood_stride=stride, **sums) == pytest.approx(
+                0.5 * (40 if p == 0 else 10), rel=1e-4
+            )
     exact = OccupancyKLLoss(Identity(), SPEC, k=10)(td)
     assert exact["loss_occupancy_kl"].item() == 0.0
     equal = make_batch(horizon=12).apply(lambda x: x[:, :, :6] if x.ndim > 2 else x)
@@ -537,6 +566,8 @@ def test_bad_options_raise() -> None:
             OccupancyKLLoss(ae, SPEC, bandwidth=bad)
     with pytest.raises(ValueError, match="particle_stride"):
         OccupancyKLLoss(ae, SPEC, particle_stride=0)
+    with pytest.raises(ValueError, match="likelihood_stride"):
+        OccupancyKLLoss(ae, SPEC, likelihood_stride=0)
     with pytest.raises(TypeError, match="length_normalized"):
         OccupancyKLLoss(ae, SPEC, length_normalized=1)
 

@@ -333,6 +333,7 @@ def _compress_arguments(
     action_std: str = "fixed",
     bandwidth: float = DEFAULT_BANDWIDTH,
     particle_stride: int = 1,
+    likelihood_stride: int = 1,
     self_normalized: bool = False,
     length_normalized: bool = True,
     lr: float = 1e-3,
@@ -371,6 +372,7 @@ def _compress_arguments(
     bandwidth = check_finite_float("bandwidth", bandwidth, positive=True)
     check_bool("self_normalized", self_normalized)
     check_bool("length_normalized", length_normalized)
+    check_positive_int("likelihood_stride", likelihood_stride)
     if loss == "occupancy_kl":  # the action loss does not use them
         arguments.update(
             k=k,
@@ -379,6 +381,8 @@ def _compress_arguments(
             self_normalized=self_normalized,
             length_normalized=length_normalized,
         )
+        if likelihood_stride != 1:  # recorded only when set: older fingerprints still match
+            arguments["likelihood_stride"] = likelihood_stride
     return arguments
 
 
@@ -630,8 +634,9 @@ def compression_loss(
         spec: the policy architecture.
         **occupancy_kwargs: keyword arguments of :class:`OccupancyKLLoss`
             (``k``, ``action_std``, ``bandwidth``, ``particle_stride``,
-            ``self_normalized``, ``length_normalized``); the action loss takes
-            ``particle_stride`` (the states it compares at) and ignores the others.
+            ``likelihood_stride``, ``self_normalized``, ``length_normalized``); the
+            action loss takes ``particle_stride`` (the states it compares at) and
+            ignores the others.
     """
     if name == "occupancy_kl":
         return OccupancyKLLoss(autoencoder, spec, **occupancy_kwargs)
@@ -656,6 +661,7 @@ def compress(
     action_std: str = "fixed",
     bandwidth: float = DEFAULT_BANDWIDTH,
     particle_stride: int = 1,
+    likelihood_stride: int = 1,
     self_normalized: bool = False,
     length_normalized: bool = True,
     lr: float = 1e-3,
@@ -694,6 +700,8 @@ def compress(
         self_normalized: its importance weights self-normalized (eq. 1) or not.
         length_normalized: its trajectory likelihoods tempered to the batch's
             mean length (see :class:`OccupancyKLLoss`).
+        likelihood_stride: its likelihoods scored at every
+            ``likelihood_stride``-th valid step (see :class:`OccupancyKLLoss`).
         yardstick_interval: log the rollout yardstick
             (:class:`~torchrl_opc.evaluation.CompressionYardstick`, 50 dataset
             policies x 2 episodes) every that many iterations; ``None``: never.
@@ -728,6 +736,7 @@ def compress(
         action_std=action_std,
         bandwidth=bandwidth,
         particle_stride=particle_stride,
+        likelihood_stride=likelihood_stride,
         self_normalized=self_normalized,
         length_normalized=length_normalized,
         lr=lr,
@@ -814,6 +823,7 @@ def compress(
             particle_stride=particle_stride,
             self_normalized=self_normalized,
             length_normalized=length_normalized,
+            likelihood_stride=likelihood_stride,
         ),
         data,
         lr=lr,

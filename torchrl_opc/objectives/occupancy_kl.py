@@ -48,15 +48,19 @@ __all__ = ["ACTION_STD_CHOICES", "DEFAULT_BANDWIDTH", "ActionKLLoss", "Occupancy
 
 
 class _Trajectories(NamedTuple):
-    """The valid steps of a ``[P, n, T]`` batch, flattened over trajectories and time."""
+    """The scored steps and the particles of a ``[P, n, T]`` batch, flattened."""
 
     params: torch.Tensor  # [P, num_params]
-    states: torch.Tensor  # [S, obs_dim], S valid steps, trajectory-major
+    states: torch.Tensor  # [S, obs_dim]: the scored steps (likelihood stride), trajectory-major
     actions: torch.Tensor  # [S, action_dim]
-    traj_ids: torch.Tensor  # [S] trajectory of each step, in [0, num_traj)
-    is_particle: torch.Tensor  # [S] bool, the steps kept as particles
+    traj_ids: torch.Tensor  # [S] trajectory of each scored step, in [0, num_traj)
+    particles: torch.Tensor  # [N, obs_dim] normalized states of the particles (particle stride)
+    particle_traj: torch.Tensor  # [N] trajectory of each particle
     num_traj: int  # P * n
-    length_scale: torch.Tensor  # [num_traj] float64: the mean valid length / each one's
+    # [num_traj] float64, what a trajectory's sum over its scored steps is multiplied by: its
+    # valid steps over its scored ones (the sum over every step, estimated), times the mean
+    # valid length over its own with length_normalized
+    step_scale: torch.Tensor
 
 
 class _BatchCache(NamedTuple):
@@ -298,8 +302,13 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         bandwidth: the kernel std of ``"fixed"``, in action units (the
             actions lie in ``[-1, 1]``).
         particle_stride: keep every ``particle_stride``-th valid step of each
-            trajectory as a particle (``t = 0, s, 2s, ...``); the likelihoods
-            always sum over every valid step.
+            trajectory as a particle (``t = 0, s, 2s, ...``).
+        likelihood_stride: score every ``likelihood_stride``-th valid step of
+            each trajectory (``t = 0, s, 2s, ...``) and scale each trajectory's
+            sum by its valid steps over its scored ones: an estimate of the
+            sum over every step (exact for 1, the default) at a
+            ``1 / likelihood_stride`` share of the cost of the likelihoods,
+            which dominate a training step.
         self_normalized: self-normalize the importance weights over the
             particles (eq. 1, paper-literal), or (default) use the mixture
             density ratios divided by the number of particles (see
@@ -414,6 +423,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         action_std: str = "fixed",
         bandwidth: float = DEFAULT_BANDWIDTH,
         particle_stride: int = 1,
+        likelihood_stride: int = 1,
         self_normalized: bool = False,
         length_normalized: bool = True,
     ) -> None:
@@ -439,6 +449,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         self.action_std = action_std
         self.bandwidth = float(bandwidth)
         self.particle_stride = check_positive_int("particle_stride", particle_stride)
+        self.likelihood_stride = check_positive_int("likelihood_stride", likelihood_stride)
         self.self_normalized = check_bool("self_normalized", self_normalized)
         self.length_normalized = check_bool("length_normalized", length_normalized)
         self._cache: _BatchCache | None = None
@@ -476,20 +487,23 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         if not flat_mask.any():
             raise ValueError(f"{keys.mask!r} marks no valid step.")
         traj_ids = torch.arange(num_traj, device=mask.device)[:, None].expand_as(flat_mask)
+        states = obs.reshape(num_traj, -1, spec.obs_dim)
+        particle = flat_mask & _on_stride(flat_mask, self.particle_stride)
+        scored = flat_mask & _on_stride(flat_mask, self.likelihood_stride)
         lengths = flat_mask.sum(1).to(torch.float64)
+        step_scale = lengths / scored.sum(1).clamp(min=1)  # the sum over every step, estimated
+        if self.length_normalized:
+            step_scale = step_scale * (lengths[lengths > 0].mean() / lengths.clamp(min=1))
         return _Trajectories(
             params=params,
-            states=obs.reshape(num_traj, -1, spec.obs_dim)[flat_mask],
-            actions=action.reshape(num_traj, -1, spec.action_dim)[flat_mask],
-            traj_ids=traj_ids[flat_mask],
-            is_particle=_on_stride(flat_mask, self.particle_stride)[flat_mask],
+            states=states[scored],
+            actions=action.reshape(num_traj, -1, spec.action_dim)[scored],
+            traj_ids=traj_ids[scored],
+            particles=spec.normalize(states[particle]),
+            particle_traj=traj_ids[particle],
             num_traj=num_traj,
-            length_scale=lengths[lengths > 0].mean() / lengths.clamp(min=1),
+            step_scale=step_scale,
         )
-
-    def _particles(self, data: _Trajectories) -> torch.Tensor:
-        """The particles: every ``particle_stride``-th valid state, normalized."""
-        return self.policy_spec.normalize(data.states[data.is_particle])
 
     def neighbors(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The ``k`` nearest particles of every particle, for reuse across steps.
@@ -504,7 +518,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             ``[num_particles, k]`` int64 indices into the particles (the valid
             states of ``observation[mask]`` at the particle stride, in order).
         """
-        return knn_indices(self._particles(self._trajectories(tensordict)), self.k)
+        return knn_indices(self._trajectories(tensordict).particles, self.k)
 
     def _log_likelihoods(
         self,
@@ -514,15 +528,14 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     ) -> torch.Tensor:
         """``[P, num_trajectories]`` log-likelihoods from per-step means ``[P, S, A]``.
 
-        Each is the sum over the trajectory's valid steps, scaled by
-        ``length_scale`` with ``length_normalized``.
+        Each is the sum over the trajectory's scored steps times its ``step_scale``.
         """
         if log_std is None:  # the fixed kernel
             log_std = mean.new_tensor(math.log(self.bandwidth)).expand_as(mean)
         step = gaussian_log_likelihood(data.actions.to(mean.dtype), mean, log_std)  # [P, S]
         out = step.new_zeros(step.shape[0], data.num_traj, dtype=torch.float64)
         out = out.index_add(1, data.traj_ids, step.to(torch.float64))  # sum over each trajectory
-        return out * data.length_scale if self.length_normalized else out
+        return out * data.step_scale
 
     def _behavior(self, data: _Trajectories) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The originals' means, log-stds (``[P, S, A]``) and ``l`` (``[P, num_trajectories]``)."""
@@ -597,6 +610,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         return (
             self.k,
             self.particle_stride,
+            self.likelihood_stride,
             self.action_std,
             self.bandwidth,
             self.length_normalized,
@@ -625,7 +639,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             inputs=inputs,
             versions=tuple(value._version for value in inputs),
             settings=self._settings(),
-            neighbors=knn_indices(self._particles(data), self.k),
+            neighbors=knn_indices(data.particles, self.k),
             behavior_log_prob=None if self.action_std == "original" else self._behavior(data)[2],
         )
         return tensordict
@@ -660,10 +674,10 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         """
         data = self._trajectories(tensordict)
         num_policies = data.params.shape[0]
-        num_particles = int(data.is_particle.sum())
+        num_particles = len(data.particles)
         cache = self._prepared(tensordict)
         if cache is None:
-            neighbors = knn_indices(self._particles(data), self.k)
+            neighbors = knn_indices(data.particles, self.k)
             log_prob_behavior = None
         else:
             neighbors, log_prob_behavior = cache.neighbors, cache.behavior_log_prob
@@ -675,7 +689,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         log_weights = trajectory_log_weights(
             log_prob_target, log_prob_behavior
         )  # [num_trajectories]
-        particle_traj = data.traj_ids[data.is_particle]
+        particle_traj = data.particle_traj
         traj_policy = torch.arange(data.num_traj, device=recon.device) // (
             data.num_traj // num_policies
         )  # [num_trajectories]: the policy of each trajectory

@@ -42,6 +42,7 @@ _LOSS_HYPERPARAMETERS = (
     "action_std",
     "bandwidth",
     "particle_stride",
+    "likelihood_stride",
     "self_normalized",
     "length_normalized",
 )
