@@ -615,3 +615,25 @@ def test_self_normalized_fixed_kernel_is_gamed_by_equally_wrong_actions() -> Non
     ratio = OccupancyKLLoss(Fixed(zero), spec, k=10)(td)  # the default
     assert paper < 0.05 * error
     assert ratio["loss_occupancy_kl"].item() > 0.5 * error
+
+
+@pytest.mark.parametrize("move", ["to_cpu", "float", "double", "deepcopy"])
+def test_the_loss_survives_moves_before_and_after_prepare(move: str) -> None:
+    import copy
+
+    torch.manual_seed(0)
+    td = make_batch(SPEC, num_policies=3, num_traj=2, horizon=15)
+    moves = {
+        "to_cpu": lambda m: m.to("cpu"),
+        "float": lambda m: m.float(),
+        "double": lambda m: m.double(),
+        "deepcopy": copy.deepcopy,
+    }
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    reference = moves[move](OccupancyKLLoss(copy.deepcopy(ae), SPEC, k=5))(td)
+    prepared = OccupancyKLLoss(copy.deepcopy(ae), SPEC, k=5)
+    prepared.prepare(td)
+    prepared = moves[move](prepared)
+    out = prepared(td)
+    torch.testing.assert_close(out["loss_occupancy_kl"], reference["loss_occupancy_kl"])
+    assert out["loss_occupancy_kl"].dtype == (torch.float64 if move == "double" else torch.float32)

@@ -228,3 +228,19 @@ def test_for_env_of_any_env_from_specs_or_a_seeded_pilot(tmp_path, monkeypatch):
         PolicySpec.for_env(GymEnv("CartPole-v1"))
     with pytest.raises(TypeError, match="env name or a torchrl EnvBase"):
         PolicySpec.for_env(3)
+
+
+def test_a_population_moves_and_round_trips_its_state():
+    pop = population("reacher", 3)
+    obs = torch.randn(3, 4, 6)
+    as_double = population("reacher", 3).to(torch.float64)
+    assert as_double.params.dtype == torch.float64
+    torch.testing.assert_close(as_double.mean_action(obs.double()).float(), pop.mean_action(obs))
+    state = pop.state_dict()
+    assert torch.equal(state["params"], pop.params)
+    other = population("reacher", 3, seed=9)
+    other.load_state_dict(state)
+    assert torch.equal(other.params, pop.params)
+    params = pop.params.clone().requires_grad_(True)
+    PolicyPopulation(pop.policy_spec, params).log_prob(obs, torch.zeros(3, 4, 2)).sum().backward()
+    assert params.grad is not None  # held as given: gradients reach the caller's tensor

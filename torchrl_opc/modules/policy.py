@@ -284,7 +284,8 @@ class PolicyPopulation(TensorDictModuleBase):
     Args:
         spec: the architecture.
         params: ``[M, P]`` flat parameter vectors. Gradients flow through
-            every output into ``params`` (it is stored as given, not copied).
+            every output into ``params`` (it is stored as given, not copied, as
+            a buffer: ``.to()`` moves it and ``state_dict()`` holds it).
 
     Keyword Args:
         deterministic: write the mean action (``True``, default) or a sample of
@@ -334,7 +335,8 @@ class PolicyPopulation(TensorDictModuleBase):
                 f"got {list(params.shape)}."
             )
         self.policy_spec = spec
-        self.params = params
+        # a buffer, held as given (gradients flow into it): .to() moves it, state_dict holds it
+        self.register_buffer("params", params)
         self.deterministic = deterministic
         self.generator = generator
         self.in_keys = list(in_keys)
@@ -502,7 +504,9 @@ class PolicyPopulation(TensorDictModuleBase):
             action = policies.mean_action(obs, rowwise=True)
         else:
             mean, log_std = policies.distribution_params(obs, rowwise=True)
-            noise = torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype)
+            noise = torch.randn(
+                mean.shape, generator=self.generator, dtype=mean.dtype, device=mean.device
+            )
             action = (mean + log_std.exp() * noise).clamp(-1, 1)
         tensordict.set(self.out_keys[0], action.reshape(*batch, -1).to(observation.dtype))
         return tensordict

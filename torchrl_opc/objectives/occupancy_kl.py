@@ -452,7 +452,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         self.likelihood_stride = check_positive_int("likelihood_stride", likelihood_stride)
         self.self_normalized = check_bool("self_normalized", self_normalized)
         self.length_normalized = check_bool("length_normalized", length_normalized)
-        self._cache: _BatchCache | None = None
+        self._prepared_batch: _BatchCache | None = None  # not "_cache*": .to() erases those
 
     def _input_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
@@ -635,7 +635,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         """
         data = self._trajectories(tensordict)
         inputs = self._inputs(tensordict)
-        self._cache = _BatchCache(
+        self._prepared_batch = _BatchCache(
             inputs=inputs,
             versions=tuple(value._version for value in inputs),
             settings=self._settings(),
@@ -646,7 +646,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
 
     def _prepared(self, tensordict: TensorDictBase) -> _BatchCache | None:
         """The cache of :meth:`prepare` if it was computed for this very batch."""
-        cache = self._cache
+        cache = self._prepared_batch
         if cache is None or cache.settings != self._settings():
             return None
         inputs = self._inputs(tensordict)
