@@ -15,6 +15,14 @@ from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
 from torchrl_opc.pipeline import compression_loss, curate
 
 ROOT = Path(__file__).resolve().parents[1]
+COMMITTED = ROOT / "sota-implementations" / "pipeline" / "results"  # the quickstart's curve
+TINY = (
+    "curation.num_policies=200",
+    "compression.trajectories_per_policy=1",
+    "compression.iterations=3",
+    "optimization.generations=2",
+    "optimization.warm_start_codes=4",
+)
 
 
 def test_compression_loss_by_name() -> None:
@@ -58,14 +66,102 @@ def test_curate_apc_keeps_the_top_fraction(tmp_path) -> None:
     assert again.policy_ids.tolist() == curated.policy_ids.tolist()  # loaded, not recomputed
 
 
-def _run_driver(*overrides: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(ROOT / "sota-implementations/pipeline/pipeline.py"), *overrides],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env=env,
+def _run_driver(
+    *overrides: str, env: dict | None = None, cwd: Path | None = None, hide_wandb: bool = False
+) -> subprocess.CompletedProcess:
+    script = str(ROOT / "sota-implementations/pipeline/pipeline.py")
+    command = [sys.executable, script, *overrides]
+    if hide_wandb:  # as if wandb were not installed
+        command = [
+            sys.executable,
+            "-c",
+            "import runpy, sys; sys.modules['wandb'] = None; sys.argv = sys.argv[1:]; "
+            "runpy.run_path(sys.argv[0], run_name='__main__')",
+            script,
+            *overrides,
+        ]
+    return subprocess.run(command, capture_output=True, text=True, timeout=600, env=env, cwd=cwd)
+
+
+def _digests(folder: Path) -> dict:
+    import hashlib
+
+    files = (path for path in folder.rglob("*") if path.is_file())
+    return {str(path): hashlib.sha256(path.read_bytes()).hexdigest() for path in files}
+
+
+def _temp_env(tmp_path: Path) -> dict:
+    """The environment with an empty system temp dir of its own."""
+    import os
+
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    return {**os.environ, "TMPDIR": str(temp), "OMP_NUM_THREADS": "1"}
+
+
+def _left_in_temp(tmp_path: Path) -> list:
+    # `import torchrl` makes torch's empty inductor cache dir, torchinductor_<user>, in TMPDIR
+    temp = tmp_path / "tmp"
+    left = [p for p in temp.iterdir() if not (p.name.startswith("torchinductor_") and p.is_dir())]
+    return left + [p for p in temp.rglob("*") if not p.is_dir()]
+
+
+def test_driver_refuses_an_unknown_env_before_making_any_folder(tmp_path) -> None:
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    out = _run_driver("env=flying", cwd=cwd, env=_temp_env(tmp_path))  # work dir: the default
+    assert out.returncode != 0
+    assert "Unknown env name 'flying'" in out.stderr
+    assert not list(cwd.iterdir())  # no runs/pipeline/flying/, hydra/ or outputs/ folder
+    assert not _left_in_temp(tmp_path)
+
+
+def test_driver_at_another_scale_writes_its_curve_in_its_work_dir(tmp_path) -> None:
+    """Only the default configuration writes results/ beside the script; nothing outside."""
+    from PIL import Image
+
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    before = _digests(COMMITTED)
+    out = _run_driver(*TINY, cwd=cwd, env=_temp_env(tmp_path))  # work dir: the default
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert _digests(COMMITTED) == before
+    work = cwd / "runs" / "pipeline" / "mountain_car"
+    figure = work / "results" / "pipeline_mountain_car_standard.png"
+    assert f"learning curve: {figure.relative_to(cwd)}" in out.stdout
+    caption = Image.open(figure).text["Description"]  # also printed under the plot
+    assert caption.startswith("Made at: seed 0; curation 200 policies, top 5% by OPC"), caption
+    assert "PGPE 2 generations x 8, warm start 4 codes" in caption
+    assert [p.name for p in cwd.iterdir()] == ["runs"]  # no outputs/ or hydra/ folder
+    stages = ["compression", "curation", "logs", "pgpe_standard", "results"]
+    assert sorted(p.name for p in work.iterdir()) == stages  # no hydra/<timestamp>/
+    assert not list(cwd.rglob(".hydra")) and not list(cwd.rglob("*.log"))
+    assert not _left_in_temp(tmp_path)
+
+
+def test_wandb_is_optional(tmp_path) -> None:
+    """Without wandb the package and the CSV logger work; choosing wandb says what to install."""
+    code = (
+        "import sys; sys.modules['wandb'] = None\n"
+        "import torchrl_opc, torchrl_opc.pipeline, torchrl_opc.trainers, torchrl_opc.baselines\n"
+        "from torchrl_opc._loggers import check_logger_backend, script_logger\n"
+        f"script_logger('csv', {str(tmp_path / 'logs')!r}, 'run').log_scalar('a', 1.0)\n"
+        "try:\n"
+        "    check_logger_backend('wandb')\n"
+        "except ImportError as error:\n"
+        "    print(error)\n"
     )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert "logger.backend='wandb' needs the 'wandb' package" in out.stdout
+    assert 'pip install -e ".[wandb]"' in out.stdout
+    assert (tmp_path / "logs" / "run" / "scalars" / "a.csv").is_file()
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    refused = _run_driver("logger.backend=wandb", cwd=cwd, hide_wandb=True)
+    assert refused.returncode != 0
+    assert 'pip install -e ".[wandb]"' in refused.stderr
+    assert not list(cwd.iterdir())  # refused before the curation, before any folder
 
 
 def test_driver_rejects_a_bad_task_before_collecting(tmp_path) -> None:
@@ -74,7 +170,7 @@ def test_driver_rejects_a_bad_task_before_collecting(tmp_path) -> None:
     assert out.returncode != 0
     assert "Unknown task 'flying'" in out.stderr
     assert time.perf_counter() - start < 60  # imports only, no collection
-    assert not (tmp_path / "work" / "curation").exists()
+    assert not (tmp_path / "work").exists()  # not even hydra's folder
 
 
 def test_driver_refuses_a_stale_curation(tmp_path) -> None:
@@ -151,22 +247,27 @@ def test_stages_leave_the_global_rng_alone_and_a_seed_repeats_them(tmp_path) -> 
 
 
 def test_driver_logs_one_wandb_run_per_stage(tmp_path) -> None:
-    import os
-
     pytest.importorskip("wandb")
-    work = tmp_path / "work"
+    work, home = tmp_path / "work", tmp_path / "home"
+    env = {
+        **_temp_env(tmp_path),
+        "WANDB_MODE": "offline",
+        "WANDB_SILENT": "true",
+        "HOME": str(home),  # wandb's own files (debug logs, settings) stay in this test's dir
+        "WANDB_CACHE_DIR": str(tmp_path / "wandb_cache"),
+        "WANDB_CONFIG_DIR": str(tmp_path / "wandb_config"),
+        "WANDB_DATA_DIR": str(tmp_path / "wandb_data"),
+    }
     out = _run_driver(
-        "curation.num_policies=200",
-        "compression.trajectories_per_policy=1",
-        "compression.iterations=3",
-        "optimization.generations=2",
-        "optimization.warm_start_codes=4",
+        *TINY,
         "logger.backend=wandb",
         f"paths.work_dir={work}",
         f"paths.results_dir={tmp_path / 'results'}",
-        env={**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"},
+        env=env,
     )
     assert out.returncode == 0, out.stderr[-4000:]
     assert "while a run is active" not in out.stderr
     runs = sorted((work / "logs" / "wandb").glob("offline-run-*"))
     assert len(runs) == 2  # the compression stage's and PGPE's, each finished
+    assert not (home / ".cache" / "wandb").exists() and not (home / ".config" / "wandb").exists()
+    assert not _left_in_temp(tmp_path)

@@ -1,7 +1,9 @@
 """The Ray backend of the population collector: the same store as the local one, faults survived."""
 
 import os
+import shutil
 import signal
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -19,10 +21,19 @@ ray = pytest.importorskip("ray")
 
 @pytest.fixture(scope="module", autouse=True)
 def local_ray():
-    """One local Ray for the module (the collector joins a running Ray and leaves it running)."""
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    ray.shutdown()
+    """One local Ray for the module (the collector joins a running Ray and leaves it running).
+
+    Its session files (logs, sockets) go to a temp dir of its own, removed after: Ray
+    otherwise leaves a ``ray/session_*`` folder in the system temp dir. The dir is made
+    by ``mkdtemp`` (a short path: Ray's socket paths must stay under 108 bytes).
+    """
+    temp_dir = tempfile.mkdtemp(prefix="ray_")
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _temp_dir=temp_dir)
+        yield
+    finally:
+        ray.shutdown()
+        shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 def population(env_name, num_policies, seed=0):

@@ -50,6 +50,7 @@ def test_curation_readme_example_leaves_the_committed_results(tmp_path, run_pyth
     table = (tmp_path / "work" / "results" / "q1_table.md").read_text()
     assert table.startswith("Made at: policies per env {'reacher': 2000}")
     assert (tmp_path / "work" / "results" / "q1_reacher.png").is_file()
+    assert not (tmp_path / "work" / "hydra").exists()  # Hydra makes no folder of its own
 
 
 @pytest.mark.parametrize("envs", ["[mountain_car]", "[reacher,hopper]"])
@@ -101,6 +102,7 @@ def test_compression_tiny(tmp_path, run_python):
     ]
     stdout = run_python("sota-implementations/compression/compression.py", *overrides)
     assert _digests(committed) == before  # a non-default run never writes over results/
+    assert not (tmp_path / "work" / "hydra").exists()  # Hydra makes no folder of its own
     results = tmp_path / "work" / "results"
     for seed in (888, 999):
         for box in ("minmax", "quantile"):

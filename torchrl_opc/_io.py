@@ -95,10 +95,12 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) ->
         >>> import tempfile
         >>> from pathlib import Path
         >>> from torchrl_opc._io import atomic_write
-        >>> path = Path(tempfile.mkdtemp()) / "greeting.txt"
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> path = Path(tmp.name) / "greeting.txt"
         >>> atomic_write(path, lambda file: file.write(b"hello"))
         >>> path.read_bytes()
         b'hello'
+        >>> tmp.cleanup()
     """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -292,8 +294,7 @@ class DirectoryLock:
     Examples:
         >>> import tempfile
         >>> from torchrl_opc._io import DirectoryLock
-        >>> path = tempfile.mkdtemp()
-        >>> with DirectoryLock(path, "writing"):
+        >>> with tempfile.TemporaryDirectory() as path, DirectoryLock(path, "writing"):
         ...     try:
         ...         DirectoryLock(path, "writing").acquire()
         ...     except RuntimeError as error:

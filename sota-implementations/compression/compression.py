@@ -36,10 +36,10 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from torchrl.record.loggers import get_logger
 from utils import latent_grid, plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
 from torchrl_opc._io import read_json, safe_torch_load, torch_save_atomic, write_json_atomic
+from torchrl_opc._loggers import check_logger_backend, script_logger
 from torchrl_opc._results import choose_results_dir
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
@@ -146,12 +146,7 @@ def train_autoencoder(
     spec = PolicySpec.for_env(env_name)
     torch.manual_seed(seed)
     autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=cfg.train.latent_dim)
-    logger = get_logger(
-        cfg.logger.backend,
-        logger_name=str(run_dir / "logs"),
-        experiment_name=run_dir.name,
-        wandb_kwargs={"offline": True, "project": "torchrl_opc"},
-    )
+    logger = script_logger(cfg.logger.backend, run_dir / "logs", run_dir.name)  # wandb: its extra
     loss = compression_loss(
         loss_name,
         autoencoder,
@@ -276,6 +271,7 @@ def run_env(cfg: DictConfig, env_name: str, work_dir: Path) -> tuple[dict, dict]
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    check_logger_backend(cfg.logger.backend)  # e.g. wandb not installed: before any work
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     results_dir = choose_results_dir(

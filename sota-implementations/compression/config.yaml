@@ -44,10 +44,16 @@ logger:
 paths:
   curation_dir: runs/curation   # where curation.py wrote curated_{APC,OPC} per env
   work_dir: runs/compression    # trajectory stores, checkpoints, logs (resumable)
-  results_dir: null             # tables and figures; null: results/ beside this script
+  results_dir: null             # tables and figures; null: results/ beside this script at
+                                # this config (paths.*, threads overridden), else work_dir/results
+
+defaults:                    # Hydra makes no folder or file of its own (README, Development)
+  - override hydra/job_logging: none   # it configures no logging: no <script>.log file
+  - _self_
 
 hydra:
   run:
-    dir: ${paths.work_dir}/hydra/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .                   # no outputs/<date>/<time>/ folder per run
+  output_subdir: null        # no .hydra/ copy of the config
   job:
-    chdir: false
+    chdir: false             # relative paths are from the launch dir

@@ -30,10 +30,16 @@ torch_threads: null           # e.g. 1 on a shared machine; null: torch's defaul
 
 paths:
   work_dir: runs/curation    # trajectory stores and scores (large, resumable), from the launch dir
-  results_dir: null          # tables and figures; null: results/ beside this script
+  results_dir: null          # tables and figures; null: results/ beside this script at
+                             # this config (paths.*, threads overridden), else work_dir/results
+
+defaults:                    # Hydra makes no folder or file of its own (README, Development)
+  - override hydra/job_logging: none   # it configures no logging: no <script>.log file
+  - _self_
 
 hydra:
   run:
-    dir: ${paths.work_dir}/hydra/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .                   # no outputs/<date>/<time>/ folder per run
+  output_subdir: null        # no .hydra/ copy of the config
   job:
-    chdir: false
+    chdir: false             # relative paths are from the launch dir

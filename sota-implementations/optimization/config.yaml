@@ -48,8 +48,13 @@ paths:
   work_dir: runs/optimization
   results_dir: null
 
+defaults:                    # Hydra makes no folder or file of its own (README, Development)
+  - override hydra/job_logging: none   # it configures no logging: no <script>.log file
+  - _self_
+
 hydra:
   run:
-    dir: ${paths.work_dir}/hydra/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .                   # no outputs/<date>/<time>/ folder per run
+  output_subdir: null        # no .hydra/ copy of the config
   job:
-    chdir: false
+    chdir: false             # relative paths are from the launch dir

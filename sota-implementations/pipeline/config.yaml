@@ -40,10 +40,16 @@ logger:
 
 paths:
   work_dir: runs/pipeline/${env}   # every stage resumes from here
-  results_dir: null                # the plot; null: results/ beside this script
+  results_dir: null                # the plot; null: results/ beside this script at this
+                                   # config (paths.*, logger.* overridden), else work_dir/results
+
+defaults:                    # Hydra makes no folder or file of its own (README, Development)
+  - override hydra/job_logging: none   # it configures no logging: no <script>.log file
+  - _self_
 
 hydra:
   run:
-    dir: ${paths.work_dir}/hydra/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .                   # no outputs/<date>/<time>/ folder per run
+  output_subdir: null        # no .hydra/ copy of the config
   job:
-    chdir: false
+    chdir: false             # relative paths are from the launch dir

@@ -3,16 +3,23 @@
     python sota-implementations/pipeline/pipeline.py                         # the quickstart
     python sota-implementations/pipeline/pipeline.py env=reacher task=speed curation.stride=1
 
-Each stage prints what it did and resumes from ``paths.work_dir``; the learning
-curve goes to ``results/pipeline_{env}_{task}.png``. Every argument is checked
-before the first stage starts. A stage whose cache in ``paths.work_dir`` was
-made with other arguments stops with the differing fields: choose another
-``paths.work_dir``, or add ``+overwrite=true`` to replace those caches (only the
-files the stages wrote are removed).
+Each stage prints what it did and resumes from ``paths.work_dir``. The learning
+curve, ``pipeline_{env}_{task}.png`` (its caption says the scale it was made
+at), goes to ``results/`` beside this script only for the default
+configuration (no overrides but ``paths.*``, ``logger.*`` and
+``+overwrite``); any other run writes it to ``<work_dir>/results`` unless
+``paths.results_dir`` is set. Every argument is checked before the first
+stage starts, and before any folder is made. A stage whose cache in
+``paths.work_dir`` was made with other arguments stops with the differing
+fields: choose another ``paths.work_dir``, or add ``+overwrite=true`` to
+replace those caches (only the files the stages wrote are removed). Hydra
+makes no folder of its own (``config.yaml``: no ``outputs/``, no saved config,
+no log file).
 """
 
 from __future__ import annotations
 
+import textwrap
 import time
 from contextlib import closing
 from pathlib import Path
@@ -20,21 +27,40 @@ from pathlib import Path
 import hydra
 import matplotlib
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
-from torchrl.record.loggers import Logger, get_logger
+from torchrl.record.loggers import Logger
 
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
+from torchrl_opc._loggers import check_logger_backend, script_logger
+from torchrl_opc._results import NEUTRAL_OVERRIDES, choose_results_dir
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.pipeline import check_pipeline, compress, curate, optimize
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+NEUTRAL = (*NEUTRAL_OVERRIDES, "logger.", "overwrite")
+"""Overrides that keep the default configuration (where files go, how it logs, overwriting)."""
+
+
+def scale(cfg: DictConfig) -> str:
+    """The scale a learning curve was made at, for its caption."""
+    cur, comp, opt = cfg.curation, cfg.compression, cfg.optimization
+    return (
+        f"Made at: seed {cfg.seed}; curation {cur.num_policies} policies, top "
+        f"{cur.fraction:.0%} by {cur.score} (stride {cur.stride}); compression "
+        f"{comp.loss}, {comp.trajectories_per_policy} trajectories per policy, P = "
+        f"{comp.batch_size}, I = {comp.inner_steps}, iterations "
+        f"{comp.iterations or 'by coverage'}; PGPE {opt.generations} generations x "
+        f"{opt.popsize}, warm start {opt.warm_start_codes} codes."
+    )
+
 
 def plot_curve(cfg: DictConfig, result: dict, dataset_best: float, path: Path) -> None:
-    """PGPE's best and mean return per generation against env steps."""
+    """PGPE's best and mean return per generation against env steps, captioned by its scale."""
     steps = [h["env_steps"] for h in result["history"]]
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(6, 4.4))
     ax.plot(steps, [h["fitness_max"] for h in result["history"]], label="best of generation")
     ax.plot(steps, [h["fitness_mean"] for h in result["history"]], label="mean of generation")
     if result["warm_start_returns"] is not None:
@@ -49,8 +75,10 @@ def plot_curve(cfg: DictConfig, result: dict, dataset_best: float, path: Path) -
     ax.set_ylabel(f"return ({cfg.task})")
     ax.set_title(f"{cfg.env}: warm start + PGPE, latent_dim = {cfg.compression.latent_dim}")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    caption = scale(cfg)
+    fig.text(0.01, 0.01, textwrap.fill(caption, 115), fontsize=6, va="bottom")
+    fig.tight_layout(rect=(0, 0.09, 1, 1))
+    fig.savefig(path, dpi=110, metadata={"Description": caption})
     plt.close(fig)
 
 
@@ -58,14 +86,10 @@ def logger_for(cfg: DictConfig, work_dir: Path, name: str) -> Logger:
     """A TorchRL logger of the configured backend under ``work_dir/logs``.
 
     Each stage closes its own (``Logger.close``: a wandb run is finished), so
-    the next stage's metrics go to a run of their own.
+    the next stage's metrics go to a run of their own. wandb (the ``[wandb]``
+    extra) is imported only here, when ``logger.backend=wandb``.
     """
-    return get_logger(
-        cfg.logger.backend,
-        logger_name=str(work_dir / "logs"),
-        experiment_name=name,
-        wandb_kwargs={"offline": True, "project": "torchrl_opc"},
-    )
+    return script_logger(cfg.logger.backend, work_dir / "logs", name)
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
@@ -82,9 +106,8 @@ def main(cfg: DictConfig) -> None:
 def run(cfg: DictConfig) -> None:
     """Curate, compress, warm start + PGPE, printing what each stage did."""
     work_dir = Path(cfg.paths.work_dir)
-    results_dir = Path(cfg.paths.results_dir or Path(__file__).parent / "results")
     overwrite = bool(cfg.get("overwrite", False))
-    check_pipeline(  # every cheap check before the first expensive step
+    check_pipeline(  # every cheap check before the first expensive step (and any folder)
         cfg.env,
         cfg.task,
         seed=cfg.seed,
@@ -93,8 +116,19 @@ def run(cfg: DictConfig) -> None:
         optimization=cfg.optimization,
         work_dir=work_dir,
     )
+    check_logger_backend(cfg.logger.backend)  # e.g. wandb not installed: before the curation
+    results_dir = choose_results_dir(  # the committed results/ only at the default config
+        HydraConfig.get().overrides.task,
+        explicit=cfg.paths.results_dir,
+        committed=Path(__file__).parent / "results",
+        elsewhere=work_dir / "results",
+        neutral=NEUTRAL,
+    )
     if results_dir.exists() and not results_dir.is_dir():
-        raise ValueError(f"paths.results_dir {str(results_dir)!r} is a file, expected a directory.")
+        raise ValueError(
+            f"the results folder {str(results_dir)!r} is a file, expected a directory "
+            "(set paths.results_dir to another path)."
+        )
     results_dir.mkdir(parents=True, exist_ok=True)
 
     start = time.perf_counter()

@@ -101,13 +101,15 @@ class CuratedDataset:
         >>> pop = PolicyPopulation.uniform(spec, 40, generator=torch.Generator().manual_seed(0))
         >>> scores = torch.randn(40, generator=torch.Generator().manual_seed(1))
         >>> data = CuratedDataset.from_scores(pop, scores, select_top(scores, 0.05), name="OPC")
-        >>> path = tempfile.mkdtemp() + "/curated"
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> path = tmp.name + "/curated"
         >>> data.save(path)
         >>> loaded = CuratedDataset.load(path)
         >>> loaded.params.shape, loaded.policy_ids.tolist() == data.policy_ids.tolist()
         (torch.Size([2, 1412]), True)
         >>> len(loaded.population(spec))
         2
+        >>> tmp.cleanup()
     """
 
     params: torch.Tensor

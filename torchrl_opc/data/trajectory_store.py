@@ -144,7 +144,8 @@ class TrajectoryStore:
         >>> pop = PolicyPopulation.uniform(
         ...     PolicySpec.for_env("hopper"), 3, generator=torch.Generator().manual_seed(0)
         ... )
-        >>> path = tempfile.mkdtemp()
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> path = tmp.name
         >>> store = PolicyPopulationCollector(
         ...     "hopper", pop, trajectories_per_policy=2, storage_dir=path, progress=False
         ... ).collect()
@@ -157,6 +158,7 @@ class TrajectoryStore:
         torch.Size([3, 2])
         >>> TrajectoryStore.load(path, verify=True).meta["num_policies"]
         3
+        >>> tmp.cleanup()
     """
 
     def __init__(
