@@ -72,8 +72,18 @@ def run_config(cfg: DictConfig, env_name: str, loss_name: str) -> dict:
     """What determines a run's results: its data, training and evaluation settings."""
     train = OmegaConf.to_container(cfg.train)
     if loss_name != "occupancy_kl":  # the occupancy loss's own settings
-        for key in ("k", "action_std", "bandwidth", "self_normalized", "length_normalized"):
+        for key in (
+            "k",
+            "action_std",
+            "bandwidth",
+            "self_normalized",
+            "length_normalized",
+            "likelihood_stride_per_env",
+        ):
             train.pop(key, None)
+    else:
+        strides = train.get("likelihood_stride_per_env", {})
+        train["likelihood_stride_per_env"] = strides.get(env_name, 1)
     train["particle_stride_per_env"] = train.get("particle_stride_per_env", {}).get(env_name, 1)
     train["iterations_per_env"] = train["iterations_per_env"].get(env_name)
     for key in ("log_interval", "checkpoint_interval", "yardstick_interval"):
@@ -155,6 +165,7 @@ def train_autoencoder(
         action_std=cfg.train.action_std,
         bandwidth=cfg.train.bandwidth,
         particle_stride=cfg.train.particle_stride_per_env.get(env_name, 1),
+        likelihood_stride=cfg.train.likelihood_stride_per_env.get(env_name, 1),
         self_normalized=cfg.train.self_normalized,
         length_normalized=cfg.train.length_normalized,
     )
@@ -297,7 +308,8 @@ def main(cfg: DictConfig) -> None:
         f"lr {train.lr}, coverage {train.coverage} (iterations per env: "
         f"{dict(train.iterations_per_env) or 'the coverage rule'}), occupancy loss k = {train.k}, "
         f"{train.action_std} std (bandwidth {train.bandwidth}), self_normalized "
-        f"{train.self_normalized}, length_normalized {train.length_normalized}; "
+        f"{train.self_normalized}, length_normalized {train.length_normalized}, likelihood "
+        f"stride per env {dict(train.likelihood_stride_per_env) or 1}; "
         f"yardstick on {cfg.yardstick.policies} policies x "
         f"{cfg.yardstick.trajectories_per_policy} episodes; grids {cfg.grid.size} x "
         f"{cfg.grid.size} x {cfg.grid.trajectories_per_cell} episodes."
