@@ -132,6 +132,12 @@ def test_driver_at_another_scale_writes_its_curve_in_its_work_dir(tmp_path) -> N
     caption = Image.open(figure).text["Description"]  # also printed under the plot
     assert caption.startswith("Made at: seed 0; curation 200 policies, top 5% by OPC"), caption
     assert "PGPE 2 generations x 8, warm start 4 codes" in caption
+    # the compression stage's verdict and latent map; output a log file can read
+    assert "[2/3 compression] rollout yardstick on 10 curated policies: forward KL" in out.stdout
+    assert "(untrained " in out.stdout
+    assert (work / "results" / "pipeline_mountain_car_latent_map.png").stat().st_size > 10_000
+    assert "\r" not in out.stdout + out.stderr  # no progress bar in a file
+    assert all(line.startswith("[") for line in out.stdout.splitlines()), out.stdout
     assert [p.name for p in cwd.iterdir()] == ["runs"]  # no outputs/ or hydra/ folder
     stages = ["compression", "curation", "logs", "pgpe_standard", "results"]
     assert sorted(p.name for p in work.iterdir()) == stages  # no hydra/<timestamp>/
@@ -271,3 +277,30 @@ def test_driver_logs_one_wandb_run_per_stage(tmp_path) -> None:
     assert len(runs) == 2  # the compression stage's and PGPE's, each finished
     assert not (home / ".cache" / "wandb").exists() and not (home / ".config" / "wandb").exists()
     assert not _left_in_temp(tmp_path)
+
+
+def test_ctrl_c_says_how_to_resume_in_one_line(tmp_path) -> None:
+    """SIGINT mid-run: exit status 130, one line saying to rerun, no traceback."""
+    import signal
+    import time
+
+    script = str(ROOT / "sota-implementations/pipeline/pipeline.py")
+    work = tmp_path / "work"
+    overrides = [*TINY, f"paths.work_dir={work}", "compression.iterations=100000"]
+    process = subprocess.Popen(
+        [sys.executable, script, *overrides],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    for line in process.stdout:  # interrupted in the (long) compression stage
+        if line.startswith("[2/3 compression] occupancy_kl"):
+            break
+    time.sleep(3)
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr[-4000:]
+    assert "Traceback" not in stderr, stderr[-4000:]
+    assert stderr.strip().splitlines()[-1] == (
+        f"interrupted: rerun the same command to resume (every stage resumes from {work})"
+    )

@@ -46,6 +46,7 @@ from torchrl.trainers.algorithms import SACTrainer, TD3Trainer
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
 from torchrl_opc._checks import check_positive_int, check_seed
+from torchrl_opc._progress import close_bar_at_shutdown, interactive
 from torchrl_opc._seeding import derive_seed, init_linear_layers_
 from torchrl_opc.envs import make_env
 from torchrl_opc.modules import PolicySpec
@@ -320,9 +321,10 @@ def make_baseline_trainer(
                 target_net_updater=SoftUpdate(loss, tau=tau),
                 logger=logger,
                 log_interval=frames_per_batch - 1,  # log after every collection
-                progress_bar=progress_bar,
+                progress_bar=progress_bar and interactive(),  # none in a log file
                 log_actions=False,
             )
+        close_bar_at_shutdown(trainer)
         episodes = check_positive_int("evaluation_episodes", evaluation_episodes)
         trainer.evaluation = SeededEvaluationHook(
             TransformedEnv(make_env(env_name, task, num_envs=episodes), observation_norm(spec)),

@@ -37,6 +37,7 @@ from torchrl_opc.objectives.functional import two_sample_knn_kl_divergence
 
 __all__ = [
     "CompressionYardstick",
+    "latent_grid",
     "seeded_subset",
     "compression_yardstick",
     "occupancy_divergences",
@@ -360,3 +361,36 @@ class CompressionYardstick:
             seed=self.seed,
             **self.kwargs,
         )
+
+
+def latent_grid(
+    encoded: torch.Tensor, size: int, quantiles: tuple[float, float] = (0.0, 1.0)
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A uniform ``size x size`` grid over a box of the encoded codes ``[D, 2]``.
+
+    The box spans the ``quantiles`` of each coordinate (``(0, 1)``: min to max):
+    the latent maps of Q2 and the quickstart decode and roll out its codes.
+
+    Args:
+        encoded: ``[D, 2]`` codes of a dataset.
+        size: cells per coordinate.
+        quantiles: the box's quantiles of each coordinate.
+
+    Returns:
+        ``[size * size, 2]`` codes (row-major: the first latent coordinate is the
+        slow index) and the ``[2, 2]`` box ``[[low_0, high_0], [low_1, high_1]]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.evaluation import latent_grid
+        >>> codes, box = latent_grid(torch.tensor([[0.0, -1.0], [2.0, 1.0]]), 3)
+        >>> codes[:4].tolist(), box.tolist()
+        ([[0.0, -1.0], [0.0, 0.0], [0.0, 1.0], [1.0, -1.0]], [[0.0, 2.0], [-1.0, 1.0]])
+    """
+    if encoded.ndim != 2 or encoded.shape[1] != 2:
+        raise ValueError(f"the grid needs 2-dim codes [D, 2], got {list(encoded.shape)}.")
+    box = torch.quantile(encoded.double(), torch.tensor(quantiles, dtype=torch.float64), dim=0)
+    box = box.T.to(encoded.dtype)  # [2 coordinates, (low, high)]
+    axes = [torch.linspace(low, high, size) for low, high in box.tolist()]
+    codes = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 2)
+    return codes, box

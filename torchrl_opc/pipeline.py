@@ -92,7 +92,14 @@ from torchrl_opc.trainers import (
 )
 from torchrl_opc.trainers.compression import _differences
 
-__all__ = ["check_pipeline", "compress", "compression_loss", "curate", "optimize"]
+__all__ = [
+    "check_pipeline",
+    "compress",
+    "compression_loss",
+    "curate",
+    "initial_autoencoder",
+    "optimize",
+]
 
 FINGERPRINT_VERSION = 1
 """Version of the stage fingerprints' layout (a change makes old caches differ)."""
@@ -620,6 +627,29 @@ def curate(
     return curated
 
 
+def initial_autoencoder(params: torch.Tensor, latent_dim: int, seed: int) -> PolicyAutoencoder:
+    """The autoencoder :func:`compress` starts from: standardized on ``params``, seeded weights.
+
+    What a trained one is judged against (the untrained reference of the yardstick).
+
+    Args:
+        params: ``[D, num_params]`` the dataset's parameters (the standardization's).
+        latent_dim: the latent size.
+        seed: seed of the weights (drawn from their own generator).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.pipeline import initial_autoencoder
+        >>> params = torch.randn(10, 1218, generator=torch.Generator().manual_seed(0))
+        >>> a, b = initial_autoencoder(params, 2, 0), initial_autoencoder(params, 2, 0)
+        >>> torch.equal(a(params), b(params))
+        True
+    """
+    with torch.random.fork_rng(devices=[]):  # building draws weights: not from the caller's RNG
+        autoencoder = PolicyAutoencoder.from_dataset(params, latent_dim=latent_dim)
+    return init_linear_layers_(autoencoder, torch.Generator().manual_seed(seed))
+
+
 def compression_loss(
     name: Literal["occupancy_kl", "action_kl"],
     autoencoder: PolicyAutoencoder,
@@ -809,9 +839,7 @@ def compress(
     write_json_atomic(fingerprint_file, expected)
     store = collector.collect()
     data = policy_dataset(curated.params, store)
-    with torch.random.fork_rng(devices=[]):  # building draws weights: not from the caller's RNG
-        autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=latent_dim)
-    init_linear_layers_(autoencoder, torch.Generator().manual_seed(seed))
+    autoencoder = initial_autoencoder(curated.params, latent_dim, seed)
     CompressionTrainer(
         compression_loss(
             loss,

@@ -36,7 +36,7 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from utils import latent_grid, plot_env, summary_rows, write_tables, yardstick_rows, zero_means
+from utils import plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
 from torchrl_opc._io import read_json, safe_torch_load, torch_save_atomic, write_json_atomic
 from torchrl_opc._loggers import check_logger_backend, script_logger
@@ -48,6 +48,7 @@ from torchrl_opc.envs import TASKS
 from torchrl_opc.evaluation import (
     CompressionYardstick,
     compression_yardstick,
+    latent_grid,
     rollout_policies,
     seeded_subset,
     task_returns,

@@ -27,26 +27,6 @@ def zero_means(params: torch.Tensor, spec: PolicySpec) -> torch.Tensor:
     return out
 
 
-def latent_grid(
-    encoded: torch.Tensor, size: int, quantiles: tuple[float, float] = (0.0, 1.0)
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """A uniform ``size x size`` grid over a box of the encoded codes ``[D, 2]``.
-
-    The box spans the ``quantiles`` of each coordinate (``(0, 1)``: min to max).
-
-    Returns:
-        ``[size * size, 2]`` codes (row-major: the first latent coordinate is the
-        slow index) and the ``[2, 2]`` box ``[[low_0, high_0], [low_1, high_1]]``.
-    """
-    if encoded.ndim != 2 or encoded.shape[1] != 2:
-        raise ValueError(f"the grid needs 2-dim codes [D, 2], got {list(encoded.shape)}.")
-    box = torch.quantile(encoded.double(), torch.tensor(quantiles, dtype=torch.float64), dim=0)
-    box = box.T.to(encoded.dtype)  # [2 coordinates, (low, high)]
-    axes = [torch.linspace(low, high, size) for low, high in box.tolist()]
-    codes = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 2)
-    return codes, box
-
-
 def summary_rows(env_name: str, results: dict) -> list[dict]:
     """Per combination, seed, box and task: the dataset's median and best, the grid's best
     and mean, and the fraction of grid cells beating the dataset's median."""

@@ -19,6 +19,7 @@ no log file).
 
 from __future__ import annotations
 
+import sys
 import textwrap
 import time
 from contextlib import closing
@@ -35,7 +36,13 @@ from torchrl_opc._io import safe_torch_load, torch_save_atomic
 from torchrl_opc._loggers import check_logger_backend, script_logger
 from torchrl_opc._results import NEUTRAL_OVERRIDES, choose_results_dir
 from torchrl_opc.data import TrajectoryStore
-from torchrl_opc.pipeline import check_pipeline, compress, curate, optimize
+from torchrl_opc.evaluation import (
+    CompressionYardstick,
+    latent_grid,
+    rollout_policies,
+    task_returns,
+)
+from torchrl_opc.pipeline import check_pipeline, compress, curate, initial_autoencoder, optimize
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -75,11 +82,84 @@ def plot_curve(cfg: DictConfig, result: dict, dataset_best: float, path: Path) -
     ax.set_ylabel(f"return ({cfg.task})")
     ax.set_title(f"{cfg.env}: warm start + PGPE, latent_dim = {cfg.compression.latent_dim}")
     ax.legend(fontsize=8)
+    save_captioned(fig, cfg, path)
+
+
+def save_captioned(fig: plt.Figure, cfg: DictConfig, path: Path) -> None:
+    """Save ``fig`` with the scale it was made at as its caption (and PNG description)."""
     caption = scale(cfg)
     fig.text(0.01, 0.01, textwrap.fill(caption, 115), fontsize=6, va="bottom")
     fig.tight_layout(rect=(0, 0.09, 1, 1))
     fig.savefig(path, dpi=110, metadata={"Description": caption})
     plt.close(fig)
+
+
+VERDICT_POLICIES = 50
+"""Curated policies (a seeded subset) the compression verdict rolls out, 2 episodes each."""
+MAP_SIZE = 15
+"""Cells per coordinate of the latent map (one episode per decoded cell)."""
+
+
+def compression_verdict(cfg: DictConfig, curated, autoencoder) -> str:
+    """The rollout yardstick of the trained autoencoder beside the untrained one's, in words.
+
+    The latent space covers the curated behaviors when the reconstructions'
+    forward occupancy KL is below half the untrained autoencoder's (the one
+    ``compress`` started from).
+    """
+    yardstick = CompressionYardstick.on_subset(
+        cfg.env,
+        curated.params,
+        min(VERDICT_POLICIES, len(curated.params)),
+        subset_seed=cfg.seed,
+        trajectories_per_policy=2,
+        seed=cfg.seed,
+    )
+    trained = yardstick(autoencoder)
+    untrained = yardstick(initial_autoencoder(curated.params, cfg.compression.latent_dim, cfg.seed))
+    forward, reference = trained["kl_forward"].item(), untrained["kl_forward"].item()
+    verdict = (
+        "the latent space covers the curated behaviors"
+        if forward < 0.5 * reference
+        else "the latent space covers them poorly (forward KL not below half the untrained "
+        "one's): train longer (compression.iterations) or on more trajectories"
+    )
+    return (
+        f"rollout yardstick on {len(yardstick.params)} curated policies: forward KL "
+        f"{forward:.1f} (untrained {reference:.1f}), reverse KL "
+        f"{trained['kl_reverse'].item():.1f} (untrained {untrained['kl_reverse'].item():.1f}), "
+        f"{cfg.task} return {trained['return_reconstructed', cfg.task].item():.1f} "
+        f"(originals {trained['return_original', cfg.task].item():.1f}): {verdict}"
+    )
+
+
+def plot_latent_map(cfg: DictConfig, autoencoder, encoded: torch.Tensor, path: Path) -> None:
+    """The latent map: the task's return of the policy decoded at each cell of the box.
+
+    A ``MAP_SIZE x MAP_SIZE`` grid over the min-max box of the encoded curated
+    policies (black dots), one episode per cell, as Q2's figures.
+    """
+    codes, box = latent_grid(encoded, MAP_SIZE)
+    with torch.no_grad():
+        decoded = autoencoder.decode(codes)
+    rollouts = rollout_policies(cfg.env, decoded, trajectories_per_policy=1, seed=cfg.seed)
+    returns = task_returns(cfg.env, rollouts)[cfg.task].reshape(MAP_SIZE, MAP_SIZE)
+    fig, ax = plt.subplots(figsize=(5.5, 4.8))
+    image = ax.imshow(
+        returns.T.numpy(),  # rows: the second coordinate
+        origin="lower",
+        extent=(*box[0].tolist(), *box[1].tolist()),
+        aspect="auto",
+        cmap="viridis",
+    )
+    ax.scatter(encoded[:, 0], encoded[:, 1], s=3, c="k", alpha=0.3, linewidths=0)
+    ax.set_xlim(*box[0].tolist())
+    ax.set_ylim(*box[1].tolist())
+    ax.set_xlabel("latent 1")
+    ax.set_ylabel("latent 2")
+    ax.set_title(f"{cfg.env}: {cfg.task} return of the decoded policies", fontsize=10)
+    fig.colorbar(image, ax=ax, label="return")
+    save_captioned(fig, cfg, path)
 
 
 def logger_for(cfg: DictConfig, work_dir: Path, name: str) -> Logger:
@@ -94,13 +174,24 @@ def logger_for(cfg: DictConfig, work_dir: Path, name: str) -> Logger:
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    """Run the three stages; a stale cache's error says how to overwrite it from here."""
+    """Run the three stages; a stale cache's error says how to overwrite it from here.
+
+    Ctrl-C ends the run with one line (exit status 130): every stage resumes
+    from its folder when the same command is run again.
+    """
     try:
         run(cfg)
     except ValueError as error:
         if "overwrite=True" not in str(error):
             raise
         raise ValueError(f"{error} (with this script: add +overwrite=true)") from None
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: rerun the same command to resume (every stage resumes from "
+            f"{cfg.paths.work_dir})",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
 
 
 def run(cfg: DictConfig) -> None:
@@ -162,6 +253,11 @@ def run(cfg: DictConfig) -> None:
         f"{[[round(v, 2) for v in row] for row in box.tolist()]} "
         f"({time.perf_counter() - start:.0f} s)"
     )
+    print(f"[2/3 compression] {compression_verdict(cfg, curated, autoencoder)}")
+    if cfg.compression.latent_dim == 2:
+        map_path = results_dir / f"pipeline_{cfg.env}_latent_map.png"
+        plot_latent_map(cfg, autoencoder, codes["latent"], map_path)
+        print(f"[2/3 compression] latent map ({cfg.task} return): {map_path}")
 
     start = time.perf_counter()
     print(f"[3/3 optimization] warm start + PGPE on {cfg.task}")

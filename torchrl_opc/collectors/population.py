@@ -17,9 +17,9 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
-from tqdm.auto import tqdm
 
 from torchrl_opc._checks import check_positive_int, check_seed
+from torchrl_opc._progress import terminal_bar
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc._threads import loop_threads
 from torchrl_opc.collectors._ray import check_ray_options, ray_chunks
@@ -550,12 +550,12 @@ class PolicyPopulationCollector(BaseCollector):
 
     def _collect_missing(self, store: TrajectoryStore) -> Iterator[TensorDictBase]:
         first = store.num_complete_chunks
-        with tqdm(
+        with terminal_bar(
             total=self.num_policies,
             initial=min(first * self.policies_per_chunk, self.num_policies),
             desc=f"collecting {self.env_name}",
             unit="policy",
-            disable=not self.progress,
+            enabled=self.progress,
         ) as bar:
             if self.backend == "ray":
                 chunks = ray_chunks(self, range(first, self.num_chunks), self.backend_options)

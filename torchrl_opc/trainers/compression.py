@@ -33,6 +33,7 @@ from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_opc._checks import check_positive_int, find_non_finite
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
+from torchrl_opc._progress import close_bar_at_shutdown, interactive
 from torchrl_opc.data.trajectory_store import MASK_KEY, TrajectoryStore
 
 __all__ = ["CompressionTrainer", "DistinctRandomSampler", "coverage_iterations", "policy_dataset"]
@@ -547,12 +548,13 @@ class CompressionTrainer(Trainer):
             replay_buffer=replay_buffer,
             batch_size=batch_size,
             logger=logger,
-            progress_bar=progress,
+            progress_bar=progress and interactive(),  # a log file gets the logger's lines
             save_trainer_file=self.checkpoint_path,
             save_trainer_interval=self.checkpoint_interval - 1,  # saves once it has elapsed
             log_interval=0,  # the hooks below decide when
             auto_log_optim_steps=False,
         )
+        close_bar_at_shutdown(self)
         self._prepare = getattr(loss_module, "prepare", None)
         if self._prepare is not None:
             self.register_op("batch_process", self._prepare_mini_batch)

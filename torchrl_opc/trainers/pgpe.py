@@ -31,6 +31,7 @@ from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 from tqdm.auto import tqdm
 
 from torchrl_opc._checks import MAX_SEED, check_positive_int, check_seed, is_count
+from torchrl_opc._progress import terminal_bar
 from torchrl_opc.collectors import GenerationCollector, rollout_population
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
 from torchrl_opc.objectives.pgpe import PGPELoss, episode_returns
@@ -265,7 +266,7 @@ class PGPETrainer(CheckpointedTrainer):
         return {"env_steps": self.collected_frames}
 
     def _open_bar(self) -> None:
-        self._bar = tqdm(total=self.generations, initial=self.pgpe.generation, desc="pgpe")
+        self._bar = terminal_bar(total=self.generations, initial=self.pgpe.generation, desc="pgpe")
 
     def _advance_bar(self, batch: TensorDictBase) -> None:
         fitness = self.loss_module.fitness(batch)[0]

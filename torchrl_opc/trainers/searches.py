@@ -27,6 +27,7 @@ from torchrl.record.loggers import Logger
 from torchrl.trainers import OptimizationStepper, Trainer
 from tqdm.auto import tqdm
 
+from torchrl_opc._progress import terminal_bar
 from torchrl_opc.collectors.searches import Search, SearchCollector
 from torchrl_opc.objectives._keys import LossKeysMixin
 from torchrl_opc.optim.pgpe import PGPE
@@ -264,7 +265,7 @@ class PGPESearchTrainer(CheckpointedTrainer):
 
     def _open_bar(self) -> None:
         total = sum(search.env_steps for search in self.searches)
-        self._bar = tqdm(total=total, initial=self._budget_used(), desc="searches")
+        self._bar = terminal_bar(total=total, initial=self._budget_used(), desc="searches")
 
     def _budget_used(self) -> int:
         return sum(min(s.env_steps_used, s.env_steps) for s in self.searches)
