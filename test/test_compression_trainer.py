@@ -8,12 +8,14 @@ import pytest
 import torch
 from torchrl.record.loggers import CSVLogger
 
+from torchrl_opc._io import save_checked
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.data import MASK_KEY
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
 from torchrl_opc.trainers import CompressionTrainer, coverage_iterations, policy_dataset
+from torchrl_opc.trainers.compression import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 
 
 @pytest.mark.parametrize("num_policies,batch_size", [(2500, 5), (100, 5), (7, 3), (40, 39)])
@@ -140,7 +142,7 @@ def test_resume_after_interruption_is_exact(reacher_data, tmp_path) -> None:
     crashing.register_op("post_steps", crash)
     with pytest.raises(KeyboardInterrupt):
         crashing.train()
-    assert torch.load(path, weights_only=True)["iteration"] == 3
+    assert read_checkpoint(path)["iteration"] == 3
 
     resumed = _trainer(spec, data, checkpoint_path=path, init_seed=99, **kwargs)
     history = resumed.train()
@@ -264,9 +266,9 @@ def test_checkpoint_without_fingerprint_is_checked_by_shape(reacher_data, tmp_pa
     path = tmp_path / "ckpt.pt"
     kwargs = dict(iterations=2, inner_steps=1)
     _trainer(spec, data, checkpoint_path=path, **kwargs).train()
-    state = torch.load(path, weights_only=True)
+    state = read_checkpoint(path)
     del state["fingerprint"]
-    torch.save(state, path)
+    save_checked(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, state)
     resumed = _trainer(spec, data, checkpoint_path=path, init_seed=5, **kwargs)
     with pytest.warns(UserWarning, match="no fingerprint"):
         resumed.train()
@@ -307,3 +309,30 @@ def test_runs_on_torchrl_trainer_with_one_search_per_mini_batch(reacher_data, mo
     assert len(searches) == 5  # once per mini-batch, not once per inner step
     assert trainer.collected_frames == trainer.iteration == 5  # one frame per mini-batch
     assert trainer._optim_count == 15 and history.shape == (5,)
+
+
+def read_checkpoint(path):
+    return CompressionTrainer.read_checkpoint(path)
+
+
+def test_a_damaged_checkpoint_is_refused_naming_the_file(reacher_data, tmp_path) -> None:
+    """Checksummed: a flipped bit, an unchecked file, a counter off its history: refused."""
+    spec, data = reacher_data
+    path = tmp_path / "ckpt.pt"
+    kwargs = dict(iterations=2, inner_steps=1)
+    _trainer(spec, data, checkpoint_path=path, **kwargs).train()
+    sound = path.read_bytes()
+    damaged = bytearray(sound)
+    damaged[len(damaged) // 2] ^= 0x01
+    path.write_bytes(bytes(damaged))
+    with pytest.raises(ValueError, match=r"ckpt\.pt"):
+        _trainer(spec, data, checkpoint_path=path, **kwargs).train()
+    path.write_bytes(sound)
+    state = read_checkpoint(path)
+    torch.save(state, path)  # the same state without its checksum
+    with pytest.raises(ValueError, match=r"ckpt\.pt.*not a CompressionTrainer checkpoint"):
+        _trainer(spec, data, checkpoint_path=path, **kwargs).train()
+    state["iteration"] = 0  # a finished run's counter reset: it would train again on top
+    save_checked(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, state)
+    with pytest.raises(ValueError, match=r"ckpt\.pt.*iteration 0 does not match its own history"):
+        _trainer(spec, data, checkpoint_path=path, **kwargs).train()

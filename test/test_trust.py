@@ -23,14 +23,19 @@ import pytest
 import torch
 
 from torchrl_opc._checks import check_seed
-from torchrl_opc._io import DirectoryLock, atomic_write, read_json, write_json_atomic
+from torchrl_opc._io import (
+    DirectoryLock,
+    atomic_write,
+    read_json,
+    write_json_atomic,
+)
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset, select_top
 from torchrl_opc.data import MASK_KEY, TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import make_env
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.optim import PGPE
-from torchrl_opc.trainers import PGPETrainer
+from torchrl_opc.trainers import CompressionTrainer, PGPETrainer
 from torchrl_opc.trainers.pgpe import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 
 ENV = "reacher"
@@ -1072,7 +1077,7 @@ def test_compress_cache_is_fingerprinted(tmp_path):
         compress(ENV, _curated((1, 2, 3, 4, 5, 6)), work, **args)
     (work / "notes.txt").write_text("mine")
     retrained, _ = compress(ENV, curated, work, **{**args, "lr": 1e-2}, overwrite=True)
-    checkpoint = torch.load(work / "checkpoint.pt", weights_only=True)
+    checkpoint = CompressionTrainer.read_checkpoint(work / "checkpoint.pt")
     assert checkpoint["fingerprint"]["lr"] == [1e-2]
     assert (work / "notes.txt").read_text() == "mine"
     assert sorted(p.name for p in work.iterdir()) == [
@@ -1104,6 +1109,14 @@ def test_optimize_cache_is_fingerprinted(tmp_path, monkeypatch):
     assert [h["fitness_mean"] for h in again["history"]] == [
         h["fitness_mean"] for h in first["history"]
     ]
+    result_file = path.parent / "trainer.result.pt"  # one flipped bit: refused, not served
+    sound = result_file.read_bytes()
+    damaged = bytearray(sound)
+    damaged[len(damaged) // 2] ^= 0x01
+    result_file.write_bytes(bytes(damaged))
+    with pytest.raises(ValueError, match=r"trainer\.result\.pt"):
+        pipeline.optimize(ENV, "speed", decoder, encoded, progress=False, **args)
+    result_file.write_bytes(sound)
     with pytest.raises(ValueError, match="task: found 'speed', requested 'radial'"):
         pipeline.optimize(ENV, "radial", decoder, encoded, progress=False, **args)
     with pytest.raises(ValueError, match=r"encoded\.sha256"):
@@ -1245,7 +1258,7 @@ def test_non_finite_loss_stops_training_and_keeps_the_checkpoint(tmp_path, refer
     ):
         trainer.train()
     saved = path.read_bytes()
-    assert torch.load(path, weights_only=True)["iteration"] == 2
+    assert CompressionTrainer.read_checkpoint(path)["iteration"] == 2
     assert trainer.iteration == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
     # a gradient step that makes a weight non-finite stops it too; still nothing saved

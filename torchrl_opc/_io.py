@@ -38,11 +38,14 @@ __all__ = [
     "atomic_write",
     "check_format_version",
     "damaged_error",
+    "is_checked_record",
+    "load_checked",
     "pack_checked",
     "read_json",
     "safe_torch_load",
     "sha256_bytes",
     "sha256_file",
+    "save_checked",
     "torch_save_atomic",
     "unpack_checked",
     "write_bytes_atomic",
@@ -252,6 +255,41 @@ def unpack_checked(
     if sha256_bytes(data) != record.get("sha256"):
         raise damaged_error(path, "holds a payload that does not match its SHA-256", what, remedy)
     return safe_torch_load(data, f"payload of {what}", name=str(path))
+
+
+def save_checked(path: str | os.PathLike, format: str, version: int, value: Any) -> None:
+    """Write ``value`` to ``path`` atomically as a :func:`pack_checked` record (size, SHA-256).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from pathlib import Path
+        >>> from torchrl_opc._io import load_checked, save_checked
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = Path(folder) / "state.pt"
+        ...     save_checked(path, "demo", 1, {"w": torch.ones(2)})
+        ...     load_checked(path, "demo", 1, "a demo state", "delete it")["w"].tolist()
+        [1.0, 1.0]
+    """
+    torch_save_atomic(path, pack_checked(format, version, value))
+
+
+def load_checked(path: str | os.PathLike, format: str, version: int, what: str, remedy: str) -> Any:
+    """The value :func:`save_checked` wrote to ``path``, its format, size and SHA-256 checked.
+
+    Raises:
+        ValueError: naming ``path`` (see :func:`unpack_checked`), with ``remedy``.
+    """
+    record = safe_torch_load(path, what)
+    return unpack_checked(path, record, format, version, what, remedy)
+
+
+def is_checked_record(path: str | os.PathLike, format: str) -> bool:
+    """Whether ``path`` reads (weights-only) as a :func:`pack_checked` record of ``format``."""
+    try:
+        record = safe_torch_load(path, "checked record")
+    except ValueError:
+        return False
+    return isinstance(record, dict) and record.get("format") == format
 
 
 def safe_torch_load(source: str | os.PathLike | bytes, what: str, name: str | None = None) -> Any:

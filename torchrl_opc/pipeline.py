@@ -58,9 +58,11 @@ from torchrl_opc._checks import (
 )
 from torchrl_opc._io import (
     DirectoryLock,
+    is_checked_record,
+    load_checked,
     read_json,
     safe_torch_load,
-    torch_save_atomic,
+    save_checked,
     write_json_atomic,
 )
 from torchrl_opc._seeding import init_linear_layers_
@@ -90,6 +92,7 @@ from torchrl_opc.trainers import (
     latent_warm_start,
     policy_dataset,
 )
+from torchrl_opc.trainers.compression import CHECKPOINT_FORMAT as COMPRESSION_CHECKPOINT
 from torchrl_opc.trainers.compression import _differences
 
 __all__ = [
@@ -100,6 +103,9 @@ __all__ = [
     "initial_autoencoder",
     "optimize",
 ]
+
+RESULT_FORMAT, RESULT_VERSION = "torchrl_opc.PGPEResult", 1
+"""The record :func:`optimize` saves its result in (size and SHA-256 checked on read)."""
 
 FINGERPRINT_VERSION = 1
 """Version of the stage fingerprints' layout (a change makes old caches differ)."""
@@ -252,6 +258,11 @@ def _file_removal(path: Path, what: str, is_own: Callable[[Path], bool]) -> Call
             "move it away, or use another work_dir."
         )
     return lambda: path.unlink(missing_ok=True)
+
+
+def _is_result(path: Path) -> bool:
+    """Whether ``path`` is a saved :func:`optimize` result (checked, or of an older version)."""
+    return is_checked_record(path, RESULT_FORMAT) or _loads_as(path, {"history"})
 
 
 def _loads_as(path: Path, keys: set[str]) -> bool:
@@ -826,7 +837,10 @@ def compress(
                 _file_removal(
                     checkpoint,
                     "a CompressionTrainer checkpoint",
-                    lambda p: _loads_as(p, {"loss_module", "optimizer", "generator"}),
+                    lambda p: (
+                        is_checked_record(p, COMPRESSION_CHECKPOINT)
+                        or _loads_as(p, {"loss_module", "optimizer", "generator"})
+                    ),  # unchecked
                 )
             )
         if fingerprint_file.exists() or fingerprint_file.is_symlink():
@@ -1003,7 +1017,7 @@ def optimize(
                 _file_removal(path, what, is_own)
                 for path, what, is_own in (
                     (save_trainer_file, "a PGPETrainer checkpoint", lambda p: True),  # checked
-                    (result_file, "a PGPE result", lambda p: _loads_as(p, {"history"})),
+                    (result_file, "a PGPE result", _is_result),
                     (fingerprint_file, "a stage fingerprint", _is_fingerprint),
                 )
                 if path.exists() or path.is_symlink()
@@ -1011,7 +1025,13 @@ def optimize(
             for remove in removals:  # every removal was checked before the first runs
                 remove()
         elif result_file.is_file():
-            return safe_torch_load(result_file, "PGPE result")
+            return load_checked(
+                result_file,
+                RESULT_FORMAT,
+                RESULT_VERSION,
+                "a PGPE result",
+                "rerun with overwrite=True to compute it again",
+            )
         save_trainer_file.parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(fingerprint_file, expected)
     spec = PolicySpec.for_env(env_name)
@@ -1069,7 +1089,7 @@ def optimize(
         "history": history,
     }
     if result_file is not None:
-        torch_save_atomic(result_file, result)
+        save_checked(result_file, RESULT_FORMAT, RESULT_VERSION, result)
     return result
 
 

@@ -40,6 +40,7 @@ from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.pipeline import compression_loss, optimize
+from torchrl_opc.trainers import CompressionTrainer
 
 
 def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.Tensor]:
@@ -55,7 +56,7 @@ def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.T
     )
     autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=cfg.latent_dim)
     loss = compression_loss(latent.loss, autoencoder, PolicySpec.for_env(cfg.env))
-    checkpoint = safe_torch_load(run_dir / "checkpoint.pt", "Q2 compression checkpoint")
+    checkpoint = CompressionTrainer.read_checkpoint(run_dir / "checkpoint.pt")
     if checkpoint["iteration"] != checkpoint["iterations"]:
         raise RuntimeError(
             f"the compression run {run_dir} stopped at iteration {checkpoint['iteration']} of "

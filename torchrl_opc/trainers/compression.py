@@ -31,8 +31,8 @@ from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
 from torchrl.trainers import OptimizationStepper, Trainer
 
-from torchrl_opc._checks import check_positive_int, find_non_finite
-from torchrl_opc._io import safe_torch_load, torch_save_atomic
+from torchrl_opc._checks import check_positive_int, find_non_finite, is_count
+from torchrl_opc._io import load_checked, save_checked
 from torchrl_opc._progress import close_bar_at_shutdown, interactive
 from torchrl_opc.data.trajectory_store import MASK_KEY, TrajectoryStore
 
@@ -50,6 +50,10 @@ _LOSS_HYPERPARAMETERS = (
 """Attributes of a loss module recorded in a checkpoint's fingerprint, where present."""
 
 POLICIES_KEY = "policies"
+CHECKPOINT_FORMAT = "torchrl_opc.CompressionTrainer"
+CHECKPOINT_VERSION = 1
+_WHAT = "a CompressionTrainer checkpoint"
+_REMEDY = "delete it to train from the start (or restore it from a backup)"
 """Where the mini-batch sits in each batch :class:`CompressionTrainer`'s loop collects."""
 
 
@@ -688,6 +692,15 @@ class CompressionTrainer(Trainer):
             super().train()
         return torch.stack(self.history)
 
+    @staticmethod
+    def read_checkpoint(file: str | os.PathLike) -> dict:
+        """The state a checkpoint of :meth:`save` holds, its size and SHA-256 checked.
+
+        Raises:
+            ValueError: naming the file, if it is not such a checkpoint or is damaged.
+        """
+        return load_checked(Path(file), CHECKPOINT_FORMAT, CHECKPOINT_VERSION, _WHAT, _REMEDY)
+
     def load_from_file(self, file: str | os.PathLike) -> CompressionTrainer:
         """Resume from a checkpoint :meth:`save` wrote (tensors and plain values only).
 
@@ -696,7 +709,7 @@ class CompressionTrainer(Trainer):
                 non-finite values (nothing is loaded).
         """
         path = Path(file)
-        state = safe_torch_load(path, "compression trainer checkpoint")
+        state = self.read_checkpoint(path)
         try:
             self.load_state_dict(state)
         except ValueError as error:
@@ -781,6 +794,14 @@ class CompressionTrainer(Trainer):
                 f"the checkpoint holds NaN or infinite values at {where}; nothing was loaded: "
                 "delete it to train from the start."
             )
+        iteration, history = state.get("iteration"), state.get("history")
+        logged = 0 if history is None else len(next(iter(history.values()), ()))
+        if not is_count(iteration) or iteration > self.iterations or logged != iteration:
+            raise ValueError(
+                f"the checkpoint's iteration {iteration!r} does not match its own history "
+                f"({logged} iterations logged, at most {self.iterations}): it is damaged; "
+                "nothing was loaded: delete it to train from the start."
+            )
         self.loss_module.load_state_dict(state["loss_module"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
@@ -797,7 +818,7 @@ class CompressionTrainer(Trainer):
         self.yardstick_history = list(state.get("yardstick_history", []))
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write :meth:`state_dict` to ``path`` atomically."""
+        """Write :meth:`state_dict` to ``path`` atomically, with its size and SHA-256."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch_save_atomic(path, self.state_dict())
+        save_checked(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, self.state_dict())
