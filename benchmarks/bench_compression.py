@@ -11,8 +11,13 @@ searching the neighbors and scoring the originals again), averaged over
 ``--batches`` different mini-batches, and extrapolates the paper-scale training
 (2,500 policies, coverage 0.99: 2,301 iterations).
 
+With ``--likelihood-strides``, the iteration (with ``prepare``) is also timed
+at each likelihood stride (the loss scores every s-th valid step), as a ratio
+against stride 1 in the same run.
+
     python benchmarks/bench_compression.py
     python benchmarks/bench_compression.py --inner-steps 10 --action-std policy
+    python benchmarks/bench_compression.py --likelihood-strides 1 4 10 30
 """
 
 import argparse
@@ -58,7 +63,7 @@ def benchmark_data(env_name: str, num_policies: int, seed: int = 0):
 
 
 def make_loss(
-    spec: PolicySpec, data: TensorDict, env_name: str, action_std: str
+    spec: PolicySpec, data: TensorDict, env_name: str, action_std: str, likelihood_stride: int = 1
 ) -> OccupancyKLLoss:
     """The benchmarked loss, on the same initial autoencoder at every call (seed 0)."""
     torch.manual_seed(0)
@@ -68,6 +73,7 @@ def make_loss(
         k=30,
         action_std=action_std,
         particle_stride=PARTICLE_STRIDE.get(env_name, 1),
+        likelihood_stride=likelihood_stride,
     )
 
 
@@ -103,6 +109,7 @@ def main() -> None:
     parser.add_argument("--inner-steps", type=int, default=5)
     parser.add_argument("--action-std", default="fixed", choices=["fixed", "original", "policy"])
     parser.add_argument("--batches", type=int, default=20)
+    parser.add_argument("--likelihood-strides", nargs="*", type=int, default=[])
     args = parser.parse_args()
     paper_iterations = coverage_iterations(2500, 5)
     for env_name in args.envs:
@@ -118,6 +125,16 @@ def main() -> None:
             f"({plain / reused:.2f}x); "
             f"paper scale ({paper_iterations} iterations): {paper_iterations * reused / 60:.1f} min"
         )
+        for stride in args.likelihood_strides:
+            strided = functools.partial(
+                make_loss, spec, data, env_name, args.action_std, likelihood_stride=stride
+            )
+            seconds = time_iterations(strided, data, True, args.batches, args.inner_steps)
+            print(
+                f"  likelihood stride {stride}: {seconds * 1e3:.0f} ms per iteration, "
+                f"{reused / seconds:.2f}x stride 1; paper scale "
+                f"{paper_iterations * seconds / 60:.1f} min"
+            )
 
 
 if __name__ == "__main__":

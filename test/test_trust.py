@@ -1027,6 +1027,7 @@ def test_curate_cache_is_fingerprinted(tmp_path):
     assert json.loads((work / "trajectories" / "meta.json").read_text())["num_policies"] == 24
     assert (work / "notes.txt").read_text() == "mine"
     assert sorted(p.name for p in work.iterdir()) == [
+        ".stage.lock",  # the stage folder's lock (one writer at a time)
         "curated_APC",
         "curated_APC.fingerprint.json",
         "notes.txt",
@@ -1081,6 +1082,7 @@ def test_compress_cache_is_fingerprinted(tmp_path):
     assert checkpoint["fingerprint"]["lr"] == [1e-2]
     assert (work / "notes.txt").read_text() == "mine"
     assert sorted(p.name for p in work.iterdir()) == [
+        ".stage.lock",  # the stage folder's lock (one writer at a time)
         "checkpoint.pt",
         "compression.fingerprint.json",
         "notes.txt",
@@ -1133,6 +1135,7 @@ def test_optimize_cache_is_fingerprinted(tmp_path, monkeypatch):
     assert len(other["history"]) == 2
     assert (path.parent / "notes.txt").read_text() == "mine"
     assert sorted(p.name for p in path.parent.iterdir()) == [
+        ".stage.lock",  # the stage folder's lock (one writer at a time)
         "notes.txt",
         "trainer",
         "trainer.fingerprint.json",
@@ -1417,3 +1420,33 @@ def test_a_mini_batch_too_big_for_memory_is_refused_before_allocating(monkeypatc
         loss(td)
     monkeypatch.setattr(occupancy_kl, "_available_memory", lambda: None)  # unknown: no check
     assert torch.isfinite(loss(td)["loss_occupancy_kl"])
+
+
+def test_a_stage_folder_has_one_writer(tmp_path):
+    """A second process on a stage's folder is refused at once, naming the folder."""
+    from torchrl_opc import pipeline
+
+    work = tmp_path / "curation"
+    work.mkdir()
+    args = dict(num_policies=20, fraction=0.25, score="APC", progress=False)
+    with DirectoryLock(work, "curating", pipeline.STAGE_LOCK):  # another writer holds it
+        with pytest.raises(RuntimeError, match=str(work)):
+            pipeline.curate(ENV, work, **args)
+    curated = pipeline.curate(ENV, work, **args)  # free again: it runs
+    assert len(curated.policy_ids) == 5
+    spec = PolicySpec.for_env(ENV)
+    path = tmp_path / "pgpe" / "trainer"
+    path.parent.mkdir()
+    with DirectoryLock(path.parent, "optimizing", pipeline.STAGE_LOCK):
+        with pytest.raises(RuntimeError, match=str(path.parent)):
+            pipeline.optimize(
+                ENV,
+                "speed",
+                PolicyAutoencoder(spec.num_params, latent_dim=2),
+                torch.rand(6, 2),
+                generations=1,
+                popsize=4,
+                warm_start_codes=None,
+                save_trainer_file=path,
+                progress=False,
+            )

@@ -37,6 +37,7 @@ Where each stage keeps them:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import re
 import warnings
@@ -104,6 +105,8 @@ __all__ = [
     "optimize",
 ]
 
+STAGE_LOCK = ".stage.lock"
+"""The lock file of a stage's folder: a second process on the folder is refused at once."""
 RESULT_FORMAT, RESULT_VERSION = "torchrl_opc.PGPEResult", 1
 """The record :func:`optimize` saves its result in (size and SHA-256 checked on read)."""
 
@@ -577,65 +580,71 @@ def curate(
         seed=seed,
     )
     work_dir = _work_dir(work_dir)
-    path = work_dir / f"curated_{score}"
-    fingerprint_file = work_dir / f"curated_{score}.fingerprint.json"
-    population = PolicyPopulation.uniform(
-        PolicySpec.for_env(env_name), num_policies, generator=torch.Generator().manual_seed(seed)
-    )
-    collector = PolicyPopulationCollector(
-        env_name,
-        population,
-        storage_dir=work_dir / "trajectories",
-        seed=seed,
-        progress=progress,
-        backend=backend,
-        backend_options=backend_options,
-    )
-    expected = {
-        "stage": "curate",
-        "version": FINGERPRINT_VERSION,
-        **arguments,
-        "trajectories": collector._expected_meta(),
-    }
-    problem = _fingerprint_problem(fingerprint_file, expected, path.exists())
-    store_diff = _store_differences(collector)
-    if not overwrite:
-        if problem is not None:
-            raise _stale(f"the curated {score} dataset in {str(work_dir)!r}", problem)
-        if store_diff:
-            raise _stale(
-                f"the trajectory store {str(collector.storage_dir)!r}",
-                _store_problem(collector, store_diff)
-                + "; overwrite=True also removes the datasets curated from it",
-            )
-    removals = []
-    if problem is not None or store_diff:
-        scores = SCORES if store_diff else (score,)  # a replaced store takes its datasets
-        for name in scores:
-            if (work_dir / f"curated_{name}").exists():
-                removals.append(_dataset_removal(work_dir / f"curated_{name}"))
-            own = work_dir / f"curated_{name}.fingerprint.json"
-            if own.exists() or own.is_symlink():
-                removals.append(_file_removal(own, "a stage fingerprint", _is_fingerprint))
-        if store_diff:
-            removals.append(_store_removal(collector.storage_dir))
-    for remove in removals:  # every removal was checked before the first runs
-        remove()
-    if problem is None and not store_diff and path.is_dir():
-        return CuratedDataset.load(path)
     work_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(fingerprint_file, expected)
-    store = collector.collect()
-    if score == "OPC":
-        scores = occupancy_uniqueness(
-            store, stride=stride, seed=seed, executor=backend, executor_options=backend_options
-        )["score"]
-    else:
-        trajectories = store.trajectories(["observation"])
-        scores = action_novelty(population, sample_states(trajectories, 100, seed=seed))
-    curated = CuratedDataset.from_scores(population, scores, select_top(scores, fraction), score)
-    curated.save(path)
-    return curated
+    with DirectoryLock(work_dir, "curating", STAGE_LOCK):  # one writer per stage folder
+        path = work_dir / f"curated_{score}"
+        fingerprint_file = work_dir / f"curated_{score}.fingerprint.json"
+        population = PolicyPopulation.uniform(
+            PolicySpec.for_env(env_name),
+            num_policies,
+            generator=torch.Generator().manual_seed(seed),
+        )
+        collector = PolicyPopulationCollector(
+            env_name,
+            population,
+            storage_dir=work_dir / "trajectories",
+            seed=seed,
+            progress=progress,
+            backend=backend,
+            backend_options=backend_options,
+        )
+        expected = {
+            "stage": "curate",
+            "version": FINGERPRINT_VERSION,
+            **arguments,
+            "trajectories": collector._expected_meta(),
+        }
+        problem = _fingerprint_problem(fingerprint_file, expected, path.exists())
+        store_diff = _store_differences(collector)
+        if not overwrite:
+            if problem is not None:
+                raise _stale(f"the curated {score} dataset in {str(work_dir)!r}", problem)
+            if store_diff:
+                raise _stale(
+                    f"the trajectory store {str(collector.storage_dir)!r}",
+                    _store_problem(collector, store_diff)
+                    + "; overwrite=True also removes the datasets curated from it",
+                )
+        removals = []
+        if problem is not None or store_diff:
+            scores = SCORES if store_diff else (score,)  # a replaced store takes its datasets
+            for name in scores:
+                if (work_dir / f"curated_{name}").exists():
+                    removals.append(_dataset_removal(work_dir / f"curated_{name}"))
+                own = work_dir / f"curated_{name}.fingerprint.json"
+                if own.exists() or own.is_symlink():
+                    removals.append(_file_removal(own, "a stage fingerprint", _is_fingerprint))
+            if store_diff:
+                removals.append(_store_removal(collector.storage_dir))
+        for remove in removals:  # every removal was checked before the first runs
+            remove()
+        if problem is None and not store_diff and path.is_dir():
+            return CuratedDataset.load(path)
+        work_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(fingerprint_file, expected)
+        store = collector.collect()
+        if score == "OPC":
+            scores = occupancy_uniqueness(
+                store, stride=stride, seed=seed, executor=backend, executor_options=backend_options
+            )["score"]
+        else:
+            trajectories = store.trajectories(["observation"])
+            scores = action_novelty(population, sample_states(trajectories, 100, seed=seed))
+        curated = CuratedDataset.from_scores(
+            population, scores, select_top(scores, fraction), score
+        )
+        curated.save(path)
+        return curated
 
 
 def initial_autoencoder(params: torch.Tensor, latent_dim: int, seed: int) -> PolicyAutoencoder:
@@ -798,89 +807,95 @@ def compress(
             f"got {batch_size}."
         )
     work_dir = _work_dir(work_dir)
-    checkpoint = work_dir / "checkpoint.pt"
-    fingerprint_file = work_dir / "compression.fingerprint.json"
-    collector = PolicyPopulationCollector(
-        env_name,
-        curated.population(spec),
-        trajectories_per_policy=trajectories_per_policy,
-        storage_dir=work_dir / "trajectories",
-        seed=seed,
-        progress=progress,
-    )
-    expected = {
-        "stage": "compress",
-        "version": FINGERPRINT_VERSION,
-        **arguments,
-        "curated": {
-            "name": curated.name,
-            "size": len(curated.params),
-            "params_sha256": _tensor_digest(curated.params.to(torch.float32)),
-        },
-        "trajectories": collector._expected_meta(),
-    }
-    has_outputs = checkpoint.exists() or collector.storage_dir.exists()
-    problem = _fingerprint_problem(fingerprint_file, expected, has_outputs)
-    store_diff = _store_differences(collector)
-    if not overwrite:
-        if problem is not None:
-            raise _stale(f"the compression in {str(work_dir)!r}", problem)
-        if store_diff:
-            raise _stale(
-                f"the trajectory store {str(collector.storage_dir)!r}",
-                _store_problem(collector, store_diff),
-            )
-    if problem is not None or store_diff:
-        removals = []
-        if checkpoint.exists() or checkpoint.is_symlink():
-            removals.append(
-                _file_removal(
-                    checkpoint,
-                    "a CompressionTrainer checkpoint",
-                    lambda p: (
-                        is_checked_record(p, COMPRESSION_CHECKPOINT)
-                        or _loads_as(p, {"loss_module", "optimizer", "generator"})
-                    ),  # unchecked
-                )
-            )
-        if fingerprint_file.exists() or fingerprint_file.is_symlink():
-            removals.append(_file_removal(fingerprint_file, "a stage fingerprint", _is_fingerprint))
-        if store_diff:
-            removals.append(_store_removal(collector.storage_dir))
-        for remove in removals:  # every removal was checked before the first runs
-            remove()
     work_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(fingerprint_file, expected)
-    store = collector.collect()
-    data = policy_dataset(curated.params, store)
-    autoencoder = initial_autoencoder(curated.params, latent_dim, seed)
-    CompressionTrainer(
-        compression_loss(
-            loss,
-            autoencoder,
-            spec,
-            k=k,
-            action_std=action_std,
-            bandwidth=bandwidth,
-            particle_stride=particle_stride,
-            self_normalized=self_normalized,
-            length_normalized=length_normalized,
-            likelihood_stride=likelihood_stride,
-        ),
-        data,
-        lr=lr,
-        batch_size=batch_size,
-        inner_steps=inner_steps,
-        iterations=iterations,
-        logger=logger,
-        checkpoint_path=checkpoint,
-        seed=seed,
-        progress=progress,
-        **_yardstick_kwargs(env_name, curated, yardstick_interval, seed),
-    ).train()
-    with torch.no_grad():
-        latent = autoencoder.encode(curated.params)
-    return autoencoder, TensorDict(params=curated.params, latent=latent, batch_size=[len(latent)])
+    with DirectoryLock(work_dir, "compressing", STAGE_LOCK):  # one writer per stage folder
+        checkpoint = work_dir / "checkpoint.pt"
+        fingerprint_file = work_dir / "compression.fingerprint.json"
+        collector = PolicyPopulationCollector(
+            env_name,
+            curated.population(spec),
+            trajectories_per_policy=trajectories_per_policy,
+            storage_dir=work_dir / "trajectories",
+            seed=seed,
+            progress=progress,
+        )
+        expected = {
+            "stage": "compress",
+            "version": FINGERPRINT_VERSION,
+            **arguments,
+            "curated": {
+                "name": curated.name,
+                "size": len(curated.params),
+                "params_sha256": _tensor_digest(curated.params.to(torch.float32)),
+            },
+            "trajectories": collector._expected_meta(),
+        }
+        has_outputs = checkpoint.exists() or collector.storage_dir.exists()
+        problem = _fingerprint_problem(fingerprint_file, expected, has_outputs)
+        store_diff = _store_differences(collector)
+        if not overwrite:
+            if problem is not None:
+                raise _stale(f"the compression in {str(work_dir)!r}", problem)
+            if store_diff:
+                raise _stale(
+                    f"the trajectory store {str(collector.storage_dir)!r}",
+                    _store_problem(collector, store_diff),
+                )
+        if problem is not None or store_diff:
+            removals = []
+            if checkpoint.exists() or checkpoint.is_symlink():
+                removals.append(
+                    _file_removal(
+                        checkpoint,
+                        "a CompressionTrainer checkpoint",
+                        lambda p: (
+                            is_checked_record(p, COMPRESSION_CHECKPOINT)
+                            or _loads_as(p, {"loss_module", "optimizer", "generator"})
+                        ),  # unchecked
+                    )
+                )
+            if fingerprint_file.exists() or fingerprint_file.is_symlink():
+                removals.append(
+                    _file_removal(fingerprint_file, "a stage fingerprint", _is_fingerprint)
+                )
+            if store_diff:
+                removals.append(_store_removal(collector.storage_dir))
+            for remove in removals:  # every removal was checked before the first runs
+                remove()
+        work_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(fingerprint_file, expected)
+        store = collector.collect()
+        data = policy_dataset(curated.params, store)
+        autoencoder = initial_autoencoder(curated.params, latent_dim, seed)
+        CompressionTrainer(
+            compression_loss(
+                loss,
+                autoencoder,
+                spec,
+                k=k,
+                action_std=action_std,
+                bandwidth=bandwidth,
+                particle_stride=particle_stride,
+                self_normalized=self_normalized,
+                length_normalized=length_normalized,
+                likelihood_stride=likelihood_stride,
+            ),
+            data,
+            lr=lr,
+            batch_size=batch_size,
+            inner_steps=inner_steps,
+            iterations=iterations,
+            logger=logger,
+            checkpoint_path=checkpoint,
+            seed=seed,
+            progress=progress,
+            **_yardstick_kwargs(env_name, curated, yardstick_interval, seed),
+        ).train()
+        with torch.no_grad():
+            latent = autoencoder.encode(curated.params)
+        return autoencoder, TensorDict(
+            params=curated.params, latent=latent, batch_size=[len(latent)]
+        )
 
 
 def _yardstick_kwargs(
@@ -992,105 +1007,112 @@ def optimize(
         seed=seed,
     )
     result_file = None
-    if save_trainer_file is not None:
-        save_trainer_file = Path(save_trainer_file)
-        PGPETrainer._check_checkpoint_target(save_trainer_file)  # refuses a user's file
-        result_file = save_trainer_file.with_name(save_trainer_file.name + ".result.pt")
-        fingerprint_file = save_trainer_file.with_name(save_trainer_file.name + ".fingerprint.json")
-        expected = {
-            "stage": "optimise",  # as stored before the American rename: caches stay valid
-            "version": FINGERPRINT_VERSION,
-            **arguments,
-            "decoder": {"class": type(decoder).__name__, "sha256": _module_digest(decoder)},
-            "encoded": {
-                "shape": list(encoded.shape),
-                "dtype": str(encoded.dtype),
-                "sha256": _tensor_digest(encoded),
-            },
-        }
-        has_outputs = save_trainer_file.exists() or result_file.exists()
-        problem = _fingerprint_problem(fingerprint_file, expected, has_outputs)
-        if problem is not None:
-            if not overwrite:
-                raise _stale(f"the PGPE run {str(save_trainer_file)!r}", problem)
-            removals = [
-                _file_removal(path, what, is_own)
-                for path, what, is_own in (
-                    (save_trainer_file, "a PGPETrainer checkpoint", lambda p: True),  # checked
-                    (result_file, "a PGPE result", _is_result),
-                    (fingerprint_file, "a stage fingerprint", _is_fingerprint),
-                )
-                if path.exists() or path.is_symlink()
-            ]
-            for remove in removals:  # every removal was checked before the first runs
-                remove()
-        elif result_file.is_file():
-            return load_checked(
-                result_file,
-                RESULT_FORMAT,
-                RESULT_VERSION,
-                "a PGPE result",
-                "rerun with overwrite=True to compute it again",
+    lock = contextlib.nullcontext()
+    if save_trainer_file is not None:  # one writer per stage folder
+        Path(save_trainer_file).parent.mkdir(parents=True, exist_ok=True)
+        lock = DirectoryLock(Path(save_trainer_file).parent, "optimizing", STAGE_LOCK)
+    with lock:
+        if save_trainer_file is not None:
+            save_trainer_file = Path(save_trainer_file)
+            PGPETrainer._check_checkpoint_target(save_trainer_file)  # refuses a user's file
+            result_file = save_trainer_file.with_name(save_trainer_file.name + ".result.pt")
+            fingerprint_file = save_trainer_file.with_name(
+                save_trainer_file.name + ".fingerprint.json"
             )
-        save_trainer_file.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(fingerprint_file, expected)
-    spec = PolicySpec.for_env(env_name)
-    max_steps = ENV_CLASSES[env_name].MAX_STEPS
-    actor = LatentDecoderActor(decoder, spec)
-    warm_returns, start = None, (encoded.min(0).values + encoded.max(0).values) / 2
-    warm_steps = 0
-    if warm_start_codes:
-        env = make_env(env_name, task, num_envs=warm_start_codes, seed=seed)
-        start, _, warm_returns, warm_steps = latent_warm_start(
-            actor, env, encoded, max_steps, generator=torch.Generator().manual_seed(seed)
-        )
-    pgpe = PGPE(
-        encoded.shape[1],
-        popsize,
-        center_init=start,
-        stdev_init=stdev_init,
-        center_lr=center_lr,
-        stdev_lr=stdev_lr,
-        lr_decay=lr_decay,
-        seed=seed,
-    )
-    trainer = PGPETrainer(
-        pgpe,
-        actor,
-        make_env(env_name, task, num_envs=popsize, seed=seed),
-        generations=generations,
-        max_steps=max_steps,
-        logger=logger,
-        save_trainer_file=save_trainer_file,
-        seed=seed,
-        progress_bar=progress,
-    )
-    history = []
-
-    def record(batch) -> None:
-        fitness = trainer.loss_module.fitness(batch)[0]
-        history.append(
-            {
-                "env_steps": warm_steps + trainer.collected_frames,
-                "fitness_mean": fitness.mean().item(),
-                "fitness_max": fitness.max().item(),
-                "center": pgpe.center.detach().clone(),
+            expected = {
+                "stage": "optimise",  # as stored before the American rename: caches stay valid
+                "version": FINGERPRINT_VERSION,
+                **arguments,
+                "decoder": {"class": type(decoder).__name__, "sha256": _module_digest(decoder)},
+                "encoded": {
+                    "shape": list(encoded.shape),
+                    "dtype": str(encoded.dtype),
+                    "sha256": _tensor_digest(encoded),
+                },
             }
+            has_outputs = save_trainer_file.exists() or result_file.exists()
+            problem = _fingerprint_problem(fingerprint_file, expected, has_outputs)
+            if problem is not None:
+                if not overwrite:
+                    raise _stale(f"the PGPE run {str(save_trainer_file)!r}", problem)
+                removals = [
+                    _file_removal(path, what, is_own)
+                    for path, what, is_own in (
+                        (save_trainer_file, "a PGPETrainer checkpoint", lambda p: True),  # checked
+                        (result_file, "a PGPE result", _is_result),
+                        (fingerprint_file, "a stage fingerprint", _is_fingerprint),
+                    )
+                    if path.exists() or path.is_symlink()
+                ]
+                for remove in removals:  # every removal was checked before the first runs
+                    remove()
+            elif result_file.is_file():
+                return load_checked(
+                    result_file,
+                    RESULT_FORMAT,
+                    RESULT_VERSION,
+                    "a PGPE result",
+                    "rerun with overwrite=True to compute it again",
+                )
+            save_trainer_file.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(fingerprint_file, expected)
+        spec = PolicySpec.for_env(env_name)
+        max_steps = ENV_CLASSES[env_name].MAX_STEPS
+        actor = LatentDecoderActor(decoder, spec)
+        warm_returns, start = None, (encoded.min(0).values + encoded.max(0).values) / 2
+        warm_steps = 0
+        if warm_start_codes:
+            env = make_env(env_name, task, num_envs=warm_start_codes, seed=seed)
+            start, _, warm_returns, warm_steps = latent_warm_start(
+                actor, env, encoded, max_steps, generator=torch.Generator().manual_seed(seed)
+            )
+        pgpe = PGPE(
+            encoded.shape[1],
+            popsize,
+            center_init=start,
+            stdev_init=stdev_init,
+            center_lr=center_lr,
+            stdev_lr=stdev_lr,
+            lr_decay=lr_decay,
+            seed=seed,
         )
+        trainer = PGPETrainer(
+            pgpe,
+            actor,
+            make_env(env_name, task, num_envs=popsize, seed=seed),
+            generations=generations,
+            max_steps=max_steps,
+            logger=logger,
+            save_trainer_file=save_trainer_file,
+            seed=seed,
+            progress_bar=progress,
+        )
+        history = []
 
-    trainer.register_op("post_steps_log", record)
-    if save_trainer_file is not None and save_trainer_file.exists():
-        trainer.load_from_file(save_trainer_file)
-    trainer.train()
-    result = {
-        "warm_start_returns": warm_returns,
-        "warm_start_steps": warm_steps,
-        "start": start,
-        "history": history,
-    }
-    if result_file is not None:
-        save_checked(result_file, RESULT_FORMAT, RESULT_VERSION, result)
-    return result
+        def record(batch) -> None:
+            fitness = trainer.loss_module.fitness(batch)[0]
+            history.append(
+                {
+                    "env_steps": warm_steps + trainer.collected_frames,
+                    "fitness_mean": fitness.mean().item(),
+                    "fitness_max": fitness.max().item(),
+                    "center": pgpe.center.detach().clone(),
+                }
+            )
+
+        trainer.register_op("post_steps_log", record)
+        if save_trainer_file is not None and save_trainer_file.exists():
+            trainer.load_from_file(save_trainer_file)
+        trainer.train()
+        result = {
+            "warm_start_returns": warm_returns,
+            "warm_start_steps": warm_steps,
+            "start": start,
+            "history": history,
+        }
+        if result_file is not None:
+            save_checked(result_file, RESULT_FORMAT, RESULT_VERSION, result)
+        return result
 
 
 def optimise(*args: Any, **kwargs: Any) -> dict:
