@@ -19,6 +19,7 @@ import time
 
 import torch
 
+from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.envs import ENV_NAMES, TASKS
 from torchrl_opc.modules import PolicyPopulation, PolicySpec
@@ -87,4 +88,5 @@ def summarize(store, env_name: str) -> None:
 
 
 if __name__ == "__main__":
+    quiet_torchrl_info()  # TorchRL INFO lines off the output (RL_LOGGING_LEVEL overrides)
     main()

@@ -34,11 +34,12 @@ import tempfile
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import OccupancyKLLoss
-from torchrl_opc.trainers import policy_dataset
+from torchrl_opc.trainers import DistinctRandomSampler, policy_dataset
 
 
 def main() -> None:
@@ -69,8 +70,13 @@ def main() -> None:
         ).collect()
         data = policy_dataset(population.params, store).to_tensordict()  # into RAM
 
-    # 2. a TorchRL replay buffer of policies: batches of P = 5, sampled uniformly
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=5)
+    # 2. a TorchRL replay buffer of policies: batches of P = 5 distinct ones (Alg. 1)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(len(data)),
+        sampler=DistinctRandomSampler(),
+        batch_size=5,
+        generator=torch.Generator().manual_seed(args.seed),
+    )
     buffer.extend(data)
 
     # 3. the autoencoder (standardized with the policies' statistics) and the loss (k = 30)
@@ -109,4 +115,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    quiet_torchrl_info()  # TorchRL INFO lines off the output (RL_LOGGING_LEVEL overrides)
     main()

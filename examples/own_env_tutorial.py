@@ -70,6 +70,7 @@ import mujoco
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import (
     CuratedDataset,
@@ -418,4 +419,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":  # torchrl sets the spawn start method: keep the work in main()
+    quiet_torchrl_info()  # TorchRL INFO lines off the output (RL_LOGGING_LEVEL overrides)
     main()

@@ -20,6 +20,7 @@ def _run(script: str, *args: str, tmp: Path) -> str:
         env=env,
     )
     assert out.returncode == 0, out.stderr[-4000:]
+    assert "[INFO]" not in out.stdout + out.stderr  # TorchRL's INFO lines stay off the output
     return out.stdout
 
 

@@ -9,11 +9,12 @@ missing install before any work starts. Not part of the package's API.
 from __future__ import annotations
 
 import importlib.util
+import logging
 import os
 
 from torchrl.record.loggers import Logger, get_logger
 
-__all__ = ["LOGGER_BACKENDS", "check_logger_backend", "script_logger"]
+__all__ = ["LOGGER_BACKENDS", "check_logger_backend", "quiet_torchrl_info", "script_logger"]
 
 LOGGER_BACKENDS: dict[str, str | None] = {
     "csv": None,
@@ -96,3 +97,25 @@ def script_logger(backend: str, log_dir: str | os.PathLike, name: str) -> Logger
         experiment_name=name,
         wandb_kwargs={"offline": True, "project": "torchrl_opc"},
     )
+
+
+def quiet_torchrl_info() -> None:
+    """Keep TorchRL's INFO lines (e.g. each storage's "Initialized ...") off a script's output.
+
+    For the scripts and tutorials, the entry points: TorchRL logs at INFO by
+    default; here its logger is set to WARNING unless the user chose a level
+    with TorchRL's own ``RL_LOGGING_LEVEL``. The package itself never changes
+    logging.
+
+    Examples:
+        >>> import logging, os
+        >>> from torchrl_opc._loggers import quiet_torchrl_info
+        >>> torchrl_logger = logging.getLogger("torchrl")
+        >>> before = torchrl_logger.level
+        >>> quiet_torchrl_info()
+        >>> torchrl_logger.level >= logging.WARNING or "RL_LOGGING_LEVEL" in os.environ
+        True
+        >>> torchrl_logger.setLevel(before)
+    """
+    if "RL_LOGGING_LEVEL" not in os.environ:
+        logging.getLogger("torchrl").setLevel(logging.WARNING)

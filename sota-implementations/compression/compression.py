@@ -39,7 +39,7 @@ from omegaconf import DictConfig, OmegaConf
 from utils import plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
 from torchrl_opc._io import read_json, safe_torch_load, torch_save_atomic, write_json_atomic
-from torchrl_opc._loggers import check_logger_backend, script_logger
+from torchrl_opc._loggers import check_logger_backend, quiet_torchrl_info, script_logger
 from torchrl_opc._results import choose_results_dir
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
@@ -321,4 +321,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    quiet_torchrl_info()  # TorchRL INFO lines off the output (RL_LOGGING_LEVEL overrides)
     main()

@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 from utils import zero_means
 
+from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.envs import TASKS
 from torchrl_opc.evaluation import compression_yardstick, seeded_subset
@@ -219,4 +220,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    quiet_torchrl_info()  # TorchRL INFO lines off the output (RL_LOGGING_LEVEL overrides)
     main()

@@ -28,6 +28,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 from utils import plot_env, summary_rows, write_tables
 
+from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc._results import choose_results_dir
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import (
@@ -131,4 +132,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    quiet_torchrl_info()  # TorchRL INFO lines off the output (RL_LOGGING_LEVEL overrides)
     main()

@@ -34,6 +34,7 @@ from torchrl.record.loggers import CSVLogger
 from utils import plot_task, summary_rows, write_tables
 
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
+from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc._results import NEUTRAL_OVERRIDES, choose_results_dir
 from torchrl_opc.baselines import make_baseline_trainer
 from torchrl_opc.curation import CuratedDataset
@@ -184,4 +185,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    quiet_torchrl_info()  # TorchRL INFO lines off the output (RL_LOGGING_LEVEL overrides)
     main()

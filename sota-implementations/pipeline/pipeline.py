@@ -33,7 +33,7 @@ from omegaconf import DictConfig
 from torchrl.record.loggers import Logger
 
 from torchrl_opc._io import safe_torch_load, torch_save_atomic
-from torchrl_opc._loggers import check_logger_backend, script_logger
+from torchrl_opc._loggers import check_logger_backend, quiet_torchrl_info, script_logger
 from torchrl_opc._results import NEUTRAL_OVERRIDES, choose_results_dir
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.evaluation import (
@@ -295,4 +295,5 @@ def run(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    quiet_torchrl_info()  # TorchRL INFO lines off the output (RL_LOGGING_LEVEL overrides)
     main()
