@@ -13,14 +13,19 @@ occupancy KL is compared before and after training.
 
     python examples/occupancy_kl_custom_loop.py
 
-What a healthy run prints: the loss very noisy from batch to batch (1,200 to
-3,100: P = 5 policies a batch), the ESS of the 20 trajectory weights small
-(1-4), the mean action error (each reconstruction against its own original)
-slowly falling (~1.16 -> ~0.95; OPC matches the *mixture* occupancy of a batch,
-so it need not vanish), and the rollout ``KL fwd`` far below the untrained
-autoencoder's (~10.3 -> ~2.8). With the paper-literal likelihood
-(``--action-std policy --self-normalized``), the reconstructed log-stds drift
-to a bound and the loss stops depending on what the reconstructions do.
+What a healthy run prints (seeds 0, 1, 2, measured on 2 CPU cores; ~30 s each):
+the loss very noisy from batch to batch (430 to 3,300: P = 5 policies a batch),
+the ESS of the 20 trajectory weights small (2-4), the mean action error (each
+reconstruction against its own original) between 0.9 and 1.6 without a clear
+trend (OPC matches the *mixture* occupancy of a batch, so it need not fall),
+and the rollout ``KL fwd`` of 20 policies: 25.2 -> 17.4, 22.5 -> 16.3 and
+21.7 -> 21.7 (untrained -> after). 40 mini-batches of 60 random policies is a
+short run: seed 2 did not get below the untrained autoencoder, and a single
+iteration already gave seed 0's 16.8. ``CompressionTrainer`` at the paper's
+scale is what compresses (``sota-implementations/compression``). With the
+paper-literal likelihood (``--action-std policy --self-normalized``), the
+reconstructed log-stds drift to a bound and the loss stops depending on what
+the reconstructions do.
 
 ``torchrl_opc.trainers.CompressionTrainer`` is this loop with the paper's
 stopping rule, logging, diagnostics and checkpoints. For bit-identical reruns

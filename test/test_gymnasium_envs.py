@@ -262,3 +262,22 @@ def test_unsupported_envs_are_refused_saying_why():
         register_task("hopper", "forward", lambda td: td["next", "x_velocity"])
     with pytest.raises(ValueError, match="is taken"):
         register_env("Pendulum-v1", lambda: GymEnv("Pendulum-v1"), max_steps=10)
+
+
+def test_gymnasium_assets_compile_without_mujoco_deprecation_lines():
+    """HalfCheetah's XML (gymnasium's) uses settotalmass: its warning does not reach the user."""
+    import subprocess
+    import sys
+
+    code = (
+        "from torchrl_opc.envs import make_env\n"
+        "make_env('HalfCheetah-v5', num_envs=2).rollout(2)\n"
+        "import mujoco\n"  # a model of the user's own still gets MuJoCo's warning
+        'mujoco.MjModel.from_xml_string(\'<mujoco><compiler settotalmass="3"/><worldbody>'
+        '<body><geom size="1"/></body></worldbody></mujoco>\')\n'
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "ok"
+    assert out.stderr.count("settotalmass") == 1  # the user's model's, not gymnasium's

@@ -25,7 +25,7 @@ import torch
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from tensordict import TensorDictBase
 
-from torchrl_opc.envs.mujoco_batch import BatchedMujocoEnv
+from torchrl_opc.envs.mujoco_batch import BatchedMujocoEnv, gymnasium_asset_warnings_silenced
 
 __all__ = [
     "ENV_REWARD_KEY",
@@ -290,7 +290,8 @@ class GymnasiumMujocoEnv(BatchedMujocoEnv):
 
 def _make_unwrapped(env_id: str) -> MujocoEnv:
     """``gymnasium.make(env_id).unwrapped``, without rendering."""
-    return gymnasium.make(env_id, disable_env_checker=True).unwrapped
+    with gymnasium_asset_warnings_silenced():
+        return gymnasium.make(env_id, disable_env_checker=True).unwrapped
 
 
 def gymnasium_mujoco_class(

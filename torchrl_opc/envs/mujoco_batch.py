@@ -12,8 +12,10 @@ episode terminates.
 from __future__ import annotations
 
 import abc
+import contextlib
 import os
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator
 from typing import ClassVar
 
 import gymnasium
@@ -33,6 +35,35 @@ __all__ = ["BatchedMujocoEnv", "gymnasium_model"]
 RewardFn = Callable[[TensorDictBase], torch.Tensor]
 
 
+# MuJoCo deprecations in the XML files gymnasium ships (HalfCheetah's settotalmass): its
+# models, not the user's, so not the user's warnings to read
+GYMNASIUM_ASSET_DEPRECATIONS = ("'settotalmass' is deprecated",)
+
+
+@contextlib.contextmanager
+def gymnasium_asset_warnings_silenced() -> Iterator[None]:
+    """Compile gymnasium's models without MuJoCo's warnings about gymnasium's own XML.
+
+    Any other MuJoCo warning still reaches the previous handler (MuJoCo's own
+    ``MuJoCo warning: ...`` line on stderr when none was set).
+    """
+    previous = mujoco.get_mju_user_warning()
+
+    def handler(message: str) -> None:
+        if any(known in message for known in GYMNASIUM_ASSET_DEPRECATIONS):
+            return
+        if previous is not None:
+            previous(message)
+        else:
+            print(f"MuJoCo warning: {message}", file=sys.stderr)
+
+    mujoco.set_mju_user_warning(handler)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def gymnasium_model(xml_file: str) -> mujoco.MjModel:
     """Compile one of gymnasium's MuJoCo models (``"reacher.xml"``, ``"hopper.xml"``).
 
@@ -43,7 +74,8 @@ def gymnasium_model(xml_file: str) -> mujoco.MjModel:
         The model, exactly as gymnasium's ``MujocoEnv`` compiles it.
     """
     assets = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets")
-    return mujoco.MjModel.from_xml_path(os.path.join(assets, xml_file))
+    with gymnasium_asset_warnings_silenced():
+        return mujoco.MjModel.from_xml_path(os.path.join(assets, xml_file))
 
 
 def _default_num_threads() -> int:

@@ -41,6 +41,7 @@ from torchrl_opc.envs.gymnasium_mujoco import (
     gymnasium_mujoco_class,
     standard_reward,
 )
+from torchrl_opc.envs.mujoco_batch import gymnasium_asset_warnings_silenced
 from torchrl_opc.envs.serial_fallback import EnvFactory, fallback_class, gymnasium_factory
 
 __all__ = [
@@ -90,7 +91,8 @@ def _resolve(name: str) -> type[EnvBase]:
             f"({err})."
         ) from None
     rewards: dict[str, RewardFn] = {"standard": standard_reward}
-    probe = gymnasium.make(name, disable_env_checker=True)
+    with gymnasium_asset_warnings_silenced():
+        probe = gymnasium.make(name, disable_env_checker=True)
     try:
         check_gymnasium_spaces(name, probe)
         native = isinstance(probe.unwrapped, MujocoEnv)
