@@ -312,6 +312,13 @@ def test_generation_collector_calls_the_actor_stochastic_included():
         mean = pop.mean_action(batch["observation"][:, 0].view(3, 2, -1)).reshape(6, -1)
         close = torch.allclose(batch["action"][:, 0], mean, atol=1e-5)
         assert close == det  # the mean, or the sampled actions: the actor is called
+    collector = GenerationCollector(
+        make_env("reacher", "speed", num_envs=6, seed=1), actors[True], max_steps=50, generations=2
+    )
+    batches_seen = list(collector)
+    stats = collector.stats()  # TorchRL's snapshot: the valid steps delivered, the batches
+    assert stats["frames"] == sum(int(b[MASK_KEY].sum()) for b in batches_seen) > 0
+    assert stats["batches"] == 2
     own = next(
         iter(
             GenerationCollector(

@@ -193,6 +193,8 @@ def test_the_trainer_runs_the_searches_as_the_plain_loop_does():
         assert torch.equal(a.pgpe.center, b.pgpe.center)
         assert a.curve == b.curve and a.env_steps_used == b.env_steps_used
     assert trainer.collected_frames == sum(s.env_steps_used for s in searches)
+    stats = trainer.collector.stats()  # TorchRL's collector snapshot agrees
+    assert stats["frames"] == trainer.collected_frames and stats["batches"] >= len(searches)
 
 
 @pytest.mark.parametrize("kill_at_batch", [2, 5, 9])

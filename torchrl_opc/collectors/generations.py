@@ -12,6 +12,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_opc._checks import check_positive_int
 from torchrl_opc.collectors.population import rollout_population
+from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
 
 __all__ = ["GenerationCollector"]
@@ -91,6 +92,7 @@ class GenerationCollector(BaseCollector):
         self.generations = check_positive_int("generations", generations)
         self.generation = 0
         self.init_random_frames = 0
+        self._frames, self._iter = 0, -1  # what TorchRL's stats() reports: frames, batches - 1
 
     def iterator(self) -> Iterator[TensorDictBase]:
         """Yield the remaining generations."""
@@ -105,6 +107,8 @@ class GenerationCollector(BaseCollector):
                 keep_reward=True,
             )
             self.generation += 1
+            self._frames += int(data[MASK_KEY].sum())
+            self._iter += 1
             yield data
 
     def __len__(self) -> int:

@@ -206,6 +206,7 @@ class SearchCollector(BaseCollector):
         self.init_random_frames = 0
         self._env = None
         self._resumed: dict | None = None
+        self._frames, self._iter = 0, -1  # what TorchRL's stats() reports: frames, batches - 1
         self._reset_run()
 
     def _max_steps(self) -> int:
@@ -415,6 +416,8 @@ class SearchCollector(BaseCollector):
             del self._params[key], self._left[key]
             rows.append((index, key[1], returns, lengths, search.env_steps_used))
         self._yielded = [(r[0], r[1], r[2].mean(-1).mean().item()) for r in rows]
+        self._frames += sum(int(r[3].sum()) for r in rows)
+        self._iter += 1
         popsizes = {returns.shape for _, _, returns, _, _ in rows}
         if len(popsizes) == 1:
             returns = torch.stack([r[2] for r in rows])
