@@ -45,15 +45,20 @@ Gymnasium id of HalfCheetah with ``N``-step episodes, as you would register a
 robot of your own (an ``xml_file`` in ``kwargs``); the default uses
 HalfCheetah-v5 itself (1,000 steps).
 
-What the default run printed (seed 0; 4.5 min on 2 busy CPU cores, most of it
-compression): the OPC-curated policies are the unusual ones, faster in either
-direction and mostly flipped over (mean ``upright`` return -347 against 314
-for the whole population; APC's -168); in 60 iterations the compression lowers
-the reconstructions' ``forward`` return error from 402 to 140 while their rollout
-KL barely moves (20.8 -> 19.8: more iterations and trajectories help); PGPE climbs
-from the warm start's 19 to 562 in 15 generations of 8, above the best curated
-policy (327). At ``--tiny`` scale the numbers mean nothing: it checks that every
-stage runs.
+What the default run prints (seeds 0, 1, 2 measured on a 2-core AMD EPYC, 4.5-8
+min each with other jobs running, most of it compression and curation): the
+OPC-curated policies are the unusual ones, mostly flipped over (mean
+``upright`` return -243 / -95 / -148 against 410 / 388 / 401 for the whole
+population); in 60 iterations the compression lowers the reconstructions'
+``forward`` return error in two seeds of three (122 -> 128, 362 -> 140,
+202 -> 129) while their rollout KL does not move (25.3 -> 22.1, 19.0 -> 21.1,
+20.9 -> 21.6): 60 mini-batches over 60 curated policies is far from the
+paper's scale; and PGPE's 15
+generations of 8 climb from the warm start's 10 / 3 / 18 to 12 / 81 / 49,
+far below the best curated policy (481 / 410 / 372). The tutorial shows the
+stages on your own env, not a solved task: more policies, iterations and
+generations are the knobs (each is an argument). At ``--tiny`` scale the
+numbers mean nothing: it checks that every stage runs.
 """
 
 from __future__ import annotations

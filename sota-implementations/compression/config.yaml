@@ -22,7 +22,7 @@ train:                       # Alg. 1, App. E
   self_normalized: false     # true: eq. 1's self-normalized weights; false: mixture ratios / N
   length_normalized: true    # each trajectory's likelihood tempered to the batch's mean length
   particle_stride_per_env: {mountain_car: 10}   # particles (and the action loss's states): every s-th valid state (default 1)
-  likelihood_stride_per_env: {}   # occupancy loss: likelihoods from every s-th valid step, scaled (default 1)
+  likelihood_stride_per_env: {mountain_car: 10, hopper: 4}   # occupancy loss: likelihoods from every s-th valid step, scaled (default 1; README: chosen by the yardstick)
   coverage: 0.99             # iterations: every policy drawn with probability >= 0.99
   iterations_per_env: {}     # e.g. +train.iterations_per_env.hopper=1000 caps the coverage rule
   log_interval: 20
