@@ -181,17 +181,22 @@ def test_checkpoint_holds_the_optimizer_state_once_and_reads_older_ones(tmp_path
         assert resumed.episode_steps.env_steps == resumed.collected_frames
 
 
-def test_progress_bar_counts_generations_and_finishes(capsys) -> None:
+def test_progress_bar_counts_generations_and_finishes(capsys, monkeypatch) -> None:
     autoencoder = PolicyAutoencoder(SPEC.num_params, latent_dim=2)
-    trainer = PGPETrainer(
-        PGPE(2, 4, seed=0),
-        LatentDecoderActor(autoencoder, SPEC),
-        make_env("mountain_car", "standard", num_envs=4, seed=0),
-        generations=3,
-        max_steps=10,
-    )
-    trainer.train()
-    assert "3/3" in capsys.readouterr().err
+
+    def trained() -> str:
+        PGPETrainer(
+            PGPE(2, 4, seed=0),
+            LatentDecoderActor(autoencoder, SPEC),
+            make_env("mountain_car", "standard", num_envs=4, seed=0),
+            generations=3,
+            max_steps=10,
+        ).train()
+        return capsys.readouterr().err
+
+    assert "3/3" not in trained()  # stderr is no terminal here (a log file): no bar
+    monkeypatch.setattr("torchrl_opc._progress.interactive", lambda: True)  # as on a terminal
+    assert "3/3" in trained()
 
 
 def test_logs_every_generation(tmp_path) -> None:
