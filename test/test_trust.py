@@ -13,6 +13,7 @@ import io
 import json
 import os
 import pickle
+import re
 import subprocess
 import sys
 import threading
@@ -1450,3 +1451,38 @@ def test_a_stage_folder_has_one_writer(tmp_path):
                 save_trainer_file=path,
                 progress=False,
             )
+
+
+def test_a_store_damaged_before_training_is_refused(tmp_path):
+    """compress() and curate() verify their trajectory store (once per process) before use."""
+    from torchrl_opc import pipeline
+
+    work = tmp_path / "work"
+    args = dict(
+        loss="action_kl",
+        latent_dim=2,
+        trajectories_per_policy=1,
+        batch_size=2,
+        inner_steps=1,
+        iterations=1,
+        progress=False,
+    )
+    pipeline.compress(ENV, _curated(), work, **args)
+    memmap = next((work / "trajectories" / "storage").rglob("observation*.memmap"))
+    data = bytearray(memmap.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one flipped bit after the collection
+    memmap.write_bytes(bytes(data))
+    pipeline._VERIFIED_STORES.clear()  # as a new process would start
+    with pytest.raises(ValueError, match=re.escape(memmap.name)):
+        pipeline.compress(ENV, _curated(), work, **args)
+    pipeline.compress(ENV, _curated(), work, **args, verify_store=False)  # the opt-out serves it
+    curation = tmp_path / "curation"
+    curate_args = dict(num_policies=20, fraction=0.25, score="APC", progress=False)
+    pipeline.curate(ENV, curation, **curate_args)
+    memmap = next((curation / "trajectories" / "storage").rglob("observation*.memmap"))
+    data = bytearray(memmap.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    memmap.write_bytes(bytes(data))
+    pipeline._VERIFIED_STORES.clear()
+    with pytest.raises(ValueError, match=re.escape(memmap.name)):  # scoring the other score
+        pipeline.curate(ENV, curation, **{**curate_args, "score": "OPC"})

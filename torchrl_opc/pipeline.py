@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import re
 import warnings
 from collections.abc import Callable, Mapping
@@ -64,6 +65,7 @@ from torchrl_opc._io import (
     read_json,
     safe_torch_load,
     save_checked,
+    sha256_bytes,
     write_json_atomic,
 )
 from torchrl_opc._seeding import init_linear_layers_
@@ -261,6 +263,23 @@ def _file_removal(path: Path, what: str, is_own: Callable[[Path], bool]) -> Call
             "move it away, or use another work_dir."
         )
     return lambda: path.unlink(missing_ok=True)
+
+
+_VERIFIED_STORES: set[tuple[str, str]] = set()
+"""(path, SHA-256 of its meta.json) of every store this process verified."""
+
+
+def _verify_once(store: trajectory_store.TrajectoryStore) -> None:
+    """Check every chunk's SHA-256 of ``store``, unless this process did it for these bytes.
+
+    Raises:
+        ValueError: naming the damaged file (see :meth:`TrajectoryStore.verify`).
+    """
+    meta = json.dumps(store.meta, sort_keys=True).encode()
+    key = (str(Path(store.path).resolve()), sha256_bytes(meta))
+    if key not in _VERIFIED_STORES:
+        store.verify()
+        _VERIFIED_STORES.add(key)
 
 
 def _is_result(path: Path) -> bool:
@@ -484,7 +503,7 @@ def check_pipeline(
         task: the task of :func:`optimize`.
         seed: the seed every stage gets.
         curation: keyword arguments of :func:`curate` (its checked ones, and
-            ``progress`` / ``overwrite``, which are ignored here).
+            ``progress`` / ``overwrite`` / ``verify_store``, which are ignored here).
         compression: keyword arguments of :func:`compress` (likewise;
             ``logger`` is ignored).
         optimization: keyword arguments of :func:`optimize` (likewise).
@@ -506,7 +525,14 @@ def check_pipeline(
         if optimization is not None:
             raise TypeError("pass optimization only, not also its deprecated optimisation.")
         optimization = optimisation
-    ignored = {"progress", "overwrite", "logger", "save_trainer_file", "yardstick_interval"}
+    ignored = {
+        "progress",
+        "overwrite",
+        "verify_store",
+        "logger",
+        "save_trainer_file",
+        "yardstick_interval",
+    }
 
     def kwargs(values: Mapping[str, Any] | None) -> dict[str, Any]:
         return {k: v for k, v in dict(values or {}).items() if k not in ignored}
@@ -533,6 +559,7 @@ def curate(
     seed: int = 0,
     progress: bool = True,
     overwrite: bool = False,
+    verify_store: bool = True,
     backend: str = "local",
     backend_options: dict | None = None,
 ) -> CuratedDataset:
@@ -558,6 +585,10 @@ def curate(
             arguments in ``work_dir`` instead of raising; a store of another
             population takes along the datasets curated from it. Only files
             this stage wrote are removed.
+        verify_store: check the SHA-256 of every chunk of the trajectory store
+            before scoring it (once per process and store; 1.6 s for the
+            paper-scale mountain_car store of 1.5 GB). ``False`` for a caller
+            who verifies otherwise.
         backend: ``"local"`` or ``"ray"``: the collection's chunks and the OPC
             score's mixture fits run as Ray tasks (the same dataset, bit for bit).
         backend_options: the Ray options of
@@ -633,6 +664,8 @@ def curate(
         work_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(fingerprint_file, expected)
         store = collector.collect()
+        if check_bool("verify_store", verify_store):
+            _verify_once(store)
         if score == "OPC":
             scores = occupancy_uniqueness(
                 store, stride=stride, seed=seed, executor=backend, executor_options=backend_options
@@ -721,6 +754,7 @@ def compress(
     seed: int = 0,
     progress: bool = True,
     overwrite: bool = False,
+    verify_store: bool = True,
 ) -> tuple[PolicyAutoencoder, TensorDict]:
     """Stage 2: collect trajectories of the curated policies and train an autoencoder (Alg. 1).
 
@@ -765,6 +799,9 @@ def compress(
         overwrite: replace a checkpoint (and a trajectory store) of other
             arguments in ``work_dir`` instead of raising; only files this
             stage wrote are removed.
+        verify_store: check the SHA-256 of every chunk of the trajectory store
+            before training on it (once per process and store). ``False`` for a
+            caller who verifies otherwise.
 
     Returns:
         The trained autoencoder and the ``[D, latent_dim]`` codes of the dataset (under
@@ -865,6 +902,8 @@ def compress(
         work_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(fingerprint_file, expected)
         store = collector.collect()
+        if check_bool("verify_store", verify_store):
+            _verify_once(store)
         data = policy_dataset(curated.params, store)
         autoencoder = initial_autoencoder(curated.params, latent_dim, seed)
         CompressionTrainer(
