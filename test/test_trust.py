@@ -1043,6 +1043,18 @@ def test_curate_cache_is_fingerprinted(tmp_path):
     assert len(curate(ENV, work, **{**args, "num_policies": 24}).all_scores) == 24
 
 
+# a compress() of seconds: the action loss, one trajectory per policy, two policies a batch
+TINY_COMPRESS = dict(
+    loss="action_kl",
+    latent_dim=2,
+    trajectories_per_policy=1,
+    batch_size=2,
+    inner_steps=1,
+    iterations=2,
+    progress=False,
+)
+
+
 def _curated(ids=(0, 2, 3, 5, 6, 7)):
     pop = population(8)
     return CuratedDataset.from_scores(pop, torch.zeros(8), list(ids), "OPC")
@@ -1052,15 +1064,7 @@ def test_compress_cache_is_fingerprinted(tmp_path):
     from torchrl_opc.pipeline import compress
 
     work = tmp_path / "work"
-    args = dict(
-        loss="action_kl",
-        latent_dim=2,
-        trajectories_per_policy=1,
-        batch_size=2,
-        inner_steps=1,
-        iterations=2,
-        progress=False,
-    )
+    args = TINY_COMPRESS
     curated = _curated()
     rng = torch.random.get_rng_state()
     autoencoder, codes = compress(ENV, curated, work, **args)
@@ -1458,15 +1462,7 @@ def test_a_store_damaged_before_training_is_refused(tmp_path):
     from torchrl_opc import pipeline
 
     work = tmp_path / "work"
-    args = dict(
-        loss="action_kl",
-        latent_dim=2,
-        trajectories_per_policy=1,
-        batch_size=2,
-        inner_steps=1,
-        iterations=1,
-        progress=False,
-    )
+    args = {**TINY_COMPRESS, "iterations": 1}
     pipeline.compress(ENV, _curated(), work, **args)
     memmap = next((work / "trajectories" / "storage").rglob("observation*.memmap"))
     data = bytearray(memmap.read_bytes())

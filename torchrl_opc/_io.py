@@ -27,6 +27,7 @@ import json
 import math
 import os
 import tempfile
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
@@ -283,13 +284,28 @@ def load_checked(path: str | os.PathLike, format: str, version: int, what: str, 
     return unpack_checked(path, record, format, version, what, remedy)
 
 
+_ZIP_MAGIC = b"PK\x03\x04"  # torch.save's zip archive
+_MAX_RECORD_PICKLE = 1 << 16  # a record's pickle (its payload is stored beside it)
+
+
 def is_checked_record(path: str | os.PathLike, format: str) -> bool:
-    """Whether ``path`` reads (weights-only) as a :func:`pack_checked` record of ``format``."""
+    """Whether ``path`` is a ``torch.save`` zip whose :func:`pack_checked` record names ``format``.
+
+    Cheap: reads the zip magic bytes and the record's small pickle, not the
+    payload (and unpickles nothing). Whether the payload is sound is
+    :func:`load_checked`'s to say.
+    """
     try:
-        record = safe_torch_load(path, "checked record")
-    except ValueError:
+        with open(path, "rb") as file:
+            if file.read(len(_ZIP_MAGIC)) != _ZIP_MAGIC:
+                return False
+        with zipfile.ZipFile(path) as archive:
+            records = [i for i in archive.infolist() if i.filename.endswith("/data.pkl")]
+            if len(records) != 1 or records[0].file_size > _MAX_RECORD_PICKLE:
+                return False
+            return format.encode() in archive.read(records[0])
+    except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError):
         return False
-    return isinstance(record, dict) and record.get("format") == format
 
 
 def safe_torch_load(source: str | os.PathLike | bytes, what: str, name: str | None = None) -> Any:

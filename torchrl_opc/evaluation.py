@@ -275,15 +275,42 @@ def compression_yardstick(
         >>> bool(worse["kl_forward"] > exact["kl_forward"] + 1)
         True
     """
-    spec = PolicySpec.for_env(env_name)
     if not isinstance(reconstructed, torch.Tensor) or reconstructed.shape != original.shape:
         raise ValueError(
             f"reconstructed must be a tensor of the shape of original {list(original.shape)}, "
             f"got {list(getattr(reconstructed, 'shape', []))}."
         )
-    kwargs = {"trajectories_per_policy": trajectories_per_policy, "seed": seed}
-    rollouts_p = rollout_policies(env_name, original, **kwargs)
-    rollouts_q = rollout_policies(env_name, reconstructed, **kwargs)
+    rollouts_p = rollout_policies(
+        env_name, original, trajectories_per_policy=trajectories_per_policy, seed=seed
+    )
+    return _judge(
+        env_name,
+        rollouts_p,
+        reconstructed,
+        trajectories_per_policy=trajectories_per_policy,
+        seed=seed,
+        k=k,
+        jitter=jitter,
+        max_particles=max_particles,
+    )
+
+
+def _judge(
+    env_name: str,
+    rollouts_p: TensorDictBase,
+    reconstructed: torch.Tensor,
+    *,
+    trajectories_per_policy: int,
+    seed: int,
+    k: int = 5,
+    jitter: float = 0.01,
+    max_particles: int = 20_000,
+) -> TensorDict:
+    """:func:`compression_yardstick` given the originals' rollouts (of the same seed)."""
+    rollouts_q = rollout_policies(
+        env_name, reconstructed, trajectories_per_policy=trajectories_per_policy, seed=seed
+    )
+    spec = PolicySpec.for_env(env_name)
     out = occupancy_divergences(
         rollouts_p, rollouts_q, spec, k=k, jitter=jitter, max_particles=max_particles, seed=seed
     )
@@ -335,6 +362,7 @@ class CompressionYardstick:
         self.trajectories_per_policy = trajectories_per_policy
         self.seed = seed
         self.kwargs = kwargs
+        self._original_rollouts: TensorDictBase | None = None  # the same at every call
 
     @classmethod
     def on_subset(
@@ -353,9 +381,21 @@ class CompressionYardstick:
         """The yardstick of ``autoencoder``'s reconstructions of the evaluation policies."""
         with torch.no_grad():
             reconstructed = autoencoder(self.params)
-        return compression_yardstick(
+        if reconstructed.shape != self.params.shape:
+            raise ValueError(
+                f"the autoencoder must reconstruct [{', '.join(map(str, self.params.shape))}] "
+                f"parameters, got {list(reconstructed.shape)}."
+            )
+        if self._original_rollouts is None:  # the originals roll out once, not at every call
+            self._original_rollouts = rollout_policies(
+                self.env_name,
+                self.params,
+                trajectories_per_policy=self.trajectories_per_policy,
+                seed=self.seed,
+            )
+        return _judge(
             self.env_name,
-            self.params,
+            self._original_rollouts,
             reconstructed,
             trajectories_per_policy=self.trajectories_per_policy,
             seed=self.seed,

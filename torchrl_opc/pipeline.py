@@ -610,6 +610,7 @@ def curate(
         stride=stride,
         seed=seed,
     )
+    check_bool("verify_store", verify_store)
     work_dir = _work_dir(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     with DirectoryLock(work_dir, "curating", STAGE_LOCK):  # one writer per stage folder
@@ -661,10 +662,9 @@ def curate(
             remove()
         if problem is None and not store_diff and path.is_dir():
             return CuratedDataset.load(path)
-        work_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(fingerprint_file, expected)
         store = collector.collect()
-        if check_bool("verify_store", verify_store):
+        if verify_store:
             _verify_once(store)
         if score == "OPC":
             scores = occupancy_uniqueness(
@@ -843,6 +843,7 @@ def compress(
             f"batch_size must not exceed the curated dataset's {len(curated.params)} policies, "
             f"got {batch_size}."
         )
+    check_bool("verify_store", verify_store)
     work_dir = _work_dir(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     with DirectoryLock(work_dir, "compressing", STAGE_LOCK):  # one writer per stage folder
@@ -899,10 +900,9 @@ def compress(
                 removals.append(_store_removal(collector.storage_dir))
             for remove in removals:  # every removal was checked before the first runs
                 remove()
-        work_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(fingerprint_file, expected)
         store = collector.collect()
-        if check_bool("verify_store", verify_store):
+        if verify_store:
             _verify_once(store)
         data = policy_dataset(curated.params, store)
         autoencoder = initial_autoencoder(curated.params, latent_dim, seed)
@@ -1048,11 +1048,11 @@ def optimize(
     result_file = None
     lock = contextlib.nullcontext()
     if save_trainer_file is not None:  # one writer per stage folder
-        Path(save_trainer_file).parent.mkdir(parents=True, exist_ok=True)
-        lock = DirectoryLock(Path(save_trainer_file).parent, "optimizing", STAGE_LOCK)
+        save_trainer_file = Path(save_trainer_file)
+        save_trainer_file.parent.mkdir(parents=True, exist_ok=True)
+        lock = DirectoryLock(save_trainer_file.parent, "optimizing", STAGE_LOCK)
     with lock:
         if save_trainer_file is not None:
-            save_trainer_file = Path(save_trainer_file)
             PGPETrainer._check_checkpoint_target(save_trainer_file)  # refuses a user's file
             result_file = save_trainer_file.with_name(save_trainer_file.name + ".result.pt")
             fingerprint_file = save_trainer_file.with_name(
@@ -1093,7 +1093,6 @@ def optimize(
                     "a PGPE result",
                     "rerun with overwrite=True to compute it again",
                 )
-            save_trainer_file.parent.mkdir(parents=True, exist_ok=True)
             write_json_atomic(fingerprint_file, expected)
         spec = PolicySpec.for_env(env_name)
         max_steps = ENV_CLASSES[env_name].MAX_STEPS

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import check_positive_int, is_count
 from torchrl_opc.collectors.population import rollout_population
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
@@ -124,9 +124,23 @@ class GenerationCollector(BaseCollector):
         """Generations collected so far."""
         return OrderedDict(generation=self.generation)
 
+    @staticmethod
+    def state_problem(state: object) -> str | None:
+        """What a :meth:`state_dict` looks like, if ``state`` is not one; else ``None``."""
+        if isinstance(state, Mapping) and is_count(state.get("generation")):
+            return None
+        return "{'generation': int}"
+
     def load_state_dict(self, state_dict: OrderedDict) -> None:
-        """Restore :meth:`state_dict`."""
-        self.generation = int(state_dict["generation"])
+        """Restore :meth:`state_dict`.
+
+        Raises:
+            ValueError: if ``state_dict`` is not such a state.
+        """
+        problem = self.state_problem(state_dict)
+        if problem is not None:
+            raise ValueError(f"not a GenerationCollector state: expected {problem}.")
+        self.generation = state_dict["generation"]
 
     def shutdown(
         self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True

@@ -27,7 +27,7 @@ from torchrl_opc._checks import check_positive_int, check_seed, is_count
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc._threads import loop_threads
 from torchrl_opc.data.trajectory_store import MASK_KEY
-from torchrl_opc.envs import check_env_name, check_task, make_env, task_reward
+from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env, task_reward
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
 from torchrl_opc.optim.pgpe import PGPE
 
@@ -41,6 +41,17 @@ _EVALUATION_STREAM = 1  # derive_seed's first key of evaluation episodes (0: tra
 def evaluation_seed(seed: int, episode: int) -> int:
     """Seed of evaluation episode ``episode``: the same for every method and search."""
     return derive_seed(seed, _EVALUATION_STREAM, episode)
+
+
+def next_evaluation(env_steps: int, interval: int) -> int:
+    """The training env steps of the next evaluation after one at ``env_steps``.
+
+    Examples:
+        >>> from torchrl_opc.collectors.searches import next_evaluation
+        >>> next_evaluation(0, 500), next_evaluation(730, 500)
+        (500, 1000)
+    """
+    return (env_steps // interval + 1) * interval
 
 
 @dataclass
@@ -202,17 +213,15 @@ class SearchCollector(BaseCollector):
         self.evaluation_interval = check_positive_int("evaluation_interval", evaluation_interval)
         self.evaluation_seed = check_seed("evaluation_seed", evaluation_seed)
         self.num_threads = num_threads
-        self.max_steps = self._max_steps()
+        self.max_steps = int(ENV_CLASSES[self.env_name].MAX_STEPS)
+        # each search's task, as an index into the distinct tasks (scored task by task)
+        self._tasks = sorted({search.task for search in self.searches})
+        self._search_task = torch.tensor([self._tasks.index(s.task) for s in self.searches])
         self.init_random_frames = 0
         self._env = None
         self._resumed: dict | None = None
         self._frames, self._iter = 0, -1  # what TorchRL's stats() reports: frames, batches - 1
         self._reset_run()
-
-    def _max_steps(self) -> int:
-        from torchrl_opc.envs import ENV_CLASSES
-
-        return int(getattr(ENV_CLASSES[self.env_name], "MAX_STEPS", 1000))
 
     # ------------------------------------------------------------------ the run's state
     def _reset_run(self) -> None:
@@ -281,13 +290,16 @@ class SearchCollector(BaseCollector):
         ``point``: a resumed evaluation's curve point (its center included).
         """
         search = self.searches[index]
-        if point is None:
+        if point is None:  # a new evaluation (a resumed one keeps the schedule it was saved with)
             point = {
                 "env_steps": search.env_steps_used,
                 "generation": search.pgpe.generation,
                 "population_return_mean": population_return_mean,
                 "center": search.pgpe.center.detach().clone(),
             }
+            self._next_evaluation[index] = next_evaluation(
+                search.env_steps_used, self.evaluation_interval
+            )
         key = (index, point["generation"], EVALUATION)
         self._evaluated[key[:2]] = point
         params = search.decode(point["center"][None]).to(torch.float32)
@@ -296,9 +308,6 @@ class SearchCollector(BaseCollector):
             (*key, row, evaluation_seed(self.evaluation_seed, row))
             for row in reversed(range(self.evaluation_episodes))
         )
-        self._next_evaluation[index] = (
-            search.env_steps_used // self.evaluation_interval + 1
-        ) * self.evaluation_interval
 
     def _start(self, free: torch.Tensor) -> None:
         """Start queued episodes in the ``free`` slots."""
@@ -335,10 +344,14 @@ class SearchCollector(BaseCollector):
         td = self._env.step(td)
         transitions = td[acting]
         reward = torch.zeros(len(acting), dtype=torch.float64)
-        tasks = [self.searches[s].task for s in self._slot_search[acting].tolist()]
-        for task in set(tasks):
-            mask = torch.tensor([t == task for t in tasks])
-            reward[mask] = task_reward(self.env_name, task, transitions[mask]).reshape(-1).double()
+        task_of = self._search_task[self._slot_search[acting]]
+        for task in task_of.unique().tolist():
+            mask = task_of == task
+            reward[mask] = (
+                task_reward(self.env_name, self._tasks[task], transitions[mask])
+                .reshape(-1)
+                .double()
+            )
         self._slot_return[acting] += reward
         self._slot_length[acting] += 1
         ended = live & td["next", "done"].reshape(-1)
@@ -418,36 +431,20 @@ class SearchCollector(BaseCollector):
         self._yielded = [(r[0], r[1], r[2].mean(-1).mean().item()) for r in rows]
         self._frames += sum(int(r[3].sum()) for r in rows)
         self._iter += 1
-        popsizes = {returns.shape for _, _, returns, _, _ in rows}
-        if len(popsizes) == 1:
-            returns = torch.stack([r[2] for r in rows])
-            lengths = torch.stack([r[3] for r in rows])
-            return TensorDict(
-                {
-                    "search": torch.tensor([r[0] for r in rows]),
-                    "generation": torch.tensor([r[1] for r in rows]),
-                    "fitness": returns.mean(-1).float(),
-                    "returns": returns,
-                    "lengths": lengths,
-                    "env_steps": torch.tensor([r[4] for r in rows]),
-                    MASK_KEY: self._valid_steps(lengths),
-                },
-                batch_size=[len(rows)],
-            )
-        return torch.stack(  # searches of other popsizes: a lazy stack
+        return torch.stack(  # dense; a lazy stack when searches differ in popsize
             [
                 TensorDict(
                     {
-                        "search": torch.tensor(r[0]),
-                        "generation": torch.tensor(r[1]),
-                        "fitness": r[2].mean(-1).float(),
-                        "returns": r[2],
-                        "lengths": r[3],
-                        "env_steps": torch.tensor(r[4]),
-                        MASK_KEY: self._valid_steps(r[3]),
+                        "search": torch.tensor(index),
+                        "generation": torch.tensor(generation),
+                        "fitness": returns.mean(-1).float(),
+                        "returns": returns,
+                        "lengths": lengths,
+                        "env_steps": torch.tensor(env_steps),
+                        MASK_KEY: self._valid_steps(lengths),
                     }
                 )
-                for r in rows
+                for index, generation, returns, lengths, env_steps in rows
             ]
         )
 
@@ -503,7 +500,10 @@ class SearchCollector(BaseCollector):
         )
 
     def state_problem(self, state: object) -> str | None:
-        """What is wrong with ``state`` as a :meth:`state_dict` of this collector, or ``None``."""
+        """What a :meth:`state_dict` of these searches looks like, if ``state`` is not one.
+
+        ``None`` when ``state`` is one.
+        """
         count = len(self.searches)
         if not isinstance(state, Mapping) or set(state) != {
             "searches",

@@ -11,7 +11,6 @@ over a file that is not such a checkpoint.
 from __future__ import annotations
 
 import os
-import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import ClassVar
@@ -21,6 +20,7 @@ from torchrl.trainers import Trainer
 from torchrl_opc._checks import find_non_finite, is_count
 from torchrl_opc._io import (
     damaged_error,
+    is_checked_record,
     pack_checked,
     safe_torch_load,
     torch_save_atomic,
@@ -30,8 +30,6 @@ from torchrl_opc._io import (
 __all__ = ["CheckpointedTrainer"]
 
 _REMEDY = "delete it to restart the run (or restore it from a backup)"
-_ZIP_MAGIC = b"PK\x03\x04"  # torch.save's zip archive
-_MAX_RECORD_PICKLE = 1 << 16  # the record's pickle (its payload is stored beside it)
 _COUNTERS = ("collected_frames", "_last_log", "_last_save", "_optim_count")
 
 
@@ -40,17 +38,14 @@ class CheckpointedTrainer(Trainer):
 
     Subclasses set :attr:`CHECKPOINT_FORMAT` (the record's name), call
     :meth:`_check_checkpoint_target` on ``save_trainer_file`` before
-    ``Trainer.__init__`` and keep its result in ``_written``, and say what a
-    sound collector state is in :meth:`_collector_state_problem`.
+    ``Trainer.__init__`` and keep its result in ``_written``; their collector
+    says what a sound state of its own is (``collector.state_problem(state)``:
+    ``None``, or what is expected).
     """
 
     CHECKPOINT_FORMAT: ClassVar[str]
     CHECKPOINT_VERSION: ClassVar[int] = 1
     _written: tuple[int, int, int] | None = None
-
-    def _collector_state_problem(self, state: object) -> str | None:
-        """What a sound collector state looks like, if ``state`` is not one; else ``None``."""
-        raise NotImplementedError
 
     @classmethod
     def _read_checkpoint(cls, path: Path) -> dict:
@@ -80,17 +75,7 @@ class CheckpointedTrainer(Trainer):
 
         Cheap: reads the zip magic bytes and the record's small pickle, not the payload.
         """
-        try:
-            with open(path, "rb") as file:
-                if file.read(len(_ZIP_MAGIC)) != _ZIP_MAGIC:
-                    return False
-            with zipfile.ZipFile(path) as archive:
-                records = [i for i in archive.infolist() if i.filename.endswith("/data.pkl")]
-                if len(records) != 1 or records[0].file_size > _MAX_RECORD_PICKLE:
-                    return False
-                return cls.CHECKPOINT_FORMAT.encode() in archive.read(records[0])
-        except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError):
-            return False
+        return is_checked_record(path, cls.CHECKPOINT_FORMAT)
 
     @classmethod
     def _check_checkpoint_target(cls, path: Path) -> tuple[int, int, int] | None:
@@ -140,7 +125,7 @@ class CheckpointedTrainer(Trainer):
         that everything but the loss module is finite;
         the loss module (PGPE) checks its own state, finite weights included,
         before it loads anything, and it is loaded first. The collector's state
-        is checked by :meth:`_collector_state_problem`.
+        is checked by the collector's own ``state_problem``.
         """
         modules = list(self._modules)
         missing = [
@@ -162,7 +147,7 @@ class CheckpointedTrainer(Trainer):
             found = sorted(loss_state) if isinstance(loss_state, Mapping) else loss_state
             raise refuse(f"holds loss_module entries {found!r}, expected {sorted(expected)}")
         collector = state["collector"]
-        expected_state = self._collector_state_problem(collector)
+        expected_state = self.collector.state_problem(collector)
         if expected_state is not None:
             raise refuse(f"holds collector state {collector!r}, expected {expected_state}")
         counters = state["state"]

@@ -19,7 +19,7 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from torchrl_opc._checks import check_positive_int, check_seed, is_count
-from torchrl_opc.collectors.searches import evaluation_seed
+from torchrl_opc.collectors.searches import evaluation_seed, next_evaluation
 
 __all__ = ["SeededEvaluationHook", "evaluation_returns"]
 
@@ -116,7 +116,7 @@ class SeededEvaluationHook(TrainerHookBase):
         """Evaluate now, at ``env_steps`` training steps; the mean return."""
         mean = evaluation_returns(self.env, self.actor, self.seed).mean().item()
         self.curve.append({"env_steps": env_steps, "return_mean": mean})
-        self._next = (env_steps // self.interval + 1) * self.interval
+        self._next = next_evaluation(env_steps, self.interval)
         return mean
 
     def _at_setup(self) -> None:

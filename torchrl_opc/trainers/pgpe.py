@@ -30,7 +30,7 @@ from torchrl.record.loggers import Logger
 from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 from tqdm.auto import tqdm
 
-from torchrl_opc._checks import MAX_SEED, check_positive_int, check_seed, is_count
+from torchrl_opc._checks import MAX_SEED, check_positive_int, check_seed
 from torchrl_opc._progress import terminal_bar
 from torchrl_opc.collectors import GenerationCollector, rollout_population
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
@@ -254,12 +254,6 @@ class PGPETrainer(CheckpointedTrainer):
 
     CHECKPOINT_FORMAT = CHECKPOINT_FORMAT
     CHECKPOINT_VERSION = CHECKPOINT_VERSION
-
-    def _collector_state_problem(self, state: object) -> str | None:
-        """A ``GenerationCollector`` state is ``{'generation': int >= 0}``."""
-        if isinstance(state, Mapping) and is_count(state.get("generation")):
-            return None
-        return "{'generation': int}"
 
     def _log_env_steps(self, batch: TensorDictBase) -> dict:
         """The ``env_steps`` log entry: the valid env steps so far (the paper's Fig. 3 x-axis)."""

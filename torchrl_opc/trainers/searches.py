@@ -122,7 +122,10 @@ class PGPESearchLoss(LossKeysMixin, LossModule):
         Returns:
             A ``TensorDict(batch_size=[])`` with the output entries above.
         """
-        losses = [loss for _, loss in self.surrogates(tensordict)]
+        return self.outputs(tensordict, [loss for _, loss in self.surrogates(tensordict)])
+
+    def outputs(self, tensordict: TensorDictBase, losses: list[torch.Tensor]) -> TensorDict:
+        """The output entries of the batch ``tensordict`` whose surrogates are ``losses``."""
         fitness = tensordict.get(self.tensor_keys.fitness)
         return TensorDict(
             loss_pgpe=torch.stack(losses).sum(),
@@ -142,18 +145,11 @@ class PGPESearchStepper(OptimizationStepper):
 
     def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
         """Update every search of ``sub_batch``; the detached loss entries."""
-        loss_module = trainer.loss_module
-        total = torch.zeros(())
-        for search, loss in loss_module.surrogates(sub_batch):
+        losses = []
+        for search, loss in trainer.loss_module.surrogates(sub_batch):
             search.update(loss)
-            total = total + loss.detach()
-        fitness = sub_batch.get(loss_module.tensor_keys.fitness)
-        return TensorDict(
-            loss_pgpe=total,
-            fitness_mean=fitness.float().mean(),
-            generations=torch.tensor(sub_batch.shape[0]),
-            batch_size=[],
-        )
+            losses.append(loss.detach())
+        return trainer.loss_module.outputs(sub_batch, losses)
 
 
 class PGPESearchTrainer(CheckpointedTrainer):
@@ -276,8 +272,3 @@ class PGPESearchTrainer(CheckpointedTrainer):
 
     def _close_bar(self) -> None:
         self._bar.close()
-
-    def _collector_state_problem(self, state: object) -> str | None:
-        """What :meth:`SearchCollector.state_dict` holds, if ``state`` is not that."""
-        problem = self.collector.state_problem(state)
-        return problem if problem is None else f"a SearchCollector state ({problem})"
