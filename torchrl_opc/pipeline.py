@@ -105,6 +105,7 @@ __all__ = [
     "curate",
     "initial_autoencoder",
     "optimize",
+    "train_autoencoder",
 ]
 
 STAGE_LOCK = ".stage.lock"
@@ -703,6 +704,88 @@ def initial_autoencoder(params: torch.Tensor, latent_dim: int, seed: int) -> Pol
     return init_linear_layers_(autoencoder, torch.Generator().manual_seed(seed))
 
 
+def train_autoencoder(
+    env_name: str,
+    params: torch.Tensor,
+    store: trajectory_store.TrajectoryStore,
+    checkpoint: str | Path,
+    *,
+    loss: Literal["occupancy_kl", "action_kl"] = "occupancy_kl",
+    latent_dim: int = 2,
+    batch_size: int = 5,
+    inner_steps: int = 5,
+    k: int = 30,
+    action_std: str = "fixed",
+    bandwidth: float = DEFAULT_BANDWIDTH,
+    particle_stride: int = 1,
+    likelihood_stride: int = 1,
+    self_normalized: bool = False,
+    length_normalized: bool = True,
+    lr: float = 1e-3,
+    iterations: int | None = None,
+    logger: Logger | None = None,
+    yardstick_interval: int | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> PolicyAutoencoder:
+    """Alg. 1 on stored trajectories of ``params``: the training step of :func:`compress`.
+
+    For many autoencoders on one stored dataset (seeds, latent sizes, losses),
+    each trained from :func:`initial_autoencoder` with ``seed`` (its weights)
+    and drawing its mini-batches from the trainer's own generator seeded with
+    ``seed``; it resumes from ``checkpoint`` (a finished training is loaded,
+    not rerun). The arguments are :func:`compress`'s.
+
+    Returns:
+        The trained autoencoder.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_opc.collectors import PolicyPopulationCollector
+        >>> from torchrl_opc.modules import PolicyPopulation, PolicySpec
+        >>> from torchrl_opc.pipeline import train_autoencoder
+        >>> spec = PolicySpec.for_env("mountain_car")
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> population = PolicyPopulation.uniform(spec, 6, generator=gen)
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     store = PolicyPopulationCollector(
+        ...         "mountain_car", population, trajectories_per_policy=2,
+        ...         storage_dir=Path(tmp) / "store", progress=False).collect()
+        ...     ae = train_autoencoder("mountain_car", population.params, store,
+        ...         Path(tmp) / "checkpoint.pt", loss="action_kl", batch_size=3,
+        ...         iterations=2, progress=False)
+        >>> ae.latent_dim
+        2
+    """
+    autoencoder = initial_autoencoder(params, latent_dim, seed)
+    CompressionTrainer(
+        compression_loss(
+            loss,
+            autoencoder,
+            PolicySpec.for_env(env_name),
+            k=k,
+            action_std=action_std,
+            bandwidth=bandwidth,
+            particle_stride=particle_stride,
+            self_normalized=self_normalized,
+            length_normalized=length_normalized,
+            likelihood_stride=likelihood_stride,
+        ),
+        policy_dataset(params, store),
+        lr=lr,
+        batch_size=batch_size,
+        inner_steps=inner_steps,
+        iterations=iterations,
+        logger=logger,
+        checkpoint_path=Path(checkpoint),
+        seed=seed,
+        progress=progress,
+        **_yardstick_kwargs(env_name, params, yardstick_interval, seed),
+    ).train()
+    return autoencoder
+
+
 def compression_loss(
     name: Literal["occupancy_kl", "action_kl"],
     autoencoder: PolicyAutoencoder,
@@ -904,32 +987,29 @@ def compress(
         store = collector.collect()
         if verify_store:
             _verify_once(store)
-        data = policy_dataset(curated.params, store)
-        autoencoder = initial_autoencoder(curated.params, latent_dim, seed)
-        CompressionTrainer(
-            compression_loss(
-                loss,
-                autoencoder,
-                spec,
-                k=k,
-                action_std=action_std,
-                bandwidth=bandwidth,
-                particle_stride=particle_stride,
-                self_normalized=self_normalized,
-                length_normalized=length_normalized,
-                likelihood_stride=likelihood_stride,
-            ),
-            data,
-            lr=lr,
+        autoencoder = train_autoencoder(
+            env_name,
+            curated.params,
+            store,
+            checkpoint,
+            loss=loss,
+            latent_dim=latent_dim,
             batch_size=batch_size,
             inner_steps=inner_steps,
+            k=k,
+            action_std=action_std,
+            bandwidth=bandwidth,
+            particle_stride=particle_stride,
+            likelihood_stride=likelihood_stride,
+            self_normalized=self_normalized,
+            length_normalized=length_normalized,
+            lr=lr,
             iterations=iterations,
-            logger=logger,
-            checkpoint_path=checkpoint,
             seed=seed,
+            logger=logger,
             progress=progress,
-            **_yardstick_kwargs(env_name, curated, yardstick_interval, seed),
-        ).train()
+            yardstick_interval=yardstick_interval,
+        )
         with torch.no_grad():
             latent = autoencoder.encode(curated.params)
         return autoencoder, TensorDict(
@@ -938,13 +1018,13 @@ def compress(
 
 
 def _yardstick_kwargs(
-    env_name: str, curated: CuratedDataset, interval: int | None, seed: int
+    env_name: str, params: torch.Tensor, interval: int | None, seed: int
 ) -> dict[str, Any]:
     """The trainer's rollout yardstick: 50 seeded dataset policies, 2 episodes each."""
     if interval is None:
         return {}
     yardstick = CompressionYardstick.on_subset(
-        env_name, curated.params, 50, subset_seed=seed, trajectories_per_policy=2, seed=seed
+        env_name, params, 50, subset_seed=seed, trajectories_per_policy=2, seed=seed
     )
     return {"yardstick": yardstick, "yardstick_interval": interval}
 

@@ -1,60 +1,92 @@
-# Q3 of the paper (Sec. 5.3, Fig. 3, App. F.3) at the budget of a 2-core CPU: PGPE in the
-# OPC and APC latent spaces (latent_dim = 2, the autoencoders of sota-implementations/compression),
-# with and without warm start, PGPE in the parameter space, and SAC / TD3 / DDPG.
-env: mountain_car
-seeds: [0, 1, 2]
-methods: [WS-O-PGPE, O-PGPE, A-PGPE, P-PGPE, sac, td3, ddpg]
-latent_dim: 2
-report_only: false           # true: figure and table of the finished runs only
+# Q3 of the paper (Sec. 5.3, Fig. 3, App. F.3): solve every task by searching latent spaces.
+# One run = one record under results/records/<env>/ (JSON: settings, learning curve, wall time);
+# finished records are skipped, and every table and figure is rebuilt from the records alone.
+env: hopper
+part: [latent, parameter, baseline]   # which kinds of runs to do (report: none, see report_only)
+report_only: false                    # true: rebuild the tables and figures from the records
 
-latents:                     # method -> (curated dataset, compression loss, seed) of the Q2 runs
-  O: {dataset: OPC, loss: occupancy_kl, seed: 888}
-  A: {dataset: APC, loss: action_kl, seed: 888}
+latent:                      # latent spaces (App. E: 10 seeds per latent dim) and their searches
+  seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+  dims_per_env:              # the paper's latent dims; the first is run first at every seed
+    mountain_car: [3, 2, 1]
+    reacher: [3, 5, 8]
+    hopper: [3, 5, 8]
+  families:                  # method family -> curated dataset (Q1) and compression loss (Q2)
+    O: {dataset: OPC, loss: occupancy_kl}
+    A: {dataset: APC, loss: action_kl}
+  data_seed: 0               # the trajectory collection of each curated dataset (as Q2)
+  trajectories_per_policy: 20
+  train:                     # Alg. 1, as the Q2 default (sota-implementations/compression)
+    batch_size: 5
+    inner_steps: 5
+    k: 30
+    lr: 0.001
+    action_std: fixed
+    bandwidth: 0.1
+    self_normalized: false
+    length_normalized: true
+    particle_stride_per_env: {mountain_car: 10}
+    likelihood_stride_per_env: {mountain_car: 10, hopper: 4}
+    iterations_per_env: {}   # null: the coverage rule (0.99); e.g. {hopper: 50} for a trial run
+  yardstick: {policies: 250, trajectories_per_policy: 5, seed: 1}
 
-tasks_per_env:               # the task(s) each env is optimized on (one each fits the budget)
-  mountain_car: [standard]
-  reacher: [speed]
-  hopper: [forward]
+budget_per_env: {mountain_car: 100000, reacher: 50000, hopper: 200000}  # env steps, every method
+evaluation:                  # every method's curve: its greedy solution on the same episodes
+  episodes: 10
+  seed: 0
+  points: 20                 # evaluations per budget (every budget / points env steps)
 
-pgpe:                        # App. E: learning rates per env; popsize 8
-  generations_per_env: {mountain_car: 30, reacher: 100, hopper: 100}   # 8 episodes each
+pgpe:                        # App. E: popsize 8, Adam beta1 = 0.1, exponential lr decay
+  seed: 0                    # App. E: one PGPE seed per latent space
   popsize: 8
-  lr_decay: 1.0
-  per_env:
-    mountain_car: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}   # standard / left
-    reacher: {stdev_init: 1.0, center_lr: 0.1, stdev_lr: 0.05}
-    hopper: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}         # stdev lr not given
-warm_start:                  # App. E: 40 codes (latent_dim = 3; used for 2 too)
-  codes: 40
-  per_env:
+  lr_decay: 0.99             # per generation (App. E gives no rate)
+  per_task:                  # {stdev_init, center_lr, stdev_lr}; App. E where it says
+    mountain_car:
+      standard: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}
+      left: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}
+      speed: {stdev_init: 1.0, center_lr: 0.02, stdev_lr: 0.01}     # initial sigma not given
+      height: {stdev_init: 0.1, center_lr: 0.01, stdev_lr: 0.01}    # stdev lr not given
+    reacher:
+      speed: {stdev_init: 1.0, center_lr: 0.1, stdev_lr: 0.05}      # initial sigma not given
+      clockwise: {stdev_init: 1.0, center_lr: 0.1, stdev_lr: 0.05}
+      c-clockwise: {stdev_init: 1.0, center_lr: 0.1, stdev_lr: 0.05}
+      radial: {stdev_init: 1.0, center_lr: 0.1, stdev_lr: 0.05}
+    hopper:                                                         # stdev lr, sigma not given
+      forward: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}
+      backward: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}
+      standstill: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}
+      standard: {stdev_init: 1.0, center_lr: 0.11, stdev_lr: 0.1}
+  warm_start_per_env:        # WS-O-PGPE after the warm start (App. E)
     mountain_car: {stdev_init: 0.1, center_lr: 0.01, stdev_lr: 0.05}
-    reacher: {stdev_init: 0.1, center_lr: 0.1, stdev_lr: 0.05}        # initial stdev not given
-    hopper: {stdev_init: 0.1, center_lr: 0.1, stdev_lr: 0.05}         # reacher's, as App. E says
+    reacher: {stdev_init: 0.1, center_lr: 0.1, stdev_lr: 0.05}      # not given: hopper's
+    hopper: {stdev_init: 0.1, center_lr: 0.1, stdev_lr: 0.05}       # initial sigma not given
+  warm_start_codes: {1: 24, 2: 32, 3: 40, 5: 56, 8: 80}  # App. E: 40 / 56 / 80 (3 / 5 / 8); 8d + 16
+  parameter_seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]     # P-PGPE: PGPE in the raw parameter space
 
-baselines:                   # App. E (APC's mountain_car / reacher settings) where given
-  total_frames: 10000        # env steps of each baseline run (CPU budget)
-  frames_per_batch: 32
-  optim_steps_per_batch: 8   # App. E: 32 (update-to-data 1); 8 to fit the CPU budget
+baselines:                   # SAC / TD3 / DDPG with an actor of the compressed policies' shape
+  algorithms: [sac, td3, ddpg]
+  seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+  frames_per_batch: 32       # App. E: train frequency 32, 32 gradient steps (update-to-data 1)
+  optim_steps_per_batch: 32
   init_random_frames: 1000
   batch_size: 256
-  eval_interval: 10          # collections (320 env steps) between evaluations
+  critic_cells: 256
   exploration_std_per_env: {mountain_car: 0.75, reacher: 0.5, hopper: 0.1}   # TD3 / DDPG
 
-torch_threads: null          # e.g. 1 on a shared machine; null: torch's default
+torch_threads: 1             # one per process: run one process per core side by side
 
 paths:
-  curation_dir: runs/curation
-  compression_dir: runs/compression
-  work_dir: runs/optimization
-  results_dir: null
+  curation_dir: runs/curation       # Q1's curated datasets and their trajectories
+  work_dir: runs/q3                 # trajectory stores, checkpoints (resumable; not committed)
+  results_dir: null                 # null: results/ beside this script at this configuration
 
 defaults:                    # Hydra makes no folder or file of its own (README, Development)
-  - override hydra/job_logging: none   # it configures no logging: no <script>.log file
+  - override hydra/job_logging: none
   - _self_
 
 hydra:
   run:
-    dir: .                   # no outputs/<date>/<time>/ folder per run
-  output_subdir: null        # no .hydra/ copy of the config
+    dir: .
+  output_subdir: null
   job:
-    chdir: false             # relative paths are from the launch dir
+    chdir: false

@@ -1,187 +1,457 @@
-"""Q3 of the paper: does searching an occupancy-matched latent space solve tasks faster?
+"""Q3 of the paper: solve every task by searching latent spaces, compared fairly.
 
-Per task and seed (Sec. 5.3, Fig. 3, App. F.3): PGPE in the OPC latent space
-(O-PGPE), with the latent warm start (WS-O-PGPE), in the APC latent space
-(A-PGPE), in the raw parameter space (P-PGPE), and TorchRL's SAC / TD3 / DDPG
-with an actor of the compressed policy's shape. The latent spaces are the latent_dim = 2
-autoencoders the Q2 script trained (``sota-implementations/compression``).
+Per env (Sec. 5.3, Fig. 3, App. F.3), for every latent dim of the paper and
+latent seed: an occupancy autoencoder on the OPC-curated data, searched by
+PGPE from the encoded dataset's mean (O-PGPE) and after the latent warm start
+(WS-O-PGPE); an action autoencoder on the APC-curated data, searched from its
+mean (A-PGPE); PGPE in the raw parameter space (P-PGPE); TorchRL's SAC, TD3 and
+DDPG. Every method gets the same env-step budget (the warm start's episodes
+count) and the same learning curve: its greedy solution's mean return on the
+same seeded evaluation episodes, every ``budget / evaluation.points`` env steps.
 
-    python sota-implementations/compression/compression.py envs=[mountain_car]   # first
-    python sota-implementations/optimization/optimization.py
-    python sota-implementations/optimization/optimization.py methods=[O-PGPE,sac] seeds=[0]
+    python sota-implementations/curation/curation.py                 # first: Q1's datasets
+    python sota-implementations/optimization/optimization.py env=hopper part=[latent]
+    python sota-implementations/optimization/optimization.py env=hopper report_only=true
 
-Every run writes its learning curve atomically under ``paths.work_dir`` and is
-skipped when rerun; the figure and the table cover every finished run
-(``report_only=true`` reports them without starting the missing ones). They go
-to ``results/`` beside this script only for the committed configuration (no
-overrides but ``env``, ``report_only``, ``paths.*`` and ``torch_threads``)
-with every configured run finished; any other run writes them to
-``<work_dir>/results`` unless ``paths.results_dir`` is set. Each table says the
-scale it was made at.
+Each finished run writes one small record (JSON: its settings, curve, wall
+time, commit) under ``<results>/records/<env>/``; a run whose record exists is
+skipped, so any number of processes may share the work (each run holds a lock
+on its folder under ``paths.work_dir``; a held one is left to its holder), and
+the work may continue on another machine from the committed records. The
+tables and figures are rebuilt from the records alone. ``<results>`` is
+``results/`` beside this script for the committed configuration (overrides of
+``env``, ``part``, ``report_only``, ``paths.*`` and ``torch_threads`` only) and
+``<work_dir>/results`` for any other, unless ``paths.results_dir`` is set.
 """
 
 from __future__ import annotations
 
+import platform
+import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
-from torch import nn
-from torchrl.record.loggers import CSVLogger
-from utils import plot_task, summary_rows, write_tables
+from omegaconf import DictConfig, OmegaConf
+from utils import write_report
 
-from torchrl_opc._io import safe_torch_load, torch_save_atomic
+from torchrl_opc._io import DirectoryLock, read_json, write_json_atomic
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc._results import NEUTRAL_OVERRIDES, choose_results_dir
 from torchrl_opc.baselines import make_baseline_trainer
+from torchrl_opc.collectors import PolicyPopulationCollector, Search
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
-from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
-from torchrl_opc.pipeline import compression_loss, optimize
-from torchrl_opc.trainers import CompressionTrainer
+from torchrl_opc.envs import ENV_CLASSES, TASKS, make_env
+from torchrl_opc.evaluation import compression_yardstick, seeded_subset
+from torchrl_opc.modules import LatentDecoderActor, PolicySpec
+from torchrl_opc.optim import PGPE
+from torchrl_opc.pipeline import train_autoencoder
+from torchrl_opc.trainers import PGPESearchTrainer
+from torchrl_opc.trainers.pgpe import latent_warm_start
+
+NEUTRAL = (*NEUTRAL_OVERRIDES, "env=", "part=", "report_only=")
 
 
-def load_latent(cfg: DictConfig, which: str) -> tuple[PolicyAutoencoder, torch.Tensor]:
-    """The Q2 autoencoder of ``cfg.latents[which]`` and the codes of its dataset."""
-    latent = cfg.latents[which]
-    curated = CuratedDataset.load(
-        Path(cfg.paths.curation_dir) / cfg.env / f"curated_{latent.dataset}"
-    )
-    run_dir = (
-        Path(cfg.paths.compression_dir)
-        / cfg.env
-        / f"{latent.dataset}_{latent.loss}_seed{latent.seed}"
-    )
-    autoencoder = PolicyAutoencoder.from_dataset(curated.params, latent_dim=cfg.latent_dim)
-    loss = compression_loss(latent.loss, autoencoder, PolicySpec.for_env(cfg.env))
-    checkpoint = CompressionTrainer.read_checkpoint(run_dir / "checkpoint.pt")
-    if checkpoint["iteration"] != checkpoint["iterations"]:
-        raise RuntimeError(
-            f"the compression run {run_dir} stopped at iteration {checkpoint['iteration']} of "
-            f"{checkpoint['iterations']}: finish it first (rerun compression.py)."
+def made_with() -> dict:
+    """The code and machine a record was made with."""
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = bool(
+            subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout.strip()
         )
-    loss.load_state_dict(checkpoint["loss_module"])
-    with torch.no_grad():
-        return autoencoder, autoencoder.encode(curated.params)
-
-
-def run_pgpe(cfg: DictConfig, method: str, task: str, seed: int) -> dict:
-    """One PGPE run; returns its curve (population mean return per generation)."""
-    warm = method.startswith("WS-")
-    space = method.removeprefix("WS-").split("-")[0]  # "O", "A" or "P"
-    if space == "P":
-        curated = CuratedDataset.load(Path(cfg.paths.curation_dir) / cfg.env / "curated_OPC")
-        decoder, encoded = nn.Identity(), curated.params  # search the parameters themselves
-    else:
-        decoder, encoded = load_latent(cfg, space)
-    hyper = {
-        "generations": cfg.pgpe.generations_per_env[cfg.env],
-        "popsize": cfg.pgpe.popsize,
-        "lr_decay": cfg.pgpe.lr_decay,
-        **(cfg.warm_start.per_env[cfg.env] if warm else cfg.pgpe.per_env[cfg.env]),
-        "warm_start_codes": cfg.warm_start.codes if warm else None,
-    }
-    result = optimize(cfg.env, task, decoder, encoded, seed=seed, progress=False, **hyper)
-    history = result["history"]
+    except (OSError, subprocess.CalledProcessError):
+        commit, dirty = "unknown", False
     return {
-        "env_steps": torch.tensor([h["env_steps"] for h in history], dtype=torch.float64),
-        "returns": torch.tensor([h["fitness_mean"] for h in history]),
+        "commit": commit + ("-dirty" if dirty else ""),
+        "machine": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
 
 
-def run_baseline(cfg: DictConfig, method: str, task: str, seed: int, run_dir: Path) -> dict:
-    """One SAC / TD3 / DDPG run; returns its curve (deterministic evaluation returns).
+class Records:
+    """The run records of one env: ``<records>/<env>/<kind>/<name>.json``."""
 
-    A run is not resumable mid-way: an interrupted one starts again from scratch,
-    logging into a fresh ``attempt_<n>`` folder (the CSV logger appends to the
-    files of an earlier attempt, and nothing here deletes them).
-    """
-    attempt = 1 + sum(1 for _ in run_dir.glob("attempt_*")) if run_dir.is_dir() else 1
-    log_dir = run_dir / f"attempt_{attempt}"
-    logger = CSVLogger(exp_name="logs", log_dir=str(log_dir))
-    kwargs = {key: value for key, value in cfg.baselines.items() if not key.endswith("per_env")}
-    kwargs["exploration_std"] = cfg.baselines.exploration_std_per_env[cfg.env]  # TD3 / DDPG
-    trainer = make_baseline_trainer(
-        method, cfg.env, task, logger=logger, seed=seed, progress_bar=False, **kwargs
-    )
-    torch.manual_seed(seed)  # TorchRL's exploration and sampling draw from the global RNG
-    trainer.train()
-    curve = trainer.evaluation.curve  # the seeded evaluation episodes' mean return
+    def __init__(self, root: Path, env_name: str) -> None:
+        self.root = root / env_name
+
+    def path(self, kind: str, name: str) -> Path:
+        return self.root / kind / f"{name}.json"
+
+    def has(self, kind: str, name: str) -> bool:
+        return self.path(kind, name).is_file()
+
+    def write(self, kind: str, name: str, record: dict) -> None:
+        path = self.path(kind, name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(path, {**record, "made_with": made_with()})
+        print(f"record {path}")
+
+    def read_all(self, kind: str) -> Iterator[dict]:
+        for path in sorted((self.root / kind).glob("*.json")):
+            yield read_json(path, f"a Q3 {kind} record")
+
+
+def search_name(task: str, method: str, dim: int | None, seed: int) -> str:
+    return f"{task}_{method}" + (f"_d{dim}" if dim is not None else "") + f"_s{seed}"
+
+
+def curve_of(search: Search) -> dict:
+    """A search's learning curve, as lists (JSON; no population mean at the start: null)."""
     return {
-        "env_steps": torch.tensor([float(p["env_steps"]) for p in curve], dtype=torch.float64),
-        "returns": torch.tensor([p["return_mean"] for p in curve]),
+        key: [None if point[key] is None else float(point[key]) for point in search.curve]
+        for key in ("env_steps", "return_mean", "population_return_mean")
     }
 
 
-def scale(cfg: DictConfig) -> str:
-    """What a table was made at: the seeds and budgets (the table's seeds column: what ran)."""
-    env, baselines = cfg.env, cfg.baselines
-    return (
-        f"Made at: {env}, seeds {list(cfg.seeds)}, latent_dim "
-        f"{cfg.latent_dim} (Q2 latents {dict(cfg.latents)}); PGPE: "
-        f"{cfg.pgpe.generations_per_env[env]} generations of {cfg.pgpe.popsize}, warm start "
-        f"{cfg.warm_start.codes} codes; baselines: {baselines.total_frames} env steps, "
-        f"{baselines.optim_steps_per_batch} gradient steps per {baselines.frames_per_batch} "
-        f"frames, batch {baselines.batch_size}."
-    )
+class Q3:
+    """The runs of one env: what to do, in order, and how each is done."""
+
+    def __init__(self, cfg: DictConfig, records: Records) -> None:
+        self.cfg, self.env, self.records = cfg, cfg.env, records
+        self.work_dir = Path(cfg.paths.work_dir) / self.env
+        self.spec = PolicySpec.for_env(self.env)
+        self.tasks = list(TASKS[self.env])
+        self.budget = int(cfg.budget_per_env[self.env])
+        self.interval = max(1, self.budget // cfg.evaluation.points)
+        self.threads = cfg.torch_threads
+
+    # ------------------------------------------------------------------ data
+    def curated(self, dataset: str) -> CuratedDataset:
+        return CuratedDataset.load(
+            Path(self.cfg.paths.curation_dir) / self.env / f"curated_{dataset}"
+        )
+
+    def store(self, dataset: str, curated: CuratedDataset) -> TrajectoryStore:
+        """The stored trajectories every latent space of ``dataset`` is trained on (as Q2)."""
+        directory = self.work_dir / f"trajectories_{dataset}"
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        return PolicyPopulationCollector(
+            self.env,
+            curated.population(self.spec),
+            trajectories_per_policy=self.cfg.latent.trajectories_per_policy,
+            storage_dir=directory,
+            seed=self.cfg.latent.data_seed,
+            progress=False,
+        ).collect()
+
+    def dataset_reference(self) -> None:
+        """The best curated policy's return per task (Q1's population): Fig. 3's line."""
+        if self.records.has("reference", "dataset_best"):
+            return
+        reference = TrajectoryStore.load(
+            Path(self.cfg.paths.curation_dir) / self.env / "trajectories"
+        )
+        curated = self.curated("OPC")
+        best = {
+            task: float(reference.episode_returns(task).mean(-1)[curated.policy_ids].max())
+            for task in self.tasks
+        }
+        self.records.write("reference", "dataset_best", {"env": self.env, "best": best})
+
+    # ------------------------------------------------------------------ the run list
+    def units(self) -> Iterator[tuple[str, tuple]]:
+        """Every run of the configured parts, most needed first."""
+        parts = set(self.cfg.part)
+        if "latent" in parts:
+            for dim in self.cfg.latent.dims_per_env[self.env]:
+                for seed in self.cfg.latent.seeds:
+                    for family in self.cfg.latent.families:
+                        yield "latent", (family, int(dim), int(seed))
+        if "parameter" in parts:
+            yield "parameter", ()
+        if "baseline" in parts:
+            for seed in self.cfg.baselines.seeds:
+                for task in self.tasks:
+                    for algorithm in self.cfg.baselines.algorithms:
+                        yield "baseline", (algorithm, task, int(seed))
+
+    def run(self) -> None:
+        self.dataset_reference()
+        for kind, key in self.units():
+            name = "_".join(str(part) for part in (kind, *key))
+            if not self.missing(kind, key):
+                continue
+            folder = self.work_dir / "runs" / name
+            folder.mkdir(parents=True, exist_ok=True)
+            lock = DirectoryLock(folder, "running a Q3 run")
+            try:
+                lock.acquire()
+            except RuntimeError:
+                print(f"[{self.env}] {name}: another process runs it")
+                continue
+            try:
+                if self.missing(kind, key):  # another process may have finished it
+                    start = time.perf_counter()
+                    getattr(self, f"run_{kind}")(*key, folder=folder)
+                    print(f"[{self.env}] {name}: done ({time.perf_counter() - start:.0f} s)")
+            finally:
+                lock.release()
+
+    def missing(self, kind: str, key: tuple) -> bool:
+        if kind == "latent":
+            family, dim, seed = key
+            names = [("latent", f"{family}_d{dim}_s{seed}")] + [
+                ("searches", search_name(task, method, dim, seed))
+                for task in self.tasks
+                for method in self.latent_methods(family)
+            ]
+        elif kind == "parameter":
+            names = [
+                ("searches", search_name(task, "P-PGPE", None, seed))
+                for task in self.tasks
+                for seed in self.cfg.pgpe.parameter_seeds
+            ]
+        else:
+            algorithm, task, seed = key
+            names = [("baselines", f"{task}_{algorithm}_s{seed}")]
+        return not all(self.records.has(*name) for name in names)
+
+    @staticmethod
+    def latent_methods(family: str) -> list[str]:
+        return [f"{family}-PGPE"] + (["WS-O-PGPE"] if family == "O" else [])
+
+    # ------------------------------------------------------------------ latent spaces
+    def run_latent(self, family: str, dim: int, seed: int, folder: Path) -> None:
+        """One latent space: train it (resumable), judge it, search it on every task."""
+        settings = self.cfg.latent.families[family]
+        curated = self.curated(settings.dataset)
+        train = self.cfg.latent.train
+        start = time.perf_counter()
+        autoencoder = train_autoencoder(
+            self.env,
+            curated.params,
+            self.store(settings.dataset, curated),
+            folder / "checkpoint.pt",
+            loss=settings.loss,
+            latent_dim=dim,
+            batch_size=train.batch_size,
+            inner_steps=train.inner_steps,
+            k=train.k,
+            action_std=train.action_std,
+            bandwidth=train.bandwidth,
+            particle_stride=train.particle_stride_per_env.get(self.env, 1),
+            likelihood_stride=train.likelihood_stride_per_env.get(self.env, 1),
+            self_normalized=train.self_normalized,
+            length_normalized=train.length_normalized,
+            lr=train.lr,
+            iterations=train.iterations_per_env.get(self.env),
+            seed=seed,
+            progress=False,
+        )
+        train_seconds = time.perf_counter() - start
+        autoencoder.eval()
+        name = f"{family}_d{dim}_s{seed}"
+        if not self.records.has("latent", name):
+            yardstick = self.cfg.latent.yardstick
+            evaluation = seeded_subset(curated.params, yardstick.policies, yardstick.seed)
+            with torch.no_grad():
+                reconstructed = autoencoder(evaluation)
+            judged = compression_yardstick(
+                self.env,
+                evaluation,
+                reconstructed,
+                trajectories_per_policy=yardstick.trajectories_per_policy,
+                seed=yardstick.seed,
+            )
+            self.records.write(
+                "latent",
+                name,
+                {
+                    "env": self.env,
+                    "family": family,
+                    "latent_dim": dim,
+                    "seed": seed,
+                    "dataset": settings.dataset,
+                    "loss": settings.loss,
+                    "train": OmegaConf.to_container(train),
+                    "train_seconds": train_seconds,
+                    "yardstick": _plain(judged.to_dict()),
+                },
+            )
+        with torch.no_grad():
+            encoded = autoencoder.encode(curated.params)
+        searches, names = [], []
+        for task in self.tasks:
+            for method in self.latent_methods(family):
+                if self.records.has("searches", search_name(task, method, dim, seed)):
+                    continue
+                searches.append(self.latent_search(method, task, autoencoder, encoded))
+                names.append((task, method))
+        self.search(searches, names, dim, folder, extra={"latent_seed": seed})
+
+    def latent_search(self, method: str, task: str, autoencoder, encoded: torch.Tensor) -> Search:
+        """One search of a latent space; WS-O-PGPE's warm-start episodes count."""
+        pgpe_cfg = self.cfg.pgpe
+        hyper, start, used = pgpe_cfg.per_task[self.env][task], encoded.mean(0), 0
+        if method == "WS-O-PGPE":
+            hyper = pgpe_cfg.warm_start_per_env[self.env]
+            codes = int(pgpe_cfg.warm_start_codes[encoded.shape[1]])
+            env = make_env(
+                self.env, task, num_envs=codes, seed=pgpe_cfg.seed, num_threads=self.threads
+            )
+            start, _, _, used = latent_warm_start(
+                LatentDecoderActor(autoencoder, self.spec),
+                env,
+                encoded,
+                int(ENV_CLASSES[self.env].MAX_STEPS),
+                generator=torch.Generator().manual_seed(pgpe_cfg.seed),
+            )
+            env.close()
+        return self.make_search(
+            task, encoded.shape[1], start, hyper, pgpe_cfg.seed, autoencoder.decode, used
+        )
+
+    def make_search(self, task, dim, center, hyper, seed, decoder, used=0) -> Search:
+        pgpe = PGPE(
+            dim,
+            self.cfg.pgpe.popsize,
+            center_init=center,
+            stdev_init=hyper.stdev_init,
+            center_lr=hyper.center_lr,
+            stdev_lr=hyper.stdev_lr,
+            lr_decay=self.cfg.pgpe.lr_decay,
+            seed=seed,
+        )
+        return Search(pgpe, task, self.budget, decoder=decoder, seed=seed, env_steps_used=used)
+
+    def search(self, searches: list[Search], names: list, dim, folder: Path, extra: dict) -> None:
+        """Run ``searches`` in one batched env (resumable) and record each one's curve."""
+        if not searches:
+            return
+        trainer = PGPESearchTrainer(
+            self.env,
+            searches,
+            evaluation_episodes=self.cfg.evaluation.episodes,
+            evaluation_interval=self.interval,
+            evaluation_seed=self.cfg.evaluation.seed,
+            save_trainer_file=folder / "searches.pt",
+            progress_bar=False,
+            num_threads=self.threads,
+        )
+        if (folder / "searches.pt").is_file():
+            trainer.load_from_file(folder / "searches.pt")
+        start = time.perf_counter()
+        trainer.train()
+        seconds = time.perf_counter() - start
+        for search, (task, method) in zip(searches, names, strict=True):
+            seed = extra.get("latent_seed", search.seed)
+            self.records.write(
+                "searches",
+                search_name(task, method, dim, seed),
+                {
+                    "env": self.env,
+                    "task": task,
+                    "method": method,
+                    "latent_dim": dim,
+                    **extra,
+                    "pgpe_seed": search.seed,
+                    "budget": self.budget,
+                    "pgpe": {
+                        "popsize": search.pgpe.popsize,
+                        "lr_decay": self.cfg.pgpe.lr_decay,
+                        "warm_start_steps": int(search.curve[0]["env_steps"]),
+                    },
+                    "searches_in_env": len(searches),
+                    "wall_seconds_all_searches": seconds,
+                    "curve": curve_of(search),
+                },
+            )
+
+    # ------------------------------------------------------------------ P-PGPE
+    def run_parameter(self, folder: Path) -> None:
+        """PGPE in the parameter space: every task x seed in one batched env."""
+        center = self.curated("OPC").params.mean(0)  # the dataset's mean policy
+        searches, names = [], []
+        for seed in self.cfg.pgpe.parameter_seeds:
+            for task in self.tasks:
+                if self.records.has("searches", search_name(task, "P-PGPE", None, seed)):
+                    continue
+                hyper = self.cfg.pgpe.per_task[self.env][task]
+                searches.append(self.make_search(task, len(center), center, hyper, int(seed), None))
+                names.append((task, "P-PGPE"))
+        self.search(searches, names, None, folder, extra={})
+
+    # ------------------------------------------------------------------ baselines
+    def run_baseline(self, algorithm: str, task: str, seed: int, folder: Path) -> None:
+        """One SAC / TD3 / DDPG run (restarted from scratch if interrupted)."""
+        cfg = self.cfg.baselines
+        frames = cfg.frames_per_batch
+        trainer = make_baseline_trainer(
+            algorithm,
+            self.env,
+            task,
+            total_frames=self.budget,
+            frames_per_batch=frames,
+            optim_steps_per_batch=cfg.optim_steps_per_batch,
+            init_random_frames=cfg.init_random_frames,
+            batch_size=cfg.batch_size,
+            critic_cells=cfg.critic_cells,
+            exploration_std=cfg.exploration_std_per_env[self.env],
+            eval_interval=max(1, self.interval // frames),
+            evaluation_episodes=self.cfg.evaluation.episodes,
+            evaluation_seed=self.cfg.evaluation.seed,
+            seed=seed,
+            progress_bar=False,
+        )
+        torch.manual_seed(seed)  # TorchRL's exploration and sampling draw from the global RNG
+        start = time.perf_counter()
+        trainer.train()
+        curve = trainer.evaluation.curve
+        self.records.write(
+            "baselines",
+            f"{task}_{algorithm}_s{seed}",
+            {
+                "env": self.env,
+                "task": task,
+                "method": algorithm,
+                "seed": seed,
+                "budget": self.budget,
+                "settings": OmegaConf.to_container(cfg),
+                "wall_seconds": time.perf_counter() - start,
+                "curve": {
+                    "env_steps": [float(point["env_steps"]) for point in curve],
+                    "return_mean": [float(point["return_mean"]) for point in curve],
+                },
+            },
+        )
+
+
+def _plain(tree):
+    """Tensors of a nested dict as floats / lists (JSON)."""
+    if isinstance(tree, dict):
+        return {key: _plain(value) for key, value in tree.items()}
+    if isinstance(tree, torch.Tensor):
+        return tree.tolist()
+    return tree
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    work_dir = Path(cfg.paths.work_dir) / cfg.env
-    reference = TrajectoryStore.load(Path(cfg.paths.curation_dir) / cfg.env / "trajectories")
-    curated = CuratedDataset.load(Path(cfg.paths.curation_dir) / cfg.env / "curated_OPC")
-    rows, tables, missing = [], [], 0
-    for task in cfg.tasks_per_env[cfg.env]:
-        curves = {method: [] for method in cfg.methods}
-        for seed in cfg.seeds:  # seed-major: a stopped run has every method at some seeds
-            for method in cfg.methods:
-                run_file = work_dir / task / f"{method}_seed{seed}.pt"
-                if not run_file.is_file():
-                    if cfg.report_only:
-                        missing += 1
-                        continue
-                    start = time.perf_counter()
-                    if method.endswith("PGPE"):
-                        curve = run_pgpe(cfg, method, task, seed)
-                    else:
-                        curve = run_baseline(cfg, method, task, seed, run_file.with_suffix(""))
-                    run_file.parent.mkdir(parents=True, exist_ok=True)
-                    torch_save_atomic(run_file, curve)
-                    print(
-                        f"[{cfg.env} {task}] {method} seed {seed}: final return "
-                        f"{curve['returns'][-1]:.1f} after {int(curve['env_steps'][-1])} env "
-                        f"steps ({time.perf_counter() - start:.0f} s)"
-                    )
-                curves[method].append(safe_torch_load(run_file, "Q3 learning curve"))
-        curves = {method: runs for method, runs in curves.items() if runs}
-        if curves:
-            best = reference.episode_returns(task).mean(-1)[curated.policy_ids].max().item()
-            tables.append((task, curves, best))
-            rows += summary_rows(cfg.env, task, curves, best)
-    if not rows:
-        raise ValueError(f"no finished run under {str(work_dir)!r} to report (report_only=true).")
     results_dir = choose_results_dir(
         HydraConfig.get().overrides.task,
         explicit=cfg.paths.results_dir,
         committed=Path(__file__).parent / "results",
         elsewhere=Path(cfg.paths.work_dir) / "results",
-        neutral=(*NEUTRAL_OVERRIDES, "env=", "report_only="),
-        complete=not missing,  # a report of some of the configured runs is not committed
+        neutral=NEUTRAL,
     )
-    results_dir.mkdir(parents=True, exist_ok=True)
-    for task, curves, dataset_best in tables:
-        plot_task(cfg.env, task, curves, dataset_best, results_dir)
-    write_tables(rows, results_dir, cfg.env, scale(cfg))
-    print((results_dir / f"q3_{cfg.env}.md").read_text())
-    if missing:
-        print(f"{missing} configured runs are not finished (the seeds column says which ran)")
-    print(f"table and figures in {results_dir}")
+    records = Records(results_dir / "records", cfg.env)
+    if not cfg.report_only:
+        Q3(cfg, records).run()
+    write_report(cfg, records.root, results_dir)
 
 
 if __name__ == "__main__":

@@ -1,117 +1,237 @@
-"""Helpers of the Q3 optimization experiment: aggregating seeds, figures and tables."""
+"""The Q3 report, rebuilt from the run records alone: curves, tables, figures."""
 
 from __future__ import annotations
 
 import csv
+from collections import defaultdict
 from pathlib import Path
 
 import matplotlib
 import numpy as np
+from omegaconf import DictConfig
 from scipy import stats
+
+from torchrl_opc._io import read_json
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-
-def mean_band(curves: list[dict], points: int = 100) -> tuple[np.ndarray, ...]:
-    """Seeds interpolated on a common env-step grid: grid, mean, 95 % t-interval half-width."""
-    low = max(float(c["env_steps"][0]) for c in curves)
-    high = min(float(c["env_steps"][-1]) for c in curves)
-    grid = np.linspace(low, high, points)
-    values = np.stack([np.interp(grid, c["env_steps"], c["returns"]) for c in curves])
-    mean = values.mean(0)
-    if len(curves) < 2:
-        return grid, mean, np.zeros_like(mean)
-    half = stats.t.ppf(0.975, len(curves) - 1) * values.std(0, ddof=1) / np.sqrt(len(curves))
-    return grid, mean, half
+FAMILIES = ("WS-O-PGPE", "O-PGPE", "A-PGPE", "P-PGPE", "sac", "td3", "ddpg")
+FRACTIONS = (0.25, 0.5, 1.0)
 
 
 def value_at(curve: dict, steps: float) -> float:
-    """The curve's last value at or before ``steps`` env steps (NaN if it starts later)."""
-    before = curve["env_steps"] <= steps
-    return float(curve["returns"][before][-1]) if before.any() else float("nan")
+    """The solution's return a method had by ``steps`` env steps: its last evaluation at or
+    before them (NaN before its first, e.g. inside a warm start)."""
+    env_steps = np.asarray(curve["env_steps"])
+    before = env_steps <= steps
+    return float(np.asarray(curve["return_mean"])[before][-1]) if before.any() else float("nan")
 
 
-def summary_rows(env_name: str, task: str, curves: dict, dataset_best: float) -> list[dict]:
-    """Per method: final return, return at the smallest budget of all methods, and the mean
-    of the curve over its own range (area under the curve per env step), over seeds."""
-    budget = min(float(c["env_steps"][-1]) for runs in curves.values() for c in runs)
+def mean_interval(values: np.ndarray) -> tuple[float, float]:
+    """Mean and 95 % t-interval half-width over runs (NaN-free values; 0 for one run)."""
+    values = values[~np.isnan(values)]
+    if not len(values):
+        return float("nan"), float("nan")
+    if len(values) < 2:
+        return float(values.mean()), 0.0
+    half = stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values))
+    return float(values.mean()), float(half)
+
+
+def label(record: dict) -> str:
+    """A method and its latent dim: ``O-PGPE d3``; ``P-PGPE``, ``sac`` alone."""
+    dim = record.get("latent_dim")
+    return record["method"] + (f" d{dim}" if dim is not None else "")
+
+
+def family(method_label: str) -> str:
+    return method_label.split(" ")[0]
+
+
+def load_curves(records_root: Path) -> dict[str, dict[str, list[dict]]]:
+    """``task -> method label -> [curve]`` of every search and baseline record."""
+    curves: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for kind in ("searches", "baselines"):
+        for path in sorted((records_root / kind).glob("*.json")):
+            record = read_json(path, f"a Q3 {kind} record")
+            curves[record["task"]][label(record)].append(record["curve"])
+    return curves
+
+
+def summary(runs: list[dict], budget: int, best: float, points: int) -> dict:
+    """A method's table row: final return, returns at budget fractions, steps to 90 % of best."""
+    row = {"runs": len(runs)}
+    finals = np.array([c["return_mean"][-1] for c in runs], dtype=float)
+    row["final"] = mean_interval(finals)
+    for fraction in FRACTIONS:
+        row[fraction] = mean_interval(np.array([value_at(c, fraction * budget) for c in runs]))
+    grid = np.linspace(0, budget, points + 1)
+    mean = np.array([np.nanmean([value_at(c, x) for c in runs] or [np.nan]) for x in grid])
+    target = best - 0.1 * abs(best)
+    reached = np.nonzero(mean >= target)[0]
+    row["to_90"] = float(grid[reached[0]]) if len(reached) else None
+    return row
+
+
+def fmt(pair: tuple[float, float]) -> str:
+    mean, half = pair
+    return "n/a" if np.isnan(mean) else f"{mean:.1f} ± {half:.1f}"
+
+
+def made_at(cfg: DictConfig, records_root: Path) -> str:
+    commits = sorted(
+        {
+            read_json(path, "a Q3 record")["made_with"]["commit"][:12]
+            for path in records_root.glob("*/*.json")
+        }
+    )
+    return (
+        f"Made at: {cfg.env}, budget {int(cfg.budget_per_env[cfg.env]):,} env steps per run "
+        f"(warm start included), curves: the greedy solution's mean return on "
+        f"{cfg.evaluation.episodes} evaluation episodes (seed {cfg.evaluation.seed}) every "
+        f"{int(cfg.budget_per_env[cfg.env]) // cfg.evaluation.points:,} env steps; latent seeds "
+        f"{list(cfg.latent.seeds)}, PGPE seed {cfg.pgpe.seed} (P-PGPE seeds "
+        f"{list(cfg.pgpe.parameter_seeds)}), baseline seeds {list(cfg.baselines.seeds)} "
+        f"(the runs column: what finished); records of commits {commits}."
+    )
+
+
+def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None:
+    """Per env: the table (CSV, Markdown) and per task the figure of the best of each family."""
+    env, budget, points = cfg.env, int(cfg.budget_per_env[cfg.env]), cfg.evaluation.points
+    best_file = records_root / "reference" / "dataset_best.json"
+    if not best_file.is_file():
+        raise ValueError(f"no Q3 records of {env} under {str(records_root)!r} to report.")
+    dataset_best = read_json(best_file, "the Q3 dataset reference")["best"]
+    curves = load_curves(records_root)
+    results_dir.mkdir(parents=True, exist_ok=True)
     rows = []
-    for method, runs in curves.items():
-        finals = np.array([float(c["returns"][-1]) for c in runs])
-        at_budget = np.array([value_at(c, budget) for c in runs])
-        _, mean, _ = mean_band(runs)
-        rows.append(
-            {
-                "env": env_name,
-                "task": task,
-                "method": method,
-                "seeds": len(runs),
-                "final_mean": finals.mean(),
-                "final_std": finals.std(ddof=1) if len(runs) > 1 else 0.0,
-                "budget": budget,
-                "at_budget_mean": np.nanmean(at_budget)
-                if not np.isnan(at_budget).all()
-                else np.nan,
-                "auc_mean": mean.mean(),
-                "env_steps": float(np.mean([float(c["env_steps"][-1]) for c in runs])),
-                "dataset_best": dataset_best,
-            }
-        )
-    return rows
+    for task in dataset_best:
+        methods = curves.get(task, {})
+        summaries = {
+            m: summary(runs, budget, dataset_best[task], points) for m, runs in methods.items()
+        }
+        best_of = {}
+        for method, row in summaries.items():
+            fam = family(method)
+            if fam not in best_of or row["final"][0] > summaries[best_of[fam]]["final"][0]:
+                best_of[fam] = method
+        for method in sorted(summaries, key=lambda m: (FAMILIES.index(family(m)), m)):
+            row = summaries[method]
+            rows.append(
+                {
+                    "task": task,
+                    "method": method,
+                    "best_of_family": best_of[family(method)] == method,
+                    "runs": row["runs"],
+                    "final": row["final"],
+                    **{f"at_{int(f * 100)}": row[f] for f in FRACTIONS},
+                    "to_90": row["to_90"],
+                    "dataset_best": dataset_best[task],
+                }
+            )
+        if methods:
+            plot_task(
+                env,
+                task,
+                {m: methods[m] for m in best_of.values()},
+                dataset_best[task],
+                budget,
+                points,
+                results_dir,
+            )
+    for fam in ("O-PGPE", "WS-O-PGPE", "A-PGPE"):
+        plot_family(env, fam, curves, dataset_best, budget, points, results_dir)
+    write_tables(rows, results_dir, env, made_at(cfg, records_root))
+    print((results_dir / f"q3_{env}.md").read_text())
 
 
-def write_tables(rows: list[dict], results_dir: Path, env_name: str, scale: str) -> None:
-    """The Q3 table of one env as CSV and Markdown; ``scale`` heads the Markdown."""
-    with open(results_dir / f"q3_{env_name}.csv", "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows({key: _fmt(value) for key, value in row.items()} for row in rows)
-    header = [
-        "task",
-        "method",
-        "seeds",
-        "final return (mean ± std)",
-        "return at the common budget",
-        "curve mean (AUC / steps)",
-        "env steps used",
-        "best curated policy",
-    ]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for row in rows:
-        cells = [
-            row["task"],
-            row["method"],
-            str(row["seeds"]),
-            f"{row['final_mean']:.1f} ± {row['final_std']:.1f}",
-            f"{row['at_budget_mean']:.1f} (at {row['budget']:,.0f})",
-            f"{row['auc_mean']:.1f}",
-            f"{row['env_steps']:,.0f}",
-            f"{row['dataset_best']:.1f}",
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
-    (results_dir / f"q3_{env_name}.md").write_text(scale + "\n\n" + "\n".join(lines) + "\n")
+def band(runs: list[dict], budget: int, points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    grid = np.linspace(0, budget, points + 1)
+    values = np.array([[value_at(c, x) for x in grid] for c in runs])
+    keep = ~np.isnan(values).any(0)
+    grid, values = grid[keep], values[:, keep]
+    pairs = [mean_interval(values[:, i]) for i in range(values.shape[1])]
+    return grid, np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
 
 
-def _fmt(value) -> str:
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
-
-
-def plot_task(
-    env_name: str, task: str, curves: dict, dataset_best: float, results_dir: Path
-) -> None:
-    """Fig. 3 / App. F.3 for one task: return against env steps, mean and 95 % band."""
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for method, runs in curves.items():
-        grid, mean, half = mean_band(runs)
-        (line,) = ax.plot(grid, mean, label=f"{method} ({len(runs)} seeds)")
-        ax.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
-    ax.axhline(dataset_best, color="k", linestyle="--", label="best curated policy")
-    ax.set_xscale("log")
-    ax.set_xlabel("env steps (log)")
-    ax.set_ylabel(f"return ({task})")
-    ax.set_title(f"{env_name}, {task} (PGPE: population mean per generation)", fontsize=9)
+def plot_task(env, task, curves, dataset_best, budget, points, results_dir) -> None:
+    """Fig. 3: the best curve of each family, mean and 95 % interval over runs."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for method in sorted(curves, key=lambda m: FAMILIES.index(family(m))):
+        grid, mean, half = band(curves[method], budget, points)
+        (line,) = ax.plot(grid, mean, label=f"{method} ({len(curves[method])})")
+        ax.fill_between(grid, mean - half, mean + half, alpha=0.2, color=line.get_color())
+    ax.axhline(dataset_best, color="k", linestyle="--", linewidth=1, label="best curated policy")
+    ax.set(xlabel="env steps", ylabel=f"{task} return", title=f"{env}, {task}")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(results_dir / f"q3_{env_name}_{task}.png", dpi=110)
+    fig.savefig(results_dir / f"q3_{env}_{task}.png", dpi=110)
     plt.close(fig)
+
+
+def plot_family(env, fam, curves, dataset_best, budget, points, results_dir) -> None:
+    """App. F.3: every latent dim of one family, per task."""
+    tasks = [t for t in dataset_best if any(family(m) == fam for m in curves.get(t, {}))]
+    if not tasks:
+        return
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.2), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for method in sorted(m for m in curves[task] if family(m) == fam):
+            grid, mean, half = band(curves[task][method], budget, points)
+            (line,) = ax.plot(grid, mean, label=f"{method} ({len(curves[task][method])})")
+            ax.fill_between(grid, mean - half, mean + half, alpha=0.2, color=line.get_color())
+        ax.axhline(dataset_best[task], color="k", linestyle="--", linewidth=1)
+        ax.set(xlabel="env steps", title=f"{env}, {task}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(results_dir / f"q3_{env}_{fam}_dims.png", dpi=110)
+    plt.close(fig)
+
+
+def write_tables(rows: list[dict], results_dir: Path, env: str, scale: str) -> None:
+    """``q3_<env>.csv`` and ``q3_<env>.md`` (best of each family in bold)."""
+    columns = [
+        "task",
+        "method",
+        "runs",
+        "final",
+        "at_25",
+        "at_50",
+        "at_100",
+        "to_90",
+        "dataset_best",
+    ]
+    with open(results_dir / f"q3_{env}.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(
+            ["task", "method", "best_of_family", "runs"]
+            + [
+                f"{c}_{part}"
+                for c in ("final", "at_25", "at_50", "at_100")
+                for part in ("mean", "ci95")
+            ]
+            + ["steps_to_90pct_best", "dataset_best"]
+        )
+        for row in rows:
+            writer.writerow(
+                [row["task"], row["method"], row["best_of_family"], row["runs"]]
+                + [f"{v:.4g}" for c in ("final", "at_25", "at_50", "at_100") for v in row[c]]
+                + [row["to_90"] if row["to_90"] is not None else "", f"{row['dataset_best']:.4g}"]
+            )
+    header = (
+        "| task | method | runs | final | at 25 % | at 50 % | at 100 % | env steps to 90 % of "
+        "the best curated | best curated |"
+    )
+    lines = [scale, "", header, "|" + "---|" * len(columns)]
+    for row in rows:
+        cells = [fmt(row[c]) for c in ("final", "at_25", "at_50", "at_100")]
+        method = f"**{row['method']}**" if row["best_of_family"] else row["method"]
+        to_90 = f"{row['to_90']:,.0f}" if row["to_90"] is not None else "not reached"
+        lines.append(
+            f"| {row['task']} | {method} | {row['runs']} | "
+            + " | ".join(cells)
+            + f" | {to_90} | {row['dataset_best']:.1f} |"
+        )
+    (results_dir / f"q3_{env}.md").write_text("\n".join(lines) + "\n")

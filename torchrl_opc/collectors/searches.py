@@ -404,10 +404,13 @@ class SearchCollector(BaseCollector):
         if not self._queue and not self._yielded:
             return
         with loop_threads():
-            self._open_slots()
             try:
                 while True:
                     self._continue_yielded()
+                    if self._env is None:  # opened once there are episodes to run
+                        if not self._queue:  # resumed after the last batch: nothing left
+                            return
+                        self._open_slots()
                     self._start(self._slot_search < 0)
                     while not self._ended and (self._queue or (self._slot_search >= 0).any()):
                         self._step()
@@ -415,8 +418,9 @@ class SearchCollector(BaseCollector):
                         return
                     yield self._batch()
             finally:
-                self._env.close()
-                self._env = None
+                if self._env is not None:
+                    self._env.close()
+                    self._env = None
 
     def _batch(self) -> TensorDictBase:
         """The ended generations as a ``[K]`` TensorDict (in the order they ended)."""
