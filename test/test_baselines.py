@@ -108,3 +108,131 @@ def test_actor_has_the_compressed_policy_shape() -> None:
 def test_unknown_algorithm() -> None:
     with pytest.raises(ValueError, match="algorithm must be one of"):
         make_baseline_trainer("ppo", "mountain_car", "standard", total_frames=10)
+
+
+def _stacked(params) -> dict:
+    """The seed-stacked entries of a loss's parameters, by name."""
+    return {
+        key: value.detach().clone() for key, value in params.items(True, True) if "params_td" in key
+    }
+
+
+def _small(algorithm: str, seed, **kwargs):
+    return make_baseline_trainer(
+        algorithm,
+        "reacher",
+        "speed",
+        total_frames=64,
+        init_random_frames=32,
+        batch_size=8,
+        critic_cells=16,
+        evaluation_episodes=2,
+        eval_interval=1,
+        progress_bar=False,
+        seed=seed,
+        **kwargs,
+    )
+
+
+# where each loss keeps the seed dimension of its parameters: the critic copies come first
+SEED_DIMS = {
+    "actor_network_params": 0,
+    "qvalue_network_params": 1,
+    "target_qvalue_network_params": 1,
+    "value_network_params": 0,
+    "target_value_network_params": 0,
+}
+
+
+def _parameter_sets(loss) -> list[str]:
+    return [name for name in SEED_DIMS if getattr(loss, name, None) is not None]
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_a_seed_set_starts_from_each_seeds_own_weights(algorithm) -> None:
+    alone, together = _small(algorithm, 0).loss_module, _small(algorithm, [5, 0, 7]).loss_module
+    assert len(_parameter_sets(alone)) >= 2  # the actor and the critic(s)
+    for name in _parameter_sets(alone):
+        a, b = _stacked(getattr(alone, name)), _stacked(getattr(together, name))
+        assert a and a.keys() == b.keys()
+        dim = SEED_DIMS[name]
+        for key in a:  # seed 0 is copy 1 of the set
+            assert torch.equal(b[key].select(dim, 1), a[key].select(dim, 0))
+            assert not torch.equal(b[key].select(dim, 0), b[key].select(dim, 1))
+
+
+def _replay_like(trainer, generator: torch.Generator):
+    """A replay sample ``[S, B]`` of the trainer (its keys and shapes), random values."""
+    batch = next(iter(trainer.collector))
+    trainer.replay_buffer.extend(batch)
+    sample = trainer.replay_buffer.sample(None)
+    for key in ("observation", ("next", "observation"), "action", ("next", "reward")):
+        sample[key] = torch.rand(sample[key].shape, generator=generator) * 2 - 1
+    return sample
+
+
+def _step(trainer, sample) -> dict:
+    """One optimizer step of the trainer's loss on ``sample``; the parameters after it."""
+    loss = trainer.loss_module
+    torch.manual_seed(0)  # SAC's action samples, TD3's smoothing noise
+    out = loss(sample.clone())
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    trainer.optimizer.zero_grad()
+    total.backward()
+    trainer.optimizer.step()
+    return {name: _stacked(getattr(loss, name)) for name in _parameter_sets(loss)}
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_each_seed_learns_from_its_own_data_only(algorithm) -> None:
+    torch.manual_seed(0)
+    sample = _replay_like(_small(algorithm, [0, 1]), torch.Generator().manual_seed(0))
+    first = _step(_small(algorithm, [0, 1]), sample)
+    other = sample.clone()  # seed 1's data changed, seed 0's kept
+    other["observation"][1] = -other["observation"][1]
+    other["action"][1] = -other["action"][1]
+    second = _step(_small(algorithm, [0, 1]), other)
+    changed = False
+    for name, params in first.items():
+        dim = SEED_DIMS[name]
+        for key, value in params.items():
+            assert torch.equal(value.select(dim, 0), second[name][key].select(dim, 0))
+            changed |= not torch.equal(value.select(dim, 1), second[name][key].select(dim, 1))
+    assert changed  # seed 1 did learn from its own data
+
+
+def test_a_seeds_update_in_a_set_is_its_update_alone() -> None:
+    # DDPG: its loss draws no noise (SAC's and TD3's draw from the global RNG over the whole
+    # set, so a seed's noise depends on the set: the docstring says so)
+    torch.manual_seed(0)
+    alone, together = _small("ddpg", 0), _small("ddpg", [5, 0, 7])
+    sample = _replay_like(together, torch.Generator().manual_seed(1))
+    for _ in range(3):  # Adam's state builds up: eps / S keeps each seed's step its own
+        after_alone = _step(alone, sample[1:2])
+        after_together = _step(together, sample)
+    for name, params in after_alone.items():
+        dim = SEED_DIMS[name]
+        for key, value in params.items():
+            torch.testing.assert_close(
+                after_together[name][key].select(dim, 1), value.select(dim, 0), rtol=1e-5, atol=1e-6
+            )
+
+
+def test_each_seed_has_its_own_curve() -> None:
+    torch.manual_seed(0)
+    trainer = _small("ddpg", [3, 4])
+    trainer.train()
+    curves = trainer.evaluation.curves
+    assert len(curves) == 2
+    assert [p["env_steps"] for p in curves[0]] == [p["env_steps"] for p in curves[1]] == [0, 32, 64]
+    assert trainer.collected_frames == 128  # 64 env steps per seed
+    with pytest.raises(AttributeError, match="curves"):
+        _ = trainer.evaluation.curve
+
+
+@pytest.mark.parametrize(
+    "seed,error", [([], TypeError), ([1, 1], ValueError), ("01", TypeError), ([-1], ValueError)]
+)
+def test_bad_seeds(seed, error) -> None:
+    with pytest.raises(error, match="seed"):
+        make_baseline_trainer("sac", "mountain_car", "standard", total_frames=32, seed=seed)

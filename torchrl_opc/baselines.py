@@ -19,11 +19,19 @@ used knowingly, and their prototype warning is not repeated here.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from functools import partial
 from typing import Literal
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import (
+    EnsembleModule,
+    NormalParamExtractor,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -56,8 +64,10 @@ __all__ = [
     "ALGORITHMS",
     "CRITIC_LAYERS",
     "NUM_QVALUE_NETS",
+    "SeedReplayBuffers",
     "make_baseline_trainer",
     "observation_norm",
+    "stacked_over_seeds",
 ]
 
 ALGORITHMS = ("sac", "td3", "ddpg")
@@ -122,9 +132,132 @@ def _critic(spec: PolicySpec, cells: int, generator: torch.Generator) -> ValueOp
     return ValueOperator(net, in_keys=["observation", "action"])
 
 
+def stacked_over_seeds(modules: Sequence[TensorDictModuleBase]) -> EnsembleModule:
+    """One module acting for S seeds at once: copy ``s`` has ``modules[s]``'s weights.
+
+    tensordict's :class:`~tensordict.nn.EnsembleModule` (``torch.vmap`` over
+    parameters stacked along a leading seed dimension) with
+    ``expand_input=False``: its input carries that dimension, and entry ``s``
+    of it is seen by copy ``s`` only. Each seed's gradient therefore comes from
+    its own entries alone.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_opc.baselines import stacked_over_seeds
+        >>> copies = [TensorDictModule(torch.nn.Linear(3, 1), ["x"], ["y"]) for _ in range(2)]
+        >>> stacked = stacked_over_seeds(copies)
+        >>> x = torch.randn(2, 5, 3)
+        >>> y = stacked(TensorDict(x=x, batch_size=[2, 5]))["y"]
+        >>> torch.allclose(y[1], copies[1](TensorDict(x=x[1], batch_size=[5]))["y"])
+        True
+    """
+    if not modules:
+        raise ValueError("modules must hold one module per seed, got none.")
+    stacked = _SeedStacked(modules[0], len(modules), expand_input=False)
+    stacked.params_td.data.copy_(TensorDict.from_modules(*modules).data)
+    return stacked
+
+
+class _SeedStacked(EnsembleModule):
+    """An ``EnsembleModule`` that writes its outputs into its input, as TorchRL's losses expect."""
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.update(super().forward(tensordict).select(*self.out_keys))
+
+
+def _set_qvalue_copies(loss, copies: Sequence[EnsembleModule]) -> None:
+    """The loss's critic copies (and their targets): ``copies``' weights, not re-drawn ones.
+
+    TorchRL's losses take the critic copies as one module expanded over copies
+    (a list of seed-stacked modules is not supported); the copies' weights are
+    then written in.
+    """
+    stacked = torch.stack([TensorDict.from_module(copy) for copy in copies]).data
+    names = ("qvalue_network_params", "target_qvalue_network_params")
+    if not hasattr(loss, names[0]):  # DDPG's one critic
+        names, stacked = ("value_network_params", "target_value_network_params"), stacked[0]
+    for name in names:
+        getattr(loss, name).data.copy_(stacked)
+
+
+class SeedReplayBuffers:
+    """One TorchRL replay buffer per seed of a seed-stacked trainer, as trainer hooks.
+
+    Each seed's transitions (its own env slot's) go to its own buffer, sampled
+    with its own generator by TorchRL's :class:`~torchrl.trainers.ReplayBufferTrainer`;
+    a sample is the seeds' samples stacked, ``[S, batch_size]``.
+
+    Args:
+        buffers: the seeds' replay buffers, in the order of the seed dimension.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_opc.baselines import SeedReplayBuffers
+        >>> buffers = SeedReplayBuffers(
+        ...     [TensorDictReplayBuffer(storage=LazyTensorStorage(8), batch_size=4) for _ in "ab"]
+        ... )
+        >>> batch = TensorDict(
+        ...     x=torch.arange(6.0).reshape(2, 3), next=TensorDict(truncated=torch.zeros(2, 3, 1)),
+        ...     batch_size=[2, 3],
+        ... )
+        >>> _ = buffers.extend(batch)
+        >>> sample = buffers.sample(None)
+        >>> sample.shape, bool((sample["x"][1] >= 3).all())
+        (torch.Size([2, 4]), True)
+    """
+
+    def __init__(self, buffers: Sequence[TensorDictReplayBuffer]) -> None:
+        self.hooks = [
+            ReplayBufferTrainer(buffer, flatten_tensordicts=True, iterate=True)
+            for buffer in buffers
+        ]
+
+    @property
+    def write_count(self) -> int:
+        """Transitions written per seed (every seed's buffer gets as many)."""
+        return self.hooks[0].replay_buffer.write_count
+
+    @property
+    def batch_size(self) -> int:
+        """Each seed's sample size (TorchRL's update-to-data log is then per seed)."""
+        return self.hooks[0].replay_buffer.batch_size
+
+    def extend(self, batch: TensorDictBase) -> TensorDictBase:
+        """Store ``batch [S, T]``: row ``s`` in seed ``s``'s buffer (a ``pre_epoch`` hook)."""
+        for index, hook in enumerate(self.hooks):
+            hook.extend(batch[index])
+        return batch
+
+    def sample(self, batch: TensorDictBase | None) -> TensorDictBase:
+        """Each seed's sample, stacked ``[S, batch_size]`` (a ``process_optim_batch`` hook)."""
+        return torch.stack([hook.sample(batch) for hook in self.hooks])
+
+    def register(self, trainer: Trainer) -> None:
+        """Store at ``pre_epoch`` and sample at ``process_optim_batch`` of ``trainer``."""
+        trainer.register_op("pre_epoch", self.extend)
+        trainer.register_op("process_optim_batch", self.sample)
+
+
+class _SeedMajor(TensorDictModuleBase):
+    """A seed-stacked actor on an env of ``S * E`` slots: viewed as ``[S, E]`` (seed-major)."""
+
+    def __init__(self, actor: TensorDictModuleBase, num_seeds: int) -> None:
+        super().__init__()
+        self.actor = actor
+        self.num_seeds = num_seeds
+        self.in_keys, self.out_keys = actor.in_keys, actor.out_keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.actor(tensordict.reshape(self.num_seeds, -1))
+        return tensordict.update(out.reshape(tensordict.shape).select(*self.out_keys))
+
+
 def _ddpg_trainer(
     *,
-    replay_buffer: TensorDictReplayBuffer,
     target_net_updater: SoftUpdate,
     log_actions: bool,
     **kwargs,
@@ -139,11 +272,48 @@ def _ddpg_trainer(
     """
     del log_actions
     trainer = Trainer(optimization_stepper=DefaultOptimizationStepper(), **kwargs)
-    buffer_hook = ReplayBufferTrainer(replay_buffer, flatten_tensordicts=True, iterate=True)
-    trainer.register_op("pre_epoch", buffer_hook.extend)
-    trainer.register_op("process_optim_batch", buffer_hook.sample)
     trainer.register_op("post_optim", TargetNetUpdaterHook(target_net_updater))
     return trainer
+
+
+def _seeds(seed: int | Sequence[int]) -> list[int]:
+    """``seed`` as a non-empty list of distinct seeds."""
+    if isinstance(seed, int) and not isinstance(seed, bool):
+        return [check_seed("seed", seed)]
+    if isinstance(seed, str | bytes) or not isinstance(seed, Sequence) or not seed:
+        raise TypeError(f"seed must be an int or a non-empty sequence of ints, got {seed!r}.")
+    seeds = [check_seed("seed", s) for s in seed]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seed must not repeat a seed, got {list(seed)}.")
+    return seeds
+
+
+def _networks(
+    algorithm: str, spec: PolicySpec, action_spec, critic_cells: int, seed: int, std: float
+) -> tuple[list[TensorDictModule], TensorDictModule]:
+    """One seed's critics and actor network, weights from the seed's own generator."""
+    weights = torch.Generator().manual_seed(derive_seed(seed, _WEIGHTS_SEED))
+    qvalues = [
+        _critic(spec, critic_cells, weights)
+        for _ in range(1 if algorithm == "ddpg" else NUM_QVALUE_NETS)
+    ]
+    hidden = list(spec.hidden)
+    if algorithm == "sac":
+        actor = TensorDictModule(
+            nn.Sequential(
+                _mlp(spec.obs_dim, 2 * spec.action_dim, hidden, nn.ELU, weights),
+                NormalParamExtractor(),
+            ),
+            in_keys=["observation"],
+            out_keys=["loc", "scale"],
+        )
+    else:
+        actor = TensorDictModule(
+            nn.Sequential(_mlp(spec.obs_dim, spec.action_dim, hidden, nn.ELU, weights), nn.Tanh()),
+            in_keys=["observation"],
+            out_keys=["action"],
+        )
+    return qvalues, actor
 
 
 def make_baseline_trainer(
@@ -167,10 +337,32 @@ def make_baseline_trainer(
     evaluation_episodes: int = 10,
     evaluation_seed: int = 0,
     logger: Logger | None = None,
-    seed: int = 0,
+    seed: int | Sequence[int] = 0,
     progress_bar: bool = True,
 ) -> Trainer:
-    """A TorchRL trainer of a deep RL baseline on one of the paper's tasks.
+    """A TorchRL trainer of a deep RL baseline on one of the paper's tasks, for one seed or many.
+
+    Many seeds train at once as one computation (``seed=[0, 1, ...]``): the
+    env has one slot per seed; the actor and critics are stacked over seeds
+    (:func:`stacked_over_seeds`: every call is one ``torch.vmap`` over the
+    seeds' parameters); each seed stores its own transitions in its own replay
+    buffer, sampled with its own generator (:class:`SeedReplayBuffers`); the
+    loss averages over seeds and Adam's ``eps`` is divided by their number, so
+    each seed's update is the one it would make alone (Adam is invariant to
+    the gradient's scale but for ``eps``). ``total_frames``,
+    ``frames_per_batch``, ``init_random_frames`` and ``eval_interval`` are per
+    seed; ``trainer.evaluation.curves[s]`` is seed ``s``'s learning curve.
+    What seeds share: TorchRL draws the random initial actions, SAC's action
+    samples, TD3 / DDPG exploration noise and TD3's target smoothing from
+    torch's global RNG, and the env draws its episodes' initial states from
+    its own generator, over all seeds' slots at once: seeds get independent
+    draws, but a seed's draws depend on the set it trains in (its run in a set
+    is a different, equally valid run from its run alone).
+
+    Measured here (``benchmarks/bench_baselines.py``): 10 SAC seeds at once
+    against one at a time, critics 2 x 32 and 2 x 256 (see
+    ``benchmarks/README.md``); small critics gain most, since one seed's update
+    is then mostly TorchRL's per-call overhead.
 
     Defaults follow App. E where it is specific (the APC settings for
     mountain_car and reacher: SAC entropy coefficient 0.1, soft update 0.01,
@@ -202,8 +394,10 @@ def make_baseline_trainer(
             (initial states by ``evaluation_seed``: the same for every method).
         evaluation_seed: seed of the evaluation episodes.
         logger: a TorchRL logger (evaluations are logged as ``evaluation_return_mean``).
-        seed: seed of the weights (drawn from their own generator), the
-            replay sampling and the training env.
+        seed: a seed, or a sequence of seeds trained at once. Each seed's
+            weights are drawn from their own generator and its replay samples
+            from another; the training env's generator is seeded by the seed
+            (by the seeds together, for many).
         progress_bar: TorchRL's tqdm bar.
 
     Torch's global RNG is never seeded here, and what building the trainer
@@ -233,33 +427,29 @@ def make_baseline_trainer(
     if algorithm not in ALGORITHMS:
         raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}.")
     check_positive_int("total_frames", total_frames)
-    seed = check_seed("seed", seed)
+    seeds = _seeds(seed)
+    num_seeds = len(seeds)
     # TorchRL's Collector (a trial forward of the exploration policy) and the envs draw from
     # torch's global RNG while being built: in a fork, so the caller's RNG is left as it was
     # (nothing they draw there outlives the construction)
     with torch.random.fork_rng(devices=[]):
-        weights = torch.Generator().manual_seed(derive_seed(seed, _WEIGHTS_SEED))
         spec = PolicySpec.for_env(env_name)
         env = TransformedEnv(
-            make_env(env_name, task, num_envs=1, seed=seed),
+            make_env(env_name, task, num_envs=num_seeds, seed=seeds[0]),
             Compose(observation_norm(spec), RewardSum(in_keys=["reward"], out_keys=["reward_sum"])),
         )
-        action_spec = env.full_action_spec["action"]
-        qvalues = [
-            _critic(spec, critic_cells, weights)
-            for _ in range(1 if algorithm == "ddpg" else NUM_QVALUE_NETS)
+        action_spec = env.full_action_spec["action"][0]  # one slot's: the loss's
+        networks = [
+            _networks(algorithm, spec, action_spec, critic_cells, s, exploration_std) for s in seeds
         ]
-        hidden = list(spec.hidden)
+        qvalues = [
+            stacked_over_seeds([per_seed[0][q] for per_seed in networks])
+            for q in range(len(networks[0][0]))
+        ]
+        actor_net = stacked_over_seeds([per_seed[1] for per_seed in networks])
         if algorithm == "sac":
             actor = ProbabilisticActor(
-                TensorDictModule(
-                    nn.Sequential(
-                        _mlp(spec.obs_dim, 2 * spec.action_dim, hidden, nn.ELU, weights),
-                        NormalParamExtractor(),
-                    ),
-                    in_keys=["observation"],
-                    out_keys=["loc", "scale"],
-                ),
+                actor_net,
                 in_keys=["loc", "scale"],
                 spec=action_spec,
                 distribution_class=TanhNormal,
@@ -267,70 +457,82 @@ def make_baseline_trainer(
             )
             exploration = actor
             loss = SACLoss(
-                actor, qvalues, num_qvalue_nets=NUM_QVALUE_NETS, alpha_init=alpha, fixed_alpha=True
+                actor,
+                qvalues[0],
+                num_qvalue_nets=NUM_QVALUE_NETS,
+                alpha_init=alpha,
+                fixed_alpha=True,
             )
             trainer_cls = SACTrainer
         else:
-            actor = TensorDictModule(
-                nn.Sequential(
-                    _mlp(spec.obs_dim, spec.action_dim, hidden, nn.ELU, weights), nn.Tanh()
-                ),
-                in_keys=["observation"],
-                out_keys=["action"],
-            )
+            actor = actor_net
             noise = AdditiveGaussianModule(
-                action_spec, sigma_init=exploration_std, sigma_end=exploration_std
+                env.full_action_spec["action"],  # every slot's
+                sigma_init=exploration_std,
+                sigma_end=exploration_std,
             )
             exploration = TensorDictSequential(actor, noise)
             if algorithm == "td3":
                 loss = TD3Loss(
-                    actor, qvalues, action_spec=action_spec, num_qvalue_nets=NUM_QVALUE_NETS
+                    actor, qvalues[0], action_spec=action_spec, num_qvalue_nets=NUM_QVALUE_NETS
                 )
                 trainer_cls = partial(TD3Trainer, exploration_module=noise)
             else:
                 loss = DDPGLoss(actor, qvalues[0])
                 trainer_cls = _ddpg_trainer
+        _set_qvalue_copies(loss, qvalues)
         loss.make_value_estimator(gamma=gamma)
         with warnings.catch_warnings():  # the rounding is documented above
             warnings.filterwarnings("ignore", _ROUNDED_RANDOM_FRAMES, UserWarning)
             collector = Collector(
                 env,
                 exploration,
-                frames_per_batch=frames_per_batch,
-                total_frames=total_frames,
-                init_random_frames=init_random_frames,
+                frames_per_batch=frames_per_batch * num_seeds,
+                total_frames=total_frames * num_seeds,
+                init_random_frames=init_random_frames * num_seeds,
                 auto_register_policy_transforms=False,
             )
-        collector.set_seed(seed)
-        replay_buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(buffer_size),
-            batch_size=batch_size,
-            generator=torch.Generator().manual_seed(derive_seed(seed, _REPLAY_SEED)),
+        collector.set_seed(seeds[0] if num_seeds == 1 else derive_seed(*seeds))
+        buffers = SeedReplayBuffers(
+            [
+                TensorDictReplayBuffer(
+                    storage=LazyTensorStorage(buffer_size),
+                    batch_size=batch_size,
+                    generator=torch.Generator().manual_seed(derive_seed(s, _REPLAY_SEED)),
+                )
+                for s in seeds
+            ]
         )
         with warnings.catch_warnings():  # chosen knowingly: see the module docstring
             warnings.filterwarnings("ignore", _PROTOTYPE_TRAINER, UserWarning)
             trainer = trainer_cls(
                 collector=collector,
-                total_frames=total_frames,
+                total_frames=total_frames * num_seeds,
                 frame_skip=1,
                 optim_steps_per_batch=optim_steps_per_batch,
                 loss_module=loss,
-                optimizer=torch.optim.Adam(loss.parameters(), lr=lr),
-                replay_buffer=replay_buffer,
+                # the loss is the mean over seeds: each seed's gradient is 1 / S of its own
+                optimizer=torch.optim.Adam(loss.parameters(), lr=lr, eps=1e-8 / num_seeds),
+                replay_buffer=None,  # the seeds' own buffers, registered below
                 batch_size=batch_size,
                 target_net_updater=SoftUpdate(loss, tau=tau),
                 logger=logger,
-                log_interval=frames_per_batch - 1,  # log after every collection
+                log_interval=frames_per_batch * num_seeds - 1,  # log after every collection
                 progress_bar=progress_bar and interactive(),  # none in a log file
                 log_actions=False,
             )
+        buffers.register(trainer)
+        trainer.replay_buffer = buffers  # what TorchRL's update-to-data log reads
         close_bar_at_shutdown(trainer)
         episodes = check_positive_int("evaluation_episodes", evaluation_episodes)
         trainer.evaluation = SeededEvaluationHook(
-            TransformedEnv(make_env(env_name, task, num_envs=episodes), observation_norm(spec)),
-            actor,
+            TransformedEnv(
+                make_env(env_name, task, num_envs=episodes * num_seeds), observation_norm(spec)
+            ),
+            _SeedMajor(actor, num_seeds),
             interval=check_positive_int("eval_interval", eval_interval) * frames_per_batch,
             seed=evaluation_seed,
+            num_seeds=num_seeds,
         )
         trainer.evaluation.register(trainer)
     return trainer

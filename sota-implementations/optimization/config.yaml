@@ -30,7 +30,8 @@ latent:                      # latent spaces (App. E: 10 seeds per latent dim) a
     iterations_per_env: {}   # null: the coverage rule (0.99); e.g. {hopper: 50} for a trial run
   yardstick: {policies: 250, trajectories_per_policy: 5, seed: 1}
 
-budget_per_env: {mountain_car: 100000, reacher: 50000, hopper: 200000}  # env steps, every method
+first_tasks_per_env: {hopper: [backward]}   # run first: the paper's headline Q3 claim
+budget_per_env: {mountain_car: 100000, reacher: 50000, hopper: 100000}  # env steps, every method
 evaluation:                  # every method's curve: its greedy solution on the same episodes
   episodes: 10
   seed: 0
@@ -65,12 +66,12 @@ pgpe:                        # App. E: popsize 8, Adam beta1 = 0.1, exponential 
 
 baselines:                   # SAC / TD3 / DDPG with an actor of the compressed policies' shape
   algorithms: [sac, td3, ddpg]
-  seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+  seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # trained at once (README: what seeds share)
   frames_per_batch: 32       # App. E: train frequency 32, 32 gradient steps (update-to-data 1)
   optim_steps_per_batch: 32
-  init_random_frames: 1000
+  init_random_frames_per_env: {mountain_car: 1000, reacher: 1000, hopper: 10000}  # Zoo: hopper
   batch_size: 256
-  critic_cells: 256
+  critic_cells: 64           # README: what 256 would cost
   exploration_std_per_env: {mountain_car: 0.75, reacher: 0.5, hopper: 0.1}   # TD3 / DDPG
 
 torch_threads: 1             # one per process: run one process per core side by side

@@ -122,7 +122,8 @@ class Q3:
         self.cfg, self.env, self.records = cfg, cfg.env, records
         self.work_dir = Path(cfg.paths.work_dir) / self.env
         self.spec = PolicySpec.for_env(self.env)
-        self.tasks = list(TASKS[self.env])
+        first = list(cfg.first_tasks_per_env.get(self.env, []))  # run before the others
+        self.tasks = first + [task for task in TASKS[self.env] if task not in first]
         self.budget = int(cfg.budget_per_env[self.env])
         self.interval = max(1, self.budget // cfg.evaluation.points)
         self.threads = cfg.torch_threads
@@ -171,11 +172,10 @@ class Q3:
                         yield "latent", (family, int(dim), int(seed))
         if "parameter" in parts:
             yield "parameter", ()
-        if "baseline" in parts:
-            for seed in self.cfg.baselines.seeds:
-                for task in self.tasks:
-                    for algorithm in self.cfg.baselines.algorithms:
-                        yield "baseline", (algorithm, task, int(seed))
+        if "baseline" in parts:  # every seed of a method and task at once
+            for task in self.tasks:
+                for algorithm in self.cfg.baselines.algorithms:
+                    yield "baseline", (algorithm, task)
 
     def run(self) -> None:
         self.dataset_reference()
@@ -214,8 +214,10 @@ class Q3:
                 for seed in self.cfg.pgpe.parameter_seeds
             ]
         else:
-            algorithm, task, seed = key
-            names = [("baselines", f"{task}_{algorithm}_s{seed}")]
+            algorithm, task = key
+            names = [
+                ("baselines", f"{task}_{algorithm}_s{seed}") for seed in self.cfg.baselines.seeds
+            ]
         return not all(self.records.has(*name) for name in names)
 
     @staticmethod
@@ -384,9 +386,14 @@ class Q3:
         self.search(searches, names, None, folder, extra={})
 
     # ------------------------------------------------------------------ baselines
-    def run_baseline(self, algorithm: str, task: str, seed: int, folder: Path) -> None:
-        """One SAC / TD3 / DDPG run (restarted from scratch if interrupted)."""
+    def run_baseline(self, algorithm: str, task: str, folder: Path) -> None:
+        """SAC / TD3 / DDPG: every missing seed at once (restarted from scratch if interrupted)."""
         cfg = self.cfg.baselines
+        seeds = [
+            int(seed)
+            for seed in cfg.seeds
+            if not self.records.has("baselines", f"{task}_{algorithm}_s{seed}")
+        ]
         frames = cfg.frames_per_batch
         trainer = make_baseline_trainer(
             algorithm,
@@ -395,37 +402,39 @@ class Q3:
             total_frames=self.budget,
             frames_per_batch=frames,
             optim_steps_per_batch=cfg.optim_steps_per_batch,
-            init_random_frames=cfg.init_random_frames,
+            init_random_frames=cfg.init_random_frames_per_env[self.env],
             batch_size=cfg.batch_size,
             critic_cells=cfg.critic_cells,
             exploration_std=cfg.exploration_std_per_env[self.env],
             eval_interval=max(1, self.interval // frames),
             evaluation_episodes=self.cfg.evaluation.episodes,
             evaluation_seed=self.cfg.evaluation.seed,
-            seed=seed,
+            seed=seeds,
             progress_bar=False,
         )
-        torch.manual_seed(seed)  # TorchRL's exploration and sampling draw from the global RNG
+        torch.manual_seed(seeds[0])  # TorchRL's exploration and sampling draw from the global RNG
         start = time.perf_counter()
         trainer.train()
-        curve = trainer.evaluation.curve
-        self.records.write(
-            "baselines",
-            f"{task}_{algorithm}_s{seed}",
-            {
-                "env": self.env,
-                "task": task,
-                "method": algorithm,
-                "seed": seed,
-                "budget": self.budget,
-                "settings": OmegaConf.to_container(cfg),
-                "wall_seconds": time.perf_counter() - start,
-                "curve": {
-                    "env_steps": [float(point["env_steps"]) for point in curve],
-                    "return_mean": [float(point["return_mean"]) for point in curve],
+        seconds = time.perf_counter() - start
+        for seed, curve in zip(seeds, trainer.evaluation.curves, strict=True):
+            self.records.write(
+                "baselines",
+                f"{task}_{algorithm}_s{seed}",
+                {
+                    "env": self.env,
+                    "task": task,
+                    "method": algorithm,
+                    "seed": seed,
+                    "seeds_trained_together": seeds,
+                    "budget": self.budget,
+                    "settings": OmegaConf.to_container(cfg),
+                    "wall_seconds_all_seeds": seconds,
+                    "curve": {
+                        "env_steps": [float(point["env_steps"]) for point in curve],
+                        "return_mean": [float(point["return_mean"]) for point in curve],
+                    },
                 },
-            },
-        )
+            )
 
 
 def _plain(tree):

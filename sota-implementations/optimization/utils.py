@@ -49,12 +49,21 @@ def family(method_label: str) -> str:
     return method_label.split(" ")[0]
 
 
-def load_curves(records_root: Path) -> dict[str, dict[str, list[dict]]]:
-    """``task -> method label -> [curve]`` of every search and baseline record."""
+def load_curves(records_root: Path, budget: int) -> dict[str, dict[str, list[dict]]]:
+    """``task -> method label -> [curve]`` of every search and baseline record.
+
+    Raises:
+        ValueError: naming a record made at another budget than ``budget``.
+    """
     curves: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for kind in ("searches", "baselines"):
         for path in sorted((records_root / kind).glob("*.json")):
             record = read_json(path, f"a Q3 {kind} record")
+            if record["budget"] != budget:
+                raise ValueError(
+                    f"{str(path)!r} was made at a budget of {record['budget']} env steps, not "
+                    f"the configured {budget}: move the records of the other budget away."
+                )
             curves[record["task"]][label(record)].append(record["curve"])
     return curves
 
@@ -104,7 +113,7 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
     if not best_file.is_file():
         raise ValueError(f"no Q3 records of {env} under {str(records_root)!r} to report.")
     dataset_best = read_json(best_file, "the Q3 dataset reference")["best"]
-    curves = load_curves(records_root)
+    curves = load_curves(records_root, budget)
     results_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for task in dataset_best:

@@ -25,12 +25,19 @@ __all__ = ["SeededEvaluationHook", "evaluation_returns"]
 
 
 def evaluation_returns(
-    env: EnvBase, policy: TensorDictModuleBase, seed: int, *, max_steps: int | None = None
+    env: EnvBase,
+    policy: TensorDictModuleBase,
+    seed: int,
+    *,
+    max_steps: int | None = None,
+    groups: int = 1,
 ) -> torch.Tensor:
     """Return of each evaluation episode, one per slot of ``env``, acting deterministically.
 
     Slot ``e`` starts from the state seeded by ``evaluation_seed(seed, e)``;
     the episodes run until all have ended (a done slot stays frozen and pays 0).
+    With ``groups = G``, the ``G * E`` slots are ``G`` blocks of the same ``E``
+    episodes (e.g. one block per seed of a seed-stacked actor).
 
     Args:
         env: a batched env of ``E`` slots with the task's reward (and the
@@ -39,9 +46,10 @@ def evaluation_returns(
             (``ExplorationType.DETERMINISTIC``).
         seed: the evaluation seed.
         max_steps: the episode limit (default: the env's ``MAX_STEPS``).
+        groups: blocks of the same episodes (the slots must divide into them).
 
     Returns:
-        ``[E]`` float64 returns.
+        ``[E]`` float64 returns, or ``[G, E]`` with ``groups = G > 1``.
 
     Examples:
         >>> import torch
@@ -54,10 +62,14 @@ def evaluation_returns(
         >>> evaluation_returns(make_env("hopper", "forward", num_envs=3), policy, 0).shape
         torch.Size([3])
     """
-    episodes = env.batch_size.numel()
+    slots = env.batch_size.numel()
+    check_positive_int("groups", groups)
+    if slots % groups:
+        raise ValueError(f"groups must divide the env's {slots} slots, got {groups}.")
+    episodes = slots // groups
     if max_steps is None:  # the env's own limit (a transformed env's base env's)
         max_steps = int(getattr(env, "base_env", env).MAX_STEPS)
-    td = env.reset(seeds=[evaluation_seed(seed, e) for e in range(episodes)])
+    td = env.reset(seeds=[evaluation_seed(seed, e) for _ in range(groups) for e in range(episodes)])
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(
             max_steps,
@@ -68,25 +80,33 @@ def evaluation_returns(
             break_when_all_done=True,
         )
     reward = rollout["next", "reward"].to(torch.float64)
-    return reward.reshape(episodes, rollout.shape[-1], -1).sum((-2, -1))
+    returns = reward.reshape(slots, rollout.shape[-1], -1).sum((-2, -1))
+    return returns if groups == 1 else returns.reshape(groups, episodes)
 
 
 class SeededEvaluationHook(TrainerHookBase):
     """Evaluate a TorchRL trainer's deterministic actor on the shared seeded episodes.
 
-    At the start and each time the trainer's ``collected_frames`` (its
-    training env steps) pass a multiple of ``interval``, runs ``episodes``
-    evaluation episodes (:func:`evaluation_returns`) and appends
-    ``{"env_steps", "return_mean"}`` to :attr:`curve`, logging
-    ``evaluation_return_mean``. The evaluation env is its own: its steps are
-    not counted.
+    At the start and each time the trainer's training env steps pass a
+    multiple of ``interval``, runs ``episodes`` evaluation episodes
+    (:func:`evaluation_returns`) and appends ``{"env_steps", "return_mean"}``
+    to :attr:`curve`, logging ``evaluation_return_mean``. The evaluation env is
+    its own: its steps are not counted.
+
+    A trainer of ``num_seeds`` seeds at once (its actor stacked over seeds, its
+    ``collected_frames`` summed over them) is evaluated seed by seed on the
+    same episodes: :attr:`curves` holds one curve per seed, whose env steps are
+    each seed's (``collected_frames / num_seeds``); the logged value is the
+    mean over seeds.
 
     Args:
-        env: the evaluation env, of ``episodes`` slots, with the task's reward
-            and the transforms the actor expects.
-        actor: the deterministic actor (or a policy whose deterministic mode is its mean).
-        interval: training env steps between evaluations.
+        env: the evaluation env, of ``num_seeds * episodes`` slots, with the
+            task's reward and the transforms the actor expects.
+        actor: the deterministic actor (or a policy whose deterministic mode is
+            its mean); with ``num_seeds > 1`` it acts on ``[num_seeds, episodes]``.
+        interval: training env steps (of each seed) between evaluations.
         seed: the evaluation seed (the same for every method compared).
+        num_seeds: the seeds the trainer trains at once.
 
     Examples:
         >>> import torch
@@ -102,43 +122,70 @@ class SeededEvaluationHook(TrainerHookBase):
     """
 
     def __init__(
-        self, env: EnvBase, actor: TensorDictModuleBase, *, interval: int, seed: int = 0
+        self,
+        env: EnvBase,
+        actor: TensorDictModuleBase,
+        *,
+        interval: int,
+        seed: int = 0,
+        num_seeds: int = 1,
     ) -> None:
         self.env = env
         self.actor = actor
         self.interval = check_positive_int("interval", interval)
         self.seed = check_seed("seed", seed)
-        self.curve: list[dict] = []
+        self.num_seeds = check_positive_int("num_seeds", num_seeds)
+        self.curves: list[list[dict]] = [[] for _ in range(num_seeds)]
         self._next = 0
         self._trainer: Trainer | None = None
 
+    @property
+    def curve(self) -> list[dict]:
+        """The learning curve of a one-seed trainer (:attr:`curves` of a seed set)."""
+        if self.num_seeds != 1:
+            raise AttributeError(f"a hook of {self.num_seeds} seeds has curves[s], not curve.")
+        return self.curves[0]
+
     def evaluate(self, env_steps: int) -> float:
-        """Evaluate now, at ``env_steps`` training steps; the mean return."""
-        mean = evaluation_returns(self.env, self.actor, self.seed).mean().item()
-        self.curve.append({"env_steps": env_steps, "return_mean": mean})
+        """Evaluate now, at ``env_steps`` training steps of each seed; the mean over seeds."""
+        returns = evaluation_returns(self.env, self.actor, self.seed, groups=self.num_seeds)
+        means = returns.reshape(self.num_seeds, -1).mean(-1).tolist()
+        for curve, mean in zip(self.curves, means, strict=True):
+            curve.append({"env_steps": env_steps, "return_mean": mean})
         self._next = next_evaluation(env_steps, self.interval)
-        return mean
+        return sum(means) / len(means)
+
+    def _env_steps(self) -> int:
+        return self._trainer.collected_frames // self.num_seeds
 
     def _at_setup(self) -> None:
-        if not self.curve:
-            self.evaluate(self._trainer.collected_frames)
+        if not self.curves[0]:
+            self.evaluate(self._env_steps())
 
     def __call__(self, batch: TensorDictBase) -> dict:
         """Evaluate if due (a ``post_steps_log`` hook); the logged mean return."""
-        frames = self._trainer.collected_frames
-        if frames < self._next:
+        env_steps = self._env_steps()
+        if env_steps < self._next:
             return {}
-        return {"evaluation_return_mean": self.evaluate(frames)}
+        return {"evaluation_return_mean": self.evaluate(env_steps)}
 
     def state_dict(self) -> dict:
-        """The curve so far and the next evaluation's env steps."""
-        return {"curve": [dict(point) for point in self.curve], "next": self._next}
+        """The curves so far and the next evaluation's env steps."""
+        return {"curves": [[dict(p) for p in curve] for curve in self.curves], "next": self._next}
 
     def load_state_dict(self, state_dict: dict) -> None:
         """Restore :meth:`state_dict`."""
-        if not isinstance(state_dict, dict) or not is_count(state_dict.get("next")):
-            raise ValueError("a SeededEvaluationHook state is {'curve': list, 'next': int}.")
-        self.curve = [dict(point) for point in state_dict["curve"]]
+        if (
+            not isinstance(state_dict, dict)
+            or not is_count(state_dict.get("next"))
+            or not isinstance(state_dict.get("curves"), list)
+            or len(state_dict["curves"]) != self.num_seeds
+        ):
+            raise ValueError(
+                f"a SeededEvaluationHook state of {self.num_seeds} seeds is "
+                "{'curves': [one list per seed], 'next': int}."
+            )
+        self.curves = [[dict(p) for p in curve] for curve in state_dict["curves"]]
         self._next = state_dict["next"]
 
     def register(self, trainer: Trainer, name: str = "seeded_evaluation") -> None:
