@@ -26,6 +26,7 @@ tables and figures are rebuilt from the records alone. ``<results>`` is
 
 from __future__ import annotations
 
+import functools
 import platform
 import subprocess
 import time
@@ -56,8 +57,10 @@ from torchrl_opc.trainers.pgpe import latent_warm_start
 NEUTRAL = (*NEUTRAL_OVERRIDES, "env=", "part=", "report_only=")
 
 
+@functools.cache
 def made_with() -> dict:
-    """The code and machine a record was made with."""
+    """The code and machine a record was made with: read once, when the process starts its
+    first record's run (a commit made while it runs is not the code it runs)."""
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
@@ -76,7 +79,6 @@ def made_with() -> dict:
         "commit": commit + ("-dirty" if dirty else ""),
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
 
 
@@ -95,7 +97,8 @@ class Records:
     def write(self, kind: str, name: str, record: dict) -> None:
         path = self.path(kind, name)
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(path, {**record, "made_with": made_with()})
+        made = {**made_with(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+        write_json_atomic(path, {**record, "made_with": made})
         print(f"record {path}")
 
     def read_all(self, kind: str) -> Iterator[dict]:
@@ -458,6 +461,7 @@ def main(cfg: DictConfig) -> None:
         neutral=NEUTRAL,
     )
     records = Records(results_dir / "records", cfg.env)
+    made_with()  # the code this process runs
     if not cfg.report_only:
         Q3(cfg, records).run()
     write_report(cfg, records.root, results_dir)
