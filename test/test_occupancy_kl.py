@@ -245,7 +245,7 @@ def test_action_kl_trajectory_layout_compares_at_the_particles(stride: int) -> N
 
 @pytest.mark.parametrize("action_std", ["fixed", "original"])
 def test_prepared_batch_same_loss_and_gradient(action_std, monkeypatch) -> None:
-    """``prepare`` keeps the neighbors on the loss: bit-equal outputs, the batch untouched."""
+    """``prepare`` writes the neighbors (and likelihoods) into the batch: bit-equal outputs."""
     td = make_batch()
     torch.manual_seed(0)
     ae = PolicyAutoencoder(SPEC.num_params, 2)
@@ -257,36 +257,40 @@ def test_prepared_batch_same_loss_and_gradient(action_std, monkeypatch) -> None:
     normalized = SPEC.normalize(td["observation"][td[MASK_KEY]])  # the policies' normalizer
     torch.testing.assert_close(nbrs, knn_indices(normalized, 5))
     keys = set(td.keys())
-    assert loss_fn.prepare(td) is td and set(td.keys()) == keys  # nothing rides in the batch
+    state = {k: v.clone() for k, v in loss_fn.state_dict().items()}
+    assert loss_fn.prepare(td) is td
+    written = {"knn_neighbors"} | ({"behavior_log_prob"} if action_std == "fixed" else set())
+    assert set(td.keys()) == keys | written  # the batch carries it, the loss holds nothing new
+    assert all(torch.equal(v, state[k]) for k, v in loss_fn.state_dict().items())
+    padded = td["knn_neighbors"]  # per policy, in order, padded with -1
+    assert padded.shape[0] == td.batch_size[0] and padded.shape[-1] == 5
+    assert torch.equal(padded.reshape(-1, 5)[padded.reshape(-1, 5)[:, 0] >= 0], nbrs)
+    if action_std == "fixed":
+        assert torch.equal(td["behavior_log_prob"], loss_fn.behavior_log_prob(td))
     searches = []
     from torchrl_opc.objectives import occupancy_kl
 
     monkeypatch.setattr(
         occupancy_kl, "knn_indices", lambda *args: searches.append(1) or knn_indices(*args)
     )
-    for _ in range(2):  # the inner steps reuse the prepared search
-        prepared = loss_fn(td)
+    for batch in (td, td.clone()):  # the inner steps, and a copy of the prepared batch
+        prepared = loss_fn(batch)
         assert (prepared == computed.detach()).all()
         prepared_grads = torch.autograd.grad(prepared["loss_occupancy_kl"], list(ae.parameters()))
         assert all(torch.equal(a, b) for a, b in zip(grads, prepared_grads, strict=True))
     assert searches == []
-    # the same tensors in a keyword call or another TensorDict are the same batch
-    loss_fn(TensorDict(td.to_dict(), batch_size=[]))
-    assert searches == []
-    # a copy, a moved batch or one changed in place is another batch: searched again
-    assert (loss_fn(td.clone()) == computed.detach()).all()
+    # without the entries (a keyword call passes the in_keys only) it searches itself
+    loss_fn(**{k: td[k] for k in ("params", "observation", "action")}, collector_mask=td[MASK_KEY])
     assert searches == [1]
-    loss_fn.prepare(td)
-    td["observation"].mul_(0.5)
-    fresh = OccupancyKLLoss(ae, SPEC, k=5, action_std=action_std)(td.clone())
-    searches.clear()
-    assert (loss_fn(td) == fresh).all()
-    assert searches == [1]
-    loss_fn.prepare(td)
-    loss_fn.k = 4  # a hyperparameter changed since prepare
-    searches.clear()
-    assert loss_fn(td)["num_particles"] == computed["num_particles"]
-    assert searches == [1]
+    # entries of another batch or other settings are refused, not served
+    loss_fn.k = 4
+    with pytest.raises(ValueError, match="knn_neighbors.*prepare"):
+        loss_fn(td)
+    loss_fn.k = 5
+    other = make_batch(num_traj=1)
+    other.update(td.select("knn_neighbors", *written - {"knn_neighbors"}))
+    with pytest.raises(ValueError, match="prepare"):
+        loss_fn(other)
 
 
 def test_losses_expose_keys_and_take_keyword_tensors() -> None:

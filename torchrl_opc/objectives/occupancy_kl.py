@@ -63,16 +63,6 @@ class _Trajectories(NamedTuple):
     step_scale: torch.Tensor
 
 
-class _BatchCache(NamedTuple):
-    """What :meth:`OccupancyKLLoss.prepare` computed for one batch, and which batch it was."""
-
-    inputs: tuple[torch.Tensor, ...]  # the batch's input tensors, held (not copied)
-    versions: tuple[int, ...]  # their version counters: an in-place change misses
-    settings: tuple  # the hyperparameters the entries depend on
-    neighbors: torch.Tensor  # [num_particles, k]
-    behavior_log_prob: torch.Tensor | None  # [P, num_trajectories], None with action_std="original"
-
-
 def _get(tensordict: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
     value = tensordict.get(key, None)
     if value is None:
@@ -93,6 +83,16 @@ def _get_mask(tensordict: TensorDictBase, key: NestedKey, shape: torch.Size) -> 
 def _on_stride(mask: torch.Tensor, stride: int) -> torch.Tensor:
     """``[..., T]`` bool: the steps ``t = 0, stride, 2 stride, ...`` of each trajectory."""
     return (torch.arange(mask.shape[-1], device=mask.device) % stride == 0).expand_as(mask)
+
+
+def _per_policy(neighbors: torch.Tensor, policy: torch.Tensor, num_policies: int) -> torch.Tensor:
+    """``[num_particles, k]`` rows (policy-major) as ``[P, C, k]``, padded with ``-1``."""
+    counts = torch.bincount(policy, minlength=num_policies)
+    offsets = torch.cumsum(counts, 0) - counts
+    position = torch.arange(len(policy), device=policy.device) - offsets[policy]
+    out = neighbors.new_full((num_policies, int(counts.max()), neighbors.shape[1]), -1)
+    out[policy, position] = neighbors
+    return out
 
 
 def _policy_particle_weights(particle_policy: torch.Tensor, num_policies: int) -> torch.Tensor:
@@ -265,12 +265,12 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
 
     The neighbor search and the original policies' likelihoods depend on the
     batch only, not on the autoencoder, so in Alg. 1 they are computed once per
-    mini-batch and reused across the ``I`` inner gradient steps:
-    :meth:`prepare` computes them and keeps them on the loss, keyed to the
-    batch's input tensors (the same tensor objects, unchanged in place), and
-    ``forward`` reuses them for that batch; for any other batch (another
-    mini-batch, the batch moved with ``.to(device)``, a modified one) it
-    computes both itself. The batch is left as it was.
+    mini-batch and reused across the ``I`` inner gradient steps, as TorchRL's
+    losses reuse a value estimator's advantage: :meth:`prepare` writes them into
+    the batch (``neighbors`` and ``behavior_log_prob`` below), and ``forward``
+    reads them when present and computes them when absent. The loss keeps no
+    per-batch state; prepare the batch again after changing it or the loss's
+    settings.
 
     The input is a mini-batch of :func:`~torchrl_opc.trainers.policy_dataset`,
     one item per policy: its parameters and its stored trajectories.
@@ -396,12 +396,22 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             observation: states of the trajectories, ``[P, n, T, obs_dim]``.
             action: actions of the trajectories, ``[P, n, T, action_dim]``.
             mask: valid steps, ``[P, n, T]`` bool.
+            neighbors: written by :meth:`prepare`, read when present: the
+                ``k`` nearest particles of each particle, ``[P, C, k]`` int64
+                (policy ``i``'s particles in order, padded with ``-1`` to the
+                most particles ``C`` of a policy).
+            behavior_log_prob: written by :meth:`prepare` (but with
+                ``action_std="original"``), read when present: the
+                trajectories' log-likelihoods under the originals, float64
+                ``[P, num_trajectories]``.
         """
 
         params: NestedKey = "params"
         observation: NestedKey = "observation"
         action: NestedKey = "action"
         mask: NestedKey = MASK_KEY
+        neighbors: NestedKey = "knn_neighbors"
+        behavior_log_prob: NestedKey = "behavior_log_prob"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -452,7 +462,6 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         self.likelihood_stride = check_positive_int("likelihood_stride", likelihood_stride)
         self.self_normalized = check_bool("self_normalized", self_normalized)
         self.length_normalized = check_bool("length_normalized", length_normalized)
-        self._prepared_batch: _BatchCache | None = None  # not "_cache*": .to() erases those
 
     def _input_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
@@ -603,59 +612,81 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         """
         return self._behavior(self._trajectories(tensordict))[2]
 
-    def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, ...]:
-        return tuple(tensordict.get(key, None) for key in self.in_keys)
-
-    def _settings(self) -> tuple:
-        return (
-            self.k,
-            self.particle_stride,
-            self.likelihood_stride,
-            self.action_std,
-            self.bandwidth,
-            self.length_normalized,
-            self.policy_spec,
-        )
-
     def prepare(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Compute what does not depend on the autoencoder, once per mini-batch (Alg. 1).
+        """Write what does not depend on the autoencoder into the batch, once per mini-batch.
 
-        :meth:`neighbors` and, unless ``action_std="original"`` (which needs
-        the original stds at every step), :meth:`behavior_log_prob` are kept
-        on the loss for this batch: later calls of ``forward`` on the same
-        input tensors, unchanged, reuse them (the ``I`` inner steps of Alg. 1).
-        :class:`~torchrl_opc.trainers.CompressionTrainer` calls it at
-        ``batch_process``. Only the last prepared batch is kept.
+        :meth:`neighbors` (per policy, padded: the ``neighbors`` key) and,
+        unless ``action_std="original"`` (which needs the original stds at
+        every step), :meth:`behavior_log_prob` (the ``behavior_log_prob``
+        key): ``forward`` on this batch then reuses them (the ``I`` inner
+        steps of Alg. 1). :class:`~torchrl_opc.trainers.CompressionTrainer`
+        calls it at ``batch_process``.
 
         Args:
             tensordict: the input of :meth:`forward`.
 
         Returns:
-            ``tensordict``, unchanged.
+            ``tensordict``, with the two entries set.
         """
         data = self._trajectories(tensordict)
-        inputs = self._inputs(tensordict)
-        self._prepared_batch = _BatchCache(
-            inputs=inputs,
-            versions=tuple(value._version for value in inputs),
-            settings=self._settings(),
-            neighbors=knn_indices(data.particles, self.k),
-            behavior_log_prob=None if self.action_std == "original" else self._behavior(data)[2],
-        )
+        keys = self.tensor_keys
+        neighbors = knn_indices(data.particles, self.k)
+        policy = self._traj_policy(data)[data.particle_traj]
+        tensordict.set(keys.neighbors, _per_policy(neighbors, policy, len(data.params)))
+        if self.action_std != "original":
+            tensordict.set(keys.behavior_log_prob, self._behavior(data)[2])
         return tensordict
 
-    def _prepared(self, tensordict: TensorDictBase) -> _BatchCache | None:
-        """The cache of :meth:`prepare` if it was computed for this very batch."""
-        cache = self._prepared_batch
-        if cache is None or cache.settings != self._settings():
+    @staticmethod
+    def _traj_policy(data: _Trajectories) -> torch.Tensor:
+        """``[num_trajectories]``: the policy of each trajectory (policy-major)."""
+        num_policies = data.params.shape[0]
+        return torch.arange(data.num_traj, device=data.params.device) // (
+            data.num_traj // num_policies
+        )
+
+    def _prepared_neighbors(self, tensordict: TensorDictBase, data: _Trajectories) -> torch.Tensor:
+        """The ``neighbors`` entry as ``[num_particles, k]``, or a fresh search without one."""
+        key = self.tensor_keys.neighbors
+        padded = tensordict.get(key, None)
+        if padded is None:
+            return knn_indices(data.particles, self.k)
+        num_particles = len(data.particles)
+        shaped = (
+            padded.ndim == 3
+            and padded.shape[0] == len(data.params)
+            and padded.shape[-1] == self.k
+            and padded.dtype == torch.int64
+        )
+        rows = padded.reshape(-1, self.k) if shaped else None
+        valid = rows[:, 0] >= 0 if shaped else None
+        if not shaped or int(valid.sum()) != num_particles:
+            raise ValueError(
+                f"{key!r} does not hold the {num_particles} particles' {self.k} neighbors of this "
+                f"batch (got {padded.dtype} {list(padded.shape)}): it was prepared for another "
+                "batch or other settings; call prepare(batch) again."
+            )
+        neighbors = rows[valid]
+        if int(neighbors.min()) < 0 or int(neighbors.max()) >= num_particles:
+            raise ValueError(f"{key!r} holds indices outside the batch's particles.")
+        return neighbors
+
+    def _prepared_behavior(
+        self, tensordict: TensorDictBase, data: _Trajectories
+    ) -> torch.Tensor | None:
+        """The ``behavior_log_prob`` entry (``None`` if absent, or with ``"original"``)."""
+        if self.action_std == "original":
             return None
-        inputs = self._inputs(tensordict)
-        if len(inputs) != len(cache.inputs) or any(
-            a is not b or a._version != version
-            for a, b, version in zip(inputs, cache.inputs, cache.versions, strict=True)
+        key = self.tensor_keys.behavior_log_prob
+        value = tensordict.get(key, None)
+        if value is not None and (
+            value.shape != (len(data.params), data.num_traj) or value.dtype != torch.float64
         ):
-            return None
-        return cache
+            raise ValueError(
+                f"{key!r} must be float64 [{len(data.params)}, {data.num_traj}] for this batch, "
+                f"got {value.dtype} {list(value.shape)}: call prepare(batch) again."
+            )
+        return value
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -675,12 +706,8 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         data = self._trajectories(tensordict)
         num_policies = data.params.shape[0]
         num_particles = len(data.particles)
-        cache = self._prepared(tensordict)
-        if cache is None:
-            neighbors = knn_indices(data.particles, self.k)
-            log_prob_behavior = None
-        else:
-            neighbors, log_prob_behavior = cache.neighbors, cache.behavior_log_prob
+        neighbors = self._prepared_neighbors(tensordict, data)
+        log_prob_behavior = self._prepared_behavior(tensordict, data)
         behavior_log_std = None
         if log_prob_behavior is None or self.action_std == "original":
             _, behavior_log_std, log_prob_behavior = self._behavior(data)
@@ -690,9 +717,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             log_prob_target, log_prob_behavior
         )  # [num_trajectories]
         particle_traj = data.particle_traj
-        traj_policy = torch.arange(data.num_traj, device=recon.device) // (
-            data.num_traj // num_policies
-        )  # [num_trajectories]: the policy of each trajectory
+        traj_policy = self._traj_policy(data)
         loss = knn_kl_divergence(
             None,
             log_weights[particle_traj],
