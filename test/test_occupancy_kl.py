@@ -641,3 +641,27 @@ def test_the_loss_survives_moves_before_and_after_prepare(move: str) -> None:
     out = prepared(td)
     torch.testing.assert_close(out["loss_occupancy_kl"], reference["loss_occupancy_kl"])
     assert out["loss_occupancy_kl"].dtype == (torch.float64 if move == "double" else torch.float32)
+
+
+@pytest.mark.parametrize("loss_class", [OccupancyKLLoss, ActionKLLoss])
+def test_losses_are_not_functional_and_give_their_stateful_net(loss_class) -> None:
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    loss_fn = loss_class(ae, SPEC)
+    assert loss_fn.functional is False
+    assert loss_fn.get_stateful_net("autoencoder") is ae  # the module itself, trained in place
+    other = PolicyAutoencoder(SPEC.num_params, 2)
+    loss_fn.from_stateful_net("autoencoder", other)
+    assert all(torch.equal(a, b) for a, b in zip(ae.parameters(), other.parameters(), strict=True))
+
+
+def test_action_loss_reductions() -> None:
+    td = make_batch()
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    mean = ActionKLLoss(ae, SPEC)(td)["loss_action_kl"]
+    per_policy = ActionKLLoss(ae, SPEC, reduction="none")(td)["loss_action_kl"]
+    total = ActionKLLoss(ae, SPEC, reduction="sum")(td)["loss_action_kl"]
+    assert per_policy.shape == (td.batch_size[0],)  # one value per policy of the batch
+    torch.testing.assert_close(per_policy.mean(), mean)
+    torch.testing.assert_close(per_policy.sum(), total)
+    with pytest.raises(ValueError, match="reduction"):
+        ActionKLLoss(ae, SPEC, reduction="max")

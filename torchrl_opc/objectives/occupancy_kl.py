@@ -463,6 +463,11 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         self.self_normalized = check_bool("self_normalized", self_normalized)
         self.length_normalized = check_bool("length_normalized", length_normalized)
 
+    @property
+    def functional(self) -> bool:
+        """``False``: the autoencoder is trained in place, a plain module (TorchRL's convention)."""
+        return False
+
     def _input_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
         return [keys.params, keys.observation, keys.action, keys.mask]
@@ -518,7 +523,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         """The ``k`` nearest particles of every particle, for reuse across steps.
 
         The states do not change across the ``I`` inner steps of Alg. 1, so
-        neither do their neighbors (:meth:`prepare` keeps them).
+        neither do their neighbors (:meth:`prepare` writes them into the batch).
 
         Args:
             tensordict: the input of :meth:`forward`.
@@ -769,6 +774,9 @@ class ActionKLLoss(LossKeysMixin, LossModule):
             ``particle_stride``-th valid step of each trajectory
             (``t = 0, s, 2s, ...``), as :class:`OccupancyKLLoss` keeps its
             particles; 1 (default) compares at every valid state.
+        reduction: ``"mean"`` (default: the mean over policies and states),
+            ``"sum"`` (the sum over policies of each one's mean over its
+            states) or ``"none"`` (``[P]``, each policy's mean), as TorchRL's losses.
 
     Input keys (configurable with :meth:`set_keys`; input batch size ``[P]``):
         * ``params``: ``[P, num_params]`` flat parameters of the original policies.
@@ -785,7 +793,7 @@ class ActionKLLoss(LossKeysMixin, LossModule):
           ``("collector", "mask")``), read only with the trajectory layout.
 
     Output entries (``out_keys``):
-        * ``loss_action_kl``: the differentiable mean KL.
+        * ``loss_action_kl``: the differentiable KL, reduced by ``reduction``.
 
     Examples:
         >>> import torch
@@ -837,15 +845,24 @@ class ActionKLLoss(LossKeysMixin, LossModule):
         policy_spec: PolicySpec,
         *,
         particle_stride: int = 1,
+        reduction: str = "mean",
     ) -> None:
         super().__init__()
         if not isinstance(autoencoder, nn.Module):
             raise TypeError(f"autoencoder must be an nn.Module, got {type(autoencoder).__name__}.")
         if not isinstance(policy_spec, PolicySpec):
             raise TypeError(f"policy_spec must be a PolicySpec, got {type(policy_spec).__name__}.")
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
         self.autoencoder = autoencoder
         self.policy_spec = policy_spec
         self.particle_stride = check_positive_int("particle_stride", particle_stride)
+        self.reduction = reduction
+
+    @property
+    def functional(self) -> bool:
+        """``False``: the autoencoder is trained in place, a plain module (TorchRL's convention)."""
+        return False
 
     def _input_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
@@ -889,5 +906,9 @@ class ActionKLLoss(LossKeysMixin, LossModule):
         with torch.no_grad():
             original = PolicyPopulation(spec, params.detach()).distribution(obs)
         reconstructed = PolicyPopulation(spec, recon).distribution(obs)
-        loss = kl_divergence(original, reconstructed).mean()  # [P, B] -> scalar
+        kl = kl_divergence(original, reconstructed)  # [P, B]
+        if self.reduction == "mean":
+            loss = kl.mean()
+        else:  # each policy's mean over its states, [P]
+            loss = kl.mean(-1) if self.reduction == "none" else kl.mean(-1).sum()
         return TensorDict({"loss_action_kl": loss}, batch_size=[])
