@@ -2,7 +2,7 @@
 
 The compression stage of the paper (Sec. 4 item 2, App. D, Alg. 1) in a few
 lines: a TorchRL replay buffer of policies (their parameters and their stored
-trajectories, ``torchrl_opc.trainers.policy_dataset``), a ``PolicyAutoencoder``,
+trajectories, ``torchrl_opc.data.policy_dataset``), a ``PolicyAutoencoder``,
 the occupancy loss and a ``torch.optim`` optimizer. Each sampled mini-batch
 reuses one neighbor search (``loss_fn.prepare``) for the ``I`` inner steps,
 while the importance weights are recomputed at every step.
@@ -41,10 +41,10 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.data import DistinctRandomSampler, policy_dataset
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import OccupancyKLLoss
-from torchrl_opc.trainers import DistinctRandomSampler, policy_dataset
 
 
 def main() -> None:

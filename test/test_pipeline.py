@@ -304,3 +304,176 @@ def test_ctrl_c_says_how_to_resume_in_one_line(tmp_path) -> None:
     assert stderr.strip().splitlines()[-1] == (
         f"interrupted: rerun the same command to resume (every stage resumes from {work})"
     )
+
+
+# ---------------------------------------------------------------- seeds, APC's k, resumed histories
+
+
+def test_numpy_integer_seeds_run_the_stages_as_ints(tmp_path) -> None:
+    """A seed ``check_seed`` accepts (a NumPy integer) is used as the int it checked."""
+    import numpy as np
+
+    from torchrl_opc.pipeline import compress, optimize
+
+    args = dict(num_policies=20, fraction=0.25, score="APC", progress=False)
+    curated = curate("reacher", tmp_path / "np_curation", seed=np.int64(2), **args)
+    plain = curate("reacher", tmp_path / "curation", seed=2, **args)
+    assert curated.policy_ids.tolist() == plain.policy_ids.tolist()
+    assert (tmp_path / "np_curation" / "curated_APC.fingerprint.json").read_text() == (
+        tmp_path / "curation" / "curated_APC.fingerprint.json"
+    ).read_text()
+    kwargs = dict(
+        loss="action_kl", trajectories_per_policy=1, batch_size=2, inner_steps=1, iterations=2
+    )
+    autoencoder, codes = compress(
+        "reacher", plain, tmp_path / "np_a", seed=np.int64(3), progress=False, **kwargs
+    )
+    _, plain_codes = compress("reacher", plain, tmp_path / "a", seed=3, progress=False, **kwargs)
+    assert torch.equal(codes["latent"], plain_codes["latent"])
+    run = dict(generations=2, popsize=4, warm_start_codes=4, progress=False)
+    result = optimize("reacher", "speed", autoencoder, codes["latent"], seed=np.int64(1), **run)
+    again = optimize("reacher", "speed", autoencoder, codes["latent"], seed=1, **run)
+    assert [h["fitness_mean"] for h in result["history"]] == [
+        h["fitness_mean"] for h in again["history"]
+    ]
+
+
+def test_curate_checks_the_apc_neighbors_before_collecting(tmp_path, monkeypatch) -> None:
+    from torchrl_opc import pipeline
+    from torchrl_opc.collectors import PolicyPopulationCollector
+
+    def never(*args, **kwargs):
+        pytest.fail("the collection ran before k was checked")
+
+    monkeypatch.setattr(PolicyPopulationCollector, "collect", never)
+    work = tmp_path / "work"
+    for kwargs, match in (
+        (dict(num_policies=2), r"k must be smaller than num_policies.*got k=15 and num_policies=2"),
+        (dict(num_policies=20, k=20), "got k=20 and num_policies=20"),
+        (dict(num_policies=20, k=0), "k must be a positive int"),
+        (dict(num_policies=20, k=True), "k must be a positive int"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            pipeline.curate("reacher", work, score="APC", progress=False, **kwargs)
+        with pytest.raises(ValueError, match=match):
+            pipeline.check_pipeline("reacher", "speed", curation={"score": "APC", **kwargs})
+    assert not work.exists()  # nothing was written
+    pipeline.check_pipeline("reacher", "speed", curation={"num_policies": 2})  # OPC: no k
+
+
+def test_curate_apc_takes_k(tmp_path) -> None:
+    """k is the APC score's neighbors; the default's fingerprint is the one before k existed."""
+    import json
+
+    from torchrl_opc.curation import action_novelty, sample_states
+    from torchrl_opc.data import TrajectoryStore
+    from torchrl_opc.modules import PolicyPopulation
+
+    args = dict(num_policies=12, fraction=0.25, score="APC", progress=False)
+    curated = curate("reacher", tmp_path / "k3", k=3, **args)
+    population = PolicyPopulation.uniform(
+        PolicySpec.for_env("reacher"), 12, generator=torch.Generator().manual_seed(0)
+    )
+    store = TrajectoryStore.load(tmp_path / "k3" / "trajectories")
+    states = sample_states(store.trajectories(["observation"]), 100, seed=0)
+    assert torch.equal(curated.all_scores, action_novelty(population, states, k=3))
+    fingerprint = json.loads((tmp_path / "k3" / "curated_APC.fingerprint.json").read_text())
+    assert fingerprint["k"] == 3
+    args["num_policies"] = 20
+    default = curate("reacher", tmp_path / "default", **args)
+    fingerprint = json.loads((tmp_path / "default" / "curated_APC.fingerprint.json").read_text())
+    assert "k" not in fingerprint  # as written before k was an argument: caches stay valid
+    explicit = curate("reacher", tmp_path / "default", k=15, **args)  # the same cache
+    assert explicit.policy_ids.tolist() == default.policy_ids.tolist()
+    with pytest.raises(ValueError, match="k: found None, requested 14"):
+        curate("reacher", tmp_path / "default", k=14, **args)
+
+
+def test_a_resumed_optimize_keeps_the_whole_history(tmp_path, monkeypatch) -> None:
+    """Killed after a checkpoint and resumed: the result is the uninterrupted run's, all of it."""
+    from torchrl_opc.pipeline import optimize
+    from torchrl_opc.trainers import PGPETrainer
+
+    spec = PolicySpec.for_env("reacher")
+    decoder = torch.nn.Identity()  # P-PGPE: the codes are the policies' parameters
+    encoded = torch.rand(6, spec.num_params, generator=torch.Generator().manual_seed(0)) - 0.5
+    args = dict(generations=4, popsize=4, warm_start_codes=4, seed=5, progress=False)
+    straight = optimize(
+        "reacher", "radial", decoder, encoded, save_trainer_file=tmp_path / "a" / "run", **args
+    )
+    save = PGPETrainer._save_trainer
+
+    def killed_after_generation_2(self) -> None:
+        save(self)
+        if self.pgpe.generation == 2:
+            raise KeyboardInterrupt  # a kill right after the checkpoint of generation 2
+
+    path = tmp_path / "b" / "run"
+    monkeypatch.setattr(PGPETrainer, "_save_trainer", killed_after_generation_2)
+    with pytest.raises(KeyboardInterrupt):
+        optimize("reacher", "radial", decoder, encoded, save_trainer_file=path, **args)
+    monkeypatch.setattr(PGPETrainer, "_save_trainer", save)
+    resumed = optimize("reacher", "radial", decoder, encoded, save_trainer_file=path, **args)
+    cached = optimize("reacher", "radial", decoder, encoded, save_trainer_file=path, **args)
+    for result in (resumed, cached):
+        assert len(result["history"]) == 4
+        assert result["history"][0]["fitness_mean"] != 0  # a curve worth keeping
+        for got, expected in zip(result["history"], straight["history"], strict=True):
+            assert set(got) == set(expected)
+            assert torch.equal(got.pop("center"), expected["center"])
+            assert got == {k: v for k, v in expected.items() if k != "center"}
+
+
+def test_a_resumed_optimize_checks_its_checkpointed_history(tmp_path, monkeypatch) -> None:
+    """A checkpoint without the curve (an older torchrl_opc) resumes with a warning; a curve
+    that is not one entry per generation is refused, naming the checkpoint."""
+    from torchrl_opc._io import pack_checked, torch_save_atomic, unpack_checked
+    from torchrl_opc.pipeline import HISTORY_MODULE, optimize
+    from torchrl_opc.trainers import PGPETrainer
+    from torchrl_opc.trainers.pgpe import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
+
+    spec = PolicySpec.for_env("reacher")
+    encoded = torch.rand(6, spec.num_params, generator=torch.Generator().manual_seed(0)) - 0.5
+    args = dict(generations=3, popsize=4, warm_start_codes=None, seed=5, progress=False)
+    save = PGPETrainer._save_trainer
+
+    def killed_after_generation_2(self) -> None:
+        save(self)
+        if self.pgpe.generation == 2:
+            raise KeyboardInterrupt
+
+    def interrupted(path):
+        monkeypatch.setattr(PGPETrainer, "_save_trainer", killed_after_generation_2)
+        with pytest.raises(KeyboardInterrupt):
+            optimize(
+                "reacher", "radial", torch.nn.Identity(), encoded, save_trainer_file=path, **args
+            )
+        monkeypatch.setattr(PGPETrainer, "_save_trainer", save)
+
+    def edit_checkpoint(path, change):
+        state = unpack_checked(
+            path, torch.load(path), CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "", ""
+        )
+        change(state)
+        torch_save_atomic(path, pack_checked(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, state))
+
+    old = tmp_path / "old" / "run"
+    interrupted(old)
+    edit_checkpoint(old, lambda state: state.pop(HISTORY_MODULE))
+    with pytest.warns(UserWarning, match="older torchrl_opc.*history starts"):
+        result = optimize(
+            "reacher", "radial", torch.nn.Identity(), encoded, save_trainer_file=old, **args
+        )
+    assert len(result["history"]) == 1  # the generations after the resume, as before
+    damaged = tmp_path / "damaged" / "run"
+    interrupted(damaged)
+    edit_checkpoint(damaged, lambda state: state[HISTORY_MODULE]["entries"].pop())
+    with pytest.raises(ValueError, match=r"run' holds 1 generations of history, but PGPE ran 2"):
+        optimize(
+            "reacher", "radial", torch.nn.Identity(), encoded, save_trainer_file=damaged, **args
+        )
+    edit_checkpoint(damaged, lambda state: state[HISTORY_MODULE]["entries"][0].pop("center"))
+    with pytest.raises(ValueError, match=r"run'.*bad 'pgpe_history' state \(entry 0"):
+        optimize(
+            "reacher", "radial", torch.nn.Identity(), encoded, save_trainer_file=damaged, **args
+        )

@@ -50,6 +50,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 from torchrl.record.loggers import Logger
+from torchrl.trainers import TrainerHookBase
 
 from torchrl_opc._checks import (
     MAX_SEED,
@@ -57,9 +58,11 @@ from torchrl_opc._checks import (
     check_finite_float,
     check_positive_int,
     check_seed,
+    is_count,
 )
 from torchrl_opc._io import (
     DirectoryLock,
+    damaged_error,
     is_checked_record,
     load_checked,
     read_json,
@@ -71,6 +74,7 @@ from torchrl_opc._io import (
 from torchrl_opc._seeding import init_linear_layers_
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import (
+    DEFAULT_NUM_NEIGHBORS,
     CuratedDataset,
     action_novelty,
     occupancy_uniqueness,
@@ -339,6 +343,7 @@ def _curate_arguments(
     fraction: float = 0.05,
     score: str = "OPC",
     stride: int = 1,
+    k: int = DEFAULT_NUM_NEIGHBORS,
     seed: int = 0,
 ) -> dict[str, Any]:
     """Check :func:`curate`'s arguments; return those that determine its output."""
@@ -350,6 +355,7 @@ def _curate_arguments(
     if score not in SCORES:
         raise ValueError(f"score must be 'OPC' or 'APC', got {score!r}.")
     check_positive_int("stride", stride)
+    check_positive_int("k", k)
     arguments = {
         "env_name": env_name,
         "num_policies": num_policies,
@@ -359,6 +365,15 @@ def _curate_arguments(
     }
     if score == "OPC":  # the APC score does not use the stride
         arguments["stride"] = stride
+    else:  # nor the OPC score k
+        if k >= num_policies:
+            raise ValueError(
+                f"k must be smaller than num_policies (k: the APC score's nearest neighbors "
+                f"among the policies), got k={k} and num_policies={num_policies}: pass a "
+                "smaller k or more policies."
+            )
+        if k != DEFAULT_NUM_NEIGHBORS:  # recorded only when set: older fingerprints still match
+            arguments["k"] = k
     return arguments
 
 
@@ -557,6 +572,7 @@ def curate(
     fraction: float = 0.05,
     score: Literal["OPC", "APC"] = "OPC",
     stride: int = 1,
+    k: int = DEFAULT_NUM_NEIGHBORS,
     seed: int = 0,
     progress: bool = True,
     overwrite: bool = False,
@@ -580,7 +596,11 @@ def curate(
         score: ``"OPC"`` (:func:`~torchrl_opc.curation.occupancy_uniqueness`) or
             ``"APC"`` (:func:`~torchrl_opc.curation.action_novelty`).
         stride: temporal downsampling of the states the OPC score fits.
-        seed: seed of the population, the collection and the score.
+        k: nearest neighbors of the APC score (``k_n``, default
+            :data:`~torchrl_opc.curation.DEFAULT_NUM_NEIGHBORS`), smaller than
+            ``num_policies``; the OPC score does not use it.
+        seed: seed of the population, the collection and the score (an int,
+            or a NumPy integer: it is used as the int it is).
         progress: progress bars.
         overwrite: replace a dataset (and a trajectory store) of other
             arguments in ``work_dir`` instead of raising; a store of another
@@ -609,8 +629,10 @@ def curate(
         fraction=fraction,
         score=score,
         stride=stride,
+        k=k,
         seed=seed,
     )
+    seed = arguments["seed"]  # the checked int (a NumPy integer is not a torch seed)
     check_bool("verify_store", verify_store)
     work_dir = _work_dir(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -673,7 +695,7 @@ def curate(
             )["score"]
         else:
             trajectories = store.trajectories(["observation"])
-            scores = action_novelty(population, sample_states(trajectories, 100, seed=seed))
+            scores = action_novelty(population, sample_states(trajectories, 100, seed=seed), k=k)
         curated = CuratedDataset.from_scores(
             population, scores, select_top(scores, fraction), score
         )
@@ -913,6 +935,7 @@ def compress(
         iterations=iterations,
         seed=seed,
     )
+    seed = arguments["seed"]  # the checked int (a NumPy integer is not a torch seed)
     spec = PolicySpec.for_env(env_name)
     if not isinstance(curated, CuratedDataset):
         raise TypeError(f"curated must be a CuratedDataset, got {type(curated).__name__}.")
@@ -1029,6 +1052,117 @@ def _yardstick_kwargs(
     return {"yardstick": yardstick, "yardstick_interval": interval}
 
 
+HISTORY_MODULE = "pgpe_history"
+"""The entry of an :func:`optimize` checkpoint holding the run's learning curve so far."""
+_HISTORY_KEYS = ("env_steps", "fitness_mean", "fitness_max", "center")
+
+
+class _PGPEHistory(TrainerHookBase):
+    """The learning curve of an :func:`optimize` run, checkpointed with its trainer.
+
+    Registered at ``post_steps_log`` (after the generation's update, before
+    the checkpoint is written) and as a trainer module: every checkpoint holds
+    the curve up to its generation, so a resumed run returns all of it.
+
+    Args:
+        trainer: the run's trainer.
+        pgpe: its optimizer.
+        warm_steps: env steps of the warm start, counted in every entry's ``env_steps``.
+    """
+
+    def __init__(self, trainer: PGPETrainer, pgpe: PGPE, warm_steps: int) -> None:
+        self.trainer = trainer
+        self.pgpe = pgpe
+        self.warm_steps = warm_steps
+        self.entries: list[dict[str, Any]] = []
+
+    def __call__(self, batch: TensorDict) -> None:
+        """Record the generation just run: env steps, fitness mean and max, the center after."""
+        fitness = self.trainer.loss_module.fitness(batch)[0]
+        self.entries.append(
+            {
+                "env_steps": self.warm_steps + self.trainer.collected_frames,
+                "fitness_mean": fitness.mean().item(),
+                "fitness_max": fitness.max().item(),
+                "center": self.pgpe.center.detach().clone(),
+            }
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        """The entries so far (copies)."""
+        return {"entries": [{**entry, "center": entry["center"].clone()} for entry in self.entries]}
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        """Restore the entries of a checkpoint (checked by :meth:`check_state_dict`)."""
+        self.entries = [
+            {**entry, "center": entry["center"].clone()} for entry in state_dict["entries"]
+        ]
+
+    def check_state_dict(self, state_dict: object) -> None:
+        """Refuse anything but the entries :meth:`state_dict` writes, of this run's center.
+
+        Raises:
+            ValueError: naming the first bad entry.
+        """
+        entries = state_dict.get("entries") if isinstance(state_dict, Mapping) else None
+        if not isinstance(entries, list):
+            raise ValueError(f"expected a dict of a list 'entries', got {state_dict!r}")
+        shape = self.pgpe.center.shape
+        for index, entry in enumerate(entries):
+            if (
+                not isinstance(entry, Mapping)
+                or set(entry) != set(_HISTORY_KEYS)
+                or not is_count(entry["env_steps"])
+                or not all(isinstance(entry[key], float) for key in ("fitness_mean", "fitness_max"))
+                or not isinstance(entry["center"], torch.Tensor)
+                or entry["center"].shape != shape
+            ):
+                raise ValueError(
+                    f"entry {index} is not a generation's record ({list(_HISTORY_KEYS)}, the "
+                    f"center of shape {list(shape)})"
+                )
+
+    def register(self, trainer: PGPETrainer, module: bool = True) -> None:
+        """Run at ``post_steps_log`` of ``trainer``; with ``module``, checkpoint the entries."""
+        trainer.register_op("post_steps_log", self)
+        if module:
+            trainer.register_module(HISTORY_MODULE, self)
+
+
+def _resume_history(trainer: PGPETrainer, history: _PGPEHistory, checkpoint: Path | None) -> None:
+    """Register ``history`` on ``trainer`` and resume both from ``checkpoint`` if it exists.
+
+    A checkpoint written before the curve was checkpointed (no
+    :data:`HISTORY_MODULE` entry) resumes as it did then, with a warning: the
+    history then starts at its generation.
+
+    Raises:
+        ValueError: naming ``checkpoint`` if it is damaged, or its curve is not
+            one entry per generation it ran.
+    """
+    if checkpoint is None or not checkpoint.exists():
+        history.register(trainer)
+        return
+    module = HISTORY_MODULE in PGPETrainer._read_checkpoint(checkpoint)
+    history.register(trainer, module=module)
+    if not module:
+        warnings.warn(
+            f"{str(checkpoint)!r} was written by an older torchrl_opc, without the learning "
+            "curve: the resumed run's history starts at its generation (rerun with "
+            "overwrite=True, or in another file, for the whole curve).",
+            stacklevel=3,
+        )
+    trainer.load_from_file(checkpoint)
+    if module and len(history.entries) != history.pgpe.generation:
+        raise damaged_error(
+            checkpoint,
+            f"holds {len(history.entries)} generations of history, but PGPE ran "
+            f"{history.pgpe.generation}",
+            "a PGPETrainer checkpoint",
+            "delete it to restart the run (or restore it from a backup)",
+        )
+
+
 def optimize(
     env_name: str,
     task: str,
@@ -1087,8 +1221,10 @@ def optimize(
 
     Returns:
         ``{"warm_start_returns": [S] or None, "warm_start_steps": int, "start": [latent_dim],
-        "history": list of dicts}``, one history entry per generation run by
-        this call (by the finished run, for a saved result), with
+        "history": list of dicts}``, one history entry per generation of the
+        run (a resumed run's too: the entries before the interruption are
+        checkpointed with the trainer; a checkpoint of an older torchrl_opc,
+        without them, resumes with a warning and its generations only), with
         ``env_steps`` (warm start included), ``fitness_mean``, ``fitness_max``
         and the center after the update.
 
@@ -1125,6 +1261,7 @@ def optimize(
         lr_decay=lr_decay,
         seed=seed,
     )
+    seed = arguments["seed"]  # the checked int (a NumPy integer is not a torch seed)
     result_file = None
     lock = contextlib.nullcontext()
     if save_trainer_file is not None:  # one writer per stage folder
@@ -1205,28 +1342,14 @@ def optimize(
             seed=seed,
             progress_bar=progress,
         )
-        history = []
-
-        def record(batch) -> None:
-            fitness = trainer.loss_module.fitness(batch)[0]
-            history.append(
-                {
-                    "env_steps": warm_steps + trainer.collected_frames,
-                    "fitness_mean": fitness.mean().item(),
-                    "fitness_max": fitness.max().item(),
-                    "center": pgpe.center.detach().clone(),
-                }
-            )
-
-        trainer.register_op("post_steps_log", record)
-        if save_trainer_file is not None and save_trainer_file.exists():
-            trainer.load_from_file(save_trainer_file)
+        history = _PGPEHistory(trainer, pgpe, warm_steps)
+        _resume_history(trainer, history, save_trainer_file)
         trainer.train()
         result = {
             "warm_start_returns": warm_returns,
             "warm_start_steps": warm_steps,
             "start": start,
-            "history": history,
+            "history": history.entries,
         }
         if result_file is not None:
             save_checked(result_file, RESULT_FORMAT, RESULT_VERSION, result)

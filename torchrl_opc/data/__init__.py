@@ -1,5 +1,12 @@
-"""Persistent data: the trajectory store."""
+"""Persistent data: the trajectory store, and the policy dataset Alg. 1 trains on."""
 
+from torchrl_opc.data.policy_dataset import DistinctRandomSampler, policy_dataset
 from torchrl_opc.data.trajectory_store import MASK_KEY, TRAJECTORY_KEY, TrajectoryStore
 
-__all__ = ["MASK_KEY", "TRAJECTORY_KEY", "TrajectoryStore"]
+__all__ = [
+    "MASK_KEY",
+    "TRAJECTORY_KEY",
+    "DistinctRandomSampler",
+    "TrajectoryStore",
+    "policy_dataset",
+]

@@ -16,7 +16,8 @@ Layout of the directory::
     store/
         meta.json      what was collected, the per-step layout of the files, and
                        each committed chunk (its trajectories, its steps, the
-                       SHA-256 of its bytes in every file); written atomically
+                       SHA-256 of its bytes in every file and of the layout it
+                       was written with); written atomically
         storage/       one raw C-order file per key, ``[num_steps, ...]``
                        (``observation.memmap``, ``next/observation.memmap``, ...)
         .lock          held by the collector writing the store
@@ -25,14 +26,28 @@ Chunks are committed in order: chunk ``c``'s steps are appended to every file
 and flushed, then ``meta.json`` records them. Bytes past the committed steps
 (an interrupted write) are the writer's own and are overwritten by the next
 commit. Nothing is ever unpickled: the store reopens its files from the JSON
-layout. Opening checks every file's size; :meth:`TrajectoryStore.verify` (or
-``load(..., verify=True)``) also checks every chunk's checksums. Loading never
+layout. Opening checks every file's size, that the stored trajectory ids are
+those of the committed chunks' range, and that ``meta.json`` still describes the bytes as
+each chunk wrote them: a chunk's record holds the SHA-256 of its *layout* (the
+canonical JSON of everything ``meta.json`` says but the chunk list: dtypes,
+per-step shapes, counts, ``max_steps``, ...; and of the chunk's own
+trajectories and steps), so an edited dtype or shape is refused without
+reading any data. :meth:`TrajectoryStore.verify` (or ``load(...,
+verify=True)``) also checks every chunk's data checksums. Loading never
 writes, and readers see the files mapped copy-on-write, so an in-place edit of
 what they return changes memory only.
+
+Chunk records written before the layout checksum was added (format version
+3 stores of earlier torchrl_opc builds; the format version is unchanged) have
+no ``"layout_sha256"``: they are read and verified as before, by their data
+checksums only. Only chunks written since (a new store, or the chunks a
+resumed collection adds) have their layout covered; recollect an older store
+to have all of it covered.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -80,6 +95,9 @@ _DTYPE_NAMES = {dtype: name for name, dtype in _DTYPES.items()}
 _KEY_PART = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_\-]*")
 _REMEDY = "delete that directory and rerun its collector"
 _COLLECTION_FIELDS = ("num_policies", "trajectories_per_policy", "policies_per_chunk")
+LAYOUT_FIELD = "layout_sha256"
+"""The chunk record's SHA-256 of the layout it was written with (see :func:`layout_digest`)."""
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
 def _is_int(value: object, minimum: int = 0) -> bool:
@@ -115,6 +133,37 @@ def _layout_of(steps: TensorDictBase) -> list[dict[str, Any]]:
             {"key": key, "shape": list(value.shape[1:]), "dtype": _DTYPE_NAMES[value.dtype]}
         )
     return entries
+
+
+def layout_digest(meta: dict[str, Any], record: dict[str, Any]) -> str:
+    """SHA-256 of how the bytes of the chunk ``record`` of the store ``meta`` are read.
+
+    The canonical JSON (sorted keys, no spaces, ASCII) of everything ``meta``
+    says but its chunk list (the format, the storage layout's keys, dtypes and
+    per-step shapes, the counts, ``max_steps``, the env, ...) and of the
+    chunk's own trajectories and steps. Written with every chunk since this
+    field exists (a record's ``"layout_sha256"``), checked when the store is
+    opened and by :meth:`TrajectoryStore.verify`.
+
+    Args:
+        meta: the store's description (``meta.json``).
+        record: the chunk's record (its ``"items"`` and ``"steps"`` are used).
+    """
+    described = {key: value for key, value in meta.items() if key != "chunks"}
+    payload = {"meta": described, "items": record["items"], "steps": record["steps"]}
+    text = json.dumps(
+        payload, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+    )
+    return sha256_bytes(text.encode())
+
+
+def _layout_field_ok(record: dict[str, Any]) -> bool:
+    """Whether a chunk record's layout checksum is a hex SHA-256, or absent.
+
+    Absent: the record was written before the field existed (it is accepted as then).
+    """
+    value = record.get(LAYOUT_FIELD)
+    return LAYOUT_FIELD not in record or (isinstance(value, str) and bool(_SHA256.fullmatch(value)))
 
 
 def _row_bytes(entry: dict[str, Any]) -> int:
@@ -276,8 +325,13 @@ class TrajectoryStore:
             ):
                 raise damaged(f"has a malformed storage entry {entry!r}")
             files.add(_file_of(entry["key"]))
-        if _file_of(list(TRAJECTORY_KEY)) not in files:
+        ids_entry = [e for e in storage["keys"] if tuple(e["key"]) == TRAJECTORY_KEY]
+        if not ids_entry:
             raise damaged(f"has no {TRAJECTORY_KEY} entry in its storage layout")
+        if ids_entry[0]["dtype"] != "int64" or ids_entry[0]["shape"] != []:
+            raise damaged(
+                f"has a {TRAJECTORY_KEY} entry {ids_entry[0]!r}, expected int64 of shape []"
+            )
         steps = 0
         for chunk, record in enumerate(chunks):
             items = TrajectoryStore._chunk_items(meta, chunk)
@@ -290,12 +344,32 @@ class TrajectoryStore:
                 or not _is_int(record["steps"][1], steps + items[1] - items[0])
                 or not isinstance(record.get("sha256"), dict)
                 or set(record["sha256"]) != files
+                or not _layout_field_ok(record)
             ):
                 raise damaged(
                     f"has no valid record of chunk {chunk} (trajectories [{items[0]}, "
                     f"{items[1]}), steps from {steps})"
                 )
             steps = record["steps"][1]
+        TrajectoryStore._check_layout(meta_file, meta)
+
+    @staticmethod
+    def _check_layout(meta_file: Path, meta: dict[str, Any]) -> None:
+        """Refuse a ``meta.json`` that no longer describes the bytes as its chunks wrote them.
+
+        Cheap (no data is read): each chunk record's :data:`LAYOUT_FIELD` is
+        compared with :func:`layout_digest` of ``meta``. A record without the
+        field was written before it existed and is accepted as it was then.
+        """
+        for chunk, record in enumerate(meta["chunks"]):
+            if LAYOUT_FIELD in record and record[LAYOUT_FIELD] != layout_digest(meta, record):
+                raise _damaged(
+                    meta_file,
+                    meta_file.parent,
+                    f"does not hold the layout chunk {chunk} was written with (its dtypes, "
+                    "shapes, counts or other fields were changed since: SHA-256 mismatch), so "
+                    "its bytes would be read as other values",
+                )
 
     @staticmethod
     def _chunk_items(meta: dict[str, Any], chunk: int) -> tuple[int, int]:
@@ -371,7 +445,9 @@ class TrajectoryStore:
             self._lengths = torch.zeros(0, dtype=torch.int64)
         else:
             num_items = self._chunk_items(self.meta, self.num_complete_chunks - 1)[1]
-            self._lengths = torch.bincount(steps.get(TRAJECTORY_KEY), minlength=num_items)
+            ids = steps.get(TRAJECTORY_KEY)
+            self._check_trajectory_ids(ids, num_items)
+            self._lengths = torch.bincount(ids, minlength=num_items)
         storage = (
             TensorStorage(steps)
             if steps is not None
@@ -379,15 +455,31 @@ class TrajectoryStore:
         )
         self.buffer = TensorDictReplayBuffer(storage=storage, batch_size=self.batch_size)
 
+    def _check_trajectory_ids(self, ids: torch.Tensor, num_items: int) -> None:
+        """Refuse stored trajectory ids outside ``[0, num_items)``, before counting them."""
+        low, high = (int(value) for value in torch.aminmax(ids))
+        if low < 0 or high >= num_items:
+            raise _damaged(
+                self.path / STORAGE_DIR / _file_of(list(TRAJECTORY_KEY)),
+                self.path,
+                f"holds ids from {low} to {high}, expected trajectory ids in [0, {num_items}) "
+                f"(the trajectories of the {self.num_complete_chunks} committed chunks)",
+            )
+
     def verify(self) -> None:
-        """Check the SHA-256 of every committed chunk of every file (reads all the data).
+        """Check every committed chunk's checksums: its layout's, then its bytes' in every file.
+
+        Reads all the data. A chunk record written before the layout checksum
+        existed has its bytes checked only (see the module's docstring).
 
         Raises:
-            ValueError: naming the first file and chunk whose bytes differ from
-                what was written.
+            ValueError: naming ``meta.json`` if it no longer describes a chunk's
+                bytes as they were written, or the first file and chunk whose
+                bytes differ from what was written.
         """
         if not self.num_steps:
             return
+        self._check_layout(self.path / META_FILE, self.meta)
         self._check_sizes()
         for key, file, _, _, row in self._entries():
             for chunk, record in enumerate(self.meta["chunks"]):
@@ -465,6 +557,7 @@ class TrajectoryStore:
             digests[_file_of(key)] = sha256_bytes(memoryview(data).cast("B"))
         items = self._chunk_items(self.meta, chunk)
         record = {"items": list(items), "steps": [start, start + len(steps)], "sha256": digests}
+        record[LAYOUT_FIELD] = layout_digest(self.meta, record)
         self.save_meta({**self.meta, "chunks": [*self.meta["chunks"], record]})
         self._refresh()
 
@@ -479,13 +572,12 @@ class TrajectoryStore:
                 f"steps[{TRAJECTORY_KEY}] must be int64 [num_steps], got {ids.dtype} "
                 f"{list(ids.shape)}."
             )
-        counts = torch.bincount(ids - start, minlength=stop - start) if len(ids) else ids
         if (
             not len(ids)
             or int(ids.min()) != start
-            or int(ids.max()) != stop - 1
+            or int(ids.max()) != stop - 1  # checked before counting: no huge bincount
             or bool((ids[1:] < ids[:-1]).any())
-            or bool((counts == 0).any())
+            or bool((torch.bincount(ids - start, minlength=stop - start) == 0).any())
         ):
             raise ValueError(
                 f"chunk {chunk} holds trajectories [{start}, {stop}) of the store in "

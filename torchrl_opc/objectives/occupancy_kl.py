@@ -272,7 +272,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     per-batch state; prepare the batch again after changing it or the loss's
     settings.
 
-    The input is a mini-batch of :func:`~torchrl_opc.trainers.policy_dataset`,
+    The input is a mini-batch of :func:`~torchrl_opc.data.policy_dataset`,
     one item per policy: its parameters and its stored trajectories.
 
     What a healthy run logs (reacher, 60 random policies, ``examples/``): the

@@ -2,8 +2,6 @@
 
 * :func:`coverage_iterations`: the paper's stopping rule, the number of
   mini-batches after which every policy has been drawn with a given probability;
-* :func:`policy_dataset`: one TensorDict item per policy, its parameters and its
-  stored trajectories, the data both compression losses train on;
 * :class:`CompressionTrainer`: Alg. 1 on TorchRL's :class:`~torchrl.trainers.Trainer`:
   uniform mini-batches from a TorchRL replay buffer, the neighbor search at
   ``batch_process``, ``I`` inner gradient steps per batch
@@ -26,7 +24,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.collectors import BaseCollector
-from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
 from torchrl.trainers import OptimizationStepper, Trainer
@@ -34,8 +32,9 @@ from torchrl.trainers import OptimizationStepper, Trainer
 from torchrl_opc._checks import check_positive_int, find_non_finite, is_count
 from torchrl_opc._io import load_checked, save_checked
 from torchrl_opc._progress import close_bar_at_shutdown, interactive
-from torchrl_opc.data.trajectory_store import MASK_KEY, TrajectoryStore
+from torchrl_opc.data.policy_dataset import DistinctRandomSampler, policy_dataset
 
+# policy_dataset and DistinctRandomSampler live in torchrl_opc.data (re-exported here too)
 __all__ = ["CompressionTrainer", "DistinctRandomSampler", "coverage_iterations", "policy_dataset"]
 
 _LOSS_HYPERPARAMETERS = (
@@ -55,13 +54,6 @@ CHECKPOINT_VERSION = 1
 _WHAT = "a CompressionTrainer checkpoint"
 _REMEDY = "delete it to train from the start (or restore it from a backup)"
 """Where the mini-batch sits in each batch :class:`CompressionTrainer`'s loop collects."""
-
-
-def _params_sha1(params: torch.Tensor) -> str:
-    """SHA-1 of float32 CPU ``params``: the ``population_sha1`` a collector records."""
-    return hashlib.sha1(
-        params.detach().to("cpu", torch.float32).contiguous().numpy().tobytes()
-    ).hexdigest()
 
 
 def _params_sha256(params: torch.Tensor) -> str:
@@ -107,130 +99,6 @@ def coverage_iterations(num_policies: int, batch_size: int, coverage: float = 0.
     if batch_size == num_policies:
         return 1
     return math.ceil(math.log(1 - coverage) / math.log1p(-batch_size / num_policies))
-
-
-class DistinctRandomSampler(RandomSampler):
-    """Uniform mini-batches of *distinct* items, drawn independently batch after batch.
-
-    Each batch is a uniformly random subset of ``batch_size`` of the storage's
-    items (``torch.randperm``, with the replay buffer's generator), as Alg. 1
-    samples ``P`` policies: no policy twice in one batch, and batches
-    independent of each other, so :func:`coverage_iterations` holds as stated.
-    (TorchRL's ``RandomSampler`` draws with replacement inside a batch, and its
-    ``SamplerWithoutReplacement`` walks through epochs.)
-
-    Examples:
-        >>> import torch
-        >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
-        >>> from torchrl_opc.trainers.compression import DistinctRandomSampler
-        >>> rb = ReplayBuffer(
-        ...     storage=LazyTensorStorage(6), sampler=DistinctRandomSampler(), batch_size=6
-        ... )
-        >>> _ = rb.extend(torch.arange(6))
-        >>> sorted(rb.sample().tolist())
-        [0, 1, 2, 3, 4, 5]
-    """
-
-    def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
-        """``batch_size`` distinct indices, uniformly at random."""
-        if batch_size > len(storage):
-            raise ValueError(
-                f"batch_size ({batch_size}) must not exceed the {len(storage)} stored items."
-            )
-        generator = getattr(storage, "_rng", None)
-        return torch.randperm(len(storage), generator=generator)[:batch_size], {}
-
-
-def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
-    """One item per policy: its flat parameters and its stored trajectories.
-
-    The trajectories' observations and actions are padded in memory from the
-    store's valid steps (:meth:`~torchrl_opc.data.TrajectoryStore.trajectories`):
-    a Hopper dataset of 2,500 long-lived policies with 20 trajectories of 1,000
-    steps takes about 2.8 GB.
-
-    ``params`` is checked against what the store's ``meta.json`` records of
-    the population it was collected with (``num_policies``, ``num_params`` and
-    ``population_sha1``, the SHA-1 of the float32 parameters): the parameters of
-    another population, the same policies in another order, or too few or too
-    many are refused, since each trajectory would be paired with the wrong
-    policy.
-
-    Args:
-        params: ``[M, num_params]`` parameters of the policies the store holds, in
-            the store's policy order.
-        store: a complete :class:`~torchrl_opc.data.TrajectoryStore`.
-
-    Returns:
-        A ``TensorDict`` of batch size ``[M]`` with ``params`` ``[M, num_params]``
-        and ``observation``, ``action``, ``("collector", "mask")`` ``[M, n, T, ...]``: the input
-        of :class:`~torchrl_opc.objectives.OccupancyKLLoss` and
-        :class:`~torchrl_opc.objectives.ActionKLLoss`.
-
-    Raises:
-        ValueError: if ``params`` is not a finite float ``[M, num_params]``
-            tensor of the store's population, in its order (the message says
-            what differs).
-    """
-    if not isinstance(params, torch.Tensor) or not params.is_floating_point():
-        raise ValueError(
-            "params must be a float tensor [M, num_params] (the store's policies), got "
-            f"{getattr(params, 'dtype', type(params).__name__)}."
-        )
-    meta = getattr(store, "meta", None)
-    meta = meta if isinstance(meta, dict) else {}
-    where = f"the store in {str(store.path)!r}" if hasattr(store, "path") else "the store"
-    expected_count = meta.get("num_policies")
-    if params.ndim == 2 and isinstance(expected_count, int) and params.shape[0] != expected_count:
-        raise ValueError(
-            f"params must be [M={expected_count}, num_params] (the store's policies): "
-            f"{where} was collected with {expected_count} policies, got params of "
-            f"{params.shape[0]} ({list(params.shape)})."
-        )
-    expected_params = meta.get("num_params")
-    if params.ndim == 2 and isinstance(expected_params, int) and params.shape[1] != expected_params:
-        raise ValueError(
-            f"params must be [M, num_params={expected_params}]: {where} was collected with "
-            f"policies of {expected_params} parameters, got {params.shape[1]} "
-            f"({list(params.shape)}): the params of another architecture or env."
-        )
-    stride = meta.get("downsample", 1)
-    if stride != 1:
-        warnings.warn(
-            f"{where} keeps every {stride}-th step only: OccupancyKLLoss's trajectory "
-            "likelihoods would then sum the kept steps, a different estimator. Collect with "
-            "downsample=1 and thin the particles with OccupancyKLLoss(particle_stride=...).",
-            stacklevel=2,
-        )
-    steps = store.trajectories(["observation", "action"])  # [M, n, T], padded in memory
-    if params.ndim != 2 or params.shape[0] != steps.shape[0]:
-        raise ValueError(
-            f"params must be [M={steps.shape[0]}, num_params] (the store's policies), "
-            f"got {list(params.shape)}."
-        )
-    expected_digest = meta.get("population_sha1")
-    if expected_digest is not None and _params_sha1(params) != expected_digest:
-        raise ValueError(
-            f"params are not the policies {where} was collected with (population_sha1 "
-            f"{expected_digest}, got {_params_sha1(params)} for these {params.shape[0]} "
-            "policies): they are another population, or the same policies in another order; "
-            "pass the population the store was collected with, in its order."
-        )
-    finite = torch.isfinite(params).all(-1)
-    if not finite.all():
-        raise ValueError(
-            "params must be finite, got NaN or infinite parameters in policy "
-            f"{int((~finite).nonzero()[0, 0])}."
-        )
-    return TensorDict(
-        {
-            "params": params,
-            "observation": steps["observation"],
-            "action": steps["action"],
-            MASK_KEY: steps[MASK_KEY],
-        },
-        batch_size=params.shape[:1],
-    )
 
 
 def _differences(found: object, expected: object, prefix: str = "") -> list[tuple]:
