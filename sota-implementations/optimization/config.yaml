@@ -65,7 +65,7 @@ pgpe:                        # App. E: popsize 8, Adam beta1 = 0.1, exponential 
   parameter_seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]     # P-PGPE: PGPE in the raw parameter space
 
 baselines:                   # SAC / TD3 / DDPG with an actor of the compressed policies' shape
-  algorithms: [sac, td3, ddpg]
+  algorithms: [td3, ddpg, sac]   # SAC last: App. E's gSDE is not built yet
   seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # trained at once (README: what seeds share)
   frames_per_batch: 32       # App. E: train frequency 32, 32 gradient steps (update-to-data 1)
   optim_steps_per_batch: 32
