@@ -3,6 +3,7 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import step_mdp
@@ -351,3 +352,59 @@ def test_the_step_loops_run_on_one_torch_thread_and_restore_the_callers(tmp_path
     finally:
         torch.set_num_threads(before)
     assert seen and set(seen) == {1}
+
+
+def _generation_collector(policy, generations: int = 2, seed: int = 1) -> GenerationCollector:
+    env = make_env("reacher", "speed", num_envs=4, seed=seed)
+    return GenerationCollector(env, policy, max_steps=50, generations=generations)
+
+
+def test_generation_collector_keeps_torchrls_collector_contract():
+    spec = PolicySpec.for_env("reacher")
+    pop = PolicyPopulation.uniform(spec, 4, generator=torch.Generator().manual_seed(0))
+    collector = _generation_collector(pop)
+    assert collector.frames_per_batch == 4 * 50 and collector.total_frames == -1
+    batches = list(collector)
+    stats = collector.stats()  # TorchRL's counters: every step delivered, every episode ended
+    frames = sum(int(b[MASK_KEY].sum()) for b in batches)
+    assert stats["stepped_frames"] == stats["trajectory_completed_frames"] == frames > 0
+    assert stats["completed_trajectories"] == 8 and stats["trajectory_pending_frames"] == 0
+    # weights: none (the policy acts here), a module or a TensorDict of the same structure
+    collector.update_policy_weights_()
+    other = PolicyPopulation.uniform(spec, 4, generator=torch.Generator().manual_seed(1))
+    collector.update_policy_weights_(other)
+    assert torch.equal(pop.params, other.params)
+    collector.update_policy_weights_(TensorDict.from_module(other).apply(torch.zeros_like))
+    assert not pop.params.any()
+    with pytest.raises(ValueError, match="entries and shapes"):
+        collector.update_policy_weights_(TensorDict(params=torch.zeros(2, 3)))
+    # shutdown closes the env, as TorchRL's collectors do
+    collector.shutdown()
+    assert collector.env.is_closed
+
+
+def test_generation_collector_static_seed_repeats_the_initial_states():
+    spec = PolicySpec.for_env("reacher")
+    pop = PolicyPopulation.uniform(spec, 4, generator=torch.Generator().manual_seed(0))
+    static, moving = _generation_collector(pop, seed=0), _generation_collector(pop, seed=0)
+    static.set_seed(7, static_seed=True)
+    moving.set_seed(7)
+    first, second = (b["observation"][:, 0] for b in static)
+    assert torch.equal(first, second)  # every generation from the same initial states
+    first, second = (b["observation"][:, 0] for b in moving)
+    assert not torch.equal(first, second)
+
+
+def test_trajectory_collectors_refuse_a_static_seed_and_count_their_batches(tmp_path):
+    spec = PolicySpec.for_env("mountain_car")
+    pop = PolicyPopulation.uniform(spec, 3, generator=torch.Generator().manual_seed(0))
+    collector = PolicyPopulationCollector(
+        "mountain_car", pop, trajectories_per_policy=2, storage_dir=tmp_path / "s", progress=False
+    )
+    with pytest.raises(ValueError, match="static_seed"):
+        collector.set_seed(0, static_seed=True)
+    store = collector.collect()
+    stats = collector.stats()
+    assert stats["stepped_frames"] == stats["frames"] == store.num_steps
+    assert stats["completed_trajectories"] == 6 and stats["trajectory_pending_frames"] == 0
+    collector.update_policy_weights_()  # the population acts in this process

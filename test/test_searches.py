@@ -1,5 +1,6 @@
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from torchrl_opc._seeding import derive_seed
@@ -252,3 +253,14 @@ def test_a_damaged_search_checkpoint_is_refused(tmp_path):
     torch.save({"w": torch.zeros(2)}, other)
     with pytest.raises(ValueError, match="not a PGPESearchTrainer checkpoint"):
         PGPESearchTrainer("hopper", trainer_searches(decoder_of), save_trainer_file=other)
+
+
+def test_search_collector_refuses_a_static_seed_and_weights():
+    decoder = PolicyAutoencoder(PolicySpec.for_env("reacher").num_params, 2).decode
+    collector = SearchCollector("reacher", [Search(PGPE(2, 4), "speed", 100, decoder=decoder)])
+    assert collector.set_seed(3) == 3
+    with pytest.raises(ValueError, match="static_seed"):
+        collector.set_seed(3, static_seed=True)
+    collector.update_policy_weights_()  # nothing to sync
+    with pytest.raises(TypeError, match="no policy weights"):
+        collector.update_policy_weights_(TensorDict(x=torch.zeros(1)))

@@ -11,6 +11,7 @@ from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase
 
 from torchrl_opc._checks import check_positive_int, is_count
+from torchrl_opc.collectors._contract import record_batch, update_local_policy
 from torchrl_opc.collectors.population import rollout_population
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
@@ -92,6 +93,10 @@ class GenerationCollector(BaseCollector):
         self.generations = check_positive_int("generations", generations)
         self.generation = 0
         self.init_random_frames = 0
+        # TorchRL's contract: a batch is at most slots x max_steps frames; it ends by generations
+        self.frames_per_batch = env.batch_size.numel() * self.max_steps
+        self.total_frames = -1
+        self._static_seed: int | None = None
         self._frames, self._iter = 0, -1  # what TorchRL's stats() reports: frames, batches - 1
 
     def iterator(self) -> Iterator[TensorDictBase]:
@@ -99,6 +104,8 @@ class GenerationCollector(BaseCollector):
         while self.generation < self.generations:
             if isinstance(self.policy, LatentDecoderActor) and self.policy.population is None:
                 raise RuntimeError("the policy has no codes: call policy.set_latent first.")
+            if self._static_seed is not None:  # every generation from the same initial states
+                self.env.set_seed(self._static_seed)
             data = rollout_population(
                 self.env,
                 self.policy,
@@ -107,8 +114,7 @@ class GenerationCollector(BaseCollector):
                 keep_reward=True,
             )
             self.generation += 1
-            self._frames += int(data[MASK_KEY].sum())
-            self._iter += 1
+            record_batch(self, int(data[MASK_KEY].sum()), data.shape[0])
             yield data
 
     def __len__(self) -> int:
@@ -116,9 +122,18 @@ class GenerationCollector(BaseCollector):
         return self.generations - self.generation
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
-        """Seed the env's initial states (the next generation starts from them)."""
+        """Seed the env's initial states (the next generation starts from them).
+
+        With ``static_seed``, every later generation starts from the same
+        initial states too (the env is seeded again before each one).
+        """
         self.env.set_seed(seed)
+        self._static_seed = seed if static_seed else None
         return seed
+
+    def _maybe_fallback_update(self, policy_or_weights=None, *, model_id=None) -> None:
+        """``update_policy_weights_``: the policy acts in this process (None: nothing to do)."""
+        update_local_policy(self.policy, policy_or_weights)
 
     def state_dict(self) -> OrderedDict:
         """Generations collected so far."""
@@ -145,4 +160,6 @@ class GenerationCollector(BaseCollector):
     def shutdown(
         self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True
     ) -> None:
-        """Nothing to release: the env steps in this process."""
+        """Close the env with ``close_env``, as TorchRL's collectors do."""
+        if close_env and not self.env.is_closed:
+            self.env.close()

@@ -22,6 +22,7 @@ from torchrl_opc._checks import check_positive_int, check_seed
 from torchrl_opc._progress import terminal_bar
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc._threads import loop_threads
+from torchrl_opc.collectors._contract import record_batch, update_local_policy
 from torchrl_opc.collectors._ray import check_ray_options, ray_chunks
 from torchrl_opc.data.trajectory_store import MASK_KEY, META_FILE, TRAJECTORY_KEY, TrajectoryStore
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
@@ -455,6 +456,8 @@ class PolicyPopulationCollector(BaseCollector):
         self.env_name = env_name
         self.task = task
         self.population = population
+        self.total_frames = -1  # TorchRL's contract: it ends with the store, not by frames
+        self._frames, self._iter = 0, -1  # what TorchRL's stats() reports: frames, batches - 1
         self.trajectories_per_policy = trajectories_per_policy
         self.policies_per_chunk = min(policies_per_chunk, self.num_policies)
         self.num_slots = min(
@@ -565,6 +568,8 @@ class PolicyPopulationCollector(BaseCollector):
                 store.write_chunk(chunk, data)
                 bar.update(self._chunk_size(chunk))
                 bar.set_postfix(steps=len(data))
+                trajectories = self._chunk_size(chunk) * self.trajectories_per_policy
+                record_batch(self, len(data), trajectories)
                 yield data
 
     def _local_chunks(self, first: int) -> Iterator[tuple[int, TensorDictBase]]:
@@ -612,11 +617,26 @@ class PolicyPopulationCollector(BaseCollector):
         return self.store
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
-        """Set the seed of the initial states (before collecting); returns it."""
+        """Set the seed of the initial states (before collecting); returns it.
+
+        Raises:
+            ValueError: with ``static_seed``: every trajectory's initial state
+                is seeded by its own ``(seed, policy, trajectory)``, so no two
+                share one (the store's promise).
+        """
+        if static_seed:
+            raise ValueError(
+                "static_seed=True is not supported: each trajectory's initial state is seeded "
+                "by (seed, policy, trajectory), none is reused."
+            )
         if self._store is not None:
             raise RuntimeError("set_seed must be called before the collection starts.")
         self.seed = check_seed("seed", seed)
         return self.seed
+
+    def _maybe_fallback_update(self, policy_or_weights=None, *, model_id=None) -> None:
+        """``update_policy_weights_``: the population acts in this process."""
+        update_local_policy(self.population, policy_or_weights)
 
     def state_dict(self) -> OrderedDict:
         """The seed and the number of committed chunks."""

@@ -26,6 +26,7 @@ from torchrl.envs.utils import step_mdp
 from torchrl_opc._checks import check_positive_int, check_seed, is_count
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc._threads import loop_threads
+from torchrl_opc.collectors._contract import record_batch
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env, task_reward
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
@@ -220,6 +221,7 @@ class SearchCollector(BaseCollector):
         self.init_random_frames = 0
         self._env = None
         self._resumed: dict | None = None
+        self.total_frames = -1  # TorchRL's contract: it ends by the searches' budgets
         self._frames, self._iter = 0, -1  # what TorchRL's stats() reports: frames, batches - 1
         self._reset_run()
 
@@ -433,8 +435,7 @@ class SearchCollector(BaseCollector):
             del self._params[key], self._left[key]
             rows.append((index, key[1], returns, lengths, search.env_steps_used))
         self._yielded = [(r[0], r[1], r[2].mean(-1).mean().item()) for r in rows]
-        self._frames += sum(int(r[3].sum()) for r in rows)
-        self._iter += 1
+        record_batch(self, sum(int(r[3].sum()) for r in rows), sum(r[3].numel() for r in rows))
         return torch.stack(  # dense; a lazy stack when searches differ in popsize
             [
                 TensorDict(
@@ -480,8 +481,31 @@ class SearchCollector(BaseCollector):
         raise TypeError("a SearchCollector ends by the searches' env-step budgets.")
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
-        """The searches' own seeds set their episodes; nothing to seed here."""
+        """The searches' own seeds set their episodes; nothing to seed here.
+
+        Raises:
+            ValueError: with ``static_seed``: each episode is seeded by its
+                search, generation and index, none is reused.
+        """
+        if static_seed:
+            raise ValueError(
+                "static_seed=True is not supported: each episode is seeded by its search, "
+                "generation and index (Search.seed), none is reused."
+            )
         return seed
+
+    def _maybe_fallback_update(self, policy_or_weights=None, *, model_id=None) -> None:
+        """``update_policy_weights_``: nothing to sync, the searches' decoders act here.
+
+        Raises:
+            TypeError: if weights are given: a search's policies are its decoded
+                codes, set by its optimizer, not weights to load.
+        """
+        if policy_or_weights is not None:
+            raise TypeError(
+                "a SearchCollector has no policy weights to update: its policies are its "
+                "searches' decoded codes (update the searches' PGPE or decoders instead)."
+            )
 
     def state_dict(self) -> OrderedDict:
         """What a resumed collection needs beside the optimizers (which save themselves).
