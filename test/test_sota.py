@@ -159,45 +159,83 @@ def test_pipeline_reaches_the_goal(tmp_path, run_python):
 
 
 def test_optimization_tiny(tmp_path, run_python):
-    """Q3 on the latent spaces of a tiny Q2 run: every method runs and lands in the table."""
-    curation, compression = tiny_curation(run_python, "mountain_car", tmp_path), tmp_path / "comp"
-    run_python(
-        "sota-implementations/compression/compression.py",
-        "envs=[mountain_car]",
-        "seeds=[888]",
-        *TINY_COMPRESSION,
-        "+train.iterations_per_env.mountain_car=3",
-        f"paths.curation_dir={curation}",
-        f"paths.work_dir={compression}",
-        f"paths.results_dir={tmp_path / 'q2'}",
-    )
+    """Q3 on tiny latent spaces: every method runs once, records its run, lands in the table."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    curation = tiny_curation(run_python, "mountain_car", tmp_path)
     overrides = [
-        "seeds=[0]",
-        "pgpe.generations_per_env.mountain_car=2",
-        "warm_start.codes=4",
-        "baselines.total_frames=64",
-        "baselines.init_random_frames=32",
+        "env=mountain_car",
+        "tasks=[standard]",
+        "latent.seeds=[0]",
+        "latent.dims_per_env.mountain_car=[1]",
+        "latent.trajectories_per_policy=2",
+        "latent.train.k=5",
+        "latent.train.inner_steps=2",
+        "+latent.train.iterations_per_env.mountain_car=3",
+        "latent.yardstick.policies=4",
+        "latent.yardstick.trajectories_per_policy=1",
+        "pgpe.warm_start_codes.base=2",
+        "pgpe.warm_start_codes.per_dim=2",
+        "pgpe.parameter_seeds=[0]",
+        "budget_per_env.mountain_car=1200",
+        "evaluation.episodes=2",
+        "evaluation.points=2",
+        "baselines.seeds=[0,1]",
+        "baselines.algorithms=[ddpg]",
+        "baselines.init_random_frames_per_env.mountain_car=32",
         "baselines.batch_size=16",
-        "baselines.eval_interval=1",
+        "baselines.optim_steps_per_batch=2",
         f"paths.curation_dir={curation}",
-        f"paths.compression_dir={compression}",
         f"paths.work_dir={tmp_path / 'work'}",
     ]
     before = _digests(_committed("optimization"))
     stdout = run_python("sota-implementations/optimization/optimization.py", *overrides)
-    results = tmp_path / "work" / "results"  # a non-default run never writes over results/
+    assert _digests(_committed("optimization")) == before  # a trial never writes results/
+    results = tmp_path / "work" / "results"
+    records = results / "records" / "mountain_car"
+    names = sorted(str(p.relative_to(records)) for p in records.rglob("*.json"))
+    assert names == [
+        "baselines/standard_ddpg_s0.json",
+        "baselines/standard_ddpg_s1.json",
+        "latent/A_d1_s0.json",
+        "latent/O_d1_s0.json",
+        "reference/dataset_best.json",
+        "searches/standard_A-PGPE_d1_s0.json",
+        "searches/standard_O-PGPE_d1_s0.json",
+        "searches/standard_P-PGPE_s0.json",
+        "searches/standard_WS-O-PGPE_d1_s0.json",
+    ]
+    search = json.loads((records / "searches" / "standard_WS-O-PGPE_d1_s0.json").read_text())
+    curve = search["curve"]
+    assert curve["env_steps"][0] == search["pgpe"]["warm_start_steps"] > 0  # the warm start counts
+    assert curve["env_steps"][-1] >= 1200 and search["made_with"]["commit"]
+    latent = json.loads((records / "latent" / "O_d1_s0.json").read_text())
+    assert {"kl_forward", "kl_reverse", "return_error"} <= set(latent["yardstick"])
     table = (results / "q3_mountain_car.md").read_text()
-    assert table.startswith("Made at: mountain_car, seeds [0]")
-    for method in ("WS-O-PGPE", "O-PGPE", "A-PGPE", "P-PGPE", "sac", "td3", "ddpg"):
-        assert f"| standard | {method} | 1 |" in table
-        assert f"{method} seed 0: final return" in stdout
+    assert table.startswith("Made at: mountain_car, budget 1,200 env steps")
+    for method, runs in (("WS-O-PGPE d1", 1), ("O-PGPE d1", 1), ("A-PGPE d1", 1), ("ddpg", 2)):
+        assert f"| standard | **{method}** | {runs} |" in table
     assert (results / "q3_mountain_car_standard.png").stat().st_size > 10_000
+    assert stdout.count(": done (") == 4  # the two latent spaces, P-PGPE, the ddpg seeds
     again = run_python("sota-implementations/optimization/optimization.py", *overrides)
-    assert "seed 0: final return" not in again  # every run is cached
-    more_seeds = ["seeds=[0,1]" if o == "seeds=[0]" else o for o in overrides]
-    report = run_python(
-        "sota-implementations/optimization/optimization.py", *more_seeds, "report_only=true"
+    assert ": done (" not in again  # every run has its record
+    # records of another budget are refused by name, not mixed into the table
+    script = (
+        Path(__file__).resolve().parents[1] / "sota-implementations/optimization/optimization.py"
     )
-    assert "seed 1:" not in report and "| standard | sac | 1 |" in report  # nothing new ran
-    assert "7 configured runs are not finished" in report
-    assert _digests(_committed("optimization")) == before
+    other = subprocess.run(
+        [
+            sys.executable,
+            str(script),
+            *overrides,
+            "budget_per_env.mountain_car=999",
+            "report_only=true",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert other.returncode != 0 and "standard_" in other.stderr and "budget" in other.stderr

@@ -30,6 +30,7 @@ latent:                      # latent spaces (App. E: 10 seeds per latent dim) a
     iterations_per_env: {}   # null: the coverage rule (0.99); e.g. {hopper: 50} for a trial run
   yardstick: {policies: 250, trajectories_per_policy: 5, seed: 1}
 
+tasks: null                  # null: every task of the env; e.g. [standard] for a trial run
 first_tasks_per_env: {hopper: [backward]}   # run first: the paper's headline Q3 claim
 budget_per_env: {mountain_car: 100000, reacher: 50000, hopper: 100000}  # env steps, every method
 evaluation:                  # every method's curve: its greedy solution on the same episodes
@@ -61,7 +62,7 @@ pgpe:                        # App. E: popsize 8, Adam beta1 = 0.1, exponential 
     mountain_car: {stdev_init: 0.1, center_lr: 0.01, stdev_lr: 0.05}
     reacher: {stdev_init: 0.1, center_lr: 0.1, stdev_lr: 0.05}      # not given: hopper's
     hopper: {stdev_init: 0.1, center_lr: 0.1, stdev_lr: 0.05}       # initial sigma not given
-  warm_start_codes: {1: 24, 2: 32, 3: 40, 5: 56, 8: 80}  # App. E: 40 / 56 / 80 (3 / 5 / 8); 8d + 16
+  warm_start_codes: {base: 16, per_dim: 8}   # 16 + 8 d codes: App. E's 40 / 56 / 80 for d = 3 / 5 / 8
   parameter_seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]     # P-PGPE: PGPE in the raw parameter space
 
 baselines:                   # SAC / TD3 / DDPG with an actor of the compressed policies' shape

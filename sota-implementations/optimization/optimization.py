@@ -46,7 +46,7 @@ from torchrl_opc.baselines import make_baseline_trainer
 from torchrl_opc.collectors import PolicyPopulationCollector, Search
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
-from torchrl_opc.envs import ENV_CLASSES, TASKS, make_env
+from torchrl_opc.envs import ENV_CLASSES, TASKS, check_task, make_env
 from torchrl_opc.evaluation import compression_yardstick, seeded_subset
 from torchrl_opc.modules import LatentDecoderActor, PolicySpec
 from torchrl_opc.optim import PGPE
@@ -125,8 +125,11 @@ class Q3:
         self.cfg, self.env, self.records = cfg, cfg.env, records
         self.work_dir = Path(cfg.paths.work_dir) / self.env
         self.spec = PolicySpec.for_env(self.env)
-        first = list(cfg.first_tasks_per_env.get(self.env, []))  # run before the others
-        self.tasks = first + [task for task in TASKS[self.env] if task not in first]
+        tasks = list(cfg.tasks) if cfg.tasks else list(TASKS[self.env])
+        for task in tasks:
+            check_task(self.env, task)
+        first = [t for t in cfg.first_tasks_per_env.get(self.env, []) if t in tasks]
+        self.tasks = first + [task for task in tasks if task not in first]  # first ones first
         self.budget = int(cfg.budget_per_env[self.env])
         self.interval = max(1, self.budget // cfg.evaluation.points)
         self.threads = cfg.torch_threads
@@ -302,7 +305,8 @@ class Q3:
         hyper, start, used = pgpe_cfg.per_task[self.env][task], encoded.mean(0), 0
         if method == "WS-O-PGPE":
             hyper = pgpe_cfg.warm_start_per_env[self.env]
-            codes = int(pgpe_cfg.warm_start_codes[encoded.shape[1]])
+            rule = pgpe_cfg.warm_start_codes
+            codes = int(rule.base + rule.per_dim * encoded.shape[1])
             env = make_env(
                 self.env, task, num_envs=codes, seed=pgpe_cfg.seed, num_threads=self.threads
             )

@@ -17,6 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 FAMILIES = ("WS-O-PGPE", "O-PGPE", "A-PGPE", "P-PGPE", "sac", "td3", "ddpg")
+COLORS = dict(zip(FAMILIES, plt.get_cmap("tab10").colors, strict=False))  # one per family
 FRACTIONS = (0.25, 0.5, 1.0)
 
 
@@ -76,16 +77,19 @@ def summary(runs: list[dict], budget: int, best: float, points: int) -> dict:
     for fraction in FRACTIONS:
         row[fraction] = mean_interval(np.array([value_at(c, fraction * budget) for c in runs]))
     grid = np.linspace(0, budget, points + 1)
-    mean = np.array([np.nanmean([value_at(c, x) for c in runs] or [np.nan]) for x in grid])
+    mean = np.array([mean_interval(np.array([value_at(c, x) for c in runs]))[0] for x in grid])
     target = best - 0.1 * abs(best)
     reached = np.nonzero(mean >= target)[0]
     row["to_90"] = float(grid[reached[0]]) if len(reached) else None
     return row
 
 
-def fmt(pair: tuple[float, float]) -> str:
+def fmt(pair: tuple[float, float], runs: int) -> str:
+    """``mean ± half-width``; the mean alone for one run (no interval)."""
     mean, half = pair
-    return "n/a" if np.isnan(mean) else f"{mean:.1f} ± {half:.1f}"
+    if np.isnan(mean):
+        return "n/a"
+    return f"{mean:.1f}" if runs < 2 else f"{mean:.1f} ± {half:.1f}"
 
 
 def made_at(cfg: DictConfig, records_root: Path) -> str:
@@ -116,7 +120,7 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
     curves = load_curves(records_root, budget)
     results_dir.mkdir(parents=True, exist_ok=True)
     rows = []
-    for task in dataset_best:
+    for task in cfg.tasks or dataset_best:
         methods = curves.get(task, {})
         summaries = {
             m: summary(runs, budget, dataset_best[task], points) for m, runs in methods.items()
@@ -170,8 +174,9 @@ def plot_task(env, task, curves, dataset_best, budget, points, results_dir) -> N
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     for method in sorted(curves, key=lambda m: FAMILIES.index(family(m))):
         grid, mean, half = band(curves[method], budget, points)
-        (line,) = ax.plot(grid, mean, label=f"{method} ({len(curves[method])})")
-        ax.fill_between(grid, mean - half, mean + half, alpha=0.2, color=line.get_color())
+        color = COLORS[family(method)]
+        ax.plot(grid, mean, color=color, label=f"{method} ({len(curves[method])})")
+        ax.fill_between(grid, mean - half, mean + half, alpha=0.2, color=color)
     ax.axhline(dataset_best, color="k", linestyle="--", linewidth=1, label="best curated policy")
     ax.set(xlabel="env steps", ylabel=f"{task} return", title=f"{env}, {task}")
     ax.legend(fontsize=7)
@@ -235,7 +240,7 @@ def write_tables(rows: list[dict], results_dir: Path, env: str, scale: str) -> N
     )
     lines = [scale, "", header, "|" + "---|" * len(columns)]
     for row in rows:
-        cells = [fmt(row[c]) for c in ("final", "at_25", "at_50", "at_100")]
+        cells = [fmt(row[c], row["runs"]) for c in ("final", "at_25", "at_50", "at_100")]
         method = f"**{row['method']}**" if row["best_of_family"] else row["method"]
         to_90 = f"{row['to_90']:,.0f}" if row["to_90"] is not None else "not reached"
         lines.append(
