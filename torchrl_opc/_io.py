@@ -7,6 +7,8 @@
   (new files get the permissions the umask allows, as ``open`` would give them);
 * :func:`read_json`: JSON whose errors name the file;
 * :func:`sha256_file`, :func:`sha256_bytes`: checksums recorded beside what is written;
+* :func:`tensor_digest`, :func:`module_digest`: the package's one way to fingerprint
+  a tensor or a module's ``state_dict`` (a run's inputs, recorded to refuse another's);
 * :func:`damaged_error`, :func:`check_format_version`: the errors of files that
   are damaged or of another format version, worded alike everywhere;
 * :func:`pack_checked`, :func:`unpack_checked`: a ``torch.save``-able record of a
@@ -41,12 +43,14 @@ __all__ = [
     "damaged_error",
     "is_checked_record",
     "load_checked",
+    "module_digest",
     "pack_checked",
     "read_json",
     "safe_torch_load",
+    "save_checked",
     "sha256_bytes",
     "sha256_file",
-    "save_checked",
+    "tensor_digest",
     "torch_save_atomic",
     "unpack_checked",
     "write_bytes_atomic",
@@ -177,6 +181,55 @@ def sha256_file(path: str | os.PathLike, offset: int = 0, length: int | None = N
 def sha256_bytes(data: bytes | bytearray | memoryview) -> str:
     """Hex SHA-256 of ``data``."""
     return hashlib.sha256(data).hexdigest()
+
+
+def tensor_digest(tensor: torch.Tensor, algorithm: str = "sha256") -> str:
+    """Hex digest of a tensor's bytes (on the CPU, contiguous).
+
+    Its dtype and shape are recorded beside where they matter; cast first to hash
+    values rather than storage.
+
+    Args:
+        tensor: the tensor.
+        algorithm: a :mod:`hashlib` algorithm (``"sha1"`` where older records used it).
+
+    Examples:
+        >>> tensor_digest(torch.zeros(2)) == tensor_digest(torch.zeros(2))
+        True
+    """
+    return hashlib.new(algorithm, _tensor_bytes(tensor)).hexdigest()
+
+
+def module_digest(
+    module: torch.nn.Module, algorithm: str = "sha256", *, prefix: str = "", layout: bool = True
+) -> str:
+    """Hex digest of a module's ``state_dict``.
+
+    Its names (sorted), bytes and, with ``layout``, each entry's dtype and shape.
+
+    Args:
+        module: the module.
+        algorithm: a :mod:`hashlib` algorithm.
+        prefix: text hashed first (e.g. the module's class name).
+        layout: hash each entry's ``"name|dtype|shape|"`` (``False``: its name only, as
+            older records did).
+
+    Examples:
+        >>> module_digest(torch.nn.Linear(2, 1)) != module_digest(torch.nn.Linear(2, 1))
+        True
+    """
+    digest = hashlib.new(algorithm, prefix.encode())
+    for name, value in sorted(module.state_dict().items()):
+        if not isinstance(value, torch.Tensor):
+            digest.update(name.encode())
+            continue
+        digest.update((f"{name}|{value.dtype}|{list(value.shape)}|" if layout else name).encode())
+        digest.update(_tensor_bytes(value))
+    return digest.hexdigest()
+
+
+def _tensor_bytes(tensor: torch.Tensor) -> bytes:
+    return tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
 
 
 def damaged_error(file: str | os.PathLike, problem: str, what: str, remedy: str) -> ValueError:

@@ -38,7 +38,6 @@ Where each stage keeps them:
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import re
 import warnings
@@ -65,10 +64,12 @@ from torchrl_opc._io import (
     damaged_error,
     is_checked_record,
     load_checked,
+    module_digest,
     read_json,
     safe_torch_load,
     save_checked,
     sha256_bytes,
+    tensor_digest,
     write_json_atomic,
 )
 from torchrl_opc._seeding import init_linear_layers_
@@ -126,20 +127,6 @@ _TMP_FILE = re.compile(r"\.[^/]+\.tmp")  # a temporary file of torchrl_opc._io.a
 
 
 # ---------------------------------------------------------------- fingerprints
-
-
-def _tensor_digest(tensor: torch.Tensor) -> str:
-    """SHA-256 of a tensor's CPU bytes (its dtype and shape are recorded beside)."""
-    return hashlib.sha256(tensor.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
-
-
-def _module_digest(module: nn.Module) -> str:
-    """SHA-256 of a module's ``state_dict``: names, dtypes, shapes and bytes."""
-    digest = hashlib.sha256()
-    for name, value in sorted(module.state_dict().items()):
-        digest.update(f"{name}|{value.dtype}|{list(value.shape)}|".encode())
-        digest.update(value.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
 
 
 def _read_fingerprint(path: Path) -> dict | None:
@@ -970,7 +957,7 @@ def compress(
             "curated": {
                 "name": curated.name,
                 "size": len(curated.params),
-                "params_sha256": _tensor_digest(curated.params.to(torch.float32)),
+                "params_sha256": tensor_digest(curated.params.to(torch.float32)),
             },
             "trajectories": collector._expected_meta(),
         }
@@ -1279,11 +1266,11 @@ def optimize(
                 "stage": "optimise",  # as stored before the American rename: caches stay valid
                 "version": FINGERPRINT_VERSION,
                 **arguments,
-                "decoder": {"class": type(decoder).__name__, "sha256": _module_digest(decoder)},
+                "decoder": {"class": type(decoder).__name__, "sha256": module_digest(decoder)},
                 "encoded": {
                     "shape": list(encoded.shape),
                     "dtype": str(encoded.dtype),
-                    "sha256": _tensor_digest(encoded),
+                    "sha256": tensor_digest(encoded),
                 },
             }
             has_outputs = save_trainer_file.exists() or result_file.exists()

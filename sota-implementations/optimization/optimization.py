@@ -39,7 +39,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from utils import write_report
 
-from torchrl_opc._io import DirectoryLock, read_json, write_json_atomic
+from torchrl_opc._io import DirectoryLock, read_json, tensor_digest, write_json_atomic
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc._results import NEUTRAL_OVERRIDES, choose_results_dir
 from torchrl_opc.baselines import make_baseline_trainer
@@ -154,9 +154,13 @@ class Q3:
         ).collect()
 
     def dataset_reference(self) -> None:
-        """The best curated policy's return per task (Q1's population): Fig. 3's line."""
-        if self.records.has("reference", "dataset_best"):
-            return
+        """The best curated policy's return per task (Q1's population): Fig. 3's line, and
+        the digests of the curated datasets every run of this env is made from.
+
+        Records made on another machine join these only if its curation gave the same
+        datasets: a reference record of other digests (or, written before digests were
+        recorded, of other returns) is refused, naming the file.
+        """
         reference = TrajectoryStore.load(
             Path(self.cfg.paths.curation_dir) / self.env / "trajectories"
         )
@@ -165,7 +169,32 @@ class Q3:
             task: float(reference.episode_returns(task).mean(-1)[curated.policy_ids].max())
             for task in self.tasks
         }
-        self.records.write("reference", "dataset_best", {"env": self.env, "best": best})
+        digests = {
+            dataset: tensor_digest(self.curated(dataset).params.to(torch.float32))
+            for dataset in sorted({f.dataset for f in self.cfg.latent.families.values()})
+        }
+        record = {"env": self.env, "best": best, "curated_params_sha256": digests}
+        if not self.records.has("reference", "dataset_best"):
+            self.records.write("reference", "dataset_best", record)
+            return
+        path = self.records.path("reference", "dataset_best")
+        known = read_json(path, "the Q3 reference record")
+        recorded = known.get("curated_params_sha256")
+        same = (
+            recorded == digests
+            if recorded is not None
+            else all(known["best"].get(task) == value for task, value in best.items())
+        )
+        if not same:
+            raise ValueError(
+                f"{str(path)!r} records other curated datasets than those in "
+                f"{self.cfg.paths.curation_dir!r} (digests {recorded}, returns "
+                f"{known['best']}; here {digests}, {best}): these records are not "
+                "comparable with new runs; curate with the committed Q1 configuration, or "
+                "write to another results_dir."
+            )
+        if recorded is None:  # the same data: record its digests beside
+            write_json_atomic(path, {**known, "curated_params_sha256": digests})
 
     # ------------------------------------------------------------------ the run list
     def units(self) -> Iterator[tuple[str, tuple]]:

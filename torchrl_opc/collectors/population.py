@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import tempfile
@@ -19,6 +18,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
 from torchrl_opc._checks import check_positive_int, check_seed
+from torchrl_opc._io import module_digest, tensor_digest
 from torchrl_opc._progress import terminal_bar
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc._threads import loop_threads
@@ -47,14 +47,8 @@ def _population_digest(policy: TensorDictModuleBase) -> str:
     and ``state_dict`` (names and bytes).
     """
     if isinstance(policy, PolicyPopulation):
-        params = policy.params.detach().to("cpu", torch.float32).contiguous()
-        return hashlib.sha1(params.numpy().tobytes()).hexdigest()
-    digest = hashlib.sha1(type(policy).__qualname__.encode())
-    for name, value in sorted(policy.state_dict().items()):
-        digest.update(name.encode())
-        if isinstance(value, torch.Tensor):
-            digest.update(value.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()
+        return tensor_digest(policy.params.to(torch.float32), "sha1")
+    return module_digest(policy, "sha1", prefix=type(policy).__qualname__, layout=False)
 
 
 def _count_policies(policy: object, num_policies: int | None) -> int:

@@ -8,23 +8,16 @@
 
 from __future__ import annotations
 
-import hashlib
 import warnings
 
 import torch
 from tensordict import TensorDict
 from torchrl.data import RandomSampler
 
+from torchrl_opc._io import tensor_digest
 from torchrl_opc.data.trajectory_store import MASK_KEY, TrajectoryStore
 
 __all__ = ["DistinctRandomSampler", "policy_dataset"]
-
-
-def _params_sha1(params: torch.Tensor) -> str:
-    """SHA-1 of float32 CPU ``params``: the ``population_sha1`` a collector records."""
-    return hashlib.sha1(
-        params.detach().to("cpu", torch.float32).contiguous().numpy().tobytes()
-    ).hexdigest()
 
 
 class DistinctRandomSampler(RandomSampler):
@@ -127,10 +120,11 @@ def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:
             f"got {list(params.shape)}."
         )
     expected_digest = meta.get("population_sha1")
-    if expected_digest is not None and _params_sha1(params) != expected_digest:
+    digest = tensor_digest(params.to(torch.float32), "sha1")
+    if expected_digest is not None and digest != expected_digest:
         raise ValueError(
             f"params are not the policies {where} was collected with (population_sha1 "
-            f"{expected_digest}, got {_params_sha1(params)} for these {params.shape[0]} "
+            f"{expected_digest}, got {digest} for these {params.shape[0]} "
             "policies): they are another population, or the same policies in another order; "
             "pass the population the store was collected with, in its order."
         )

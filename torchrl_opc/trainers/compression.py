@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import hashlib
 import math
 import os
 import warnings
@@ -30,7 +29,7 @@ from torchrl.record.loggers import Logger
 from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_opc._checks import check_positive_int, find_non_finite, is_count
-from torchrl_opc._io import load_checked, save_checked
+from torchrl_opc._io import load_checked, save_checked, tensor_digest
 from torchrl_opc._progress import close_bar_at_shutdown, interactive
 from torchrl_opc.data.policy_dataset import DistinctRandomSampler, policy_dataset
 
@@ -54,13 +53,6 @@ CHECKPOINT_VERSION = 1
 _WHAT = "a CompressionTrainer checkpoint"
 _REMEDY = "delete it to train from the start (or restore it from a backup)"
 """Where the mini-batch sits in each batch :class:`CompressionTrainer`'s loop collects."""
-
-
-def _params_sha256(params: torch.Tensor) -> str:
-    """SHA-256 of float32 CPU ``params`` (the dataset digest of a checkpoint's fingerprint)."""
-    return hashlib.sha256(
-        params.detach().to("cpu", torch.float32).contiguous().numpy().tobytes()
-    ).hexdigest()
 
 
 def coverage_iterations(num_policies: int, batch_size: int, coverage: float = 0.99) -> int:
@@ -474,7 +466,9 @@ class CompressionTrainer(Trainer):
                 if isinstance(value, torch.Tensor)
             },
             "dataset_params_sha256": (
-                _params_sha256(params) if isinstance(params, torch.Tensor) else None
+                tensor_digest(params.to(torch.float32))
+                if isinstance(params, torch.Tensor)
+                else None
             ),
             "latent_dim": getattr(autoencoder, "latent_dim", None),
             "state_shapes": {key: list(value.shape) for key, value in loss.state_dict().items()},
