@@ -201,67 +201,28 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     episodes dominate the loss). With a perfect reconstruction all weights
     are equal and the loss is exactly 0.
 
-    **The likelihood** (``action_std``). The trajectories are collected with the
-    deterministic (mean) actions of the original policies and scored with a
-    Gaussian likelihood around each policy's mean action (App. D, "Practical
-    Implementation of Policy Stochasticity"); the paper does not say which
-    standard deviation. Three choices:
+    **Why these defaults.** The paper scores trajectories with a Gaussian
+    around each policy's mean action but does not say which std (App. D). Its
+    literal choice (``action_std="policy"``, each policy's own std) can be
+    gamed: reconstructed log-stds at their bound make every ``l'`` nearly
+    constant, whatever the reconstructions do; so the default is one fixed
+    kernel, ``bandwidth``, for originals and reconstructions alike. Eq. 1's
+    self-normalized weights are blind to a common factor (a reconstruction
+    equally wrong on every trajectory scores near 0), so the default uses the
+    mixture density ratios themselves (``self_normalized=False``), still 0 at
+    a perfect reconstruction.
 
-    * ``"fixed"`` (default): one kernel std, ``bandwidth``, for originals and
-      reconstructions alike. The weights then depend on the reconstructed mean
-      actions only, and the loss cannot be lowered by reshaping the
-      reconstructed action distributions.
-    * ``"original"``: the original policy's state-dependent std reused for its
-      reconstruction (``l'`` uses ``psi_i``'s std with ``psi_hat_i``'s mean).
-    * ``"policy"`` (paper-literal): each policy's own state-dependent std.
-      This one can be gamed: pushing the reconstructed log-stds to their upper
-      bound makes every ``l'`` nearly constant, and the loss no longer depends
-      on what the reconstructions do (measured on reacher: exact, zero and
-      another policy's mean actions all scored 165.6 with log-std +2, while the
-      exact means + 0.05 with the original stds scored 646).
-
-    **The weights** (``self_normalized``). Eq. 1 self-normalizes the importance
-    weights, which makes the estimate blind to a common factor: a
-    reconstruction that is *equally wrong* on every trajectory gets equal
-    weights and a loss near 0. Random policies' actions are saturated at +-1
-    (98 % of reacher's curated steps), so zero mean actions are exactly that:
-    on reacher batches they scored 50-83 with the fixed kernel, against
-    3,000-8,000 for other policies' actions. The default therefore uses the
-    mixture density ratios themselves, divided by the number of particles
-    (``self_normalized=False``, :func:`~torchrl_opc.objectives.knn_kl_divergence`):
-    still exactly 0 at a perfect reconstruction, and a reconstruction that
-    lowers every trajectory's likelihood raises the loss.
-
-    The default (``"fixed"``, ``bandwidth=0.1``, ``self_normalized=False``,
-    ``length_normalized=True``) was chosen by the rollout yardstick
-    (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs:
-    the likelihood and the weights at a tenth of the paper's scale, the
-    length normalization at paper scale, where of the settings run there it
-    is the one whose autoencoders beat every reference in both mixture
-    directions on the OPC-curated policies of all three envs. The numbers are in
+    Once the weights are degenerate, a particle's term grows with its
+    trajectory's log-likelihood gap, hence with its length: a hopper standing
+    for 1,000 steps would pull 25 times harder than one falling after 40, and
+    the autoencoder would make most hoppers stand. ``length_normalized=True``
+    tempers each trajectory's likelihood to the batch's mean length so each
+    policy pulls by its share (no longer eq. 1's weight; ``False`` gives
+    that; do not combine it with ``self_normalized=True``). These defaults
+    were chosen by the rollout yardstick
+    (:func:`~torchrl_opc.evaluation.compression_yardstick`) on all three envs;
+    the measurements, and what a healthy run logs, are in
     ``sota-implementations/compression/README.md``.
-
-    **Trajectory lengths** (``length_normalized``). Once the weights are
-    degenerate (a trajectory is far more likely under its own policy than
-    under any other), a particle's term ``ln(sum v_j / sum v_j w_j)`` is about
-    minus the largest log weight among its neighbors: linear in a
-    log-likelihood gap, which grows with the trajectory's length. So with the
-    sums over all steps, a policy whose hopper stands for 1,000 steps pulls
-    about 25 times harder on the autoencoder than one that falls after 40,
-    whatever the particle shares, and the autoencoder makes most hoppers
-    stand. ``length_normalized=True`` (default) scales each trajectory's
-    log-likelihoods by ``mean_length / length`` (the likelihood tempered to
-    the batch's mean length) so that each policy's pull is its share; with
-    equal lengths (reacher) it changes nothing. This is no longer eq. 1's
-    importance weight (``False`` gives that). At paper scale on the
-    OPC-curated hoppers it takes the forward KL from 13.94 / 12.51 (seeds
-    888 / 999, the sums) to 10.40 / 9.48 (untrained autoencoder: 12.93), and
-    the reconstructions mostly fall as the originals do instead of standing;
-    on mountain_car, whose episodes last ~100 or 999 steps, it costs a little
-    (forward KL 0.15 -> 0.27; every reference's is above 4). Do not combine it with
-    ``self_normalized=True``: with every trajectory's gap on one scale, zero
-    actions against saturated ones are equally wrong on all of them, the
-    common factor self-normalization cannot see (tested).
 
     The neighbor search and the original policies' likelihoods depend on the
     batch only, not on the autoencoder, so in Alg. 1 they are computed once per
@@ -273,22 +234,8 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     settings.
 
     The input is a mini-batch of :func:`~torchrl_opc.data.policy_dataset`,
-    one item per policy: its parameters and its stored trajectories.
-
-    What a healthy run logs (reacher, 60 random policies, ``examples/``): the
-    loss very noisy from batch to batch at ``P = 5`` (1,200-3,100 over 30
-    mini-batches: judge it over hundreds), the effective sample size of the
-    20 trajectory weights small (1-4), ``mean_action_error`` (each
-    reconstruction against its own original; the mixture objective, eq. 6, does
-    not require it to vanish) slowly falling (1.16 -> 0.95), and the rollout
-    yardstick's ``kl_forward`` far below the untrained autoencoder's
-    (10.3 -> 2.8). With ``"policy"``, a ``log_std_at_bound`` near 1 and a loss
-    that stops depending on the actions is the gamed plateau described above.
-    ``own_match_fraction`` tells whether the reconstructions cover the batch
-    policy by policy or only as a set: on 2-dim latent spaces of the 2,500
-    curated hoppers it stayed at chance (0.15-0.24 with ``P = 5``, for both
-    losses, the untrained autoencoder 0.22), so there no reconstruction
-    reproduces its own policy, and only the mixture is matched.
+    one item per policy (its parameters and its stored trajectories), sampled
+    without repeats by :class:`~torchrl_opc.data.DistinctRandomSampler`.
 
     Args:
         autoencoder: the policy autoencoder ``g o f``; any ``nn.Module`` mapping
@@ -298,7 +245,10 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     Keyword Args:
         k: neighbors per particle, itself included (the paper uses 30). Must
             not exceed the number of particles of a batch.
-        action_std: ``"fixed"``, ``"original"`` or ``"policy"`` (above).
+        action_std: the likelihood's std: ``"fixed"`` (``bandwidth``, for
+            originals and reconstructions alike), ``"original"`` (the original
+            policy's state-dependent std, reused for its reconstruction) or
+            ``"policy"`` (each policy's own std; paper-literal, gameable, above).
         bandwidth: the kernel std of ``"fixed"``, in action units (the
             actions lie in ``[-1, 1]``).
         particle_stride: keep every ``particle_stride``-th valid step of each
