@@ -6,6 +6,7 @@ import torch
 
 from torchrl_opc.objectives import (
     effective_sample_size,
+    functional,
     knn_indices,
     knn_kl_divergence,
     trajectory_log_weights,
@@ -54,24 +55,41 @@ def gen(seed: int = 0) -> torch.Generator:
 # ---------------------------------------------------------------- knn_indices
 
 
+@pytest.mark.parametrize("backend", ["tree", "torch"])
 @pytest.mark.parametrize("n,d,k", [(30, 2, 1), (40, 3, 5), (25, 11, 25), (60, 1, 7)])
-def test_knn_indices_match_brute_force(n, d, k):
+def test_knn_indices_match_brute_force(n, d, k, backend):
     x = torch.randn(n, d, generator=gen(n + d + k), dtype=torch.float64)
-    idx = knn_indices(x, k)
+    idx = knn_indices(x, k, backend=backend)
     assert idx.dtype == torch.int64 and idx.shape == (n, k)
     np.testing.assert_array_equal(idx.numpy(), brute_knn(x.numpy(), k))
 
 
-def test_knn_indices_float32_uses_exact_float64_search():
+@pytest.mark.parametrize("backend", ["tree", "torch"])
+def test_knn_indices_float32_uses_exact_float64_search(backend):
     x = (torch.randn(200, 11, generator=gen(1), dtype=torch.float64) * 50).float()
-    np.testing.assert_array_equal(knn_indices(x, 6).numpy(), brute_knn(x.double().numpy(), 6))
+    np.testing.assert_array_equal(
+        knn_indices(x, 6, backend=backend).numpy(), brute_knn(x.double().numpy(), 6)
+    )
 
 
-def test_knn_indices_self_first_with_duplicates():
+def test_knn_indices_on_device_search_equals_the_tree_across_chunks(monkeypatch):
+    """The on-device search, over many row chunks, finds the tree's neighbors."""
+    monkeypatch.setattr(functional, "_KNN_BLOCK_BYTES", 8 * 700 * 3)  # 3 rows per chunk
+    x = torch.randn(700, 4, generator=gen(5))
+    assert torch.equal(knn_indices(x, 9, backend="torch"), knn_indices(x, 9, backend="tree"))
+
+
+@pytest.mark.parametrize("backend", ["tree", "torch"])
+def test_knn_indices_self_first_with_duplicates(backend):
     x = torch.zeros(6, 2)  # all at distance 0 of each other
-    idx = knn_indices(x, 3)
+    idx = knn_indices(x, 3, backend=backend)
     assert (idx[:, 0] == torch.arange(6)).all()
     assert all(len(set(row)) == 3 for row in idx.tolist())
+
+
+def test_knn_indices_bad_backend():
+    with pytest.raises(ValueError, match="backend must be one of"):
+        knn_indices(torch.zeros(5, 2), 2, backend="faiss")
 
 
 @pytest.mark.parametrize(

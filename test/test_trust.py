@@ -1420,10 +1420,10 @@ def test_a_mini_batch_too_big_for_memory_is_refused_before_allocating(monkeypatc
         batch_size=[3],
     )
     loss = OccupancyKLLoss(PolicyAutoencoder(spec.num_params, 2), spec, k=2)
-    monkeypatch.setattr(occupancy_kl, "_available_memory", lambda: 1000)
+    monkeypatch.setattr(occupancy_kl, "_available_memory", lambda device: 1000)
     with pytest.raises(MemoryError, match="lower batch_size"):
         loss(td)
-    monkeypatch.setattr(occupancy_kl, "_available_memory", lambda: None)  # unknown: no check
+    monkeypatch.setattr(occupancy_kl, "_available_memory", lambda device: None)  # unknown: no check
     assert torch.isfinite(loss(td)["loss_occupancy_kl"])
 
 

@@ -736,6 +736,7 @@ def train_autoencoder(
     yardstick_interval: int | None = None,
     seed: int = 0,
     progress: bool = True,
+    device: torch.device | str | None = None,
 ) -> PolicyAutoencoder:
     """Alg. 1 on stored trajectories of ``params``: the training step of :func:`compress`.
 
@@ -743,10 +744,11 @@ def train_autoencoder(
     each trained from :func:`initial_autoencoder` with ``seed`` (its weights)
     and drawing its mini-batches from the trainer's own generator seeded with
     ``seed``; it resumes from ``checkpoint`` (a finished training is loaded,
-    not rerun). The arguments are :func:`compress`'s.
+    not rerun). The arguments are :func:`compress`'s; ``device`` is where it
+    trains (:class:`~torchrl_opc.trainers.CompressionTrainer`'s).
 
     Returns:
-        The trained autoencoder.
+        The trained autoencoder, on the CPU.
 
     Examples:
         >>> import tempfile
@@ -790,9 +792,10 @@ def train_autoencoder(
         checkpoint_path=Path(checkpoint),
         seed=seed,
         progress=progress,
+        device=device,
         **_yardstick_kwargs(env_name, params, yardstick_interval, seed),
     ).train()
-    return autoencoder
+    return autoencoder.cpu()
 
 
 def compression_loss(
@@ -847,6 +850,7 @@ def compress(
     progress: bool = True,
     overwrite: bool = False,
     verify_store: bool = True,
+    device: torch.device | str | None = None,
 ) -> tuple[PolicyAutoencoder, TensorDict]:
     """Stage 2: collect trajectories of the curated policies and train an autoencoder (Alg. 1).
 
@@ -894,9 +898,11 @@ def compress(
         verify_store: check the SHA-256 of every chunk of the trajectory store
             before training on it (once per process and store). ``False`` for a
             caller who verifies otherwise.
+        device: where the autoencoder trains (the envs and the store stay on
+            the CPU; tested on the CPU only). It is not part of the fingerprint.
 
     Returns:
-        The trained autoencoder and the ``[D, latent_dim]`` codes of the dataset (under
+        The trained autoencoder (on the CPU) and the ``[D, latent_dim]`` codes of the dataset (under
         ``"latent"``, with the policies' ``"params"``).
 
     Raises:
@@ -1019,6 +1025,7 @@ def compress(
             logger=logger,
             progress=progress,
             yardstick_interval=yardstick_interval,
+            device=device,
         )
         with torch.no_grad():
             latent = autoencoder.encode(curated.params)
@@ -1187,7 +1194,9 @@ def optimize(
         task: the downstream task.
         decoder: the trained autoencoder of :func:`compress` (its decoder is
             used), or any module mapping codes to policy parameters
-            (``nn.Identity()`` searches the parameter space: P-PGPE).
+            (``nn.Identity()`` searches the parameter space: P-PGPE). A decoder
+            moved to another device (``.to("cuda")``) decodes there; the envs stay
+            on the CPU.
         encoded: ``[D, latent_dim]`` codes of its dataset: the warm start draws in
             their box, and without a warm start PGPE starts at its center.
         generations: PGPE generations (one episode per solution each).

@@ -29,6 +29,7 @@ from torchrl_opc._threads import loop_threads
 from torchrl_opc.collectors._contract import record_batch
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env, task_reward
+from torchrl_opc.modules._decoding import decode_codes
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
 from torchrl_opc.optim.pgpe import PGPE
 
@@ -112,11 +113,14 @@ class Search:
         return self.env_steps_used >= self.env_steps
 
     def decode(self, codes: torch.Tensor) -> torch.Tensor:
-        """Flat policy parameters ``[n, P]`` of ``codes [n, dim]``."""
+        """Flat policy parameters ``[n, P]`` of ``codes [n, dim]``.
+
+        A decoder of a module on another device decodes there; the parameters come
+        back to the codes' device.
+        """
         if self.decoder is None:
             return codes
-        with torch.no_grad():
-            return self.decoder(codes)
+        return decode_codes(self.decoder, codes)
 
 
 class SearchCollector(BaseCollector):

@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from torchrl_opc.modules._decoding import decode_codes
 from torchrl_opc.modules.autoencoder import PolicyAutoencoder
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
 
@@ -89,7 +90,11 @@ class LatentDecoderActor(TensorDictModuleBase):
             self.set_latent(latent)
 
     def decode(self, latent: torch.Tensor) -> torch.Tensor:
-        """Flat parameters ``[B, num_params]`` of the codes ``[B, latent_dim]`` (no gradient)."""
+        """Flat parameters ``[B, num_params]`` of the codes ``[B, latent_dim]`` (no gradient).
+
+        Decoded on the decoder's device (the actor moves with ``.to()``), returned on
+        the codes'.
+        """
         if not isinstance(latent, torch.Tensor) or latent.ndim != 2:
             raise ValueError(
                 f"latent must be a [B, latent_dim] tensor, got {type(latent).__name__} "
@@ -97,8 +102,7 @@ class LatentDecoderActor(TensorDictModuleBase):
             )
         decoder = self.decoder
         decode = decoder.decode if isinstance(decoder, PolicyAutoencoder) else decoder
-        with torch.no_grad():
-            params = decode(latent.float())
+        params = decode_codes(decode, latent.float())
         if params.shape != (latent.shape[0], self.policy_spec.num_params):
             raise ValueError(
                 f"the decoder must map [B, latent_dim] codes to [B, {self.policy_spec.num_params}] "

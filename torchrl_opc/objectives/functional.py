@@ -163,22 +163,33 @@ def gaussian_log_likelihood(
     return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
-def knn_indices(particles: torch.Tensor, k: int, *, workers: int = -1) -> torch.Tensor:
+def knn_indices(
+    particles: torch.Tensor, k: int, *, workers: int = -1, backend: str = "auto"
+) -> torch.Tensor:
     """The ``k`` nearest particles of every particle, the particle itself included.
 
     This is the neighbor set ``N_i^k`` of eq. 1 under MEPOL's convention (Mutti
     et al., 2021): ``x_i`` is its own first neighbor, followed by its ``k - 1``
     nearest other particles in increasing Euclidean distance. The search runs
-    once, in float64, with :class:`scipy.spatial.cKDTree` (exact; float32
-    :func:`torch.cdist` can be off by several hundredths), and the result can be
-    reused by :func:`knn_kl_divergence` for every gradient step on the same
-    particles. The particles carry no gradient through the neighbor choice.
+    once, in float64 (float32 distances can be off by several hundredths), and
+    the result can be reused by :func:`knn_kl_divergence` for every gradient
+    step on the same particles. The particles carry no gradient through the
+    neighbor choice.
+
+    Two exact searches give the same neighbors (up to the order of exact ties):
+    :class:`scipy.spatial.cKDTree` on the host (``backend="tree"``, for CPU
+    tensors) and a brute-force search on the particles' device
+    (``backend="torch"``, for any other: :func:`torch.cdist` without the
+    matrix-product shortcut, then :func:`torch.topk`, over chunks of rows that
+    keep each distance block near 256 MiB).
 
     Args:
         particles: ``[N, d]`` float particles (e.g. the states of all trajectories,
             flattened over time).
         k: neighbors per particle, itself included (``1 <= k <= N``).
         workers: parallel workers of the tree query (``-1``: all cores).
+        backend: ``"auto"`` (the tree for CPU tensors, the on-device search for
+            others), ``"tree"`` or ``"torch"``.
 
     Returns:
         ``[N, k]`` int64 indices on ``particles.device``; row ``i`` starts with ``i``.
@@ -207,19 +218,43 @@ def knn_indices(particles: torch.Tensor, k: int, *, workers: int = -1) -> torch.
     _check_k(k, num)
     if isinstance(workers, bool) or not isinstance(workers, int):
         raise TypeError(f"workers must be an int, got {type(workers).__name__}.")
-    data = particles.detach().cpu().to(torch.float64).numpy()
-    _, idx = cKDTree(data).query(data, k=k, workers=workers)
-    idx = np.asarray(idx, dtype=np.int64).reshape(num, k)
+    if backend not in KNN_BACKENDS:
+        raise ValueError(f"backend must be one of {KNN_BACKENDS}, got {backend!r}.")
+    if backend == "torch" or (backend == "auto" and particles.device.type != "cpu"):
+        idx = _brute_force_knn(particles.detach().to(torch.float64), k)
+    else:
+        data = particles.detach().cpu().to(torch.float64).numpy()
+        _, found = cKDTree(data).query(data, k=k, workers=workers)
+        idx = torch.from_numpy(np.asarray(found, dtype=np.int64).reshape(num, k))
     # Exact duplicates tie with x_i at distance 0 and may push it out of its own row:
     # make x_i the first neighbor in every row (dropping the farthest one if absent).
-    rows = np.arange(num, dtype=np.int64)[:, None]
-    is_self = idx == rows
-    missing = ~is_self.any(axis=1)
+    rows = torch.arange(num, device=idx.device)[:, None]
+    missing = ~(idx == rows).any(dim=1)
     idx[missing, -1] = rows[missing, 0]
-    is_self = idx == rows
-    order = np.argsort(~is_self, axis=1, kind="stable")
-    idx = np.take_along_axis(idx, order, axis=1)
-    return torch.from_numpy(idx).to(particles.device)
+    order = torch.sort((idx != rows).to(torch.int8), dim=1, stable=True).indices
+    return idx.gather(1, order).to(particles.device)
+
+
+KNN_BACKENDS = ("auto", "tree", "torch")
+"""The neighbor searches of :func:`knn_indices`."""
+
+_KNN_BLOCK_BYTES = 2**28
+
+
+def _brute_force_knn(points: torch.Tensor, k: int) -> torch.Tensor:
+    """``[N, k]`` indices of each point's ``k`` nearest points (itself among them), exact.
+
+    Float64 distances computed directly (no matrix-product shortcut), by chunks of rows.
+    """
+    num = points.shape[0]
+    rows = max(1, _KNN_BLOCK_BYTES // (8 * num))
+    chunks = []
+    for start in range(0, num, rows):
+        distances = torch.cdist(
+            points[start : start + rows], points, compute_mode="donot_use_mm_for_euclid_dist"
+        )
+        chunks.append(distances.topk(k, dim=1, largest=False, sorted=True).indices)
+    return torch.cat(chunks)
 
 
 def knn_kl_divergence(

@@ -136,29 +136,33 @@ def _check_finite_steps(values: torch.Tensor, key: NestedKey, mask: torch.Tensor
         )
 
 
-def _available_memory() -> int | None:
-    """Bytes of physical memory available now (Linux), or ``None`` where unknown."""
+def _available_memory(device: torch.device) -> int | None:
+    """Bytes of memory available now on ``device`` (a CPU's: Linux), or ``None`` if unknown."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    if device.type != "cpu":
+        return None
     try:
         return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (AttributeError, OSError, ValueError):
         return None
 
 
-def _check_memory(num_activations: int) -> None:
+def _check_memory(num_activations: int, device: torch.device) -> None:
     """Refuse a mini-batch whose likelihood pass cannot fit in memory, before allocating it.
 
     Every reconstruction scores every valid step (``P x P x n x T`` policy
     evaluations), so memory grows with the square of the batch size; the pass
-    holds about three float32 hidden activations per evaluation.
+    holds about three float32 hidden activations per evaluation, on ``device``.
     """
     needed = 3 * 4 * num_activations
-    available = _available_memory()
+    available = _available_memory(device)
     if available is not None and needed > available:
         raise MemoryError(
             f"this mini-batch's likelihood pass needs ~{needed / 2**30:.1f} GiB (every one of "
             f"its P reconstructions scores every valid step: P^2 x n x T policy evaluations), "
-            f"{available / 2**30:.1f} GiB are available: lower batch_size or the trajectories "
-            "per policy."
+            f"{available / 2**30:.1f} GiB are available on {device}: lower batch_size or the "
+            "trajectories per policy."
         )
 
 
@@ -529,7 +533,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         the gradient that of the full computation (tested), at a fraction of its cost.
         """
         spec = self.policy_spec
-        _check_memory(len(recon) * len(data.states) * max(spec.hidden))
+        _check_memory(len(recon) * len(data.states) * max(spec.hidden), recon.device)
         with torch.no_grad():
             mean, log_std = PolicyPopulation(spec, recon).distribution_params(data.states)
             full = self._log_likelihoods(data, mean, self._kernel(log_std, behavior_log_std))
@@ -851,7 +855,7 @@ class ActionKLLoss(LossKeysMixin, LossModule):
         if not obs.is_floating_point():
             raise ValueError(f"{keys.observation!r} must be a float tensor, got {obs.dtype}.")
         _check_finite_steps(obs, keys.observation, None)  # the valid states only, if masked
-        _check_memory(2 * params.shape[0] * obs.shape[-2] * max(spec.hidden))
+        _check_memory(2 * params.shape[0] * obs.shape[-2] * max(spec.hidden), params.device)
         recon = _reconstruct(self.autoencoder, params)
         with torch.no_grad():
             original = PolicyPopulation(spec, params.detach()).distribution(obs)

@@ -292,6 +292,9 @@ class CompressionTrainer(Trainer):
             scalars (:class:`~torchrl_opc.evaluation.CompressionYardstick`), or ``None``.
         yardstick_interval: iterations between two yardstick evaluations (and
             one at the end); required with ``yardstick``.
+        device: where the autoencoder trains (``None``: where the loss module is).
+            The loss module is moved there, and each mini-batch with it; the
+            dataset stays where it is. Tested on the CPU only.
 
     Examples:
         >>> import torch
@@ -340,6 +343,7 @@ class CompressionTrainer(Trainer):
         eval_batch: TensorDictBase | None = None,
         yardstick: Callable[[nn.Module], TensorDictBase] | None = None,
         yardstick_interval: int | None = None,
+        device: torch.device | str | None = None,
     ) -> None:
         if not isinstance(loss_module, LossModule):
             raise TypeError(
@@ -376,6 +380,9 @@ class CompressionTrainer(Trainer):
         )
         if self.iterations < 1:  # pragma: no cover - excluded by the coverage check
             raise ValueError(f"coverage={coverage!r} gives {self.iterations} iterations.")
+        self.device = None if device is None else torch.device(device)
+        if self.device is not None:
+            loss_module.to(self.device)  # in place: a given optimizer keeps its parameters
         optimizer = optimizer or torch.optim.Adam(loss_module.parameters(), lr=lr)
         self.log_interval = check_positive_int("log_interval", log_interval)
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
@@ -388,7 +395,7 @@ class CompressionTrainer(Trainer):
             batch_size=batch_size,
             generator=self.generator,
         )
-        self.eval_batch = None if eval_batch is None else eval_batch.clone()
+        self.eval_batch = None if eval_batch is None else self._on_device(eval_batch.clone())
         if yardstick is not None and not callable(yardstick):
             raise TypeError(f"yardstick must be callable, got {type(yardstick).__name__}.")
         if yardstick is not None:
@@ -419,6 +426,8 @@ class CompressionTrainer(Trainer):
             auto_log_optim_steps=False,
         )
         close_bar_at_shutdown(self)
+        if self.device is not None:
+            self.register_op("batch_process", self._mini_batch_to_device)
         self._prepare = getattr(loss_module, "prepare", None)
         if self._prepare is not None:
             self.register_op("batch_process", self._prepare_mini_batch)
@@ -477,6 +486,13 @@ class CompressionTrainer(Trainer):
     def fingerprint(self) -> dict:
         """The run's fingerprint (see ``_make_fingerprint``), stored in every checkpoint."""
         return copy.deepcopy(self._fingerprint)
+
+    def _on_device(self, batch: TensorDictBase) -> TensorDictBase:
+        return batch if self.device is None else batch.to(self.device)
+
+    def _mini_batch_to_device(self, batch: TensorDictBase) -> TensorDictBase:
+        """``batch_process``: the collected mini-batch, moved to the trainer's ``device``."""
+        return self._on_device(batch)
 
     def _prepare_mini_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """``batch_process``: the loss's ``prepare`` on the collected mini-batch."""
