@@ -1,4 +1,6 @@
-"""Collect a random policy population and summarize it on every task of its env.
+"""
+Collect a random policy population and summarize it on every task of its env.
+=============================================================================
 
 The first stage of the paper's pipeline (Sec. 4, App. E): draw policies with
 weights ~ U(-2.5, 2.5), roll each one out with deterministic actions in a
@@ -26,7 +28,9 @@ from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        description="Collect a random policy population and summarize it on every task of its env."
+    )
     parser.add_argument(
         "--env",
         default="mountain_car",

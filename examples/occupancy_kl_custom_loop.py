@@ -1,4 +1,6 @@
-"""Compose ``OccupancyKLLoss`` into a plain custom TorchRL loop, and judge it by rollouts.
+"""
+Compose ``OccupancyKLLoss`` into a plain custom TorchRL loop, and judge it by rollouts.
+=======================================================================================
 
 The compression stage of the paper (Sec. 4 item 2, App. D, Alg. 1) in a few
 lines: a TorchRL replay buffer of policies (their parameters and their stored
@@ -48,7 +50,9 @@ from torchrl_opc.objectives import OccupancyKLLoss
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        description="Compose OccupancyKLLoss into a plain custom TorchRL loop, judged by rollouts."
+    )
     parser.add_argument("--env", default="reacher")
     parser.add_argument("--num-policies", type=int, default=60)
     parser.add_argument("--iterations", type=int, default=40)

@@ -1,4 +1,6 @@
-"""OPC on your own environment: HalfCheetah-v5 with tasks of your own, all three stages.
+"""
+OPC on your own environment: HalfCheetah-v5 with tasks of your own, all three stages.
+=====================================================================================
 
 Occupancy-based Policy Compression needs no reward until the very end: random
 policies are rolled out reward-free, the ones that visit unusual states are kept,
@@ -202,7 +204,9 @@ def plot_search(path: Path, task: str, history: list[dict], references: dict[str
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        description="OPC on your own environment: HalfCheetah-v5, tasks of your own, all stages."
+    )
     parser.add_argument("--out-dir", type=Path, required=True, help="where the figures go")
     parser.add_argument("--tiny", action="store_true", help="a smoke run of a few seconds")
     parser.add_argument("--episode-steps", type=int, default=None, help="own variant's horizon")

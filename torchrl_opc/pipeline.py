@@ -1216,8 +1216,9 @@ def optimize(
             wrote are removed.
 
     Returns:
-        ``{"warm_start_returns": [S] or None, "warm_start_steps": int, "start": [latent_dim],
-        "history": list of dicts}``, one history entry per generation of the
+        A dict of ``warm_start_returns`` (``[S]`` or ``None``), ``warm_start_steps``
+        (an int), ``start`` (``[latent_dim]``) and ``history`` (a list of dicts),
+        one history entry per generation of the
         run (a resumed run's too: the entries before the interruption are
         checkpointed with the trainer; a checkpoint of an older torchrl_opc,
         without them, resumes with a warning and its generations only), with

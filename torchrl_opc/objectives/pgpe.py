@@ -73,8 +73,7 @@ class PGPELoss(LossKeysMixin, LossModule):
     Keyword Args:
         episodes_per_solution: env slots per solution.
 
-    Input keys (configurable with :meth:`set_keys`, listed in ``in_keys``;
-    input batch size ``[slots, T]``):
+    Input keys (``in_keys``, configurable with :meth:`set_keys`; batch ``[slots, T]``):
         * ``reward``: per-step rewards ``[slots, T, 1]`` (``("next", "reward")``).
         * ``mask``: valid steps of each slot's episode ``[slots, T]``
           (TorchRL's ``("collector", "mask")``).
