@@ -32,10 +32,10 @@ from tensordict import TensorDict
 
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
-from torchrl_opc.data import MASK_KEY
+from torchrl_opc.data import MASK_KEY, policy_dataset
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import OccupancyKLLoss
-from torchrl_opc.trainers import CompressionTrainer, coverage_iterations, policy_dataset
+from torchrl_opc.trainers import CompressionTrainer, coverage_iterations
 
 PARTICLE_STRIDE = {"mountain_car": 10}  # as sota-implementations/compression/config.yaml
 

@@ -86,6 +86,7 @@ from torchrl_opc.curation import (
     sample_states,
     select_top,
 )
+from torchrl_opc.data import policy_dataset
 from torchrl_opc.envs import ENV_CLASSES, make_env, register_task
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
@@ -96,7 +97,6 @@ from torchrl_opc.trainers import (
     PGPETrainer,
     evaluate_latents,
     latent_warm_start,
-    policy_dataset,
 )
 
 matplotlib.use("Agg")  # files only, no window

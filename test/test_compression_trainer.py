@@ -10,11 +10,11 @@ from torchrl.record.loggers import CSVLogger
 
 from torchrl_opc._io import save_checked
 from torchrl_opc.collectors import PolicyPopulationCollector
-from torchrl_opc.data import MASK_KEY
+from torchrl_opc.data import MASK_KEY, policy_dataset
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
-from torchrl_opc.trainers import CompressionTrainer, coverage_iterations, policy_dataset
+from torchrl_opc.trainers import CompressionTrainer, coverage_iterations
 from torchrl_opc.trainers.compression import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 
 

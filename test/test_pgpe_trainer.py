@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_opc import objectives, trainers
+from torchrl_opc import data, objectives, trainers
 from torchrl_opc._io import pack_checked, unpack_checked
 from torchrl_opc.collectors import GenerationCollector
 from torchrl_opc.data import MASK_KEY
@@ -30,8 +30,14 @@ def _batch(reward, mask) -> TensorDict:
 
 
 def test_pgpe_loss_moved_to_objectives_and_exposes_its_keys() -> None:
-    assert trainers.PGPELoss is objectives.PGPELoss  # the old import path still works
-    assert trainers.episode_returns is objectives.episode_returns
+    with pytest.warns(DeprecationWarning, match="import it from torchrl_opc.objectives"):
+        assert trainers.PGPELoss is objectives.PGPELoss  # the old import path, one release
+    with pytest.warns(DeprecationWarning, match="torchrl_opc.trainers.episode_returns"):
+        assert trainers.episode_returns is objectives.episode_returns
+    with pytest.warns(DeprecationWarning, match="import it from torchrl_opc.data"):
+        assert trainers.policy_dataset is data.policy_dataset
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        trainers.nothing  # noqa: B018
     loss_fn = PGPELoss(PGPE(2, 4, seed=0))
     assert loss_fn.in_keys == [("next", "reward"), MASK_KEY]
     assert loss_fn.out_keys == [

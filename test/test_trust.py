@@ -1149,7 +1149,7 @@ def test_optimize_cache_is_fingerprinted(tmp_path, monkeypatch):
 
 
 def _compression_data(reference):
-    from torchrl_opc.trainers import policy_dataset
+    from torchrl_opc.data import policy_dataset
 
     return policy_dataset(population().params, TrajectoryStore.load(reference[0]))
 
@@ -1297,7 +1297,7 @@ def test_bad_coverage_is_refused(coverage, iterations, reference):
 
 
 def test_policy_dataset_checks_the_population(reference):
-    from torchrl_opc.trainers import policy_dataset
+    from torchrl_opc.data import policy_dataset
 
     store = TrajectoryStore.load(reference[0])
     params = population().params

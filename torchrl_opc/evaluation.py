@@ -29,7 +29,7 @@ from torch import nn
 
 from torchrl_opc._checks import check_positive_int
 from torchrl_opc._seeding import derive_seed
-from torchrl_opc.collectors.population import rollout_population
+from torchrl_opc.collectors.rollouts import rollout_population
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.envs import ENV_CLASSES, TASKS, make_env, task_reward
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec

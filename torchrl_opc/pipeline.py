@@ -83,7 +83,7 @@ from torchrl_opc.curation import (
     select_top,
 )
 from torchrl_opc.curation import dataset as curated_dataset
-from torchrl_opc.data import trajectory_store
+from torchrl_opc.data import policy_dataset, trajectory_store
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
@@ -98,7 +98,6 @@ from torchrl_opc.trainers import (
     CompressionTrainer,
     PGPETrainer,
     latent_warm_start,
-    policy_dataset,
 )
 from torchrl_opc.trainers.compression import CHECKPOINT_FORMAT as COMPRESSION_CHECKPOINT
 from torchrl_opc.trainers.compression import _differences

@@ -43,7 +43,7 @@ from torchrl_opc._loggers import check_logger_backend, quiet_torchrl_info, scrip
 from torchrl_opc._results import choose_results_dir
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
-from torchrl_opc.data import TrajectoryStore
+from torchrl_opc.data import TrajectoryStore, policy_dataset
 from torchrl_opc.envs import TASKS
 from torchrl_opc.evaluation import (
     CompressionYardstick,
@@ -55,7 +55,7 @@ from torchrl_opc.evaluation import (
 )
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.pipeline import compression_loss
-from torchrl_opc.trainers import CompressionTrainer, policy_dataset
+from torchrl_opc.trainers import CompressionTrainer
 
 
 def _yardstick(cfg: DictConfig, env_name: str, original, reconstructed) -> dict:

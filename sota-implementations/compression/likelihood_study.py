@@ -29,12 +29,13 @@ from utils import zero_means
 
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc.collectors import PolicyPopulationCollector
+from torchrl_opc.data import policy_dataset
 from torchrl_opc.envs import TASKS
 from torchrl_opc.evaluation import compression_yardstick, seeded_subset
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
 from torchrl_opc.pipeline import curate
-from torchrl_opc.trainers import CompressionTrainer, policy_dataset
+from torchrl_opc.trainers import CompressionTrainer
 
 PARTICLE_STRIDE = {"mountain_car": 10, "reacher": 1, "hopper": 2}
 CURATION_STRIDE = {"mountain_car": 10, "reacher": 1, "hopper": 2}

@@ -1,11 +1,8 @@
 """Collectors: rolling out whole policy populations."""
 
 from torchrl_opc.collectors.generations import GenerationCollector
-from torchrl_opc.collectors.population import (
-    PolicyPopulationCollector,
-    rollout_population,
-    trajectory_seed,
-)
+from torchrl_opc.collectors.population import PolicyPopulationCollector
+from torchrl_opc.collectors.rollouts import rollout_population, trajectory_seed
 from torchrl_opc.collectors.searches import Search, SearchCollector, evaluation_seed
 
 __all__ = [

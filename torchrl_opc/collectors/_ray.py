@@ -78,7 +78,7 @@ def _collect_chunk_task(
     ``policy`` is the chunk's ``(spec, params)`` for a population (only its
     rows travel), or the policy module itself.
     """
-    from torchrl_opc.collectors.population import collect_chunk
+    from torchrl_opc.collectors.rollouts import collect_chunk
     from torchrl_opc.modules.policy import PolicyPopulation
 
     threads = max(1, int(num_cpus))

@@ -12,7 +12,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_opc._checks import check_positive_int, is_count
 from torchrl_opc.collectors._contract import record_batch, update_local_policy
-from torchrl_opc.collectors.population import rollout_population
+from torchrl_opc.collectors.rollouts import rollout_population
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
 

@@ -1,4 +1,4 @@
-"""Roll out a whole policy population in one batched env, chunk by chunk."""
+"""A TorchRL collector of a policy population's trajectories into a trajectory store."""
 
 from __future__ import annotations
 
@@ -11,31 +11,23 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector
-from torchrl.envs import EnvBase
-from torchrl.envs.utils import step_mdp
 
 from torchrl_opc._checks import check_positive_int, check_seed
 from torchrl_opc._io import module_digest, tensor_digest
 from torchrl_opc._progress import terminal_bar
-from torchrl_opc._seeding import derive_seed
 from torchrl_opc._threads import loop_threads
 from torchrl_opc.collectors._contract import record_batch, update_local_policy
 from torchrl_opc.collectors._ray import check_ray_options, ray_chunks
-from torchrl_opc.data.trajectory_store import MASK_KEY, META_FILE, TRAJECTORY_KEY, TrajectoryStore
-from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
+from torchrl_opc.collectors.rollouts import ContinuousRollout, count_policies, in_trajectory_order
+from torchrl_opc.data.trajectory_store import META_FILE, TRAJECTORY_KEY, TrajectoryStore
+from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task
 from torchrl_opc.modules.policy import PolicyPopulation
 
-__all__ = [
-    "PolicyPopulationCollector",
-    "collect_chunk",
-    "rollout_population",
-    "trajectory_seed",
-]
+__all__ = ["PolicyPopulationCollector"]
 
-DONE_KEYS = ("done", "terminated", "truncated")
 DEFAULT_SLOTS = 8192
 BACKENDS = ("local", "ray")
 
@@ -49,278 +41,6 @@ def _population_digest(policy: TensorDictModuleBase) -> str:
     if isinstance(policy, PolicyPopulation):
         return tensor_digest(policy.params.to(torch.float32), "sha1")
     return module_digest(policy, "sha1", prefix=type(policy).__qualname__, layout=False)
-
-
-def _count_policies(policy: object, num_policies: int | None) -> int:
-    """How many policies ``policy`` holds: its length, its population's, or ``num_policies``."""
-    if not isinstance(policy, TensorDictModuleBase):
-        raise TypeError(
-            "policy must be a PolicyPopulation or a TensorDictModule reading "
-            f'"observation" and "policy_id", got {type(policy).__name__}.'
-        )
-    held = policy if isinstance(policy, PolicyPopulation) else getattr(policy, "population", None)
-    if num_policies is not None:
-        check_positive_int("num_policies", num_policies)
-        if isinstance(held, PolicyPopulation) and len(held) != num_policies:
-            raise ValueError(
-                f"num_policies={num_policies}, but the policy holds {len(held)} policies."
-            )
-        return num_policies
-    if not isinstance(held, PolicyPopulation):
-        raise ValueError(
-            f"num_policies is needed for a {type(policy).__name__} (it holds no "
-            "PolicyPopulation to count): how many policies its policy_id selects among."
-        )
-    return len(held)
-
-
-@loop_threads()
-def rollout_population(
-    env: EnvBase,
-    population: TensorDictModuleBase,
-    max_steps: int,
-    *,
-    num_policies: int | None = None,
-    downsample: int = 1,
-    keep_reward: bool = False,
-) -> TensorDictBase:
-    """Roll every slot of ``env`` once from a reset until all episodes have ended.
-
-    Slots are policy-major: slot ``j`` is acted on by policy
-    ``j // (env.batch_size[0] // num_policies)``. The policy is called as a
-    TorchRL module, ``population(td)``, on the acting slots' ``"observation"``
-    and ``"policy_id"``; a policy whose slots have all ended is no longer
-    evaluated (Hopper episodes end at very different times). Runs on one torch
-    thread, the caller's count restored after.
-
-    Args:
-        env: a batched env whose done slots stay frozen until reset.
-        population: the policies: a :class:`PolicyPopulation`, a module holding
-            one as ``.population`` (a :class:`~torchrl_opc.modules.LatentDecoderActor`),
-            or any TensorDictModule reading ``"observation"`` and ``"policy_id"``
-            and writing ``"action"`` (give ``num_policies`` then).
-        max_steps: the env's episode limit (the padded length ``T``).
-        num_policies: the number of policies (dividing the env batch); read
-            from the population if ``None``.
-        downsample: keep every ``downsample``-th step (``t = 0, k, 2k, ...``).
-        keep_reward: keep ``("next", "reward")`` (drop it for reward-free envs).
-
-    Returns:
-        ``[num_slots, ceil(T / downsample)]`` steps with TorchRL's boolean
-        ``("collector", "mask")`` of valid steps (zero-padded after the episode's end).
-    """
-    num_slots = env.batch_size[0]
-    num_policies = _count_policies(population, num_policies)
-    if num_slots % num_policies:
-        raise ValueError(
-            f"the env's {num_slots} slots cannot be split evenly among {num_policies} policies."
-        )
-    per_policy = num_slots // num_policies
-    action_spec = env.full_action_spec[env.action_key]
-    td = env.reset()
-    active = torch.arange(num_policies)
-    slots = torch.arange(num_slots)  # the slots of the acting policies
-    dropped = DONE_KEYS if keep_reward else (*DONE_KEYS, ("next", "reward"))
-    steps, alive = [], torch.ones(num_slots, dtype=torch.bool)
-    for t in range(max_steps):
-        action = action_spec.zero()
-        acting = TensorDict(
-            observation=td["observation"][slots],
-            policy_id=slots // per_policy,
-            batch_size=[len(slots)],
-        )
-        with torch.no_grad():
-            action[slots] = population(acting)["action"].to(action.dtype)
-        td.set(env.action_key, action)
-        td = env.step(td)
-        if t % downsample == 0:
-            steps.append(td.exclude(*dropped).set(MASK_KEY, alive.clone()))
-        alive &= ~td["next", "done"].reshape(num_slots)
-        if not alive.any():
-            break
-        still = alive.view(num_policies, per_policy).any(-1)
-        if still.sum() * 2 <= len(active):  # re-gather the acting policies when half have ended
-            active = still.nonzero().squeeze(-1)
-            slots = (active[:, None] * per_policy + torch.arange(per_policy)).reshape(-1)
-        td = step_mdp(td, keep_other=False)
-    data = torch.stack(steps, dim=1)
-    data.masked_fill_(~data[MASK_KEY], 0)  # frozen steps after the end read as padding
-    length = math.ceil(max_steps / downsample)
-    if data.shape[1] < length:
-        pad = data[:, :1].expand(num_slots, length - data.shape[1]).clone().zero_()
-        data = torch.cat([data, pad], dim=1)
-    return data
-
-
-def trajectory_seed(seed: int, policy_id: int, trajectory: int) -> int:
-    """Seed of the initial state of trajectory ``trajectory`` of policy ``policy_id``.
-
-    Determined by the three ints alone, so a collection's trajectories do not
-    depend on its chunks, slots, workers or order of completion.
-    """
-    return derive_seed(seed, policy_id, trajectory)
-
-
-class _ContinuousRollout:
-    """Keeps a batched env full: a slot whose episode ends starts the next pending trajectory.
-
-    Trajectory ``i`` is policy ``i // n``'s ``(i % n)``-th episode, started from
-    the initial state seeded by :func:`trajectory_seed`; every valid step
-    (every ``downsample``-th of each episode) is recorded with its trajectory's
-    index. It builds its own env of ``min(num_slots, len(trajectories))``
-    slots; rewards are recorded when ``task`` is given. Policies are called as
-    TorchRL modules, ``policy(td)``, on a TensorDict of the acting slots'
-    ``"observation"`` and ``"policy_id"``
-    (``i // n - first_policy``: the population may hold a chunk's policies only).
-    """
-
-    def __init__(
-        self,
-        env_name: str,
-        task: str | None,
-        policy: TensorDictModuleBase,
-        trajectories: torch.Tensor,
-        *,
-        num_slots: int,
-        trajectories_per_policy: int,
-        seed: int,
-        downsample: int,
-        first_policy: int = 0,
-        num_threads: int | None = None,
-    ) -> None:
-        num_slots = min(num_slots, len(trajectories))
-        self.env = make_env(env_name, task, num_envs=num_slots, num_threads=num_threads)
-        self.policy, self.first_policy = policy, first_policy
-        self.todo = trajectories.tolist()  # pending trajectory indices, in order
-        self.next = 0
-        self.n, self.seed, self.downsample = trajectories_per_policy, seed, downsample
-        self.dropped = DONE_KEYS if task is not None else (*DONE_KEYS, ("next", "reward"))
-        self.slot_trajectory = torch.full((num_slots,), -1, dtype=torch.int64)
-        self.slot_step = torch.zeros(num_slots, dtype=torch.int64)
-        self.acting = torch.arange(num_slots)  # the slots the policy is evaluated on
-        self.td = self._start(torch.ones(num_slots, dtype=torch.bool), None)
-
-    def _start(self, free: torch.Tensor, td: TensorDictBase | None) -> TensorDictBase | None:
-        """Start pending trajectories in the ``free`` slots (as many as are pending)."""
-        slots = free.nonzero().squeeze(-1)[: len(self.todo) - self.next]
-        if not len(slots):
-            return td
-        new = torch.tensor(self.todo[self.next : self.next + len(slots)], dtype=torch.int64)
-        self.next += len(slots)
-        seeds = [trajectory_seed(self.seed, i // self.n, i % self.n) for i in new.tolist()]
-        self.slot_trajectory[slots] = new
-        self.slot_step[slots] = 0
-        if td is None:  # the first reset, of every slot
-            return self.env.reset(seeds=seeds)
-        reset = torch.zeros_like(free)
-        reset[slots] = True
-        request = td.select(*DONE_KEYS).set("_reset", reset.unsqueeze(-1))
-        td[slots] = self.env.reset(request, seeds=seeds)[slots].exclude("_reset")
-        return td
-
-    def busy_below(self, stop: int) -> bool:
-        """Whether a trajectory ``< stop`` is still running or waiting to start."""
-        running = (self.slot_trajectory >= 0) & (self.slot_trajectory < stop)
-        return (self.next < len(self.todo) and self.todo[self.next] < stop) or bool(running.any())
-
-    def step(self) -> TensorDictBase:
-        """One env step of every live slot; returns the recorded steps (flat)."""
-        live = self.slot_trajectory >= 0
-        if self.next == len(self.todo) and live.sum() * 2 <= len(self.acting):
-            self.acting = live.nonzero().squeeze(-1)  # nothing left to start: shrink
-        td = self.td
-        trajectory = self.slot_trajectory[self.acting]
-        acting = TensorDict(
-            observation=td["observation"][self.acting],
-            policy_id=torch.where(
-                trajectory >= 0, trajectory // self.n - self.first_policy, 0
-            ),  # a slot that has ended acts for policy 0 until the acting set shrinks
-            batch_size=[len(self.acting)],
-        )
-        action = self.env.full_action_spec[self.env.action_key].zero()
-        with torch.no_grad():
-            action[self.acting] = self.policy(acting)["action"].to(action.dtype)
-        td.set(self.env.action_key, action)
-        td = self.env.step(td)
-        kept = live & (self.slot_step % self.downsample == 0)
-        record = td.exclude(*self.dropped)[kept]
-        record.set(TRAJECTORY_KEY, self.slot_trajectory[kept])
-        ended = live & td["next", "done"].reshape(-1)
-        self.slot_step += live
-        self.slot_trajectory[ended] = -1
-        self.td = self._start(ended, step_mdp(td, keep_other=False))
-        return record
-
-
-def _in_trajectory_order(steps: TensorDictBase) -> TensorDictBase:
-    """Recorded steps (step after step) reordered trajectory after trajectory."""
-    return steps[torch.sort(steps.get(TRAJECTORY_KEY), stable=True).indices]
-
-
-def collect_chunk(
-    env_name: str,
-    population: TensorDictModuleBase,
-    *,
-    task: str | None = None,
-    first_policy: int = 0,
-    num_policies: int | None = None,
-    trajectories_per_policy: int = 1,
-    num_slots: int = 8192,
-    downsample: int = 1,
-    seed: int = 0,
-    num_threads: int | None = None,
-) -> TensorDictBase:
-    """Every trajectory of the policies ``first_policy, ..., first_policy + num_policies - 1``.
-
-    What one chunk of :class:`PolicyPopulationCollector` holds, collected on
-    its own by continuous batching in a fresh env (what a Ray task of the
-    collector runs); bit-identical to the same policies' steps collected with
-    the rest of the population.
-
-    Args:
-        env_name: ``"mountain_car"``, ``"reacher"`` or ``"hopper"``.
-        population: a :class:`PolicyPopulation` of the chunk's policies only
-            (policy ``first_policy + i`` is row ``i``), or another policy
-            module, which is given the population-wide ``"policy_id"``.
-
-    Keyword Args:
-        task: a task name (rewards are then recorded) or ``None``.
-        first_policy: the population index of the chunk's first policy.
-        num_policies: the chunk's policies (default: ``len(population)`` of a
-            ``PolicyPopulation``; needed for another module).
-        trajectories_per_policy: episodes per policy.
-        num_slots: env slots at most.
-        downsample: temporal stride of the recorded steps.
-        seed: the collection's seed.
-        num_threads: native threads of a MuJoCo env (default: the CPUs available).
-
-    Returns:
-        The valid steps, trajectory after trajectory, with ``("collector", "traj_ids")``.
-    """
-    chunk = isinstance(population, PolicyPopulation)
-    if num_policies is None:
-        if not chunk:
-            raise ValueError(f"num_policies is needed for a {type(population).__name__}.")
-        num_policies = len(population)
-    n = trajectories_per_policy
-    todo = torch.arange(first_policy * n, (first_policy + num_policies) * n)
-    rollout = _ContinuousRollout(
-        env_name,
-        task,
-        population,
-        todo,
-        num_slots=num_slots,
-        trajectories_per_policy=n,
-        seed=seed,
-        downsample=downsample,
-        first_policy=first_policy if chunk else 0,
-        num_threads=num_threads,
-    )
-    steps = []
-    with loop_threads():
-        while rollout.busy_below(int(todo[-1]) + 1):
-            steps.append(rollout.step())
-    return _in_trajectory_order(torch.cat(steps))
 
 
 class PolicyPopulationCollector(BaseCollector):
@@ -438,7 +158,7 @@ class PolicyPopulationCollector(BaseCollector):
             )
         self.backend = backend
         self.backend_options = check_ray_options(backend_options) if backend == "ray" else {}
-        self.num_policies = _count_policies(population, num_policies)
+        self.num_policies = count_policies(population, num_policies)
         check_positive_int("trajectories_per_policy", trajectories_per_policy)
         check_positive_int("downsample", downsample)
         if policies_per_chunk is not None:
@@ -571,7 +291,7 @@ class PolicyPopulationCollector(BaseCollector):
         n = self.trajectories_per_policy
         start = first * self.policies_per_chunk * n
         todo = torch.arange(start, self.num_policies * n)
-        rollout = _ContinuousRollout(
+        rollout = ContinuousRollout(
             self.env_name,
             self.task,
             self.population,
@@ -590,7 +310,7 @@ class PolicyPopulationCollector(BaseCollector):
             steps = torch.cat(pending)
             ours = steps.get(TRAJECTORY_KEY) < stop
             pending = [steps[~ours]]
-            yield chunk, _in_trajectory_order(steps[ours])
+            yield chunk, in_trajectory_order(steps[ours])
 
     def __len__(self) -> int:
         """Number of chunks that iterating will collect (those not yet committed)."""

@@ -27,6 +27,7 @@ from torchrl_opc._checks import check_positive_int, check_seed, is_count
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc._threads import loop_threads
 from torchrl_opc.collectors._contract import record_batch
+from torchrl_opc.collectors.rollouts import DONE_KEYS
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env, task_reward
 from torchrl_opc.modules._decoding import decode_codes
@@ -35,7 +36,6 @@ from torchrl_opc.optim.pgpe import PGPE
 
 __all__ = ["EVALUATION", "TRAINING", "Search", "SearchCollector", "evaluation_seed"]
 
-DONE_KEYS = ("done", "terminated", "truncated")
 TRAINING, EVALUATION = 0, 1  # what an episode is for (evaluation steps are not counted)
 _EVALUATION_STREAM = 1  # derive_seed's first key of evaluation episodes (0: training)
 

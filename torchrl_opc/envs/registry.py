@@ -34,8 +34,10 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
+import torchrl_opc.envs.hopper as hopper
+import torchrl_opc.envs.mountain_car as mountain_car
+import torchrl_opc.envs.reacher as reacher
 from torchrl_opc._checks import check_positive_int
-from torchrl_opc.envs import hopper, mountain_car, reacher
 from torchrl_opc.envs.gymnasium_mujoco import (
     check_gymnasium_spaces,
     gymnasium_mujoco_class,

@@ -31,10 +31,9 @@ from torchrl.trainers import OptimizationStepper, Trainer
 from torchrl_opc._checks import check_positive_int, find_non_finite, is_count
 from torchrl_opc._io import load_checked, save_checked, tensor_digest
 from torchrl_opc._progress import close_bar_at_shutdown, interactive
-from torchrl_opc.data.policy_dataset import DistinctRandomSampler, policy_dataset
+from torchrl_opc.data.policy_dataset import DistinctRandomSampler
 
-# policy_dataset and DistinctRandomSampler live in torchrl_opc.data (re-exported here too)
-__all__ = ["CompressionTrainer", "DistinctRandomSampler", "coverage_iterations", "policy_dataset"]
+__all__ = ["CompressionTrainer", "coverage_iterations"]
 
 _LOSS_HYPERPARAMETERS = (
     "k",

@@ -39,11 +39,9 @@ from torchrl_opc.optim.pgpe import PGPE
 from torchrl_opc.trainers._checkpoint import CheckpointedTrainer
 
 __all__ = [
-    "PGPELoss",
     "PGPEOptimizationStepper",
     "PGPEPopulationHook",
     "PGPETrainer",
-    "episode_returns",
     "evaluate_latents",
     "latent_warm_start",
 ]
