@@ -1429,12 +1429,12 @@ def test_a_mini_batch_too_big_for_memory_is_refused_before_allocating(monkeypatc
 
 def test_a_stage_folder_has_one_writer(tmp_path):
     """A second process on a stage's folder is refused at once, naming the folder."""
-    from torchrl_opc import pipeline
+    from torchrl_opc import pipeline, stage_cache
 
     work = tmp_path / "curation"
     work.mkdir()
     args = dict(num_policies=20, fraction=0.25, score="APC", progress=False)
-    with DirectoryLock(work, "curating", pipeline.STAGE_LOCK):  # another writer holds it
+    with DirectoryLock(work, "curating", stage_cache.STAGE_LOCK):  # another writer holds it
         with pytest.raises(RuntimeError, match=str(work)):
             pipeline.curate(ENV, work, **args)
     curated = pipeline.curate(ENV, work, **args)  # free again: it runs
@@ -1442,7 +1442,7 @@ def test_a_stage_folder_has_one_writer(tmp_path):
     spec = PolicySpec.for_env(ENV)
     path = tmp_path / "pgpe" / "trainer"
     path.parent.mkdir()
-    with DirectoryLock(path.parent, "optimizing", pipeline.STAGE_LOCK):
+    with DirectoryLock(path.parent, "optimizing", stage_cache.STAGE_LOCK):
         with pytest.raises(RuntimeError, match=str(path.parent)):
             pipeline.optimize(
                 ENV,
@@ -1459,7 +1459,7 @@ def test_a_stage_folder_has_one_writer(tmp_path):
 
 def test_a_store_damaged_before_training_is_refused(tmp_path):
     """compress() and curate() verify their trajectory store (once per process) before use."""
-    from torchrl_opc import pipeline
+    from torchrl_opc import pipeline, stage_cache
 
     work = tmp_path / "work"
     args = {**TINY_COMPRESS, "iterations": 1}
@@ -1468,7 +1468,7 @@ def test_a_store_damaged_before_training_is_refused(tmp_path):
     data = bytearray(memmap.read_bytes())
     data[len(data) // 2] ^= 0x01  # one flipped bit after the collection
     memmap.write_bytes(bytes(data))
-    pipeline._VERIFIED_STORES.clear()  # as a new process would start
+    stage_cache._VERIFIED_STORES.clear()  # as a new process would start
     with pytest.raises(ValueError, match=re.escape(memmap.name)):
         pipeline.compress(ENV, _curated(), work, **args)
     pipeline.compress(ENV, _curated(), work, **args, verify_store=False)  # the opt-out serves it
@@ -1479,6 +1479,6 @@ def test_a_store_damaged_before_training_is_refused(tmp_path):
     data = bytearray(memmap.read_bytes())
     data[len(data) // 2] ^= 0x01
     memmap.write_bytes(bytes(data))
-    pipeline._VERIFIED_STORES.clear()
+    stage_cache._VERIFIED_STORES.clear()
     with pytest.raises(ValueError, match=re.escape(memmap.name)):  # scoring the other score
         pipeline.curate(ENV, curation, **{**curate_args, "score": "OPC"})

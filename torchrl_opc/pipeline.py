@@ -38,10 +38,8 @@ Where each stage keeps them:
 from __future__ import annotations
 
 import contextlib
-import json
-import re
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -51,6 +49,7 @@ from torch import nn
 from torchrl.record.loggers import Logger
 from torchrl.trainers import TrainerHookBase
 
+from torchrl_opc import stage_cache
 from torchrl_opc._checks import (
     MAX_SEED,
     check_bool,
@@ -65,10 +64,7 @@ from torchrl_opc._io import (
     is_checked_record,
     load_checked,
     module_digest,
-    read_json,
-    safe_torch_load,
     save_checked,
-    sha256_bytes,
     tensor_digest,
     write_json_atomic,
 )
@@ -82,7 +78,6 @@ from torchrl_opc.curation import (
     sample_states,
     select_top,
 )
-from torchrl_opc.curation import dataset as curated_dataset
 from torchrl_opc.data import policy_dataset, trajectory_store
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
 from torchrl_opc.evaluation import CompressionYardstick
@@ -100,7 +95,6 @@ from torchrl_opc.trainers import (
     latent_warm_start,
 )
 from torchrl_opc.trainers.compression import CHECKPOINT_FORMAT as COMPRESSION_CHECKPOINT
-from torchrl_opc.trainers.compression import _differences
 
 __all__ = [
     "check_pipeline",
@@ -112,211 +106,16 @@ __all__ = [
     "train_autoencoder",
 ]
 
-STAGE_LOCK = ".stage.lock"
-"""The lock file of a stage's folder: a second process on the folder is refused at once."""
 RESULT_FORMAT, RESULT_VERSION = "torchrl_opc.PGPEResult", 1
 """The record :func:`optimize` saves its result in (size and SHA-256 checked on read)."""
 
-FINGERPRINT_VERSION = 1
-"""Version of the stage fingerprints' layout (a change makes old caches differ)."""
-
 SCORES = ("OPC", "APC")
 LOSSES = ("occupancy_kl", "action_kl")
-_TMP_FILE = re.compile(r"\.[^/]+\.tmp")  # a temporary file of torchrl_opc._io.atomic_write
-
-
-# ---------------------------------------------------------------- fingerprints
-
-
-def _read_fingerprint(path: Path) -> dict | None:
-    """The fingerprint in ``path``, ``None`` if there is none."""
-    if not (path.exists() or path.is_symlink()):
-        return None
-    if not path.is_file():
-        raise ValueError(f"{str(path)!r} is not a file: it cannot be a stage fingerprint.")
-    found = read_json(path, "pipeline stage fingerprint")
-    if not isinstance(found, dict):
-        raise ValueError(
-            f"{str(path)!r} (a pipeline stage fingerprint) holds a {type(found).__name__}, "
-            "expected a JSON object: it is damaged; pass overwrite=True or use another work_dir."
-        )
-    return found
-
-
-def _fingerprint_problem(path: Path, expected: dict, has_outputs: bool) -> str | None:
-    """Why the cache beside fingerprint ``path`` may not be used, or ``None`` if it may.
-
-    It may if its fingerprint is ``expected``, or if there is neither a
-    fingerprint nor anything cached (a fresh start).
-    """
-    try:
-        found = _read_fingerprint(path)
-    except ValueError as error:
-        return str(error)
-    if found is None:
-        if not has_outputs:
-            return None
-        return (
-            f"it has no fingerprint {str(path)!r} (an older torchrl_opc or another program "
-            "wrote it), so which arguments it is of is unknown"
-        )
-    if found == expected:
-        return None
-    fields = "; ".join(
-        f"{key}: found {a!r}, requested {b!r}" for key, a, b in _differences(found, expected)
-    )
-    return f"it was made with other arguments (fingerprint {str(path)!r}: {fields})"
-
-
-def _stale(what: str, problem: str) -> ValueError:
-    return ValueError(
-        f"{what}: {problem}. Use another work_dir, or pass overwrite=True to replace it "
-        "(only the files this stage wrote are removed)."
-    )
-
-
-# ---------------------------------------------------------------- removing own files
-
-
-def _remove_tree(path: Path, own: set[str], what: str) -> Callable[[], None]:
-    """Check that directory ``path`` holds only the files ``own``; return its removal.
-
-    Leftover temporary files of atomic writes count as own. Nothing is removed
-    by the check; the returned callable removes the files, then the emptied
-    directories.
-
-    Raises:
-        ValueError: naming the other files (nothing is removed).
-    """
-    if not path.is_dir() or path.is_symlink():
-        raise ValueError(
-            f"{str(path)!r} ({what}) is not a directory; refusing to remove it: "
-            "move it away, or use another work_dir."
-        )
-    files = sorted(p.relative_to(path).as_posix() for p in path.rglob("*") if not p.is_dir())
-    foreign = [f for f in files if f not in own and not _TMP_FILE.fullmatch(f.split("/")[-1])]
-    if foreign:
-        raise ValueError(
-            f"{str(path)!r} ({what}) also holds files torchrl_opc did not write there "
-            f"({foreign[:8]}); refusing to remove it: move them away, or use another work_dir."
-        )
-
-    def remove() -> None:
-        for name in files:
-            (path / name).unlink(missing_ok=True)
-        for directory in sorted((p for p in path.rglob("*") if p.is_dir()), reverse=True):
-            directory.rmdir()
-        path.rmdir()
-
-    return remove
-
-
-def _store_removal(path: Path) -> Callable[[], None]:
-    """The removal of the trajectory store ``path`` (its own files only), checked now."""
-    meta = None
-    if (path / trajectory_store.META_FILE).is_file():
-        try:
-            meta = read_json(path / trajectory_store.META_FILE, "trajectory store's metadata")
-        except ValueError:
-            meta = None
-    if not isinstance(meta, dict) or meta.get("format") != trajectory_store.FORMAT:
-        raise ValueError(
-            f"{str(path)!r} is not a trajectory store written by this torchrl_opc (no "
-            f"{trajectory_store.FORMAT!r} {trajectory_store.META_FILE}); refusing to remove "
-            "it: move it away, or use another work_dir."
-        )
-    storage = meta.get("storage") if isinstance(meta.get("storage"), dict) else {}
-    own = {trajectory_store.META_FILE, trajectory_store.LOCK_FILE}
-    for entry in storage.get("keys", []):
-        if isinstance(entry, dict) and isinstance(entry.get("key"), list):
-            key = [str(part) for part in entry["key"]]
-            own.add(f"{trajectory_store.STORAGE_DIR}/{trajectory_store._file_of(key)}")
-    remove = _remove_tree(path, own, "a trajectory store")
-
-    def locked_remove() -> None:
-        with DirectoryLock(path, "removing a stale trajectory store", trajectory_store.LOCK_FILE):
-            remove()
-
-    return locked_remove
-
-
-def _dataset_removal(path: Path) -> Callable[[], None]:
-    """The removal of the curated dataset ``path`` (its own files only), checked now."""
-    CuratedDataset._check_replaceable(path)  # refuses anything but a dataset alone
-    return _remove_tree(path, set(curated_dataset._OWN_FILES), "a curated dataset")
-
-
-def _file_removal(path: Path, what: str, is_own: Callable[[Path], bool]) -> Callable[[], None]:
-    """The removal of file ``path`` if ``is_own`` recognises it, checked now."""
-    if path.is_symlink() or not path.is_file() or not is_own(path):
-        raise ValueError(
-            f"{str(path)!r} is not {what} written by torchrl_opc; refusing to remove it: "
-            "move it away, or use another work_dir."
-        )
-    return lambda: path.unlink(missing_ok=True)
-
-
-_VERIFIED_STORES: set[tuple[str, str]] = set()
-"""(path, SHA-256 of its meta.json) of every store this process verified."""
-
-
-def _verify_once(store: trajectory_store.TrajectoryStore) -> None:
-    """Check every chunk's SHA-256 of ``store``, unless this process did it for these bytes.
-
-    Raises:
-        ValueError: naming the damaged file (see :meth:`TrajectoryStore.verify`).
-    """
-    meta = json.dumps(store.meta, sort_keys=True).encode()
-    key = (str(Path(store.path).resolve()), sha256_bytes(meta))
-    if key not in _VERIFIED_STORES:
-        store.verify()
-        _VERIFIED_STORES.add(key)
 
 
 def _is_result(path: Path) -> bool:
     """Whether ``path`` is a saved :func:`optimize` result (checked, or of an older version)."""
-    return is_checked_record(path, RESULT_FORMAT) or _loads_as(path, {"history"})
-
-
-def _loads_as(path: Path, keys: set[str]) -> bool:
-    """Whether ``path`` reads weights-only as a dict holding ``keys``."""
-    try:
-        data = safe_torch_load(path, "cached file")
-    except ValueError:
-        return False
-    return isinstance(data, dict) and keys <= set(data)
-
-
-def _is_fingerprint(path: Path) -> bool:
-    """Whether ``path`` is a stage fingerprint (a JSON object with a ``"stage"``)."""
-    try:
-        found = read_json(path, "pipeline stage fingerprint")
-    except ValueError:
-        return False
-    return isinstance(found, dict) and "stage" in found
-
-
-def _store_differences(collector: PolicyPopulationCollector) -> list[tuple]:
-    """``(field, found, requested)`` where an existing store is not ``collector``'s collection."""
-    meta_file = collector.storage_dir / trajectory_store.META_FILE
-    if not meta_file.is_file():
-        return []
-    meta = read_json(meta_file, "trajectory store's metadata")
-    expected = collector._expected_meta()
-    found = {key: meta.get(key) for key in expected} if isinstance(meta, dict) else {}
-    return _differences(found, expected)
-
-
-def _store_problem(collector: PolicyPopulationCollector, diff: list[tuple]) -> str:
-    fields = "; ".join(f"{key}: found {a!r}, requested {b!r}" for key, a, b in diff)
-    return f"it holds another collection ({fields})"
-
-
-def _work_dir(work_dir: str | Path, name: str = "work_dir") -> Path:
-    path = Path(work_dir)
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"{name} {str(path)!r} is a file, expected a directory (or a new path).")
-    return path
+    return is_checked_record(path, RESULT_FORMAT) or stage_cache.loads_as(path, {"history"})
 
 
 # ---------------------------------------------------------------- cheap argument checks
@@ -544,7 +343,7 @@ def check_pipeline(
     latent_dim = _compress_arguments(env_name, seed=seed, **kwargs(compression))["latent_dim"]
     _optimize_arguments(env_name, task, latent_dim, seed=seed, **kwargs(optimization))
     if work_dir is not None:
-        _work_dir(work_dir)
+        stage_cache.work_dir_path(work_dir)
 
 
 # ---------------------------------------------------------------- the stages
@@ -620,9 +419,9 @@ def curate(
     )
     seed = arguments["seed"]  # the checked int (a NumPy integer is not a torch seed)
     check_bool("verify_store", verify_store)
-    work_dir = _work_dir(work_dir)
+    work_dir = stage_cache.work_dir_path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
-    with DirectoryLock(work_dir, "curating", STAGE_LOCK):  # one writer per stage folder
+    with DirectoryLock(work_dir, "curating", stage_cache.STAGE_LOCK):  # one writer per stage folder
         path = work_dir / f"curated_{score}"
         fingerprint_file = work_dir / f"curated_{score}.fingerprint.json"
         population = PolicyPopulation.uniform(
@@ -641,19 +440,21 @@ def curate(
         )
         expected = {
             "stage": "curate",
-            "version": FINGERPRINT_VERSION,
+            "version": stage_cache.FINGERPRINT_VERSION,
             **arguments,
-            "trajectories": collector._expected_meta(),
+            "trajectories": collector.expected_meta(),
         }
-        problem = _fingerprint_problem(fingerprint_file, expected, path.exists())
-        store_diff = _store_differences(collector)
+        problem = stage_cache.fingerprint_problem(fingerprint_file, expected, path.exists())
+        store_diff = stage_cache.store_differences(collector)
         if not overwrite:
             if problem is not None:
-                raise _stale(f"the curated {score} dataset in {str(work_dir)!r}", problem)
+                raise stage_cache.stale_error(
+                    f"the curated {score} dataset in {str(work_dir)!r}", problem
+                )
             if store_diff:
-                raise _stale(
+                raise stage_cache.stale_error(
                     f"the trajectory store {str(collector.storage_dir)!r}",
-                    _store_problem(collector, store_diff)
+                    stage_cache.store_problem(collector, store_diff)
                     + "; overwrite=True also removes the datasets curated from it",
                 )
         removals = []
@@ -661,12 +462,16 @@ def curate(
             scores = SCORES if store_diff else (score,)  # a replaced store takes its datasets
             for name in scores:
                 if (work_dir / f"curated_{name}").exists():
-                    removals.append(_dataset_removal(work_dir / f"curated_{name}"))
+                    removals.append(stage_cache.dataset_removal(work_dir / f"curated_{name}"))
                 own = work_dir / f"curated_{name}.fingerprint.json"
                 if own.exists() or own.is_symlink():
-                    removals.append(_file_removal(own, "a stage fingerprint", _is_fingerprint))
+                    removals.append(
+                        stage_cache.file_removal(
+                            own, "a stage fingerprint", stage_cache.is_fingerprint
+                        )
+                    )
             if store_diff:
-                removals.append(_store_removal(collector.storage_dir))
+                removals.append(stage_cache.store_removal(collector.storage_dir))
         for remove in removals:  # every removal was checked before the first runs
             remove()
         if problem is None and not store_diff and path.is_dir():
@@ -674,7 +479,7 @@ def curate(
         write_json_atomic(fingerprint_file, expected)
         store = collector.collect()
         if verify_store:
-            _verify_once(store)
+            stage_cache.verify_once(store)
         if score == "OPC":
             scores = occupancy_uniqueness(
                 store, stride=stride, seed=seed, executor=backend, executor_options=backend_options
@@ -942,9 +747,11 @@ def compress(
             f"got {batch_size}."
         )
     check_bool("verify_store", verify_store)
-    work_dir = _work_dir(work_dir)
+    work_dir = stage_cache.work_dir_path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
-    with DirectoryLock(work_dir, "compressing", STAGE_LOCK):  # one writer per stage folder
+    with DirectoryLock(
+        work_dir, "compressing", stage_cache.STAGE_LOCK
+    ):  # one writer per stage folder
         checkpoint = work_dir / "checkpoint.pt"
         fingerprint_file = work_dir / "compression.fingerprint.json"
         collector = PolicyPopulationCollector(
@@ -957,51 +764,53 @@ def compress(
         )
         expected = {
             "stage": "compress",
-            "version": FINGERPRINT_VERSION,
+            "version": stage_cache.FINGERPRINT_VERSION,
             **arguments,
             "curated": {
                 "name": curated.name,
                 "size": len(curated.params),
                 "params_sha256": tensor_digest(curated.params.to(torch.float32)),
             },
-            "trajectories": collector._expected_meta(),
+            "trajectories": collector.expected_meta(),
         }
         has_outputs = checkpoint.exists() or collector.storage_dir.exists()
-        problem = _fingerprint_problem(fingerprint_file, expected, has_outputs)
-        store_diff = _store_differences(collector)
+        problem = stage_cache.fingerprint_problem(fingerprint_file, expected, has_outputs)
+        store_diff = stage_cache.store_differences(collector)
         if not overwrite:
             if problem is not None:
-                raise _stale(f"the compression in {str(work_dir)!r}", problem)
+                raise stage_cache.stale_error(f"the compression in {str(work_dir)!r}", problem)
             if store_diff:
-                raise _stale(
+                raise stage_cache.stale_error(
                     f"the trajectory store {str(collector.storage_dir)!r}",
-                    _store_problem(collector, store_diff),
+                    stage_cache.store_problem(collector, store_diff),
                 )
         if problem is not None or store_diff:
             removals = []
             if checkpoint.exists() or checkpoint.is_symlink():
                 removals.append(
-                    _file_removal(
+                    stage_cache.file_removal(
                         checkpoint,
                         "a CompressionTrainer checkpoint",
                         lambda p: (
                             is_checked_record(p, COMPRESSION_CHECKPOINT)
-                            or _loads_as(p, {"loss_module", "optimizer", "generator"})
+                            or stage_cache.loads_as(p, {"loss_module", "optimizer", "generator"})
                         ),  # unchecked
                     )
                 )
             if fingerprint_file.exists() or fingerprint_file.is_symlink():
                 removals.append(
-                    _file_removal(fingerprint_file, "a stage fingerprint", _is_fingerprint)
+                    stage_cache.file_removal(
+                        fingerprint_file, "a stage fingerprint", stage_cache.is_fingerprint
+                    )
                 )
             if store_diff:
-                removals.append(_store_removal(collector.storage_dir))
+                removals.append(stage_cache.store_removal(collector.storage_dir))
             for remove in removals:  # every removal was checked before the first runs
                 remove()
         write_json_atomic(fingerprint_file, expected)
         store = collector.collect()
         if verify_store:
-            _verify_once(store)
+            stage_cache.verify_once(store)
         autoencoder = train_autoencoder(
             env_name,
             curated.params,
@@ -1136,7 +945,7 @@ def _resume_history(trainer: PGPETrainer, history: _PGPEHistory, checkpoint: Pat
     if checkpoint is None or not checkpoint.exists():
         history.register(trainer)
         return
-    module = HISTORY_MODULE in PGPETrainer._read_checkpoint(checkpoint)
+    module = HISTORY_MODULE in PGPETrainer.read_checkpoint(checkpoint)
     history.register(trainer, module=module)
     if not module:
         warnings.warn(
@@ -1263,17 +1072,17 @@ def optimize(
     if save_trainer_file is not None:  # one writer per stage folder
         save_trainer_file = Path(save_trainer_file)
         save_trainer_file.parent.mkdir(parents=True, exist_ok=True)
-        lock = DirectoryLock(save_trainer_file.parent, "optimizing", STAGE_LOCK)
+        lock = DirectoryLock(save_trainer_file.parent, "optimizing", stage_cache.STAGE_LOCK)
     with lock:
         if save_trainer_file is not None:
-            PGPETrainer._check_checkpoint_target(save_trainer_file)  # refuses a user's file
+            PGPETrainer.check_checkpoint_target(save_trainer_file)  # refuses a user's file
             result_file = save_trainer_file.with_name(save_trainer_file.name + ".result.pt")
             fingerprint_file = save_trainer_file.with_name(
                 save_trainer_file.name + ".fingerprint.json"
             )
             expected = {
                 "stage": "optimise",  # as stored before the American rename: caches stay valid
-                "version": FINGERPRINT_VERSION,
+                "version": stage_cache.FINGERPRINT_VERSION,
                 **arguments,
                 "decoder": {"class": type(decoder).__name__, "sha256": module_digest(decoder)},
                 "encoded": {
@@ -1283,16 +1092,18 @@ def optimize(
                 },
             }
             has_outputs = save_trainer_file.exists() or result_file.exists()
-            problem = _fingerprint_problem(fingerprint_file, expected, has_outputs)
+            problem = stage_cache.fingerprint_problem(fingerprint_file, expected, has_outputs)
             if problem is not None:
                 if not overwrite:
-                    raise _stale(f"the PGPE run {str(save_trainer_file)!r}", problem)
+                    raise stage_cache.stale_error(
+                        f"the PGPE run {str(save_trainer_file)!r}", problem
+                    )
                 removals = [
-                    _file_removal(path, what, is_own)
+                    stage_cache.file_removal(path, what, is_own)
                     for path, what, is_own in (
                         (save_trainer_file, "a PGPETrainer checkpoint", lambda p: True),  # checked
                         (result_file, "a PGPE result", _is_result),
-                        (fingerprint_file, "a stage fingerprint", _is_fingerprint),
+                        (fingerprint_file, "a stage fingerprint", stage_cache.is_fingerprint),
                     )
                     if path.exists() or path.is_symlink()
                 ]

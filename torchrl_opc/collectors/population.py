@@ -16,6 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector
 
 from torchrl_opc._checks import check_positive_int, check_seed
+from torchrl_opc._fingerprints import describe_differences, differences
 from torchrl_opc._io import module_digest, tensor_digest
 from torchrl_opc._progress import terminal_bar
 from torchrl_opc._threads import loop_threads
@@ -197,7 +198,8 @@ class PolicyPopulationCollector(BaseCollector):
         """Number of chunks the population is split into."""
         return math.ceil(self.num_policies / self.policies_per_chunk)
 
-    def _expected_meta(self) -> dict[str, Any]:
+    def expected_meta(self) -> dict[str, Any]:
+        """The layout and provenance fields this collection's store records in ``meta.json``."""
         return {
             "env_name": self.env_name,
             "task": self.task,
@@ -223,7 +225,7 @@ class PolicyPopulationCollector(BaseCollector):
             if (self.storage_dir / META_FILE).is_file():
                 self._store = self._open_store()
             else:
-                fresh = TrajectoryStore(self.storage_dir, self._expected_meta())
+                fresh = TrajectoryStore(self.storage_dir, self.expected_meta())
                 with fresh.writer_lock():  # another collector may have created it meanwhile
                     if (self.storage_dir / META_FILE).is_file():
                         self._store = self._open_store()
@@ -235,14 +237,13 @@ class PolicyPopulationCollector(BaseCollector):
 
     def _open_store(self) -> TrajectoryStore:
         """Open the existing store in :attr:`storage_dir`, checking it is this collection."""
-        expected = self._expected_meta()
+        expected = self.expected_meta()
         store = TrajectoryStore.load(self.storage_dir)
         found = {key: store.meta.get(key) for key in expected}
         if found != expected:
-            diff = {k: (found[k], v) for k, v in expected.items() if found[k] != v}
             raise ValueError(
-                f"storage_dir {str(self.storage_dir)!r} holds a different collection; "
-                f"(found, requested) per differing field: {diff}. Use another directory."
+                f"storage_dir {str(self.storage_dir)!r} holds a different collection "
+                f"({describe_differences(differences(found, expected))}). Use another directory."
             )
         return store
 

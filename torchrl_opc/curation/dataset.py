@@ -52,7 +52,7 @@ TENSORS_FILE = "tensors.pt"
 FORMAT = "torchrl_opc.CuratedDataset"
 FORMAT_VERSION = 3
 _READ_VERSIONS = (2, 3)
-_OWN_FILES = (META_FILE, TENSORS_FILE)
+OWN_FILES = (META_FILE, TENSORS_FILE)
 _TMP_FILE = re.compile(r"\.(meta\.json|tensors\.pt)\.[^/]+\.tmp")  # of an atomic write
 _META = {"format": FORMAT, "format_version": FORMAT_VERSION}
 _REMEDY = "delete it and curate again"
@@ -147,7 +147,7 @@ class CuratedDataset:
         return PolicyPopulation(spec, self.params, **kwargs)
 
     @staticmethod
-    def _check_replaceable(path: Path) -> None:
+    def check_replaceable(path: Path) -> None:
         """Refuse to replace ``path`` unless it is an empty directory or a dataset alone.
 
         Leftover temporary files of an interrupted save count as the dataset's own.
@@ -173,7 +173,7 @@ class CuratedDataset:
                 "choose another path, or move them away yourself."
             )
         foreign = [
-            name for name in contents if name not in _OWN_FILES and not _TMP_FILE.fullmatch(name)
+            name for name in contents if name not in OWN_FILES and not _TMP_FILE.fullmatch(name)
         ]
         if foreign:
             raise ValueError(
@@ -208,7 +208,7 @@ class CuratedDataset:
             path = target
         old_meta = None
         if path.exists():
-            self._check_replaceable(path)
+            self.check_replaceable(path)
             if (path / META_FILE).is_file():
                 old_meta = read_json(path / META_FILE, "curated dataset's metadata")
         path.mkdir(parents=True, exist_ok=True)

@@ -110,7 +110,7 @@ def _damaged(file: Path, store: Path, problem: str) -> ValueError:
     return damaged_error(file, problem, f"the trajectory store in {str(store)!r}", _REMEDY)
 
 
-def _file_of(key: list[str]) -> str:
+def file_of(key: list[str]) -> str:
     """The storage file of a (nested) key, relative to ``storage/``."""
     return "/".join(key) + ".memmap"
 
@@ -324,7 +324,7 @@ class TrajectoryStore:
                 or not all(_is_int(n) for n in entry["shape"])
             ):
                 raise damaged(f"has a malformed storage entry {entry!r}")
-            files.add(_file_of(entry["key"]))
+            files.add(file_of(entry["key"]))
         ids_entry = [e for e in storage["keys"] if tuple(e["key"]) == TRAJECTORY_KEY]
         if not ids_entry:
             raise damaged(f"has no {TRAJECTORY_KEY} entry in its storage layout")
@@ -407,7 +407,7 @@ class TrajectoryStore:
         return [
             (
                 entry["key"],
-                self.path / STORAGE_DIR / _file_of(entry["key"]),
+                self.path / STORAGE_DIR / file_of(entry["key"]),
                 _DTYPES[entry["dtype"]],
                 entry["shape"],
                 _row_bytes(entry),
@@ -460,7 +460,7 @@ class TrajectoryStore:
         low, high = (int(value) for value in torch.aminmax(ids))
         if low < 0 or high >= num_items:
             raise _damaged(
-                self.path / STORAGE_DIR / _file_of(list(TRAJECTORY_KEY)),
+                self.path / STORAGE_DIR / file_of(list(TRAJECTORY_KEY)),
                 self.path,
                 f"holds ids from {low} to {high}, expected trajectory ids in [0, {num_items}) "
                 f"(the trajectories of the {self.num_complete_chunks} committed chunks)",
@@ -485,7 +485,7 @@ class TrajectoryStore:
             for chunk, record in enumerate(self.meta["chunks"]):
                 start, stop = record["steps"]
                 digest = sha256_file(file, start * row, (stop - start) * row)
-                if digest != record["sha256"][_file_of(key)]:
+                if digest != record["sha256"][file_of(key)]:
                     raise _damaged(
                         file,
                         self.path,
@@ -554,7 +554,7 @@ class TrajectoryStore:
                 handle.write(memoryview(data).cast("B"))
                 handle.flush()
                 os.fsync(handle.fileno())
-            digests[_file_of(key)] = sha256_bytes(memoryview(data).cast("B"))
+            digests[file_of(key)] = sha256_bytes(memoryview(data).cast("B"))
         items = self._chunk_items(self.meta, chunk)
         record = {"items": list(items), "steps": [start, start + len(steps)], "sha256": digests}
         record[LAYOUT_FIELD] = layout_digest(self.meta, record)

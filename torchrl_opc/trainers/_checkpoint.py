@@ -37,7 +37,7 @@ class CheckpointedTrainer(Trainer):
     """A TorchRL ``Trainer`` checkpointed to one checked file (see the module's docstring).
 
     Subclasses set :attr:`CHECKPOINT_FORMAT` (the record's name), call
-    :meth:`_check_checkpoint_target` on ``save_trainer_file`` before
+    :meth:`check_checkpoint_target` on ``save_trainer_file`` before
     ``Trainer.__init__`` and keep its result in ``_written``; their collector
     says what a sound state of its own is (``collector.state_problem(state)``:
     ``None``, or what is expected).
@@ -48,7 +48,7 @@ class CheckpointedTrainer(Trainer):
     _written: tuple[int, int, int] | None = None
 
     @classmethod
-    def _read_checkpoint(cls, path: Path) -> dict:
+    def read_checkpoint(cls, path: Path) -> dict:
         """The trainer state in checkpoint file ``path``, checked (size and SHA-256)."""
         if path.is_dir():
             raise ValueError(
@@ -78,7 +78,7 @@ class CheckpointedTrainer(Trainer):
         return is_checked_record(path, cls.CHECKPOINT_FORMAT)
 
     @classmethod
-    def _check_checkpoint_target(cls, path: Path) -> tuple[int, int, int] | None:
+    def check_checkpoint_target(cls, path: Path) -> tuple[int, int, int] | None:
         """Refuse to overwrite ``path`` unless it is absent or a checkpoint of this trainer.
 
         Returns:
@@ -111,7 +111,7 @@ class CheckpointedTrainer(Trainer):
         except FileNotFoundError:
             found = None
         if found is not None and found != self._written:
-            self._check_checkpoint_target(path)
+            self.check_checkpoint_target(path)
         record = pack_checked(self.CHECKPOINT_FORMAT, self.CHECKPOINT_VERSION, self.state_dict())
         path.parent.mkdir(parents=True, exist_ok=True)
         torch_save_atomic(path, record)
@@ -187,7 +187,7 @@ class CheckpointedTrainer(Trainer):
                 weights (nothing is loaded).
         """
         path = Path(file)
-        state = self._read_checkpoint(path)
+        state = self.read_checkpoint(path)
         self._check_loadable(path, state)
         try:
             self.load_state_dict(state)  # the loss module first: it checks before loading

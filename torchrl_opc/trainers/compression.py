@@ -29,6 +29,7 @@ from torchrl.record.loggers import Logger
 from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_opc._checks import check_positive_int, find_non_finite, is_count
+from torchrl_opc._fingerprints import describe_differences, differences
 from torchrl_opc._io import load_checked, save_checked, tensor_digest
 from torchrl_opc._progress import close_bar_at_shutdown, interactive
 from torchrl_opc.data.policy_dataset import DistinctRandomSampler
@@ -90,17 +91,6 @@ def coverage_iterations(num_policies: int, batch_size: int, coverage: float = 0.
     if batch_size == num_policies:
         return 1
     return math.ceil(math.log(1 - coverage) / math.log1p(-batch_size / num_policies))
-
-
-def _differences(found: object, expected: object, prefix: str = "") -> list[tuple]:
-    """``(field, found, expected)`` of every differing leaf of two nested dicts."""
-    if isinstance(found, dict) and isinstance(expected, dict):
-        out = []
-        for key in sorted(set(found) | set(expected), key=str):
-            name = f"{prefix}.{key}" if prefix else str(key)
-            out += _differences(found.get(key), expected.get(key), name)
-        return out
-    return [] if found == expected else [(prefix or "<root>", found, expected)]
 
 
 def _flatten(values: TensorDictBase, prefix: str | None = None) -> dict[str, float]:
@@ -656,14 +646,13 @@ class CompressionTrainer(Trainer):
                     stacklevel=2,
                 )
         if found != expected:
-            diff = _differences(found, expected)
+            diff = describe_differences(
+                differences(found, expected),
+                "{field}={found!r} in the checkpoint, {field}={expected!r} here",
+            )
             raise ValueError(
-                "the checkpoint is of another run: "
-                + "; ".join(
-                    f"{key}={a!r} in the checkpoint, {key}={b!r} here" for key, a, b in diff
-                )
-                + ". Nothing was loaded: use another checkpoint_path, or delete the file to "
-                "train this run from the start."
+                f"the checkpoint is of another run: {diff}. Nothing was loaded: use another "
+                "checkpoint_path, or delete the file to train this run from the start."
             )
         where = find_non_finite({k: state[k] for k in ("loss_module", "optimizer")})
         if where is not None:

@@ -215,7 +215,7 @@ class PGPETrainer(CheckpointedTrainer):
         checked = None
         if save_trainer_file is not None:
             save_trainer_file = Path(save_trainer_file)
-            checked = self._check_checkpoint_target(save_trainer_file)
+            checked = self.check_checkpoint_target(save_trainer_file)
         loss = PGPELoss(pgpe, episodes_per_solution=episodes_per_solution)
         slots = pgpe.popsize * episodes_per_solution
         if env.batch_size.numel() != slots:

@@ -224,7 +224,7 @@ class PGPESearchTrainer(CheckpointedTrainer):
         checked = None
         if save_trainer_file is not None:
             save_trainer_file = Path(save_trainer_file)
-            checked = self._check_checkpoint_target(save_trainer_file)
+            checked = self.check_checkpoint_target(save_trainer_file)
         collector = SearchCollector(
             env_name,
             searches,
