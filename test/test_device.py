@@ -7,9 +7,10 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from torchrl_opc._checks import available_memory
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicySpec
 from torchrl_opc.modules._decoding import decode_codes, decoder_device
-from torchrl_opc.objectives import OccupancyKLLoss, occupancy_kl
+from torchrl_opc.objectives import OccupancyKLLoss
 from torchrl_opc.trainers import CompressionTrainer
 
 SPEC = PolicySpec(obs_low=(-1.0, -1.0), obs_high=(1.0, 1.0), action_dim=1, hidden=(4,))
@@ -41,9 +42,9 @@ def test_codes_are_decoded_on_the_decoders_device():
 
 def test_memory_check_reads_the_devices_memory(monkeypatch):
     monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device: (123, 456))
-    assert occupancy_kl._available_memory(torch.device("cuda", 0)) == 123
-    assert occupancy_kl._available_memory(torch.device("meta")) is None
-    assert occupancy_kl._available_memory(torch.device("cpu")) > 0
+    assert available_memory(torch.device("cuda", 0)) == 123
+    assert available_memory(torch.device("meta")) is None
+    assert available_memory(torch.device("cpu")) > 0
 
 
 def _dataset(n: int = 8) -> TensorDict:

@@ -935,8 +935,10 @@ def test_checkpoint_target_is_checked_cheaply_and_once(tmp_path, monkeypatch):
         lambda *a, **k: pytest.fail("the checkpoint target was loaded to be checked"),
     )
     again, _ = _pgpe_trainer(2, path)
-    again.train()  # two saves over the checked file
-    assert checks == [path]
+    assert checks == [path]  # checked once, cheaply, when the trainer was made
+    with pytest.raises(ValueError, match="did not resume"):
+        again.train()  # a checkpoint it did not resume is not written over
+    assert checks == [path]  # and the refusal read nothing more
     other = tmp_path / "weights.pt"
     torch.save({"format": "something else", "w": torch.zeros(3)}, other)
     with pytest.raises(ValueError, match="weights.pt.*no 'torchrl_opc.PGPETrainer' record"):
@@ -1420,10 +1422,10 @@ def test_a_mini_batch_too_big_for_memory_is_refused_before_allocating(monkeypatc
         batch_size=[3],
     )
     loss = OccupancyKLLoss(PolicyAutoencoder(spec.num_params, 2), spec, k=2)
-    monkeypatch.setattr(occupancy_kl, "_available_memory", lambda device: 1000)
+    monkeypatch.setattr(occupancy_kl, "available_memory", lambda device: 1000)
     with pytest.raises(MemoryError, match="lower batch_size"):
         loss(td)
-    monkeypatch.setattr(occupancy_kl, "_available_memory", lambda device: None)  # unknown: no check
+    monkeypatch.setattr(occupancy_kl, "available_memory", lambda device: None)  # unknown: no check
     assert torch.isfinite(loss(td)["loss_occupancy_kl"])
 
 
@@ -1459,7 +1461,8 @@ def test_a_stage_folder_has_one_writer(tmp_path):
 
 def test_a_store_damaged_before_training_is_refused(tmp_path):
     """compress() and curate() verify their trajectory store (once per process) before use."""
-    from torchrl_opc import pipeline, stage_cache
+    from torchrl_opc import pipeline
+    from torchrl_opc.data import trajectory_store
 
     work = tmp_path / "work"
     args = {**TINY_COMPRESS, "iterations": 1}
@@ -1468,10 +1471,12 @@ def test_a_store_damaged_before_training_is_refused(tmp_path):
     data = bytearray(memmap.read_bytes())
     data[len(data) // 2] ^= 0x01  # one flipped bit after the collection
     memmap.write_bytes(bytes(data))
-    stage_cache._VERIFIED_STORES.clear()  # as a new process would start
+    trajectory_store._VERIFIED.clear()  # as a new process would start
     with pytest.raises(ValueError, match=re.escape(memmap.name)):
         pipeline.compress(ENV, _curated(), work, **args)
-    pipeline.compress(ENV, _curated(), work, **args, verify_store=False)  # the opt-out serves it
+    with pytest.raises(ValueError, match="dataset_trajectories_sha256=.* in the checkpoint"):
+        # the opt-out skips the store's check; the checkpoint's fingerprint sees the change
+        pipeline.compress(ENV, _curated(), work, **args, verify_store=False)
     curation = tmp_path / "curation"
     curate_args = dict(num_policies=20, fraction=0.25, score="APC", progress=False)
     pipeline.curate(ENV, curation, **curate_args)
@@ -1479,6 +1484,154 @@ def test_a_store_damaged_before_training_is_refused(tmp_path):
     data = bytearray(memmap.read_bytes())
     data[len(data) // 2] ^= 0x01
     memmap.write_bytes(bytes(data))
-    stage_cache._VERIFIED_STORES.clear()
+    trajectory_store._VERIFIED.clear()
     with pytest.raises(ValueError, match=re.escape(memmap.name)):  # scoring the other score
         pipeline.curate(ENV, curation, **{**curate_args, "score": "OPC"})
+
+
+# ---------------------------------------------------------------- the poor items (issue 22)
+
+
+def test_deeply_nested_meta_json_is_refused_naming_the_file(tmp_path, reference):
+    import shutil
+
+    store = tmp_path / "store"
+    shutil.copytree(reference[0], store)
+    (store / "meta.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match=re.escape(str(store / "meta.json")) + ".*not valid JSON"):
+        TrajectoryStore.load(store)
+
+
+@pytest.mark.parametrize(
+    "request_of, argument",
+    [
+        (lambda: PolicyPopulation.uniform(PolicySpec.for_env(ENV), 10**12), "num_policies"),
+        (lambda: make_env("mountain_car", num_envs=10**12), "num_envs"),
+        (lambda: PGPE(10**12, 8), "dim"),
+        (lambda: PGPE(3, 10**12), "popsize"),
+        (
+            lambda: PolicyPopulationCollector(
+                ENV, population(), trajectories_per_policy=10**12, storage_dir="unused"
+            ),
+            "trajectories_per_policy",
+        ),
+    ],
+)
+def test_requests_larger_than_memory_are_refused_before_allocating(request_of, argument):
+    with pytest.raises(ValueError, match=f"^{argument}=.* GiB are available: lower {argument}"):
+        request_of()
+
+
+def test_non_finite_policies_and_scores_are_refused(tmp_path):
+    spec = PolicySpec.for_env(ENV)
+    params = population(4).params.clone()
+    params[1, 3] = float("nan")
+    nan_population = PolicyPopulation(spec, params)
+    with pytest.raises(ValueError, match=r"the policies \[1\] have NaN or infinite"):
+        collector(tmp_path / "store", nan_population)
+    assert not (tmp_path / "store").exists()
+    with pytest.raises(ValueError, match=r"the policies \[1\] have NaN"):
+        CuratedDataset.from_scores(nan_population, torch.zeros(4), [0, 1], "OPC")
+    kept = CuratedDataset.from_scores(nan_population, torch.zeros(4), [0, 2], "OPC")
+    assert kept.policy_ids.tolist() == [0, 2]  # the NaN policy is not kept: no problem
+    scores = torch.tensor([0.0, float("nan"), 1.0, 2.0])
+    with pytest.raises(ValueError, match=r"scores must not be NaN, got NaN for policies \[1\]"):
+        CuratedDataset.from_scores(population(4), scores, [0, 2], "OPC")
+
+    class NaNDecoder(torch.nn.Module):
+        def forward(self, codes):
+            return torch.full((len(codes), spec.num_params), float("nan"))
+
+    with pytest.raises(ValueError, match="the decoder gave NaN or infinite parameters for 2 of 2"):
+        LatentDecoderActor(NaNDecoder(), spec, torch.zeros(2, 2))
+
+
+def _one_chunk_then_stop(path):
+    """A collection killed after its first chunk: the store holds 1 of its 3 chunks."""
+    first = collector(path, policies_per_chunk=2)
+    next(iter(first))
+    assert TrajectoryStore.load(path).num_complete_chunks == 1
+
+
+def test_a_resumed_collection_verifies_what_was_committed(tmp_path):
+    from torchrl_opc.data import trajectory_store
+
+    path = tmp_path / "store"
+    _one_chunk_then_stop(path)
+    memmap = next((path / "storage").rglob("observation*.memmap"))
+    data = bytearray(memmap.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    memmap.write_bytes(bytes(data))
+    trajectory_store._VERIFIED.clear()  # as a new process would start
+    with pytest.raises(ValueError, match=re.escape(memmap.name) + ".*SHA-256 mismatch"):
+        collector(path, policies_per_chunk=2).collect()
+
+
+def test_a_store_never_writes_through_a_link_out_of_it(tmp_path):
+    path = tmp_path / "store"
+    _one_chunk_then_stop(path)
+    memmap = next((path / "storage").rglob("observation*.memmap"))
+    outside = tmp_path / "outside.bin"
+    outside.write_bytes(memmap.read_bytes())
+    memmap.unlink()
+    memmap.symlink_to(outside)
+    before = outside.read_bytes()
+    with pytest.raises(ValueError, match="symbolic link .*outside the trajectory store"):
+        collector(path, policies_per_chunk=2).collect()
+    assert outside.read_bytes() == before  # not truncated, not rewritten
+
+
+def test_overwrite_refuses_a_stage_folder_holding_links(tmp_path):
+    from torchrl_opc import stage_cache
+
+    path = tmp_path / "store"
+    _one_chunk_then_stop(path)
+    elsewhere = tmp_path / "elsewhere"
+    (path / "storage").rename(elsewhere)
+    (path / "storage").symlink_to(elsewhere, target_is_directory=True)
+    before = file_states(tmp_path)
+    with pytest.raises(ValueError, match=r"holds symbolic links \(\['storage'\]\)"):
+        stage_cache.store_removal(path)
+    assert file_states(tmp_path) == before and (path / "meta.json").is_file()
+
+
+def test_a_pgpe_checkpoint_is_not_overwritten_by_a_run_that_did_not_resume_it(tmp_path):
+    path = tmp_path / "pgpe.pt"
+    _pgpe_trainer(1, path)[0].train()
+    before = path.read_bytes()
+    fresh, _ = _pgpe_trainer(2, path)
+    with pytest.raises(ValueError, match="did not resume .*call load_from_file"):
+        fresh.train()
+    assert path.read_bytes() == before
+    resumed, _ = _pgpe_trainer(2, path)
+    resumed.load_from_file(path)
+    resumed.train()  # resumed: its checkpoints replace the one it read
+    assert path.read_bytes() != before
+
+
+def test_compression_checkpoint_of_other_trajectories_is_refused(tmp_path, reference):
+    from torchrl_opc.trainers.compression import TRAJECTORIES_FIELD
+
+    data = _compression_data(reference)
+    path = tmp_path / "checkpoint.pt"
+    _compression_trainer(data, checkpoint_path=path).train()
+    other = data.clone()
+    other["observation"] = other["observation"] + 1  # the same policies, other trajectories
+    with pytest.raises(ValueError, match=f"{TRAJECTORIES_FIELD}=.* in the checkpoint"):
+        _compression_trainer(other, checkpoint_path=path).train()
+    trainer = _compression_trainer(other)  # an older checkpoint, without the field
+    state = CompressionTrainer.read_checkpoint(path)
+    del state["fingerprint"][TRAJECTORIES_FIELD]
+    with pytest.warns(UserWarning, match="does not record which trajectories"):
+        trainer.load_state_dict(state)
+
+
+def test_an_optimize_fingerprint_of_the_old_spelling_stays_valid(tmp_path):
+    from torchrl_opc import stage_cache
+
+    path = tmp_path / "trainer.fingerprint.json"
+    expected = {"stage": "optimize", "version": stage_cache.FINGERPRINT_VERSION, "seed": 0}
+    path.write_text(json.dumps({**expected, "stage": "optimise"}))
+    assert stage_cache.fingerprint_problem(path, expected, has_outputs=True) is None
+    path.write_text(json.dumps({**expected, "stage": "optimise", "seed": 1}))
+    assert "seed: found 1, requested 0" in stage_cache.fingerprint_problem(path, expected, True)

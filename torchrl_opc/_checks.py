@@ -5,11 +5,14 @@ from __future__ import annotations
 import math
 import numbers
 import operator
+import os
 
 import torch
 
 __all__ = [
     "MAX_SEED",
+    "available_memory",
+    "check_memory_request",
     "check_finite_float",
     "check_positive_int",
     "check_bool",
@@ -113,3 +116,43 @@ def find_non_finite(value: object, path: str = "") -> str | None:
         if found is not None:
             return found
     return None
+
+
+def available_memory(device: torch.device | None = None) -> int | None:
+    """Bytes of memory available now on ``device`` (the CPU's: Linux), ``None`` if unknown."""
+    device = torch.device("cpu") if device is None else device
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    if device.type != "cpu":
+        return None
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def check_memory_request(name: str, value: object, num_bytes: int, what: str) -> None:
+    """Refuse, before allocating, a request whose memory exceeds what the machine has now.
+
+    Args:
+        name: the argument that sets the size (named in the error).
+        value: its value.
+        num_bytes: a lower bound of the bytes the request allocates.
+        what: what is allocated (e.g. ``"the population's parameters"``).
+
+    Raises:
+        ValueError: if ``num_bytes`` exceeds the available memory.
+
+    Examples:
+        >>> check_memory_request("num_policies", 10, 400, "parameters")  # fits: no error
+        >>> check_memory_request("n", 10**15, 4 * 10**15, "parameters")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: n=1000000000000000 asks for ...
+    """
+    available = available_memory()
+    if available is not None and num_bytes > available:
+        raise ValueError(
+            f"{name}={value!r} asks for {what} of at least {num_bytes / 2**30:,.1f} GiB, and "
+            f"{available / 2**30:,.1f} GiB are available: lower {name}."
+        )

@@ -152,7 +152,7 @@ def read_json(path: str | os.PathLike, what: str) -> Any:
     path = Path(path)
     try:
         return json.loads(path.read_bytes())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as error:
         raise ValueError(
             f"{str(path)!r} (the {what}) is not valid JSON ({error}): the file is damaged; "
             "restore it from a backup, or delete its directory and write it again."
@@ -228,8 +228,10 @@ def module_digest(
     return digest.hexdigest()
 
 
-def _tensor_bytes(tensor: torch.Tensor) -> bytes:
-    return tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+def _tensor_bytes(tensor: torch.Tensor) -> memoryview:
+    """The tensor's bytes, without a copy where it is a contiguous CPU tensor."""
+    array = tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy()
+    return memoryview(array)
 
 
 def damaged_error(file: str | os.PathLike, problem: str, what: str, remedy: str) -> ValueError:

@@ -479,7 +479,7 @@ def curate(
         write_json_atomic(fingerprint_file, expected)
         store = collector.collect()
         if verify_store:
-            stage_cache.verify_once(store)
+            store.verify(once=True)
         if score == "OPC":
             scores = occupancy_uniqueness(
                 store, stride=stride, seed=seed, executor=backend, executor_options=backend_options
@@ -810,7 +810,7 @@ def compress(
         write_json_atomic(fingerprint_file, expected)
         store = collector.collect()
         if verify_store:
-            stage_cache.verify_once(store)
+            store.verify(once=True)
         autoencoder = train_autoencoder(
             env_name,
             curated.params,
@@ -1081,7 +1081,7 @@ def optimize(
                 save_trainer_file.name + ".fingerprint.json"
             )
             expected = {
-                "stage": "optimise",  # as stored before the American rename: caches stay valid
+                "stage": "optimize",
                 "version": stage_cache.FINGERPRINT_VERSION,
                 **arguments,
                 "decoder": {"class": type(decoder).__name__, "sha256": module_digest(decoder)},

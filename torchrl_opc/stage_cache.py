@@ -7,19 +7,17 @@ folder's content may not be used (another fingerprint, none, a damaged one);
 with ``overwrite=True`` the stage removes only the files it wrote, checked
 before the first removal (:func:`remove_tree`, :func:`store_removal`,
 :func:`dataset_removal`, :func:`file_removal`); :data:`STAGE_LOCK` keeps one
-writer per folder; :func:`verify_once` checks a trajectory store's bytes once
-per process.
+writer per folder.
 """
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Callable
 from pathlib import Path
 
 from torchrl_opc._fingerprints import describe_differences, differences
-from torchrl_opc._io import DirectoryLock, read_json, safe_torch_load, sha256_bytes
+from torchrl_opc._io import DirectoryLock, read_json, safe_torch_load
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.curation import dataset as curated_dataset
@@ -39,7 +37,6 @@ __all__ = [
     "store_differences",
     "store_problem",
     "store_removal",
-    "verify_once",
     "work_dir_path",
 ]
 
@@ -49,6 +46,10 @@ FINGERPRINT_VERSION = 1
 """Version of the stage fingerprints' layout (a change makes old caches differ)."""
 
 _TMP_FILE = re.compile(r"\.[^/]+\.tmp")  # a temporary file of torchrl_opc._io.atomic_write
+
+
+_RENAMED_STAGES = {"optimise": "optimize"}
+"""Stage names older fingerprints hold, and today's: their caches stay valid."""
 
 
 def read_fingerprint(path: Path) -> dict | None:
@@ -83,6 +84,8 @@ def fingerprint_problem(path: Path, expected: dict, has_outputs: bool) -> str | 
             f"it has no fingerprint {str(path)!r} (an older torchrl_opc or another program "
             "wrote it), so which arguments it is of is unknown"
         )
+    if found.get("stage") in _RENAMED_STAGES:  # written before a rename: the same stage
+        found = {**found, "stage": _RENAMED_STAGES[found["stage"]]}
     if found == expected:
         return None
     fields = describe_differences(differences(found, expected))
@@ -111,6 +114,13 @@ def remove_tree(path: Path, own: set[str], what: str) -> Callable[[], None]:
         raise ValueError(
             f"{str(path)!r} ({what}) is not a directory; refusing to remove it: "
             "move it away, or use another work_dir."
+        )
+    links = sorted(p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_symlink())
+    if links:
+        raise ValueError(
+            f"{str(path)!r} ({what}) holds symbolic links ({links[:8]}); refusing to remove "
+            "it (removing through them would reach files outside): move it away, or use "
+            "another work_dir."
         )
     files = sorted(p.relative_to(path).as_posix() for p in path.rglob("*") if not p.is_dir())
     foreign = [f for f in files if f not in own and not _TMP_FILE.fullmatch(f.split("/")[-1])]
@@ -173,23 +183,6 @@ def file_removal(path: Path, what: str, is_own: Callable[[Path], bool]) -> Calla
             "move it away, or use another work_dir."
         )
     return lambda: path.unlink(missing_ok=True)
-
-
-_VERIFIED_STORES: set[tuple[str, str]] = set()
-"""(path, SHA-256 of its meta.json) of every store this process verified."""
-
-
-def verify_once(store: trajectory_store.TrajectoryStore) -> None:
-    """Check every chunk's SHA-256 of ``store``, unless this process did it for these bytes.
-
-    Raises:
-        ValueError: naming the damaged file (see :meth:`TrajectoryStore.verify`).
-    """
-    meta = json.dumps(store.meta, sort_keys=True).encode()
-    key = (str(Path(store.path).resolve()), sha256_bytes(meta))
-    if key not in _VERIFIED_STORES:
-        store.verify()
-        _VERIFIED_STORES.add(key)
 
 
 def loads_as(path: Path, keys: set[str]) -> bool:

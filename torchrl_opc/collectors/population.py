@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector
 
-from torchrl_opc._checks import check_positive_int, check_seed
+from torchrl_opc._checks import check_memory_request, check_positive_int, check_seed
 from torchrl_opc._fingerprints import describe_differences, differences
 from torchrl_opc._io import module_digest, tensor_digest
 from torchrl_opc._progress import terminal_bar
@@ -160,6 +160,13 @@ class PolicyPopulationCollector(BaseCollector):
         self.backend = backend
         self.backend_options = check_ray_options(backend_options) if backend == "ray" else {}
         self.num_policies = count_policies(population, num_policies)
+        if isinstance(population, PolicyPopulation):
+            bad = ~torch.isfinite(population.params).all(-1)
+            if bad.any():
+                raise ValueError(
+                    f"population: the policies {bad.nonzero().flatten()[:8].tolist()} have NaN "
+                    "or infinite parameters, so their actions would be NaN: drop or fix them."
+                )
         check_positive_int("trajectories_per_policy", trajectories_per_policy)
         check_positive_int("downsample", downsample)
         if policies_per_chunk is not None:
@@ -174,6 +181,12 @@ class PolicyPopulationCollector(BaseCollector):
         self.total_frames = -1  # TorchRL's contract: it ends with the store, not by frames
         self._frames, self._iter = 0, -1  # what TorchRL's stats() reports: frames, batches - 1
         self.trajectories_per_policy = trajectories_per_policy
+        check_memory_request(
+            "trajectories_per_policy",
+            trajectories_per_policy,
+            8 * self.num_policies * trajectories_per_policy,
+            "the trajectories' indices (int64, one per trajectory)",
+        )
         self.policies_per_chunk = min(policies_per_chunk, self.num_policies)
         self.num_slots = min(
             num_slots or DEFAULT_SLOTS, self.num_policies * trajectories_per_policy
@@ -236,7 +249,11 @@ class PolicyPopulationCollector(BaseCollector):
         return self._store
 
     def _open_store(self) -> TrajectoryStore:
-        """Open the existing store in :attr:`storage_dir`, checking it is this collection."""
+        """Open the existing store in :attr:`storage_dir`, checking it is this collection.
+
+        A store left incomplete has its committed chunks verified (once per process)
+        before the collection resumes on top of them.
+        """
         expected = self.expected_meta()
         store = TrajectoryStore.load(self.storage_dir)
         found = {key: store.meta.get(key) for key in expected}
@@ -245,6 +262,8 @@ class PolicyPopulationCollector(BaseCollector):
                 f"storage_dir {str(self.storage_dir)!r} holds a different collection "
                 f"({describe_differences(differences(found, expected))}). Use another directory."
             )
+        if 0 < store.num_complete_chunks < store.meta["num_chunks"]:
+            store.verify(once=True)  # resuming: what was committed must still be sound
         return store
 
     def iterator(self) -> Iterator[TensorDictBase]:

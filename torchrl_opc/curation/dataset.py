@@ -58,6 +58,15 @@ _META = {"format": FORMAT, "format_version": FORMAT_VERSION}
 _REMEDY = "delete it and curate again"
 
 
+def _refuse_non_finite_policies(params: torch.Tensor, ids: torch.Tensor) -> None:
+    bad = ~torch.isfinite(params).all(-1)
+    if bad.any():
+        raise ValueError(
+            f"the policies {ids[bad][:8].tolist()} have NaN or infinite parameters: a dataset "
+            "holds finite policies only (load would refuse it)."
+        )
+
+
 def _check_ids(ids: object, num_policies: int) -> torch.Tensor:
     """``ids`` as distinct int64 indices in ``[0, num_policies)``, else a ``ValueError``."""
     try:
@@ -135,7 +144,14 @@ class CuratedDataset:
         if not isinstance(name, str):
             raise ValueError(f"name must be a str, got {type(name).__name__}.")
         ids = _check_ids(ids, len(population))
-        return cls(population.params[ids].detach().clone(), ids, scores.detach().clone(), name)
+        if scores.isnan().any():
+            raise ValueError(
+                f"scores must not be NaN, got NaN for policies "
+                f"{scores.isnan().nonzero().flatten()[:8].tolist()}: their scoring failed."
+            )
+        params = population.params[ids].detach().clone()
+        _refuse_non_finite_policies(params, ids)
+        return cls(params, ids, scores.detach().clone(), name)
 
     @property
     def scores(self) -> torch.Tensor:

@@ -170,6 +170,10 @@ def _row_bytes(entry: dict[str, Any]) -> int:
     return math.prod(entry["shape"]) * torch.empty((), dtype=_DTYPES[entry["dtype"]]).element_size()
 
 
+_VERIFIED: set[tuple[str, str]] = set()
+"""(path, SHA-256 of its meta.json) of every store this process verified."""
+
+
 class TrajectoryStore:
     """Trajectories of a policy population, persisted in a directory (valid steps only).
 
@@ -466,11 +470,16 @@ class TrajectoryStore:
                 f"(the trajectories of the {self.num_complete_chunks} committed chunks)",
             )
 
-    def verify(self) -> None:
+    def verify(self, once: bool = False) -> None:
         """Check every committed chunk's checksums: its layout's, then its bytes' in every file.
 
         Reads all the data. A chunk record written before the layout checksum
         existed has its bytes checked only (see the module's docstring).
+
+        Args:
+            once: skip the check if this process has verified the store at this
+                path with this ``meta.json`` already (the pipeline's stages and a
+                resumed collection verify once per process and store).
 
         Raises:
             ValueError: naming ``meta.json`` if it no longer describes a chunk's
@@ -479,6 +488,16 @@ class TrajectoryStore:
         """
         if not self.num_steps:
             return
+        verified = (
+            str(self.path.resolve()),
+            sha256_bytes(json.dumps(self.meta, sort_keys=True).encode()),
+        )
+        if once and verified in _VERIFIED:
+            return
+        self._verify()
+        _VERIFIED.add(verified)
+
+    def _verify(self) -> None:
         self._check_layout(self.path / META_FILE, self.meta)
         self._check_sizes()
         for key, file, _, _, row in self._entries():
@@ -545,7 +564,10 @@ class TrajectoryStore:
             )
         start = self.num_steps
         digests = {}
-        for key, file, _, _, row in self._entries():
+        entries = list(self._entries())
+        for _, file, _, _, _ in entries:
+            self._refuse_link_out(file)
+        for key, file, _, _, row in entries:
             data = steps.get(tuple(key)).detach().cpu().contiguous().numpy()
             file.parent.mkdir(parents=True, exist_ok=True)
             with open(file, "r+b" if file.exists() else "wb") as handle:
@@ -560,6 +582,20 @@ class TrajectoryStore:
         record[LAYOUT_FIELD] = layout_digest(self.meta, record)
         self.save_meta({**self.meta, "chunks": [*self.meta["chunks"], record]})
         self._refresh()
+
+    def _refuse_link_out(self, file: Path) -> None:
+        """Refuse to write ``file`` through a symbolic link leading out of the store."""
+        root = self.path.resolve()
+        for part in (file, *file.parents):
+            if part == self.path:
+                break
+            if part.is_symlink() and not part.resolve().is_relative_to(root):
+                raise ValueError(
+                    f"{str(part)!r} is a symbolic link to {str(part.resolve())!r}, outside the "
+                    f"trajectory store in {str(self.path)!r}: refusing to write through it "
+                    "(the bytes there are not the store's to truncate). Replace the link by "
+                    "the file, or link the store's whole directory instead."
+                )
 
     def _check_chunk_steps(self, chunk: int, steps: TensorDictBase) -> None:
         """Refuse steps that are not exactly chunk ``chunk``'s trajectories, in order."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from torchrl.envs import EnvBase
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import check_memory_request, check_positive_int
 from torchrl_opc.envs.gymnasium_mujoco import GymnasiumMujocoEnv
 from torchrl_opc.envs.hopper import HopperEnv
 from torchrl_opc.envs.mountain_car import MountainCarEnv
@@ -71,6 +71,7 @@ def make_env(
     """
     check_task(name, task)
     check_positive_int("num_envs", num_envs)
+    check_memory_request("num_envs", num_envs, _BYTES_PER_SLOT * num_envs, "env slots")
     if num_threads is not None:
         check_positive_int("num_threads", num_threads)
     if ENV_CLASSES[name] is MountainCarEnv:
@@ -81,6 +82,9 @@ def make_env(
         env.set_seed(seed)
     return env
 
+
+_BYTES_PER_SLOT = 64
+"""A lower bound of an env slot's memory (its observation, action and flags)."""
 
 __all__ = [
     "ENV_CLASSES",

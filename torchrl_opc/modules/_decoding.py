@@ -39,4 +39,10 @@ def decode_codes(
     device = decoder_device(decoder)
     with torch.no_grad():
         params = decoder(codes if device is None else codes.to(device))
+    bad = ~torch.isfinite(params).reshape(len(params), -1).all(-1)
+    if bad.any():
+        raise ValueError(
+            f"the decoder gave NaN or infinite parameters for {int(bad.sum())} of "
+            f"{len(params)} codes (first: {codes[bad][0].tolist()}): such a policy cannot act."
+        )
     return params.to(codes.device)

@@ -25,7 +25,7 @@ from torch import nn
 from torch.distributions import Independent, Normal
 from torchrl.envs.utils import step_mdp
 
-from torchrl_opc._checks import check_positive_int
+from torchrl_opc._checks import check_memory_request, check_positive_int
 
 if TYPE_CHECKING:
     from torchrl.envs import EnvBase
@@ -367,6 +367,9 @@ class PolicyPopulation(TensorDictModuleBase):
             **kwargs: forwarded to the constructor.
         """
         check_positive_int("num_policies", num_policies)
+        check_memory_request(
+            "num_policies", num_policies, 4 * num_policies * spec.num_params, "parameters"
+        )
         if not high > low:
             raise ValueError(f"high must exceed low, got low={low}, high={high}.")
         params = torch.empty(num_policies, spec.num_params)

@@ -19,7 +19,6 @@ called with keyword tensors instead of a ``TensorDict`` (``@dispatch``).
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -31,7 +30,7 @@ from torch import nn
 from torch.distributions import kl_divergence
 from torchrl.objectives import LossModule
 
-from torchrl_opc._checks import check_bool, check_positive_int
+from torchrl_opc._checks import available_memory, check_bool, check_positive_int
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.modules.autoencoder import PolicyAutoencoder
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
@@ -136,18 +135,6 @@ def _check_finite_steps(values: torch.Tensor, key: NestedKey, mask: torch.Tensor
         )
 
 
-def _available_memory(device: torch.device) -> int | None:
-    """Bytes of memory available now on ``device`` (a CPU's: Linux), or ``None`` if unknown."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    if device.type != "cpu":
-        return None
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (AttributeError, OSError, ValueError):
-        return None
-
-
 def _check_memory(num_activations: int, device: torch.device) -> None:
     """Refuse a mini-batch whose likelihood pass cannot fit in memory, before allocating it.
 
@@ -156,7 +143,7 @@ def _check_memory(num_activations: int, device: torch.device) -> None:
     holds about three float32 hidden activations per evaluation, on ``device``.
     """
     needed = 3 * 4 * num_activations
-    available = _available_memory(device)
+    available = available_memory(device)
     if available is not None and needed > available:
         raise MemoryError(
             f"this mini-batch's likelihood pass needs ~{needed / 2**30:.1f} GiB (every one of "

@@ -14,6 +14,7 @@ from torch import nn
 
 from torchrl_opc._checks import (
     check_finite_float,
+    check_memory_request,
     check_positive_int,
     check_seed,
     find_non_finite,
@@ -174,6 +175,10 @@ class PGPE(nn.Module):
         if check_positive_int("popsize", popsize) % 2:
             raise ValueError(f"popsize must be even (symmetric sampling), got {popsize}.")
         self.popsize = popsize
+        check_memory_request("dim", dim, 8 * 6 * dim, "the search's state (float64 [6, dim])")
+        check_memory_request(
+            "popsize", popsize, 8 * popsize * dim, "a generation's codes (float64 [popsize, dim])"
+        )
         center_lr = check_finite_float("center_lr", center_lr, positive=True)
         stdev_lr = check_finite_float("stdev_lr", stdev_lr, positive=True)
         max_stdev_change = check_finite_float("max_stdev_change", max_stdev_change, positive=True)

@@ -46,6 +46,8 @@ class CheckpointedTrainer(Trainer):
     CHECKPOINT_FORMAT: ClassVar[str]
     CHECKPOINT_VERSION: ClassVar[int] = 1
     _written: tuple[int, int, int] | None = None
+    _own_checkpoint: bool = False
+    """Whether the checkpoint file is this trainer's: written or resumed by it."""
 
     @classmethod
     def read_checkpoint(cls, path: Path) -> dict:
@@ -112,11 +114,19 @@ class CheckpointedTrainer(Trainer):
             found = None
         if found is not None and found != self._written:
             self.check_checkpoint_target(path)
+        if found is not None and not self._own_checkpoint:
+            raise ValueError(
+                f"save_trainer_file {str(path)!r} holds a checkpoint of a run this trainer "
+                "did not resume (it was there when the trainer was made): call "
+                "load_from_file on it to resume that run, or remove it (or choose another "
+                "path) to start a new one; it was not overwritten."
+            )
         record = pack_checked(self.CHECKPOINT_FORMAT, self.CHECKPOINT_VERSION, self.state_dict())
         path.parent.mkdir(parents=True, exist_ok=True)
         torch_save_atomic(path, record)
         stat = path.stat()
         self._written = (stat.st_ino, stat.st_size, stat.st_mtime_ns)
+        self._own_checkpoint = True
 
     def _check_loadable(self, path: Path, state: dict) -> None:
         """Refuse a state this trainer's ``load_state_dict`` could not load whole.
@@ -193,4 +203,9 @@ class CheckpointedTrainer(Trainer):
             self.load_state_dict(state)  # the loss module first: it checks before loading
         except ValueError as error:
             raise ValueError(f"{str(path)!r}: {error} Nothing was loaded.") from None
+        if (
+            self.save_trainer_file is not None
+            and Path(self.save_trainer_file).resolve() == path.resolve()
+        ):
+            self._own_checkpoint = True  # resumed: its next checkpoints replace this one
         return self

@@ -30,7 +30,7 @@ from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_opc._checks import check_positive_int, find_non_finite, is_count
 from torchrl_opc._fingerprints import describe_differences, differences
-from torchrl_opc._io import load_checked, save_checked, tensor_digest
+from torchrl_opc._io import load_checked, save_checked, sha256_bytes, tensor_digest
 from torchrl_opc._progress import close_bar_at_shutdown, interactive
 from torchrl_opc.data.policy_dataset import DistinctRandomSampler
 
@@ -91,6 +91,25 @@ def coverage_iterations(num_policies: int, batch_size: int, coverage: float = 0.
     if batch_size == num_policies:
         return 1
     return math.ceil(math.log(1 - coverage) / math.log1p(-batch_size / num_policies))
+
+
+TRAJECTORIES_FIELD = "dataset_trajectories_sha256"
+"""The fingerprint's digest of what the policies' trajectories hold (absent in older ones)."""
+
+
+def _trajectories_digest(dataset: TensorDictBase, params_key: object) -> str:
+    """SHA-256 of every entry of ``dataset`` but the parameters: names, dtypes, shapes, bytes."""
+    entries = sorted(
+        (str(key), value)
+        for key, value in dataset.items(include_nested=True, leaves_only=True)
+        if key != params_key and isinstance(value, torch.Tensor)
+    )
+    return sha256_bytes(
+        "".join(
+            f"{key}|{value.dtype}|{list(value.shape)}|{tensor_digest(value)}|"
+            for key, value in entries
+        ).encode()
+    )
 
 
 def _flatten(values: TensorDictBase, prefix: str | None = None) -> dict[str, float]:
@@ -468,6 +487,7 @@ class CompressionTrainer(Trainer):
                 if isinstance(params, torch.Tensor)
                 else None
             ),
+            TRAJECTORIES_FIELD: _trajectories_digest(dataset, params_key),
             "latent_dim": getattr(autoencoder, "latent_dim", None),
             "state_shapes": {key: list(value.shape) for key, value in loss.state_dict().items()},
         }
@@ -643,6 +663,15 @@ class CompressionTrainer(Trainer):
                 warnings.warn(
                     "the compression checkpoint has no fingerprint (an older torchrl_opc "
                     "wrote it): only its iterations and weight shapes could be checked.",
+                    stacklevel=2,
+                )
+        elif isinstance(found, dict) and TRAJECTORIES_FIELD not in found:
+            expected = {key: value for key, value in expected.items() if key != TRAJECTORIES_FIELD}
+            if found == expected:
+                warnings.warn(
+                    "the compression checkpoint does not record which trajectories it was "
+                    "trained on (an older torchrl_opc wrote it): the rest of its fingerprint "
+                    "matches.",
                     stacklevel=2,
                 )
         if found != expected:

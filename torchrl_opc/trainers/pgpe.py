@@ -152,8 +152,8 @@ class PGPETrainer(CheckpointedTrainer):
     one replaces it); :meth:`load_from_file` then resumes it exactly. The file
     holds tensors and plain values only, with its size and SHA-256: loading
     reads it with ``torch.load(weights_only=True)``, checks both, and refuses
-    NaN or infinite weights. An existing ``save_trainer_file`` that is not such
-    a checkpoint is never overwritten.
+    NaN or infinite weights. An existing ``save_trainer_file`` is never
+    overwritten unless this trainer resumed from it (:meth:`load_from_file`).
 
     Args:
         pgpe: the optimizer (its ``dim`` is the actor's ``latent_dim``).
