@@ -336,3 +336,29 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file(reacher_data, tmp_path)
     save_checked(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, state)
     with pytest.raises(ValueError, match=r"ckpt\.pt.*iteration 0 does not match its own history"):
         _trainer(spec, data, checkpoint_path=path, **kwargs).train()
+
+
+def test_clip_norm_clips_each_inner_step_as_torchrls_default_stepper(reacher_data, monkeypatch):
+    """clip_norm reaches TorchRL's DefaultOptimizationStepper: the clipped run differs."""
+    from torch import nn
+
+    spec, data = reacher_data
+    clipped = []
+    original = nn.utils.clip_grad_norm_
+
+    def counted(params, norm):
+        clipped.append(norm)
+        return original(params, norm)
+
+    monkeypatch.setattr(nn.utils, "clip_grad_norm_", counted)
+    histories = {}
+    for clip_norm in (None, 1e-6):
+        trainer = _trainer(
+            spec, data, batch_size=3, inner_steps=2, iterations=3, clip_norm=clip_norm
+        )
+        histories[clip_norm] = trainer.train()["loss_occupancy_kl"]
+        assert ("clip_norm" in trainer.fingerprint()) == (clip_norm is not None)
+    assert clipped == [1e-6] * 6  # every inner step of the clipped run, none of the other
+    assert not torch.equal(histories[None], histories[1e-6])
+    with pytest.raises(ValueError, match="clip_norm must be a finite number > 0"):
+        _trainer(spec, data, batch_size=3, clip_norm=-1.0)

@@ -26,9 +26,9 @@ from torchrl.collectors import BaseCollector
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.objectives import LossModule
 from torchrl.record.loggers import Logger
-from torchrl.trainers import OptimizationStepper, Trainer
+from torchrl.trainers import DefaultOptimizationStepper, Trainer
 
-from torchrl_opc._checks import check_positive_int, find_non_finite, is_count
+from torchrl_opc._checks import check_finite_float, check_positive_int, find_non_finite, is_count
 from torchrl_opc._fingerprints import describe_differences, differences
 from torchrl_opc._io import load_checked, save_checked, sha256_bytes, tensor_digest
 from torchrl_opc._progress import close_bar_at_shutdown, interactive
@@ -144,29 +144,33 @@ class _MiniBatchCollector(BaseCollector):
     """The data source of :class:`CompressionTrainer`: one uniform mini-batch per iteration.
 
     Yields ``replay_buffer.sample()`` (``[P]`` policies) under
-    :data:`POLICIES_KEY` of a batch of size ``[]``, until the trainer's
-    ``iteration`` reaches its ``iterations``. TorchRL's ``Trainer`` counts the
+    :data:`POLICIES_KEY` of a batch of size ``[]``, without end: the trainer
+    stops at its ``total_frames``. TorchRL's ``Trainer`` counts the
     ``("collector", "mask")`` valid steps of a batch as its frames, else its
     items; the mini-batch's trajectories carry that mask, so wrapped as one
     item it counts one frame per mini-batch and ``collected_frames`` is the
-    number of mini-batches drawn. Its state is the replay buffer's generator,
-    saved by the trainer.
+    number of mini-batches drawn. The mini-batch is drawn here, once per
+    iteration, and not at ``process_optim_batch`` as TorchRL's
+    ``ReplayBufferTrainer`` draws one per optimization step: Alg. 1's ``I``
+    inner steps train on one mini-batch, whose neighbor search
+    (``batch_process``: the loss's ``prepare``) they share. Its state is the
+    draws' generator, saved by the trainer.
     """
 
-    def __init__(self, replay_buffer: TensorDictReplayBuffer, trainer: CompressionTrainer) -> None:
+    def __init__(self, replay_buffer: TensorDictReplayBuffer, generator: torch.Generator) -> None:
         super().__init__()
         self.replay_buffer = replay_buffer
-        self.trainer = trainer
+        self.generator = generator
         self.init_random_frames = 0
 
     def iterator(self) -> Iterator[TensorDictBase]:
-        """Yield the remaining mini-batches."""
-        while self.trainer.iteration < self.trainer.iterations:
+        """Yield mini-batches (the trainer stops at its ``total_frames``)."""
+        while True:
             yield TensorDict({POLICIES_KEY: self.replay_buffer.sample()}, batch_size=[])
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
         """Seed the mini-batch draws."""
-        self.replay_buffer._rng.manual_seed(seed)
+        self.generator.manual_seed(seed)
         return seed
 
     def state_dict(self) -> OrderedDict:
@@ -187,33 +191,33 @@ def _mini_batch(batch: TensorDictBase) -> TensorDictBase:
     return batch.get(POLICIES_KEY)
 
 
-class _InnerStepper(OptimizationStepper):
-    """One inner gradient step of Alg. 1, refusing a non-finite loss or parameter.
+class _InnerStepper(DefaultOptimizationStepper):
+    """One inner gradient step of Alg. 1: TorchRL's default step, refusing non-finite values.
 
-    The sum of the loss's ``loss_*`` entries is optimized with the trainer's
-    optimizer, under torch's deterministic algorithms; the detached float
-    outputs of the iteration's steps are kept for their mean.
+    TorchRL's :class:`~torchrl.trainers.DefaultOptimizationStepper` (the sum of
+    the ``loss*`` entries, backward, the trainer's ``clip_norm``, the
+    optimizer's step), under torch's deterministic algorithms; a non-finite
+    loss or parameter stops the training (the last checkpoint is kept). The
+    float outputs of the iteration's steps are kept for their mean.
     """
 
     def __init__(self) -> None:
+        super().__init__()
         self.outputs: list[TensorDict] = []
 
     def step(self, trainer: CompressionTrainer, sub_batch: TensorDictBase) -> TensorDictBase:
         """Run one gradient step on ``sub_batch``; the detached loss outputs."""
         inner = len(self.outputs)
         with _deterministic_algorithms():
-            out = trainer.compute_loss(sub_batch)
-            loss = sum(value for key, value in out.items() if key.startswith("loss_"))
-            if not torch.isfinite(loss).all():
-                terms = {k: v.item() for k, v in out.items() if k.startswith("loss_")}
-                trainer._diverged(inner, f"the loss is not finite ({terms})")
-            trainer.optimizer.zero_grad()
-            loss.backward()
-            trainer.optimizer.step()
-            found = find_non_finite(dict(trainer.loss_module.named_parameters()))
-            if found is not None:
-                trainer._diverged(inner, f"the gradient step made parameter {found} non-finite")
-        out = out.detach().float()
+            out = super().step(trainer, sub_batch)
+        losses = {k: v for k, v in out.items() if k.startswith("loss")}
+        if not all(bool(torch.isfinite(v).all()) for v in losses.values()):
+            terms = {k: v.item() for k, v in losses.items()}
+            trainer._diverged(inner, f"the loss is not finite ({terms})")
+        found = find_non_finite(dict(trainer.loss_module.named_parameters()))
+        if found is not None:
+            trainer._diverged(inner, f"the gradient step made parameter {found} non-finite")
+        out = out.exclude("grad_norm").float()
         self.outputs.append(out)
         return out.clone()  # the trainer averages into the first step's outputs in place
 
@@ -303,6 +307,8 @@ class CompressionTrainer(Trainer):
         device: where the autoencoder trains (``None``: where the loss module is).
             The loss module is moved there, and each mini-batch with it; the
             dataset stays where it is. Tested on the CPU only.
+        clip_norm: clip each inner step's gradient norm to this (TorchRL's
+            ``Trainer`` option), or ``None`` (the paper's Alg. 1: no clipping).
 
     Examples:
         >>> import torch
@@ -352,6 +358,7 @@ class CompressionTrainer(Trainer):
         yardstick: Callable[[nn.Module], TensorDictBase] | None = None,
         yardstick_interval: int | None = None,
         device: torch.device | str | None = None,
+        clip_norm: float | None = None,
     ) -> None:
         if not isinstance(loss_module, LossModule):
             raise TypeError(
@@ -417,7 +424,7 @@ class CompressionTrainer(Trainer):
         self._stepper = _InnerStepper()
         self._window: list[TensorDict] = []  # the iterations since the last logged point
         super().__init__(
-            collector=_MiniBatchCollector(replay_buffer, self),
+            collector=_MiniBatchCollector(replay_buffer, self.generator),
             total_frames=self.iterations,  # one frame per mini-batch
             frame_skip=1,
             optim_steps_per_batch=self.inner_steps,
@@ -432,6 +439,9 @@ class CompressionTrainer(Trainer):
             save_trainer_interval=self.checkpoint_interval - 1,  # saves once it has elapsed
             log_interval=0,  # the hooks below decide when
             auto_log_optim_steps=False,
+            clip_norm=None
+            if clip_norm is None
+            else check_finite_float("clip_norm", clip_norm, positive=True),
         )
         close_bar_at_shutdown(self)
         if self.device is not None:
@@ -490,6 +500,8 @@ class CompressionTrainer(Trainer):
             TRAJECTORIES_FIELD: _trajectories_digest(dataset, params_key),
             "latent_dim": getattr(autoencoder, "latent_dim", None),
             "state_shapes": {key: list(value.shape) for key, value in loss.state_dict().items()},
+            # recorded when set only: the fingerprints of runs without clipping stay as they were
+            **({} if self.clip_norm is None else {"clip_norm": self.clip_norm}),
         }
 
     def fingerprint(self) -> dict:
