@@ -90,9 +90,9 @@ def test_float64():
     "kwargs,exc,match",
     [
         ({"num_params": 0, "latent_dim": 2}, ValueError, "num_params"),
-        ({"num_params": 4.0, "latent_dim": 2}, TypeError, "num_params"),
+        ({"num_params": 4.0, "latent_dim": 2}, ValueError, "num_params"),
         ({"num_params": 4, "latent_dim": 0}, ValueError, "latent_dim"),
-        ({"num_params": 4, "latent_dim": True}, TypeError, "latent_dim"),
+        ({"num_params": 4, "latent_dim": True}, ValueError, "latent_dim"),
         ({"num_params": 4, "latent_dim": 2, "param_mean": [0.0] * 4}, TypeError, "param_mean"),
         (
             {"num_params": 4, "latent_dim": 2, "param_mean": torch.zeros(3)},

@@ -195,7 +195,7 @@ def test_fit_rejects_bad_input():
         fit_gmms(x, num_components=0)
     with pytest.raises(ValueError, match="reg_covar"):
         fit_gmms(x, reg_covar=-1.0)
-    with pytest.raises(TypeError, match="seed"):
+    with pytest.raises(ValueError, match="seed must be an int"):
         fit_gmms(x, seed=1.5)
 
 

@@ -24,9 +24,9 @@ MAX_SEED = 2**63 - 1
 """Largest seed accepted: seeds are non-negative int64 (what ``torch.Generator`` takes)."""
 
 
-def is_count(value: object) -> bool:
-    """Whether ``value`` is an ``int >= 0`` (bools are not)."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+def is_count(value: object, minimum: int = 0) -> bool:
+    """Whether ``value`` is an ``int >= minimum`` (bools are not)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= minimum
 
 
 def check_positive_int(name: str, value: object) -> int:

@@ -8,11 +8,19 @@ to a folder of its own. Not part of the package's API.
 
 from __future__ import annotations
 
+import csv
 import os
 from collections.abc import Iterable
 from pathlib import Path
 
-__all__ = ["NEUTRAL_OVERRIDES", "is_committed_configuration", "choose_results_dir"]
+__all__ = [
+    "NEUTRAL_OVERRIDES",
+    "choose_results_dir",
+    "format_value",
+    "is_committed_configuration",
+    "markdown_table",
+    "write_csv",
+]
 
 NEUTRAL_OVERRIDES = ("paths.", "torch_threads")
 """Override prefixes that do not change what a run computes (where it keeps files, threads)."""
@@ -72,3 +80,36 @@ def choose_results_dir(
     if complete and is_committed_configuration(overrides, neutral):
         return Path(committed)
     return Path(elsewhere)  # a run of another configuration never touches results/
+
+
+def format_value(value: object) -> str:
+    """A table cell: floats to 4 significant digits, anything else as ``str``.
+
+    Examples:
+        >>> format_value(3.14159), format_value(7)
+        ('3.142', '7')
+    """
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    """``rows`` as a CSV file: the union of their keys as columns, cells by :func:`format_value`."""
+    fields = list(dict.fromkeys(key for row in rows for key in row))
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=fields, restval="")
+        writer.writeheader()
+        writer.writerows({key: format_value(value) for key, value in row.items()} for row in rows)
+
+
+def markdown_table(header: list[str], lines: list[list[str]]) -> str:
+    """A Markdown table of ``header`` and the rows of cells ``lines``.
+
+    Examples:
+        >>> print(markdown_table(["a", "b"], [["1", "2"]]), end="")
+        | a | b |
+        |---|---|
+        | 1 | 2 |
+    """
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(cells) + " |" for cells in lines]
+    return "\n".join(out) + "\n"

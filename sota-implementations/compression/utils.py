@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import matplotlib
@@ -11,6 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
+from torchrl_opc._results import format_value, markdown_table, write_csv  # noqa: E402
 from torchrl_opc.modules import PolicySpec  # noqa: E402
 
 LOSS_NAMES = {"action_kl": "action KL (APC)", "occupancy_kl": "occupancy KL (OPC)"}
@@ -84,27 +84,13 @@ def yardstick_rows(env_name: str, results: dict, references: dict) -> list[dict]
     return rows
 
 
-def _write_csv(rows: list[dict], path: Path) -> None:
-    fields = list(dict.fromkeys(key for row in rows for key in row))
-    with open(path, "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=fields, restval="")
-        writer.writeheader()
-        writer.writerows({key: _fmt(value) for key, value in row.items()} for row in rows)
-
-
-def _markdown(header: list[str], lines: list[list[str]]) -> str:
-    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(cells) + " |" for cells in lines]
-    return "\n".join(out) + "\n"
-
-
 def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: str) -> None:
     """The Q2 grid table and the yardstick table, each as CSV and Markdown.
 
     ``scale`` (what the tables were made at) heads both Markdown tables.
     """
-    _write_csv(rows, results_dir / "q2_table.csv")
-    _write_csv(ruler, results_dir / "q2_yardstick.csv")
+    write_csv(rows, results_dir / "q2_table.csv")
+    write_csv(ruler, results_dir / "q2_yardstick.csv")
     header = ["env", "task", "box", "dataset", "loss", "seed", "dataset median", "dataset best"]
     header += ["grid best", "grid mean", "cells > median"]
     order = ("env", "task", "box", "dataset", "loss", "seed")
@@ -112,11 +98,12 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: 
     for row in sorted(rows, key=lambda r: tuple(str(r[c]) for c in order)):
         cells = [str(row[c]) for c in order]
         cells += [
-            _fmt(row[c]) for c in ("dataset_median", "dataset_best", "grid_best", "grid_mean")
+            format_value(row[c])
+            for c in ("dataset_median", "dataset_best", "grid_best", "grid_mean")
         ]
         cells.append(f"{row['grid_above_median']:.0%}")
         lines.append(cells)
-    (results_dir / "q2_table.md").write_text(scale + "\n\n" + _markdown(header, lines))
+    (results_dir / "q2_table.md").write_text(scale + "\n\n" + markdown_table(header, lines))
     header = ["env", "dataset", "reconstruction", "seed", "KL fwd", "KL rev", "KL per policy"]
     header += ["mean return error per task", "mean return per task: originals -> reconstructions"]
     lines = []
@@ -124,20 +111,16 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: 
         tasks = [
             key.removeprefix("return_error_") for key in row if key.startswith("return_error_")
         ]
-        errors = ", ".join(f"{task} {_fmt(row[f'return_error_{task}'])}" for task in tasks)
+        errors = ", ".join(f"{task} {format_value(row[f'return_error_{task}'])}" for task in tasks)
         means = ", ".join(
-            f"{task} {_fmt(row[f'return_original_{task}'])} -> "
-            f"{_fmt(row[f'return_reconstructed_{task}'])}"
+            f"{task} {format_value(row[f'return_original_{task}'])} -> "
+            f"{format_value(row[f'return_reconstructed_{task}'])}"
             for task in tasks
         )
         cells = [row["env"], row["dataset"], row["reconstruction"], str(row["seed"])]
-        cells += [_fmt(row[c]) for c in ("kl_forward", "kl_reverse", "kl_per_policy")]
+        cells += [format_value(row[c]) for c in ("kl_forward", "kl_reverse", "kl_per_policy")]
         lines.append([*cells, errors, means])
-    (results_dir / "q2_yardstick.md").write_text(scale + "\n\n" + _markdown(header, lines))
-
-
-def _fmt(value) -> str:
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
+    (results_dir / "q2_yardstick.md").write_text(scale + "\n\n" + markdown_table(header, lines))
 
 
 def plot_env(env_name: str, results: dict, seed: int, box: str, results_dir: Path) -> None:

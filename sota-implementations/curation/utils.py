@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import matplotlib
@@ -10,6 +9,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
+
+from torchrl_opc._results import format_value, markdown_table, write_csv  # noqa: E402
 
 SETS = ("full", "APC", "OPC")
 COLORS = {"full": "0.6", "APC": "tab:orange", "OPC": "tab:blue"}
@@ -33,26 +34,19 @@ def summary_rows(env_name: str, returns: dict, curated: dict) -> list[dict]:
 
 def write_tables(rows: list[dict], results_dir: Path, scale: str) -> None:
     """The Q1 table as CSV and Markdown; ``scale`` (what it was made at) heads the Markdown."""
-    with open(results_dir / "q1_table.csv", "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows({key: _fmt(value) for key, value in row.items()} for row in rows)
+    write_csv(rows, results_dir / "q1_table.csv")
     header = (
         ["env", "task"]
         + [f"{name} {stat}" for name in SETS for stat in ("mean", "p95")]
         + ["APC top-1% kept", "OPC top-1% kept"]
     )
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines = []
     for row in rows:
         cells = [row["env"], row["task"]]
-        cells += [_fmt(row[f"{name}_{stat}"]) for name in SETS for stat in ("mean", "p95")]
+        cells += [format_value(row[f"{name}_{stat}"]) for name in SETS for stat in ("mean", "p95")]
         cells += [f"{row['APC_top1_retained']:.0%}", f"{row['OPC_top1_retained']:.0%}"]
-        lines.append("| " + " | ".join(cells) + " |")
-    (results_dir / "q1_table.md").write_text(scale + "\n\n" + "\n".join(lines) + "\n")
-
-
-def _fmt(value) -> str:
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
+        lines.append(cells)
+    (results_dir / "q1_table.md").write_text(scale + "\n\n" + markdown_table(header, lines))
 
 
 def plot_env(env_name: str, returns: dict, scores: dict, curated: dict, results_dir: Path) -> None:

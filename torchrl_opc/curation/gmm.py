@@ -52,14 +52,6 @@ _MAX_RIDGE_TRIES = 8
 _LLOYD_ITERATIONS = 10
 
 
-def _check_seed(seed: object) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise TypeError(f"seed must be an int, got {type(seed).__name__}.")
-    if seed < 0:
-        raise ValueError(f"seed must be non-negative, got {seed}.")
-    return seed
-
-
 def _check_states(states: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     """Validate ``states [M, ..., d]`` and return the boolean ``mask [M, ...]``."""
     if not isinstance(states, torch.Tensor):
@@ -595,7 +587,7 @@ def fit_gmms(
     check_positive_int("max_iter", max_iter)
     check_positive_int("chunk_points", chunk_points)
     check_positive_int("n_jobs", n_jobs)
-    _check_seed(seed)
+    seed = check_seed("seed", seed)
     check_seed("first_policy", first_policy)
     if covariance_type not in ("full", "diag"):
         raise ValueError(f"covariance_type must be 'full' or 'diag', got {covariance_type!r}.")

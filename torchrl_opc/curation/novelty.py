@@ -15,8 +15,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_opc._checks import check_positive_int
-from torchrl_opc.curation.gmm import _check_seed
+from torchrl_opc._checks import check_positive_int, check_seed
 from torchrl_opc.modules.policy import PolicyPopulation
 
 __all__ = ["DEFAULT_NUM_NEIGHBORS", "action_novelty", "knn_novelty", "sample_states"]
@@ -169,7 +168,7 @@ def sample_states(
     if not isinstance(trajectories, TensorDictBase):
         raise TypeError(f"trajectories must be a TensorDict, got {type(trajectories).__name__}.")
     check_positive_int("num_states", num_states)
-    _check_seed(seed)
+    seed = check_seed("seed", seed)
     obs, mask = trajectories.get(observation_key), trajectories.get(mask_key)
     if mask.dtype != torch.bool or mask.shape != obs.shape[:-1]:
         raise ValueError(

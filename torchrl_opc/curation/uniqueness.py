@@ -16,14 +16,13 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_opc._checks import check_bool, check_positive_int
+from torchrl_opc._checks import check_bool, check_positive_int, check_seed
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc.collectors._ray import check_ray_options, run_in_order
 from torchrl_opc.curation.gmm import (
     Backend,
     CovarianceType,
     _check_gmms,
-    _check_seed,
     _log_density_coefficients,
     _quadratic_features,
     fit_gmms,
@@ -165,7 +164,7 @@ def uniqueness_from_gmms(
     check_positive_int("num_particles", num_particles)
     check_positive_int("entropy_particles", entropy_particles)
     check_positive_int("chunk_rows", chunk_rows)
-    _check_seed(seed)
+    seed = check_seed("seed", seed)
     check_bool("include_self", include_self)
     num = gmms.batch_size[0]
     ref = _reference_indices(reference, num, torch.Generator().manual_seed(derive_seed(seed, 0)))

@@ -59,6 +59,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 
+from torchrl_opc._checks import is_count
 from torchrl_opc._io import (
     DirectoryLock,
     damaged_error,
@@ -98,11 +99,6 @@ _COLLECTION_FIELDS = ("num_policies", "trajectories_per_policy", "policies_per_c
 LAYOUT_FIELD = "layout_sha256"
 """The chunk record's SHA-256 of the layout it was written with (see :func:`layout_digest`)."""
 _SHA256 = re.compile(r"[0-9a-f]{64}")
-
-
-def _is_int(value: object, minimum: int = 0) -> bool:
-    """Whether ``value`` is an ``int >= minimum`` (bools are not)."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= minimum
 
 
 def _damaged(file: Path, store: Path, problem: str) -> ValueError:
@@ -297,7 +293,7 @@ class TrajectoryStore:
                 "directory and rerun its collector."
             )
         for name in (*_COLLECTION_FIELDS, "num_chunks", "max_steps"):
-            if not _is_int(meta.get(name), 1):
+            if not is_count(meta.get(name), 1):
                 raise damaged(f"has {name}={meta.get(name)!r}, expected a positive int")
         expected_chunks = math.ceil(meta["num_policies"] / meta["policies_per_chunk"])
         if meta["num_chunks"] != expected_chunks:
@@ -325,7 +321,7 @@ class TrajectoryStore:
                 )
                 or entry.get("dtype") not in _DTYPES
                 or not isinstance(entry.get("shape"), list)
-                or not all(_is_int(n) for n in entry["shape"])
+                or not all(is_count(n) for n in entry["shape"])
             ):
                 raise damaged(f"has a malformed storage entry {entry!r}")
             files.add(file_of(entry["key"]))
@@ -345,7 +341,7 @@ class TrajectoryStore:
                 or not isinstance(record.get("steps"), list)
                 or len(record["steps"]) != 2
                 or record["steps"][0] != steps
-                or not _is_int(record["steps"][1], steps + items[1] - items[0])
+                or not is_count(record["steps"][1], steps + items[1] - items[0])
                 or not isinstance(record.get("sha256"), dict)
                 or set(record["sha256"]) != files
                 or not _layout_field_ok(record)
@@ -541,7 +537,7 @@ class TrajectoryStore:
                 exactly its trajectories in order, or their keys, shapes or
                 dtypes differ from the chunks already stored.
         """
-        if chunk != self.num_complete_chunks or not _is_int(chunk):
+        if chunk != self.num_complete_chunks or not is_count(chunk):
             raise ValueError(
                 f"chunk must be the next chunk of the store in {str(self.path)!r} "
                 f"({self.num_complete_chunks}; chunks are committed in order), got {chunk!r}."

@@ -12,18 +12,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from torchrl_opc._checks import check_positive_int
+
 __all__ = ["HIDDEN_SIZES", "PolicyAutoencoder"]
 
 HIDDEN_SIZES = (25, 10)
 """Encoder hidden widths (App. E); the decoder uses them reversed."""
-
-
-def _check_positive_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}.")
-    if value < 1:
-        raise ValueError(f"{name} must be >= 1, got {value}.")
-    return value
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
@@ -84,8 +78,8 @@ class PolicyAutoencoder(nn.Module):
         param_std: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
-        self.num_params = _check_positive_int("num_params", num_params)
-        self.latent_dim = _check_positive_int("latent_dim", latent_dim)
+        self.num_params = check_positive_int("num_params", num_params)
+        self.latent_dim = check_positive_int("latent_dim", latent_dim)
         self.encoder = _mlp([num_params, *HIDDEN_SIZES, latent_dim])
         self.decoder = _mlp([latent_dim, *reversed(HIDDEN_SIZES), num_params])
         self.register_buffer("param_mean", torch.zeros(num_params))
