@@ -169,15 +169,27 @@ def band(runs: list[dict], budget: int, points: int) -> tuple[np.ndarray, np.nda
     return grid, np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
 
 
+def focus(ax, means: list[np.ndarray], reference: float) -> None:
+    """Y limits around the mean curves and the reference line (intervals may run past them:
+    with few runs the t-interval is wide)."""
+    values = np.concatenate([*means, [reference]])
+    low, high = float(np.nanmin(values)), float(np.nanmax(values))
+    margin = 0.08 * (high - low or 1.0)
+    ax.set_ylim(low - margin, high + margin)
+
+
 def plot_task(env, task, curves, dataset_best, budget, points, results_dir) -> None:
     """Fig. 3: the best curve of each family, mean and 95 % interval over runs."""
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    means = []
     for method in sorted(curves, key=lambda m: FAMILIES.index(family(m))):
         grid, mean, half = band(curves[method], budget, points)
         color = COLORS[family(method)]
         ax.plot(grid, mean, color=color, label=f"{method} ({len(curves[method])})")
         ax.fill_between(grid, mean - half, mean + half, alpha=0.2, color=color)
+        means.append(mean)
     ax.axhline(dataset_best, color="k", linestyle="--", linewidth=1, label="best curated policy")
+    focus(ax, means, dataset_best)
     ax.set(xlabel="env steps", ylabel=f"{task} return", title=f"{env}, {task}")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -192,11 +204,14 @@ def plot_family(env, fam, curves, dataset_best, budget, points, results_dir) -> 
         return
     fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.2), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
+        means = []
         for method in sorted(m for m in curves[task] if family(m) == fam):
             grid, mean, half = band(curves[task][method], budget, points)
             (line,) = ax.plot(grid, mean, label=f"{method} ({len(curves[task][method])})")
             ax.fill_between(grid, mean - half, mean + half, alpha=0.2, color=line.get_color())
+            means.append(mean)
         ax.axhline(dataset_best[task], color="k", linestyle="--", linewidth=1)
+        focus(ax, means, dataset_best[task])
         ax.set(xlabel="env steps", title=f"{env}, {task}")
         ax.legend(fontsize=7)
     fig.tight_layout()
