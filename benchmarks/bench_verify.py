@@ -9,8 +9,9 @@ cheapest stage that reads the whole store), in the same run:
     python sota-implementations/curation/curation.py envs=[mountain_car]   # the 1.45 GB store
     python benchmarks/bench_verify.py --env mountain_car
 
-The store's files are read once before the timing, so both measurements start
-from the page cache (a cold disk adds the same read to both).
+The store is verified once before the timing, which reads it into the page
+cache, so both measurements start from there (a cold disk adds the same read to
+both). The OPC settings are read from Q1's ``config.yaml``.
 """
 
 import argparse
@@ -20,16 +21,18 @@ import time
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 
 from torchrl_opc.curation import occupancy_uniqueness
 from torchrl_opc.data import TrajectoryStore
+from torchrl_opc.envs import ENV_NAMES
 
-STRIDE = {"mountain_car": 10, "reacher": 1, "hopper": 2}  # Q1's OPC temporal stride
+Q1_CONFIG = Path(__file__).resolve().parents[1] / "sota-implementations/curation/config.yaml"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description="verify() against OPC scoring of one store")
-    parser.add_argument("--env", default="mountain_car", choices=sorted(STRIDE))
+    parser.add_argument("--env", default="mountain_car", choices=sorted(ENV_NAMES))
     parser.add_argument("--store", type=Path, default=None, help="default: Q1's store")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -37,22 +40,22 @@ def main() -> None:
     path = args.store or Path("runs/curation") / args.env / "trajectories"
     store = TrajectoryStore.load(path)
     size = sum(f.stat().st_size for f in (path / "storage").rglob("*.memmap"))
-    for file in (path / "storage").rglob("*.memmap"):  # warm the page cache for both
-        with open(file, "rb") as handle:
-            while handle.read(1 << 24):
-                pass
+    store.verify()  # reads the store into the page cache, for both timings
     start = time.perf_counter()
     store.verify()
     verify_s = time.perf_counter() - start
     start = time.perf_counter()
+    q1 = OmegaConf.load(Q1_CONFIG)
+    opc = q1.opc
     occupancy_uniqueness(
         store,
-        num_components=3,
-        covariance_type="full",
-        reference=256,
-        num_particles=128,
-        stride=STRIDE[args.env],
-        seed=0,
+        num_components=opc.num_components,
+        covariance_type=opc.covariance_type,
+        backend=opc.backend,
+        reference=opc.reference,
+        num_particles=opc.num_particles,
+        stride=opc.stride_per_env.get(args.env, 1),
+        seed=q1.seed,
     )
     score_s = time.perf_counter() - start
     print(

@@ -18,6 +18,7 @@ __all__ = [
     "check_bool",
     "check_seed",
     "find_non_finite",
+    "non_finite_rows",
 ]
 
 MAX_SEED = 2**63 - 1
@@ -116,6 +117,16 @@ def find_non_finite(value: object, path: str = "") -> str | None:
         if found is not None:
             return found
     return None
+
+
+def non_finite_rows(values: torch.Tensor) -> torch.Tensor:
+    """Indices of the rows (first dim) of ``values`` holding a NaN or infinite value.
+
+    Examples:
+        >>> non_finite_rows(torch.tensor([[0.0, 1.0], [float("nan"), 0.0]])).tolist()
+        [1]
+    """
+    return (~torch.isfinite(values).reshape(len(values), -1).all(-1)).nonzero().flatten()
 
 
 def available_memory(device: torch.device | None = None) -> int | None:

@@ -454,7 +454,7 @@ def curate(
             if store_diff:
                 raise stage_cache.stale_error(
                     f"the trajectory store {str(collector.storage_dir)!r}",
-                    stage_cache.store_problem(collector, store_diff)
+                    stage_cache.store_problem(store_diff)
                     + "; overwrite=True also removes the datasets curated from it",
                 )
         removals = []
@@ -782,7 +782,7 @@ def compress(
             if store_diff:
                 raise stage_cache.stale_error(
                     f"the trajectory store {str(collector.storage_dir)!r}",
-                    stage_cache.store_problem(collector, store_diff),
+                    stage_cache.store_problem(store_diff),
                 )
         if problem is not None or store_diff:
             removals = []

@@ -214,8 +214,8 @@ def store_differences(collector: PolicyPopulationCollector) -> list[tuple]:
     return differences(found, expected)
 
 
-def store_problem(collector: PolicyPopulationCollector, diff: list[tuple]) -> str:
-    """Why the store of ``collector``'s folder is not its collection (``diff``, worded)."""
+def store_problem(diff: list[tuple]) -> str:
+    """Why a stage's store is not its collection: ``diff`` of :func:`store_differences`, worded."""
     return f"it holds another collection ({describe_differences(diff)})"
 
 

@@ -158,43 +158,36 @@ class Q3:
         the digests of the curated datasets every run of this env is made from.
 
         Records made on another machine join these only if its curation gave the same
-        datasets: a reference record of other digests (or, written before digests were
-        recorded, of other returns) is refused, naming the file.
+        datasets: a reference record of other digests is refused, naming the file.
         """
         reference = TrajectoryStore.load(
             Path(self.cfg.paths.curation_dir) / self.env / "trajectories"
         )
-        curated = self.curated("OPC")
+        datasets = {
+            name: self.curated(name)
+            for name in sorted({family.dataset for family in self.cfg.latent.families.values()})
+        }
         best = {
-            task: float(reference.episode_returns(task).mean(-1)[curated.policy_ids].max())
+            task: float(reference.episode_returns(task).mean(-1)[datasets["OPC"].policy_ids].max())
             for task in self.tasks
         }
         digests = {
-            dataset: tensor_digest(self.curated(dataset).params.to(torch.float32))
-            for dataset in sorted({f.dataset for f in self.cfg.latent.families.values()})
+            name: tensor_digest(curated.params.to(torch.float32))
+            for name, curated in datasets.items()
         }
-        record = {"env": self.env, "best": best, "curated_params_sha256": digests}
         if not self.records.has("reference", "dataset_best"):
+            record = {"env": self.env, "best": best, "curated_params_sha256": digests}
             self.records.write("reference", "dataset_best", record)
             return
         path = self.records.path("reference", "dataset_best")
-        known = read_json(path, "the Q3 reference record")
-        recorded = known.get("curated_params_sha256")
-        same = (
-            recorded == digests
-            if recorded is not None
-            else all(known["best"].get(task) == value for task, value in best.items())
-        )
-        if not same:
+        recorded = read_json(path, "the Q3 reference record").get("curated_params_sha256")
+        if recorded != digests:
             raise ValueError(
-                f"{str(path)!r} records other curated datasets than those in "
-                f"{self.cfg.paths.curation_dir!r} (digests {recorded}, returns "
-                f"{known['best']}; here {digests}, {best}): these records are not "
+                f"{str(path)!r} records other curated datasets (digests {recorded}) than those "
+                f"in {self.cfg.paths.curation_dir!r} ({digests}): these records are not "
                 "comparable with new runs; curate with the committed Q1 configuration, or "
                 "write to another results_dir."
             )
-        if recorded is None:  # the same data: record its digests beside
-            write_json_atomic(path, {**known, "curated_params_sha256": digests})
 
     # ------------------------------------------------------------------ the run list
     def units(self) -> Iterator[tuple[str, tuple]]:

@@ -15,7 +15,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector
 
-from torchrl_opc._checks import check_memory_request, check_positive_int, check_seed
+from torchrl_opc._checks import (
+    check_memory_request,
+    check_positive_int,
+    check_seed,
+    non_finite_rows,
+)
 from torchrl_opc._fingerprints import describe_differences, differences
 from torchrl_opc._io import module_digest, tensor_digest
 from torchrl_opc._progress import terminal_bar
@@ -160,13 +165,12 @@ class PolicyPopulationCollector(BaseCollector):
         self.backend = backend
         self.backend_options = check_ray_options(backend_options) if backend == "ray" else {}
         self.num_policies = count_policies(population, num_policies)
-        if isinstance(population, PolicyPopulation):
-            bad = ~torch.isfinite(population.params).all(-1)
-            if bad.any():
-                raise ValueError(
-                    f"population: the policies {bad.nonzero().flatten()[:8].tolist()} have NaN "
-                    "or infinite parameters, so their actions would be NaN: drop or fix them."
-                )
+        bad = non_finite_rows(population.params) if isinstance(population, PolicyPopulation) else []
+        if len(bad):
+            raise ValueError(
+                f"population: the policies {bad[:8].tolist()} have NaN or infinite parameters, "
+                "so their actions would be NaN: drop or fix them."
+            )
         check_positive_int("trajectories_per_policy", trajectories_per_policy)
         check_positive_int("downsample", downsample)
         if policies_per_chunk is not None:

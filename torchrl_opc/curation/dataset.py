@@ -32,6 +32,7 @@ from typing import Any
 
 import torch
 
+from torchrl_opc._checks import non_finite_rows
 from torchrl_opc._io import (
     check_format_version,
     damaged_error,
@@ -56,15 +57,6 @@ OWN_FILES = (META_FILE, TENSORS_FILE)
 _TMP_FILE = re.compile(r"\.(meta\.json|tensors\.pt)\.[^/]+\.tmp")  # of an atomic write
 _META = {"format": FORMAT, "format_version": FORMAT_VERSION}
 _REMEDY = "delete it and curate again"
-
-
-def _refuse_non_finite_policies(params: torch.Tensor, ids: torch.Tensor) -> None:
-    bad = ~torch.isfinite(params).all(-1)
-    if bad.any():
-        raise ValueError(
-            f"the policies {ids[bad][:8].tolist()} have NaN or infinite parameters: a dataset "
-            "holds finite policies only (load would refuse it)."
-        )
 
 
 def _check_ids(ids: object, num_policies: int) -> torch.Tensor:
@@ -144,13 +136,19 @@ class CuratedDataset:
         if not isinstance(name, str):
             raise ValueError(f"name must be a str, got {type(name).__name__}.")
         ids = _check_ids(ids, len(population))
-        if scores.isnan().any():
+        nan_scores = scores.isnan().nonzero().flatten()
+        if len(nan_scores):
             raise ValueError(
-                f"scores must not be NaN, got NaN for policies "
-                f"{scores.isnan().nonzero().flatten()[:8].tolist()}: their scoring failed."
+                f"scores must not be NaN, got NaN for policies {nan_scores[:8].tolist()}: "
+                "their scoring failed."
             )
         params = population.params[ids].detach().clone()
-        _refuse_non_finite_policies(params, ids)
+        bad = non_finite_rows(params)
+        if len(bad):
+            raise ValueError(
+                f"the policies {ids[bad][:8].tolist()} have NaN or infinite parameters: a dataset "
+                "holds finite policies only (load would refuse it)."
+            )
         return cls(params, ids, scores.detach().clone(), name)
 
     @property

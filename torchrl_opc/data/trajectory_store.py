@@ -560,8 +560,8 @@ class TrajectoryStore:
             )
         start = self.num_steps
         digests = {}
-        entries = list(self._entries())
-        for _, file, _, _, _ in entries:
+        entries = self._entries()
+        for _, file, *_ in entries:  # every file checked before the first byte is written
             self._refuse_link_out(file)
         for key, file, _, _, row in entries:
             data = steps.get(tuple(key)).detach().cpu().contiguous().numpy()

@@ -11,6 +11,8 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
+from torchrl_opc._checks import non_finite_rows
+
 
 def decoder_device(decoder: Callable[[torch.Tensor], torch.Tensor]) -> torch.device | None:
     """The device of a decoder's parameters: a module's, or a bound method's module's.
@@ -39,10 +41,10 @@ def decode_codes(
     device = decoder_device(decoder)
     with torch.no_grad():
         params = decoder(codes if device is None else codes.to(device))
-    bad = ~torch.isfinite(params).reshape(len(params), -1).all(-1)
-    if bad.any():
+    bad = non_finite_rows(params)
+    if len(bad):
         raise ValueError(
-            f"the decoder gave NaN or infinite parameters for {int(bad.sum())} of "
-            f"{len(params)} codes (first: {codes[bad][0].tolist()}): such a policy cannot act."
+            f"the decoder gave NaN or infinite parameters for {len(bad)} of "
+            f"{len(params)} codes (first: {codes[bad[0]].tolist()}): such a policy cannot act."
         )
     return params.to(codes.device)

@@ -445,7 +445,7 @@ class CompressionTrainer(Trainer):
         )
         close_bar_at_shutdown(self)
         if self.device is not None:
-            self.register_op("batch_process", self._mini_batch_to_device)
+            self.register_op("batch_process", self._on_device)
         self._prepare = getattr(loss_module, "prepare", None)
         if self._prepare is not None:
             self.register_op("batch_process", self._prepare_mini_batch)
@@ -509,11 +509,8 @@ class CompressionTrainer(Trainer):
         return copy.deepcopy(self._fingerprint)
 
     def _on_device(self, batch: TensorDictBase) -> TensorDictBase:
+        """A batch on the trainer's ``device`` (the ``batch_process`` hook when one is set)."""
         return batch if self.device is None else batch.to(self.device)
-
-    def _mini_batch_to_device(self, batch: TensorDictBase) -> TensorDictBase:
-        """``batch_process``: the collected mini-batch, moved to the trainer's ``device``."""
-        return self._on_device(batch)
 
     def _prepare_mini_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """``batch_process``: the loss's ``prepare`` on the collected mini-batch."""
