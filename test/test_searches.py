@@ -151,6 +151,17 @@ def test_every_search_is_evaluated_on_the_same_seeded_episodes():
     assert shared == pytest.approx(searches[0].curve[0]["return_mean"])
 
 
+def test_evaluation_returns_count_each_slot_s_own_episode_only():
+    # the rollout repeats an ended slot's last transition until every slot has ended: with
+    # the standard reward (nonzero at every step) a slot that falls early must not be paid again
+    params = PolicyPopulation.uniform(SPEC, 1, generator=torch.Generator().manual_seed(6)).params[0]
+    env = make_env("hopper", "standard", num_envs=4)
+    returns = evaluation_returns(env, PolicyPopulation(SPEC, params[None]), 0)
+    alone = [rolled_out("standard", params, evaluation_seed(0, e)) for e in range(4)]
+    assert len({length for _, length in alone}) > 1  # the episodes end at different steps
+    assert returns.tolist() == pytest.approx([total for total, _ in alone])
+
+
 def test_a_generation_must_be_told_before_the_next_batch():
     search = make_searches([(2, "forward", 0)], decoders())[0]
     iterator = iter(SearchCollector("hopper", [search]))

@@ -21,7 +21,42 @@ from torchrl.trainers import Trainer, TrainerHookBase
 from torchrl_opc._checks import check_positive_int, check_seed, is_count
 from torchrl_opc.collectors.searches import evaluation_seed, next_evaluation
 
-__all__ = ["SeededEvaluationHook", "evaluation_returns"]
+__all__ = ["SeededEvaluationHook", "episode_returns", "evaluation_returns"]
+
+
+def episode_returns(reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+    """Each slot's return up to and including its first done step, in float64.
+
+    ``env.rollout(..., break_when_any_done=False, break_when_all_done=True)``
+    stops stepping a slot once it is done but keeps writing that slot's
+    entries, repeating its last transition (reward included) until every slot
+    has ended: summing the rollout's rewards would pay a fallen slot its last
+    reward again at every later step. Only the steps before a slot's first
+    done, and that done step, are its episode.
+
+    Args:
+        reward: ``[*batch, T, 1]`` rewards of a rollout (time second to last).
+        done: ``[*batch, T, 1]`` done flags of the same rollout.
+
+    Returns:
+        ``[*batch]`` float64 returns.
+
+    Examples:
+        >>> import torch
+        >>> reward = torch.tensor([[[1.0], [2.0], [2.0]], [[1.0], [1.0], [1.0]]])
+        >>> done = torch.tensor([[[False], [True], [True]], [[False], [False], [True]]])
+        >>> episode_returns(reward, done)
+        tensor([3., 3.], dtype=torch.float64)
+    """
+    if reward.shape != done.shape:
+        raise ValueError(
+            f"reward and done must have one shape, got {tuple(reward.shape)} and "
+            f"{tuple(done.shape)}."
+        )
+    done = done.to(torch.int64)
+    ended_before = (done.cumsum(-2) - done) > 0  # a done step earlier in the slot's rollout
+    reward = reward.to(torch.float64).masked_fill(ended_before, 0.0)
+    return reward.sum((-2, -1))
 
 
 def evaluation_returns(
@@ -35,7 +70,8 @@ def evaluation_returns(
     """Return of each evaluation episode, one per slot of ``env``, acting deterministically.
 
     Slot ``e`` starts from the state seeded by ``evaluation_seed(seed, e)``;
-    the episodes run until all have ended (a done slot stays frozen and pays 0).
+    the episodes run until all have ended, and each slot's return counts its
+    own episode only (:func:`episode_returns`).
     With ``groups = G``, the ``G * E`` slots are ``G`` blocks of the same ``E``
     episodes (e.g. one block per seed of a seed-stacked actor).
 
@@ -79,8 +115,7 @@ def evaluation_returns(
             break_when_any_done=False,
             break_when_all_done=True,
         )
-    reward = rollout["next", "reward"].to(torch.float64)
-    returns = reward.reshape(slots, rollout.shape[-1], -1).sum((-2, -1))
+    returns = episode_returns(rollout["next", "reward"], rollout["next", "done"]).reshape(slots)
     return returns if groups == 1 else returns.reshape(groups, episodes)
 
 
