@@ -117,12 +117,21 @@ def _check_params(params: torch.Tensor, key: NestedKey, spec: PolicySpec) -> Non
         )
 
 
-def _check_finite_steps(values: torch.Tensor, key: NestedKey, mask: torch.Tensor | None) -> None:
+def _check_finite_steps(
+    values: torch.Tensor,
+    key: NestedKey,
+    mask: torch.Tensor | None,
+    valid: torch.Tensor | None = None,
+) -> None:
     """Refuse NaN or infinite ``values`` ``[..., d]`` at the valid steps ``mask`` ``[...]``.
 
     Padded steps (``mask`` ``False``) are never evaluated and may hold anything.
-    ``mask=None`` checks every step.
+    ``mask=None`` checks every step. ``valid``, if given, is ``values[mask]``
+    already gathered: only it is checked (a fraction of a padded batch), and
+    the whole of ``values`` only to name the first bad step.
     """
+    if valid is not None and bool(torch.isfinite(valid).all()):
+        return
     bad = ~torch.isfinite(values).all(-1)
     if mask is not None:
         bad &= mask
@@ -435,24 +444,27 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
                 f"{[*obs.shape[:3], spec.action_dim]}, got {action.dtype} {list(action.shape)}."
             )
         mask = _get_mask(tensordict, keys.mask, obs.shape[:3])
-        _check_finite_steps(obs, keys.observation, mask)
-        _check_finite_steps(action, keys.action, mask)
         num_traj = obs.shape[0] * obs.shape[1]
         flat_mask = mask.reshape(num_traj, -1)
         if not flat_mask.any():
             raise ValueError(f"{keys.mask!r} marks no valid step.")
-        traj_ids = torch.arange(num_traj, device=mask.device)[:, None].expand_as(flat_mask)
-        states = obs.reshape(num_traj, -1, spec.obs_dim)
-        particle = flat_mask & _on_stride(flat_mask, self.particle_stride)
-        scored = flat_mask & _on_stride(flat_mask, self.likelihood_stride)
-        lengths = flat_mask.sum(1).to(torch.float64)
-        step_scale = lengths / scored.sum(1).clamp(min=1)  # the sum over every step, estimated
+        # the valid steps, gathered once (trajectory-major, as flat_mask orders them)
+        states, actions = obs[mask], action[mask]
+        _check_finite_steps(obs, keys.observation, mask, states)
+        _check_finite_steps(action, keys.action, mask, actions)
+        lengths = flat_mask.sum(1)
+        traj_ids = torch.repeat_interleave(torch.arange(num_traj, device=mask.device), lengths)
+        particle = _on_stride(flat_mask, self.particle_stride)[flat_mask]
+        scored = _on_stride(flat_mask, self.likelihood_stride)[flat_mask]
+        lengths = lengths.to(torch.float64)
+        num_scored = torch.bincount(traj_ids[scored], minlength=num_traj)
+        step_scale = lengths / num_scored.clamp(min=1)  # the sum over every step, estimated
         if self.length_normalized:
             step_scale = step_scale * (lengths[lengths > 0].mean() / lengths.clamp(min=1))
         return _Trajectories(
             params=params,
             states=states[scored],
-            actions=action.reshape(num_traj, -1, spec.action_dim)[scored],
+            actions=actions[scored],
             traj_ids=traj_ids[scored],
             particles=spec.normalize(states[particle]),
             particle_traj=traj_ids[particle],
