@@ -9,6 +9,7 @@ set over updates/s of one seed.
 
     python benchmarks/bench_baselines.py
     python benchmarks/bench_baselines.py --algorithm td3 --critic-cells 32 256 --seeds 10
+    python benchmarks/bench_baselines.py --gsde            # SAC with App. E's gSDE
 """
 
 import argparse
@@ -19,7 +20,9 @@ import torch
 from torchrl_opc.baselines import make_baseline_trainer
 
 
-def updates_per_second(algorithm: str, seeds: list[int], cells: int, updates: int) -> float:
+def updates_per_second(
+    algorithm: str, seeds: list[int], cells: int, updates: int, gsde: bool = False
+) -> float:
     """Seed-updates per second of one trainer of ``seeds``."""
     trainer = make_baseline_trainer(
         algorithm,
@@ -30,6 +33,7 @@ def updates_per_second(algorithm: str, seeds: list[int], cells: int, updates: in
         init_random_frames=0,
         batch_size=256,
         critic_cells=cells,
+        gsde=gsde,
         progress_bar=False,
         seed=seeds if len(seeds) > 1 else seeds[0],
     )
@@ -62,18 +66,22 @@ def main() -> None:
     parser.add_argument("--critic-cells", type=int, nargs="+", default=[32, 256])
     parser.add_argument("--updates", type=int, default=30)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--gsde", action="store_true", help="SAC with gSDE (App. E)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     for cells in args.critic_cells:
         alone, together = [], []
         for _ in range(args.repeats):  # alternated: a busy machine slows both alike
-            alone.append(updates_per_second(args.algorithm, [0], cells, args.updates))
+            alone.append(updates_per_second(args.algorithm, [0], cells, args.updates, args.gsde))
             together.append(
-                updates_per_second(args.algorithm, list(range(args.seeds)), cells, args.updates)
+                updates_per_second(
+                    args.algorithm, list(range(args.seeds)), cells, args.updates, args.gsde
+                )
             )
         one, many = max(alone), max(together)
+        name = f"{args.algorithm} (gSDE)" if args.gsde else args.algorithm
         print(
-            f"{args.algorithm}, critics 2 x {cells}: one seed {one:.0f} updates/s; "
+            f"{name}, critics 2 x {cells}: one seed {one:.0f} updates/s; "
             f"{args.seeds} seeds at once {many:.0f} seed-updates/s (x{many / one:.1f})"
         )
 

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict import TensorDict
+from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_opc.baselines import ALGORITHMS, make_baseline_trainer
+from torchrl_opc.baselines import ALGORITHMS, SeedGSDENoise, make_baseline_trainer
+from torchrl_opc.modules import PolicySpec
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
@@ -236,3 +239,87 @@ def test_each_seed_has_its_own_curve() -> None:
 def test_bad_seeds(seed, error) -> None:
     with pytest.raises(error, match="seed"):
         make_baseline_trainer("sac", "mountain_car", "standard", total_frames=32, seed=seed)
+
+
+def _gsde(seed, **kwargs):
+    return _small("sac", seed, gsde=True, **kwargs)
+
+
+def _gsde_parts(trainer):
+    """The collector's gSDE noise and the seeds' gSDE modules (the loss's actor shares them)."""
+    noise, actor_net = trainer.collector.policy.module
+    return noise, actor_net.module[1]
+
+
+def test_gsde_acts_by_held_state_dependent_noise() -> None:
+    trainer = _gsde([0, 1])
+    policy, (noise, gsde) = trainer.collector.policy, _gsde_parts(trainer)
+    obs_dim = PolicySpec.for_env("reacher").obs_dim
+    obs = torch.rand(2, obs_dim, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    with set_exploration_type(ExplorationType.RANDOM):
+        first = policy(TensorDict(observation=obs, batch_size=[2]))
+        again = policy(TensorDict(observation=obs, batch_size=[2]))
+        # an independent computation: tanh(mu + (sigma * eps) @ phi), scale |sigma * phi|
+        for s in range(2):
+            sigma = gsde.sigma(s)
+            eps, phi, mu = first["_eps_gSDE"][s], first["gsde_features"][s], first["gsde_mean"][s]
+            torch.testing.assert_close(first["action"][s], torch.tanh(mu + (sigma * eps) @ phi))
+            torch.testing.assert_close(first["scale"][s], (sigma * phi).norm(dim=-1))
+        assert torch.equal(first["action"], again["action"])  # the noise is held
+        noise.resample()
+        other = policy(TensorDict(observation=obs, batch_size=[2]))
+    assert not torch.equal(other["action"], first["action"])
+    assert torch.equal(other["gsde_mean"], first["gsde_mean"])
+    # the evaluation's deterministic action is tanh(mu)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = TensorDict(observation=obs[:, None], batch_size=[2, 1])
+        mean = trainer.loss_module.actor_network(td)
+    torch.testing.assert_close(mean["action"][:, 0], torch.tanh(first["gsde_mean"]))
+
+
+def test_gsde_noise_of_a_seed_is_its_own_and_resampled_every_collection() -> None:
+    alone, together = SeedGSDENoise([0], 2, 4), SeedGSDENoise([5, 0, 7], 2, 4)
+    for _ in range(2):
+        assert torch.equal(alone.noise[0], together.noise[1])
+        assert not torch.equal(together.noise[0], together.noise[1])
+        alone.resample(), together.resample()
+    torch.manual_seed(0)
+    trainer = _gsde([0, 1])
+    noise, gsde = _gsde_parts(trainer)
+    used = []  # each collection's batch, and the noise and sigmas it was collected with
+
+    def record(batch):
+        sigmas = [gsde.sigma(s).detach() for s in range(2)]
+        used.append((batch, noise.noise.clone(), sigmas))
+
+    trainer.register_op("pre_steps_log", record)  # before the collection's updates
+    trainer.train()
+    assert len(used) == 2 and trainer.collected_frames == 128
+    batch, matrices, sigmas = used[1]  # the first collection's actions are TorchRL's random ones
+    for s, sigma in enumerate(sigmas):  # one matrix per seed, held over its 32 steps
+        phi, mu = batch["gsde_features"][s], batch["gsde_mean"][s]
+        expected = torch.tanh(mu + phi @ (sigma * matrices[s]).T)
+        torch.testing.assert_close(batch["action"][s], expected)
+    assert not torch.equal(used[0][1], matrices)  # resampled after each collection
+    assert not torch.equal(noise.noise, matrices)
+
+
+def test_gsde_seeds_learn_from_their_own_data_only() -> None:
+    torch.manual_seed(0)
+    sample = _replay_like(_gsde([0, 1]), torch.Generator().manual_seed(0))
+
+    def sigma_gradients(batch):  # Adam's first step is +-lr whatever the gradient's size
+        trainer = _gsde([0, 1])
+        _step(trainer, batch)
+        return _gsde_parts(trainer)[1].params_td["log_sigma"].grad.clone()
+
+    first = sigma_gradients(sample)
+    other = sample.clone()
+    other["observation"][1] = -other["observation"][1]
+    second = sigma_gradients(other)
+    assert torch.equal(first[0], second[0]) and not torch.equal(first[1], second[1])
+    assert bool((first != 0).any())
+    with pytest.raises(ValueError, match="gsde is SAC's exploration"):
+        _small("td3", 0, gsde=True)
+    with pytest.raises(TypeError, match="gsde must be a bool"):
+        _small("sac", 0, gsde=1)

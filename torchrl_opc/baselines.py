@@ -7,7 +7,8 @@ target-update hooks) with TorchRL's losses, collector, replay buffer and target
 updater, on one of the paper's envs and tasks. The actor has the shape of the
 compressed policy: the env's fixed-bound normalizer (:func:`observation_norm`,
 an ``ObservationNorm`` on the env), 2 x 32 ELU, ``tanh`` actions; the critics
-are ``ValueOperator(MLP(...))``. The deterministic actor is evaluated by
+are ``ValueOperator(MLP(...))``. SAC may explore by gSDE (:class:`SeedGSDE`,
+App. E's SAC). The deterministic actor is evaluated by
 :class:`~torchrl_opc.trainers.evaluation.SeededEvaluationHook` (the mean return
 of the seeded evaluation episodes every method's curve is measured on; logged
 as ``evaluation_return_mean``, kept in ``trainer.evaluation.curve``).
@@ -18,13 +19,14 @@ used knowingly, and their prototype warning is not repeated here.
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Sequence
 from functools import partial
 from typing import Literal
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import (
     EnsembleModule,
     NormalParamExtractor,
@@ -33,9 +35,18 @@ from tensordict.nn import (
     TensorDictSequential,
 )
 from torch import nn
+from torch.distributions import TanhTransform
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import Compose, ObservationNorm, RewardSum, TransformedEnv
+from torchrl.envs import (
+    Compose,
+    ExplorationType,
+    ObservationNorm,
+    RewardSum,
+    TransformedEnv,
+    exploration_type,
+    set_exploration_type,
+)
 from torchrl.modules import (
     MLP,
     AdditiveGaussianModule,
@@ -43,6 +54,8 @@ from torchrl.modules import (
     TanhNormal,
     ValueOperator,
 )
+from torchrl.modules.models.exploration import gSDEModule  # not re-exported by TorchRL 0.15
+from torchrl.modules.utils import inv_softplus
 from torchrl.objectives import DDPGLoss, SACLoss, SoftUpdate, TD3Loss
 from torchrl.record.loggers import Logger
 from torchrl.trainers import (
@@ -63,7 +76,10 @@ from torchrl_opc.trainers.evaluation import SeededEvaluationHook
 __all__ = [
     "ALGORITHMS",
     "CRITIC_LAYERS",
+    "GSDE_SIGMA_INIT",
     "NUM_QVALUE_NETS",
+    "SeedGSDE",
+    "SeedGSDENoise",
     "SeedReplayBuffers",
     "make_baseline_trainer",
     "observation_norm",
@@ -81,8 +97,12 @@ NUM_QVALUE_NETS = 2
 _ROUNDED_RANDOM_FRAMES = r"init_random_frames \(\d+\) is not exactly a multiple"
 _PROTOTYPE_TRAINER = r"(SAC|TD3)Trainer is an experimental/prototype feature"
 
+GSDE_SIGMA_INIT = math.exp(-3.0)
+"""Initial entries of SAC's gSDE ``sigma`` matrix: SB3's SAC default ``log_std_init = -3``."""
+
 # keys of the seeds derived from ``seed`` (torchrl_opc._seeding.derive_seed)
-_WEIGHTS_SEED, _REPLAY_SEED = 0, 1
+_WEIGHTS_SEED, _REPLAY_SEED, _GSDE_SEED = 0, 1, 2
+_GSDE_FEATURES, _GSDE_MEAN, _GSDE_NOISE = "gsde_features", "gsde_mean", "_eps_gSDE"
 
 
 def observation_norm(spec: PolicySpec) -> ObservationNorm:
@@ -115,6 +135,7 @@ def _mlp(
     num_cells: list[int],
     activation_class: type[nn.Module],
     generator: torch.Generator,
+    activate_last_layer: bool = False,
 ) -> MLP:
     """TorchRL's MLP with its weights drawn from ``generator``."""
     mlp = MLP(
@@ -122,6 +143,7 @@ def _mlp(
         out_features=out_features,
         num_cells=num_cells,
         activation_class=activation_class,
+        activate_last_layer=activate_last_layer,
     )
     return init_linear_layers_(mlp, generator)
 
@@ -256,19 +278,153 @@ class _SeedMajor(TensorDictModuleBase):
         return tensordict.update(out.reshape(tensordict.shape).select(*self.out_keys))
 
 
-def _ddpg_trainer(
+class SeedGSDE(TensorDictModuleBase):
+    """TorchRL's gSDE (:class:`~torchrl.modules.gSDEModule`) for a seed-stacked SAC actor.
+
+    Generalized state-dependent exploration (Raffin et al., 2022), as SB3's SAC
+    uses it with ``use_sde=True``: the action is ``tanh(mu + (sigma * eps) @
+    phi)``, with ``phi`` the actor's last hidden features (detached, SB3's
+    ``learn_features=False``), ``sigma`` a learned ``[A, F]`` matrix and
+    ``eps`` a standard normal ``[A, F]`` matrix held fixed between resamplings
+    (:class:`SeedGSDENoise`); the policy's distribution, for SAC's loss, is
+    ``TanhNormal(mu, sqrt((sigma * phi)^2 @ 1))``. One ``gSDEModule`` per seed
+    runs after the seed ensemble, on seed ``s``'s slice of its outputs:
+    ``gSDEModule`` branches on tensor values and cannot run inside
+    ``torch.vmap``.
+
+    Reads ``"gsde_mean"`` ``[S, *B, A]`` and ``"gsde_features"`` ``[S, *B, F]``
+    and, when present, ``"_eps_gSDE"`` ``[S, *B, A, F]`` (absent: no noise, the
+    loss's and the evaluation's case); writes ``"loc"``, ``"scale"`` and
+    ``"action"``. The seeds' parameters are stacked in :attr:`params_td`
+    (``[S]``), as :class:`~tensordict.nn.EnsembleModule` keeps them.
+
+    Args:
+        num_seeds: ``S``.
+        action_dim: ``A``.
+        feature_dim: ``F``.
+        sigma_init: initial entries of every seed's ``sigma``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.baselines import SeedGSDE
+        >>> gsde = SeedGSDE(2, action_dim=1, feature_dim=4)
+        >>> td = TensorDict(gsde_mean=torch.zeros(2, 5, 1), gsde_features=torch.ones(2, 5, 4))
+        >>> out = gsde(td)
+        >>> out["scale"].shape, bool((out["action"] == 0).all())  # no noise given: tanh(mu)
+        (torch.Size([2, 5, 1]), True)
+    """
+
+    def __init__(
+        self, num_seeds: int, action_dim: int, feature_dim: int, sigma_init: float = GSDE_SIGMA_INIT
+    ) -> None:
+        super().__init__()
+        check_positive_int("num_seeds", num_seeds)
+        self.module = gSDEModule(action_dim, feature_dim, transform=TanhTransform())
+        self.module.log_sigma.data.fill_(inv_softplus(sigma_init))
+        # the seeds' parameters stacked, as EnsembleModule keeps them (TorchRL's losses then
+        # train these very tensors, which the collector's policy acts with)
+        stacked = TensorDict.from_module(self.module).expand(num_seeds).clone()
+        self.params_td = TensorDictParams(stacked)
+        self.in_keys = [_GSDE_MEAN, _GSDE_FEATURES]
+        self.out_keys = ["loc", "scale", "action"]
+
+    @property
+    def num_seeds(self) -> int:
+        """``S``."""
+        return self.params_td.batch_size[0]
+
+    def sigma(self, seed: int) -> torch.Tensor:
+        """Seed ``seed``'s ``[A, F]`` matrix ``sigma`` (gSDEModule's, clamped as it uses it)."""
+        with self.params_td[seed].to_module(self.module):
+            return self.module.sigma.clamp_max(self.module.scale_max)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write each seed's ``loc``, ``scale`` and ``action`` into ``tensordict``."""
+        mean, features = tensordict[_GSDE_MEAN], tensordict[_GSDE_FEATURES].detach()
+        noise = tensordict.get(_GSDE_NOISE, None)
+        if noise is None:
+            noise = mean.new_zeros(*features.shape[:-1], mean.shape[-1], features.shape[-1])
+        outputs = []
+        # no exploration type set: the mean, as a ProbabilisticActor's default interaction
+        with set_exploration_type(exploration_type() or ExplorationType.DETERMINISTIC):
+            for s in range(self.num_seeds):
+                with self.params_td[s].to_module(self.module):
+                    outputs.append(self.module(mean[s], features[s], noise[s])[:3])
+        for key, values in zip(self.out_keys, zip(*outputs, strict=True), strict=True):
+            tensordict.set(key, torch.stack(values))
+        return tensordict
+
+
+class SeedGSDENoise(TensorDictModuleBase):
+    """The gSDE noise matrices of a seed-stacked collector: one per env slot, per seed.
+
+    Writes ``"_eps_gSDE"`` ``[S, A, F]`` (the collector's env has one slot per
+    seed) into its input. :meth:`resample` draws new matrices, seed ``s``'s
+    from its own generator (seeded by the seed: a seed's noise does not depend
+    on the set it trains in); SB3 resamples at the start of every collection
+    (``sde_sample_freq=-1``), which :meth:`register` does at each TorchRL
+    ``post_steps`` (before the next collection).
+
+    Args:
+        seeds: the seeds, in the order of the seed dimension.
+        action_dim: ``A``.
+        feature_dim: ``F``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.baselines import SeedGSDENoise
+        >>> noise = SeedGSDENoise([3, 4], action_dim=1, feature_dim=4)
+        >>> first = noise(TensorDict(batch_size=[2]))["_eps_gSDE"].clone()
+        >>> noise.resample()
+        >>> first.shape, bool((noise(TensorDict(batch_size=[2]))["_eps_gSDE"] != first).all())
+        (torch.Size([2, 1, 4]), True)
+    """
+
+    def __init__(self, seeds: Sequence[int], action_dim: int, feature_dim: int) -> None:
+        super().__init__()
+        self.generators = [
+            torch.Generator().manual_seed(derive_seed(s, _GSDE_SEED)) for s in _seeds(seeds)
+        ]
+        self.shape = (
+            check_positive_int("action_dim", action_dim),
+            check_positive_int("feature_dim", feature_dim),
+        )
+        self.in_keys, self.out_keys = [], [_GSDE_NOISE]
+        self.resample()
+
+    def resample(self) -> None:
+        """Draw every seed's next noise matrix from its own generator."""
+        self.noise = torch.stack([torch.randn(self.shape, generator=g) for g in self.generators])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the held noise matrices into ``tensordict`` (batch ``[S]``)."""
+        if tensordict.batch_size != (len(self.generators),):
+            raise ValueError(
+                f"the gSDE noise is one matrix per seed's env slot: the collector's batch must be "
+                f"[{len(self.generators)}], got {list(tensordict.batch_size)}."
+            )
+        return tensordict.set(_GSDE_NOISE, self.noise.to(tensordict.device))
+
+    def register(self, trainer: Trainer) -> None:
+        """Resample at every ``post_steps`` of ``trainer`` (after each collection's updates)."""
+        trainer.register_op("post_steps", self.resample)
+
+
+def _unsynced_trainer(
     *,
     target_net_updater: SoftUpdate,
     log_actions: bool,
     **kwargs,
 ) -> Trainer:
-    """DDPG on TorchRL's generic ``Trainer`` with its replay-buffer and target-update hooks.
+    """TorchRL's generic ``Trainer`` with its target-update hook: DDPG, and SAC with gSDE.
 
-    TorchRL 0.15's ``DDPGTrainer`` syncs the collector's policy from the loss's
-    actor by parameter names, which fails when the collector's policy is the
-    actor followed by an exploration module (its names gain a prefix); here the
-    collector runs in this process and shares the actor's parameters, so no
-    sync is needed.
+    TorchRL 0.15's ``DDPGTrainer`` and ``SACTrainer`` sync the collector's
+    policy from the loss's actor by parameter names, which fails when the
+    collector's policy is not the loss's actor module itself (DDPG's actor
+    followed by its exploration noise, SAC's gSDE exploration: their names gain
+    a prefix); here the collector runs in this process and shares the actor's
+    parameters, so no sync is needed.
     """
     del log_actions
     trainer = Trainer(optimization_stepper=DefaultOptimizationStepper(), **kwargs)
@@ -289,8 +445,14 @@ def _seeds(seed: int | Sequence[int]) -> list[int]:
 
 
 def _networks(
-    algorithm: str, spec: PolicySpec, action_spec, critic_cells: int, seed: int, std: float
-) -> tuple[list[TensorDictModule], TensorDictModule]:
+    algorithm: str,
+    spec: PolicySpec,
+    action_spec,
+    critic_cells: int,
+    seed: int,
+    std: float,
+    gsde: bool = False,
+) -> tuple[list[TensorDictModule], TensorDictModuleBase]:
     """One seed's critics and actor network, weights from the seed's own generator."""
     weights = torch.Generator().manual_seed(derive_seed(seed, _WEIGHTS_SEED))
     qvalues = [
@@ -298,7 +460,16 @@ def _networks(
         for _ in range(1 if algorithm == "ddpg" else NUM_QVALUE_NETS)
     ]
     hidden = list(spec.hidden)
-    if algorithm == "sac":
+    if gsde:  # the hidden layers give gSDE's features, a linear head the mean (SB3's layout)
+        body = _mlp(
+            spec.obs_dim, hidden[-1], hidden[:-1], nn.ELU, weights, activate_last_layer=True
+        )
+        head = init_linear_layers_(nn.Linear(hidden[-1], spec.action_dim), weights)
+        actor = TensorDictSequential(
+            TensorDictModule(body, in_keys=["observation"], out_keys=[_GSDE_FEATURES]),
+            TensorDictModule(head, in_keys=[_GSDE_FEATURES], out_keys=[_GSDE_MEAN]),
+        )
+    elif algorithm == "sac":
         actor = TensorDictModule(
             nn.Sequential(
                 _mlp(spec.obs_dim, 2 * spec.action_dim, hidden, nn.ELU, weights),
@@ -333,6 +504,7 @@ def make_baseline_trainer(
     alpha: float = 0.1,
     exploration_std: float = 0.5,
     critic_cells: int = 256,
+    gsde: bool = False,
     eval_interval: int = 10,
     evaluation_episodes: int = 10,
     evaluation_seed: int = 0,
@@ -353,11 +525,12 @@ def make_baseline_trainer(
     ``frames_per_batch``, ``init_random_frames`` and ``eval_interval`` are per
     seed; ``trainer.evaluation.curves[s]`` is seed ``s``'s learning curve.
     What seeds share: TorchRL draws the random initial actions, SAC's action
-    samples, TD3 / DDPG exploration noise and TD3's target smoothing from
-    torch's global RNG, and the env draws its episodes' initial states from
-    its own generator, over all seeds' slots at once: seeds get independent
-    draws, but a seed's draws depend on the set it trains in (its run in a set
-    is a different, equally valid run from its run alone).
+    samples (in its loss, and while collecting without gSDE), TD3 / DDPG
+    exploration noise and TD3's target smoothing from torch's global RNG, and
+    the env draws its episodes' initial states from its own generator, over
+    all seeds' slots at once: seeds get independent draws, but a seed's draws
+    depend on the set it trains in (its run in a set is a different, equally
+    valid run from its run alone). gSDE's noise matrices are each seed's own.
 
     Measured here (``benchmarks/bench_baselines.py``): 10 SAC seeds at once
     against one at a time, critics 2 x 32 and 2 x 256 (see
@@ -388,6 +561,12 @@ def make_baseline_trainer(
         alpha: SAC's fixed entropy coefficient.
         exploration_std: Gaussian action noise of TD3 / DDPG.
         critic_cells: hidden units of the critics.
+        gsde: SAC only: explore by TorchRL's gSDE (:class:`SeedGSDE`; App. E's
+            SAC on mountain_car and reacher) instead of independent Gaussian
+            samples: the actor's hidden layers give the features, its last
+            layer the mean; ``sigma`` starts at :data:`GSDE_SIGMA_INIT`; the
+            noise matrices are resampled at every collection (SB3's
+            ``sde_sample_freq=-1``), from each seed's own generator.
         eval_interval: collections between evaluations of the deterministic actor
             (and one at the start).
         evaluation_episodes: the seeded evaluation episodes of each evaluation
@@ -426,6 +605,10 @@ def make_baseline_trainer(
     """
     if algorithm not in ALGORITHMS:
         raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}.")
+    if not isinstance(gsde, bool):
+        raise TypeError(f"gsde must be a bool, got {type(gsde).__name__}.")
+    if gsde and algorithm != "sac":
+        raise ValueError(f"gsde is SAC's exploration: algorithm must be 'sac', got {algorithm!r}.")
     check_positive_int("total_frames", total_frames)
     seeds = _seeds(seed)
     num_seeds = len(seeds)
@@ -440,14 +623,22 @@ def make_baseline_trainer(
         )
         action_spec = env.full_action_spec["action"][0]  # one slot's: the loss's
         networks = [
-            _networks(algorithm, spec, action_spec, critic_cells, s, exploration_std) for s in seeds
+            _networks(algorithm, spec, action_spec, critic_cells, s, exploration_std, gsde)
+            for s in seeds
         ]
         qvalues = [
             stacked_over_seeds([per_seed[0][q] for per_seed in networks])
             for q in range(len(networks[0][0]))
         ]
         actor_net = stacked_over_seeds([per_seed[1] for per_seed in networks])
+        gsde_noise = None
         if algorithm == "sac":
+            if gsde:
+                features = spec.hidden[-1]
+                actor_net = TensorDictSequential(
+                    actor_net, SeedGSDE(num_seeds, spec.action_dim, features)
+                )
+                gsde_noise = SeedGSDENoise(seeds, spec.action_dim, features)
             actor = ProbabilisticActor(
                 actor_net,
                 in_keys=["loc", "scale"],
@@ -455,7 +646,10 @@ def make_baseline_trainer(
                 distribution_class=TanhNormal,
                 return_log_prob=True,
             )
-            exploration = actor
+            # with gSDE the collector acts by the held noise matrices, the loss by the Gaussian
+            exploration = (
+                actor if gsde_noise is None else TensorDictSequential(gsde_noise, actor_net)
+            )
             loss = SACLoss(
                 actor,
                 qvalues[0],
@@ -463,7 +657,7 @@ def make_baseline_trainer(
                 alpha_init=alpha,
                 fixed_alpha=True,
             )
-            trainer_cls = SACTrainer
+            trainer_cls = SACTrainer if gsde_noise is None else _unsynced_trainer
         else:
             actor = actor_net
             noise = AdditiveGaussianModule(
@@ -479,7 +673,7 @@ def make_baseline_trainer(
                 trainer_cls = partial(TD3Trainer, exploration_module=noise)
             else:
                 loss = DDPGLoss(actor, qvalues[0])
-                trainer_cls = _ddpg_trainer
+                trainer_cls = _unsynced_trainer
         _set_qvalue_copies(loss, qvalues)
         loss.make_value_estimator(gamma=gamma)
         with warnings.catch_warnings():  # the rounding is documented above
@@ -522,6 +716,8 @@ def make_baseline_trainer(
                 log_actions=False,
             )
         buffers.register(trainer)
+        if gsde_noise is not None:
+            gsde_noise.register(trainer)
         trainer.replay_buffer = buffers  # what TorchRL's update-to-data log reads
         close_bar_at_shutdown(trainer)
         episodes = check_positive_int("evaluation_episodes", evaluation_episodes)

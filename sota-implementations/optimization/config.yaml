@@ -66,7 +66,7 @@ pgpe:                        # App. E: popsize 8, Adam beta1 = 0.1, exponential 
   parameter_seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]     # P-PGPE: PGPE in the raw parameter space
 
 baselines:                   # SAC / TD3 / DDPG with an actor of the compressed policies' shape
-  algorithms: [td3, ddpg, sac]   # SAC last: App. E's gSDE is not built yet
+  algorithms: [td3, ddpg, sac]
   seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # trained at once (README: what seeds share)
   frames_per_batch: 32       # App. E: train frequency 32, 32 gradient steps (update-to-data 1)
   optim_steps_per_batch: 32
@@ -74,6 +74,7 @@ baselines:                   # SAC / TD3 / DDPG with an actor of the compressed 
   batch_size: 256
   critic_cells: 64           # README: what 256 would cost
   exploration_std_per_env: {mountain_car: 0.75, reacher: 0.5, hopper: 0.1}   # TD3 / DDPG
+  sac_gsde_per_env: {mountain_car: true, reacher: true, hopper: false}   # App. E; Zoo Hopper: none
 
 torch_threads: 1             # one per process: run one process per core side by side
 

@@ -434,6 +434,7 @@ class Q3:
             init_random_frames=cfg.init_random_frames_per_env[self.env],
             batch_size=cfg.batch_size,
             critic_cells=cfg.critic_cells,
+            gsde=algorithm == "sac" and bool(cfg.sac_gsde_per_env[self.env]),
             exploration_std=cfg.exploration_std_per_env[self.env],
             eval_interval=max(1, self.interval // frames),
             evaluation_episodes=self.cfg.evaluation.episodes,
