@@ -214,6 +214,23 @@ def test_optimization_tiny(tmp_path, run_python):
     assert curve["env_steps"][-1] >= 1200 and search["made_with"]["commit"]
     latent = json.loads((records / "latent" / "O_d1_s0.json").read_text())
     assert {"kl_forward", "kl_reverse", "return_error"} <= set(latent["yardstick"])
+    # the line: the best curated policy measured as every curve is, each policy on its own
+    from torchrl_opc.curation import CuratedDataset
+    from torchrl_opc.envs import make_env
+    from torchrl_opc.modules import PolicySpec
+    from torchrl_opc.trainers.evaluation import evaluation_returns
+
+    reference = json.loads((records / "reference" / "dataset_best.json").read_text())
+    assert reference["evaluation"] == {"episodes": 2, "seed": 0}
+    population = CuratedDataset.load(curation / "mountain_car" / "curated_OPC").population(
+        PolicySpec.for_env("mountain_car")
+    )
+    alone = [
+        evaluation_returns(make_env("mountain_car", "standard", num_envs=2), population[i], 0)
+        for i in range(len(population))
+    ]
+    assert reference["best"]["standard"] == pytest.approx(max(r.mean().item() for r in alone))
+    assert "standard" in reference["best_q1_episode"]
     table = (results / "q3_mountain_car.md").read_text()
     assert table.startswith("Made at: mountain_car, budget 1,200 env steps")
     for method, runs in (("WS-O-PGPE d1", 1), ("O-PGPE d1", 1), ("A-PGPE d1", 1), ("ddpg", 2)):

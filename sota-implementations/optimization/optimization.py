@@ -52,6 +52,7 @@ from torchrl_opc.modules import LatentDecoderActor, PolicySpec
 from torchrl_opc.optim import PGPE
 from torchrl_opc.pipeline import train_autoencoder
 from torchrl_opc.trainers import PGPESearchTrainer
+from torchrl_opc.trainers.evaluation import evaluation_returns
 from torchrl_opc.trainers.pgpe import latent_warm_start
 
 NEUTRAL = (*NEUTRAL_OVERRIDES, "env=", "part=", "report_only=")
@@ -154,40 +155,70 @@ class Q3:
         ).collect()
 
     def dataset_reference(self) -> None:
-        """The best curated policy's return per task (Q1's population): Fig. 3's line, and
-        the digests of the curated datasets every run of this env is made from.
+        """The best curated policy's return per task: Fig. 3's line, and the digests of the
+        curated datasets every run of this env is made from.
 
-        Records made on another machine join these only if its curation gave the same
-        datasets: a reference record of other digests is refused, naming the file.
+        The line is measured as every method's curve is: the best mean return of the
+        OPC-curated policies acting deterministically on the shared seeded evaluation
+        episodes (``best``). Q1's one episode per policy gives ``best_q1_episode``, kept
+        beside it. A reference record of the first format (Q1's episodes as the line) is
+        measured again. Records made on another machine join these only if its curation gave
+        the same datasets: a reference record of other digests is refused, naming the file.
         """
-        reference = TrajectoryStore.load(
-            Path(self.cfg.paths.curation_dir) / self.env / "trajectories"
-        )
         datasets = {
             name: self.curated(name)
             for name in sorted({family.dataset for family in self.cfg.latent.families.values()})
-        }
-        best = {
-            task: float(reference.episode_returns(task).mean(-1)[datasets["OPC"].policy_ids].max())
-            for task in self.tasks
         }
         digests = {
             name: tensor_digest(curated.params.to(torch.float32))
             for name, curated in datasets.items()
         }
-        if not self.records.has("reference", "dataset_best"):
-            record = {"env": self.env, "best": best, "curated_params_sha256": digests}
-            self.records.write("reference", "dataset_best", record)
-            return
-        path = self.records.path("reference", "dataset_best")
-        recorded = read_json(path, "the Q3 reference record").get("curated_params_sha256")
-        if recorded != digests:
-            raise ValueError(
-                f"{str(path)!r} records other curated datasets (digests {recorded}) than those "
-                f"in {self.cfg.paths.curation_dir!r} ({digests}): these records are not "
-                "comparable with new runs; curate with the committed Q1 configuration, or "
-                "write to another results_dir."
-            )
+        if self.records.has("reference", "dataset_best"):
+            path = self.records.path("reference", "dataset_best")
+            record = read_json(path, "the Q3 reference record")
+            if record.get("curated_params_sha256") != digests:
+                raise ValueError(
+                    f"{str(path)!r} records other curated datasets (digests "
+                    f"{record.get('curated_params_sha256')}) than those in "
+                    f"{self.cfg.paths.curation_dir!r} ({digests}): these records are not "
+                    "comparable with new runs; curate with the committed Q1 configuration, or "
+                    "write to another results_dir."
+                )
+            if "best_q1_episode" in record:
+                return
+        reference = TrajectoryStore.load(
+            Path(self.cfg.paths.curation_dir) / self.env / "trajectories"
+        )
+        opc = datasets["OPC"]
+        q1 = {
+            task: float(reference.episode_returns(task).mean(-1)[opc.policy_ids].max())
+            for task in self.tasks
+        }
+        means = {task: self.means_on_evaluation(opc, task) for task in self.tasks}
+        best = {task: float(value.max()) for task, value in means.items()}
+        near = {  # how rare the best behavior is in the dataset
+            task: int((value >= best[task] - 0.1 * abs(best[task])).sum())
+            for task, value in means.items()
+        }
+        evaluation = {"episodes": self.cfg.evaluation.episodes, "seed": self.cfg.evaluation.seed}
+        record = {"env": self.env, "best": best, "best_q1_episode": q1, "evaluation": evaluation}
+        record["policies_within_90pct_of_best"] = near
+        record["curated_params_sha256"] = digests
+        self.records.write("reference", "dataset_best", record)
+
+    def means_on_evaluation(self, curated: CuratedDataset, task: str) -> torch.Tensor:
+        """``[M]``: the mean return of each of ``curated``'s policies on the shared evaluation
+        episodes."""
+        episodes = self.cfg.evaluation.episodes
+        population = curated.population(self.spec)
+        chunk = max(1, 2500 // episodes)  # policies per batched env
+        means = []
+        for start in range(0, len(population), chunk):
+            part = population[start : start + chunk]
+            env = make_env(self.env, task, num_envs=len(part) * episodes)
+            returns = evaluation_returns(env, part, self.cfg.evaluation.seed, groups=len(part))
+            means.append(returns.reshape(len(part), episodes).mean(-1))
+        return torch.cat(means)
 
     # ------------------------------------------------------------------ the run list
     def units(self) -> Iterator[tuple[str, tuple]]:
