@@ -192,6 +192,13 @@ def test_optimization_tiny(tmp_path, run_python):
         f"paths.work_dir={tmp_path / 'work'}",
     ]
     before = _digests(_committed("optimization"))
+    # a session's end: past it, no run starts
+    late = run_python(
+        "sota-implementations/optimization/optimization.py",
+        *overrides,
+        'stop_at="2000-01-01 00:00"',
+    )
+    assert late.count("not started (stop_at 2000-01-01 00:00 UTC") == 4 and ": done (" not in late
     stdout = run_python("sota-implementations/optimization/optimization.py", *overrides)
     assert _digests(_committed("optimization")) == before  # a trial never writes results/
     results = tmp_path / "work" / "results"

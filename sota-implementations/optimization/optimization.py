@@ -20,12 +20,13 @@ on its folder under ``paths.work_dir``; a held one is left to its holder), and
 the work may continue on another machine from the committed records. The
 tables and figures are rebuilt from the records alone. ``<results>`` is
 ``results/`` beside this script for the committed configuration (overrides of
-``env``, ``part``, ``report_only``, ``paths.*`` and ``torch_threads`` only) and
-``<work_dir>/results`` for any other, unless ``paths.results_dir`` is set.
+``env``, ``part``, ``report_only``, ``stop_at``, ``paths.*`` and ``torch_threads``
+only) and ``<work_dir>/results`` for any other, unless ``paths.results_dir`` is set.
 """
 
 from __future__ import annotations
 
+import calendar
 import functools
 import platform
 import subprocess
@@ -55,7 +56,7 @@ from torchrl_opc.trainers import PGPESearchTrainer
 from torchrl_opc.trainers.evaluation import evaluation_returns
 from torchrl_opc.trainers.pgpe import latent_warm_start
 
-NEUTRAL = (*NEUTRAL_OVERRIDES, "env=", "part=", "report_only=")
+NEUTRAL = (*NEUTRAL_OVERRIDES, "env=", "part=", "report_only=", "stop_at=")
 
 
 @functools.cache
@@ -105,6 +106,16 @@ class Records:
     def read_all(self, kind: str) -> Iterator[dict]:
         for path in sorted((self.root / kind).glob("*.json")):
             yield read_json(path, f"a Q3 {kind} record")
+
+
+def stop_time(stop_at: str | None) -> float | None:
+    """``stop_at`` ("YYYY-MM-DD HH:MM", UTC) as seconds since the epoch (``None``: no stop)."""
+    if stop_at is None:
+        return None
+    try:
+        return float(calendar.timegm(time.strptime(str(stop_at), "%Y-%m-%d %H:%M")))
+    except ValueError:
+        raise ValueError(f"stop_at must be 'YYYY-MM-DD HH:MM' (UTC), got {stop_at!r}.") from None
 
 
 def search_name(task: str, method: str, dim: int | None, seed: int) -> str:
@@ -238,10 +249,19 @@ class Q3:
 
     def run(self) -> None:
         self.dataset_reference()
+        deadline = stop_time(self.cfg.stop_at)
         for kind, key in self.units():
             name = "_".join(str(part) for part in (kind, *key))
             if not self.missing(kind, key):
                 continue
+            if deadline is not None:
+                left, needed = deadline - time.time(), self.unresumable_seconds(kind)
+                if left <= needed:
+                    print(
+                        f"[{self.env}] {name}: not started (stop_at {self.cfg.stop_at} UTC: "
+                        f"{max(left, 0) / 60:.0f} min left, ~{needed / 60:.0f} min needed)"
+                    )
+                    continue
             folder = self.work_dir / "runs" / name
             folder.mkdir(parents=True, exist_ok=True)
             lock = DirectoryLock(folder, "running a Q3 run")
@@ -257,6 +277,14 @@ class Q3:
                     print(f"[{self.env}] {name}: done ({time.perf_counter() - start:.0f} s)")
             finally:
                 lock.release()
+
+    def unresumable_seconds(self, kind: str) -> float:
+        """What a run of ``kind`` loses if stopped: 0 for the resumable ones (latent spaces,
+        searches), a baseline unit's whole time (the longest finished one, else 2 h)."""
+        if kind != "baseline":
+            return 0.0
+        times = [r["wall_seconds_all_seeds"] for r in self.records.read_all("baselines")]
+        return max(times, default=7200.0)
 
     def missing(self, kind: str, key: tuple) -> bool:
         if kind == "latent":
