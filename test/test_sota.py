@@ -163,6 +163,7 @@ def test_optimization_tiny(tmp_path, run_python):
     import json
     import subprocess
     import sys
+    import time
     from pathlib import Path
 
     curation = tiny_curation(run_python, "mountain_car", tmp_path)
@@ -192,14 +193,16 @@ def test_optimization_tiny(tmp_path, run_python):
         f"paths.work_dir={tmp_path / 'work'}",
     ]
     before = _digests(_committed("optimization"))
-    # a session's end: past it, no run starts
-    late = run_python(
-        "sota-implementations/optimization/optimization.py",
-        *overrides,
-        'stop_at="2000-01-01 00:00"',
-    )
-    assert late.count("not started (stop_at 2000-01-01 00:00 UTC") == 4 and ": done (" not in late
-    stdout = run_python("sota-implementations/optimization/optimization.py", *overrides)
+    # a session's end: past it nothing starts; before it, the resumable runs start and a
+    # baseline unit (no finished one yet: 2 h expected) does not
+    script = "sota-implementations/optimization/optimization.py"
+    late = run_python(script, *overrides, 'stop_at="2000-01-01 00:00"')
+    assert "nothing started: stop_at 2000-01-01 00:00 UTC has passed" in late
+    soon = time.strftime("%Y-%m-%d %H:%M", time.gmtime(time.time() + 3600))
+    early = run_python(script, *overrides, f'stop_at="{soon}"')
+    assert early.count(": done (") == 3  # the two latent spaces, P-PGPE
+    assert f"baseline_ddpg_standard: not started (stop_at {soon} UTC" in early
+    stdout = run_python(script, *overrides)
     assert _digests(_committed("optimization")) == before  # a trial never writes results/
     results = tmp_path / "work" / "results"
     records = results / "records" / "mountain_car"
@@ -243,7 +246,7 @@ def test_optimization_tiny(tmp_path, run_python):
     for method, runs in (("WS-O-PGPE d1", 1), ("O-PGPE d1", 1), ("A-PGPE d1", 1), ("ddpg", 2)):
         assert f"| standard | **{method}** | {runs} |" in table
     assert (results / "q3_mountain_car_standard.png").stat().st_size > 10_000
-    assert stdout.count(": done (") == 4  # the two latent spaces, P-PGPE, the ddpg seeds
+    assert stdout.count(": done (") == 1  # the ddpg seeds
     again = run_python("sota-implementations/optimization/optimization.py", *overrides)
     assert ": done (" not in again  # every run has its record
     # records of another budget are refused by name, not mixed into the table

@@ -298,6 +298,14 @@ class SeedGSDE(TensorDictModuleBase):
     ``"action"``. The seeds' parameters are stacked in :attr:`params_td`
     (``[S]``), as :class:`~tensordict.nn.EnsembleModule` keeps them.
 
+    The action it writes is the gSDE action, which a ``ProbabilisticActor``
+    over it keeps (the distribution is not sampled again when the key is
+    already written): exploration comes from the noise matrices only, so an
+    input without ``"_eps_gSDE"`` acts by ``tanh(mu)`` even in random mode
+    (SAC's loss samples through ``get_dist``, unaffected). Unlike SB3, the mean
+    is not clipped to ``[-2, 2]`` before the noise (SB3's ``clip_mean``): the
+    actor keeps the compressed policy's shape.
+
     Args:
         num_seeds: ``S``.
         action_dim: ``A``.
@@ -320,8 +328,11 @@ class SeedGSDE(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         check_positive_int("num_seeds", num_seeds)
-        self.module = gSDEModule(action_dim, feature_dim, transform=TanhTransform())
-        self.module.log_sigma.data.fill_(inv_softplus(sigma_init))
+        log_sigma = inv_softplus(sigma_init)
+        self.module = gSDEModule(
+            action_dim, feature_dim, sigma_init=log_sigma, transform=TanhTransform()
+        )
+        self.module.log_sigma.data.fill_(log_sigma)
         # the seeds' parameters stacked, as EnsembleModule keeps them (TorchRL's losses then
         # train these very tensors, which the collector's policy acts with)
         stacked = TensorDict.from_module(self.module).expand(num_seeds).clone()

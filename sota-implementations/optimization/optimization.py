@@ -172,9 +172,10 @@ class Q3:
         The line is measured as every method's curve is: the best mean return of the
         OPC-curated policies acting deterministically on the shared seeded evaluation
         episodes (``best``). Q1's one episode per policy gives ``best_q1_episode``, kept
-        beside it. A reference record of the first format (Q1's episodes as the line) is
-        measured again. Records made on another machine join these only if its curation gave
-        the same datasets: a reference record of other digests is refused, naming the file.
+        beside it. A reference record of other evaluation settings (or of the first format,
+        Q1's episodes as the line) is measured again. Records made on another machine join
+        these only if its curation gave the same datasets: a reference record of other
+        digests is refused, naming the file.
         """
         datasets = {
             name: self.curated(name)
@@ -184,6 +185,7 @@ class Q3:
             name: tensor_digest(curated.params.to(torch.float32))
             for name, curated in datasets.items()
         }
+        evaluation = {"episodes": self.cfg.evaluation.episodes, "seed": self.cfg.evaluation.seed}
         if self.records.has("reference", "dataset_best"):
             path = self.records.path("reference", "dataset_best")
             record = read_json(path, "the Q3 reference record")
@@ -195,8 +197,8 @@ class Q3:
                     "comparable with new runs; curate with the committed Q1 configuration, or "
                     "write to another results_dir."
                 )
-            if "best_q1_episode" in record:
-                return
+            if record.get("evaluation") == evaluation:
+                return  # else measured (again) on this configuration's evaluation episodes
         reference = TrajectoryStore.load(
             Path(self.cfg.paths.curation_dir) / self.env / "trajectories"
         )
@@ -211,7 +213,6 @@ class Q3:
             task: int((value >= best[task] - 0.1 * abs(best[task])).sum())
             for task, value in means.items()
         }
-        evaluation = {"episodes": self.cfg.evaluation.episodes, "seed": self.cfg.evaluation.seed}
         record = {"env": self.env, "best": best, "best_q1_episode": q1, "evaluation": evaluation}
         record["policies_within_90pct_of_best"] = near
         record["curated_params_sha256"] = digests
@@ -248,14 +249,14 @@ class Q3:
                     yield "baseline", (algorithm, task)
 
     def run(self) -> None:
-        self.dataset_reference()
         deadline = stop_time(self.cfg.stop_at)
+        self.dataset_reference()
         for kind, key in self.units():
             name = "_".join(str(part) for part in (kind, *key))
             if not self.missing(kind, key):
                 continue
             if deadline is not None:
-                left, needed = deadline - time.time(), self.unresumable_seconds(kind)
+                left, needed = deadline - time.time(), self.unresumable_seconds(kind, key)
                 if left <= needed:
                     print(
                         f"[{self.env}] {name}: not started (stop_at {self.cfg.stop_at} UTC: "
@@ -278,13 +279,15 @@ class Q3:
             finally:
                 lock.release()
 
-    def unresumable_seconds(self, kind: str) -> float:
+    def unresumable_seconds(self, kind: str, key: tuple) -> float:
         """What a run of ``kind`` loses if stopped: 0 for the resumable ones (latent spaces,
-        searches), a baseline unit's whole time (the longest finished one, else 2 h)."""
+        searches), a baseline unit's whole time (the longest finished unit of its algorithm,
+        else of any, else 2 h)."""
         if kind != "baseline":
             return 0.0
-        times = [r["wall_seconds_all_seeds"] for r in self.records.read_all("baselines")]
-        return max(times, default=7200.0)
+        records = list(self.records.read_all("baselines"))
+        own = [r["wall_seconds_all_seeds"] for r in records if r["method"] == key[0]]
+        return max(own or [r["wall_seconds_all_seeds"] for r in records], default=7200.0)
 
     def missing(self, kind: str, key: tuple) -> bool:
         if kind == "latent":
@@ -549,6 +552,10 @@ def main(cfg: DictConfig) -> None:
     records = Records(results_dir / "records", cfg.env)
     made_with()  # the code this process runs
     if not cfg.report_only:
+        deadline = stop_time(cfg.stop_at)  # a bad value is refused before any work
+        if deadline is not None and deadline <= time.time():
+            print(f"[{cfg.env}] nothing started: stop_at {cfg.stop_at} UTC has passed")
+            return
         Q3(cfg, records).run()
     write_report(cfg, records.root, results_dir)
 

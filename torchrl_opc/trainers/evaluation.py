@@ -48,10 +48,10 @@ def episode_returns(reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
         >>> episode_returns(reward, done)
         tensor([3., 3.], dtype=torch.float64)
     """
-    if reward.shape != done.shape:
+    if reward.shape != done.shape or reward.ndim < 2 or reward.shape[-1] != 1:
         raise ValueError(
-            f"reward and done must have one shape, got {tuple(reward.shape)} and "
-            f"{tuple(done.shape)}."
+            "reward and done must have one shape [*batch, T, 1], got "
+            f"{tuple(reward.shape)} and {tuple(done.shape)}."
         )
     done = done.to(torch.int64)
     ended_before = (done.cumsum(-2) - done) > 0  # a done step earlier in the slot's rollout
