@@ -151,16 +151,13 @@ def test_every_search_is_evaluated_on_the_same_seeded_episodes():
     assert shared == pytest.approx(searches[0].curve[0]["return_mean"])
 
 
-def test_episode_returns_end_at_each_slot_s_first_done():
-    from torchrl_opc.trainers.evaluation import episode_returns
+def test_an_evaluation_episode_ends_at_its_slot_s_first_done():
+    from torchrl_opc.trainers.evaluation import _own_episode
 
-    reward = torch.tensor([[1.0, 2.0, 4.0], [1.0, 2.0, 4.0], [1.0, 2.0, 4.0], [1.0, 2.0, 4.0]])
     done = torch.tensor([[1, 1, 1], [0, 0, 0], [0, 0, 1], [0, 1, 0]], dtype=torch.bool)
     # done at the first step (then repeated), never done, done at the last step, done once
-    returns = episode_returns(reward[..., None], done[..., None])
-    assert returns.tolist() == [1.0, 7.0, 7.0, 3.0] and returns.dtype == torch.float64
-    with pytest.raises(ValueError, match=r"\[\*batch, T, 1\]"):
-        episode_returns(reward, done)  # no trailing dim: the time dim would be misread
+    expected = [[1, 0, 0], [1, 1, 1], [1, 1, 1], [1, 1, 0]]
+    assert _own_episode(done).tolist() == [[bool(v) for v in row] for row in expected]
 
 
 def test_evaluation_returns_count_each_slot_s_own_episode_only():

@@ -13,50 +13,33 @@ baselines). Evaluation steps are never counted as training steps.
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from torchrl_opc._checks import check_positive_int, check_seed, is_count
 from torchrl_opc.collectors.searches import evaluation_seed, next_evaluation
+from torchrl_opc.data import MASK_KEY
+from torchrl_opc.objectives import episode_returns
 
-__all__ = ["SeededEvaluationHook", "episode_returns", "evaluation_returns"]
+__all__ = ["SeededEvaluationHook", "evaluation_returns"]
 
 
-def episode_returns(reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
-    """Each slot's return up to and including its first done step, in float64.
+def _own_episode(done: torch.Tensor) -> torch.Tensor:
+    """``[slots, T]`` bool: each slot's own episode, its steps up to and including its first done.
 
     ``env.rollout(..., break_when_any_done=False, break_when_all_done=True)``
     stops stepping a slot once it is done but keeps writing that slot's
     entries, repeating its last transition (reward included) until every slot
-    has ended: summing the rollout's rewards would pay a fallen slot its last
-    reward again at every later step. Only the steps before a slot's first
-    done, and that done step, are its episode.
+    has ended: summing a slot's rewards over the whole rollout would pay a
+    fallen slot its last reward again at every later step.
 
     Args:
-        reward: ``[*batch, T, 1]`` rewards of a rollout (time second to last).
-        done: ``[*batch, T, 1]`` done flags of the same rollout.
-
-    Returns:
-        ``[*batch]`` float64 returns.
-
-    Examples:
-        >>> import torch
-        >>> reward = torch.tensor([[[1.0], [2.0], [2.0]], [[1.0], [1.0], [1.0]]])
-        >>> done = torch.tensor([[[False], [True], [True]], [[False], [False], [True]]])
-        >>> episode_returns(reward, done)
-        tensor([3., 3.], dtype=torch.float64)
+        done: ``[slots, T]`` done flags of a rollout.
     """
-    if reward.shape != done.shape or reward.ndim < 2 or reward.shape[-1] != 1:
-        raise ValueError(
-            "reward and done must have one shape [*batch, T, 1], got "
-            f"{tuple(reward.shape)} and {tuple(done.shape)}."
-        )
     done = done.to(torch.int64)
-    ended_before = (done.cumsum(-2) - done) > 0  # a done step earlier in the slot's rollout
-    reward = reward.to(torch.float64).masked_fill(ended_before, 0.0)
-    return reward.sum((-2, -1))
+    return (done.cumsum(1) - done) == 0  # no done at an earlier step
 
 
 def evaluation_returns(
@@ -71,7 +54,7 @@ def evaluation_returns(
 
     Slot ``e`` starts from the state seeded by ``evaluation_seed(seed, e)``;
     the episodes run until all have ended, and each slot's return counts its
-    own episode only (:func:`episode_returns`).
+    own episode only (the rollout repeats an ended slot's last transition).
     With ``groups = G``, the ``G * E`` slots are ``G`` blocks of the same ``E``
     episodes (e.g. one block per seed of a seed-stacked actor).
 
@@ -115,7 +98,15 @@ def evaluation_returns(
             break_when_any_done=False,
             break_when_all_done=True,
         )
-    returns = episode_returns(rollout["next", "reward"], rollout["next", "done"]).reshape(slots)
+    steps = rollout.reshape(slots, -1)
+    own = TensorDict(
+        {
+            ("next", "reward"): steps["next", "reward"].to(torch.float64),
+            MASK_KEY: _own_episode(steps["next", "done"].reshape(steps.batch_size)),
+        },
+        batch_size=steps.batch_size,
+    )
+    returns, _ = episode_returns(own)
     return returns if groups == 1 else returns.reshape(groups, episodes)
 
 
