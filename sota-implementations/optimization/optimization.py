@@ -38,7 +38,7 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from utils import write_report
+from utils import ninety_percent_of, write_report
 
 from torchrl_opc._io import DirectoryLock, read_json, tensor_digest, write_json_atomic
 from torchrl_opc._loggers import quiet_torchrl_info
@@ -210,7 +210,7 @@ class Q3:
         means = {task: self.means_on_evaluation(opc, task) for task in self.tasks}
         best = {task: float(value.max()) for task, value in means.items()}
         near = {  # how rare the best behavior is in the dataset
-            task: int((value >= best[task] - 0.1 * abs(best[task])).sum())
+            task: int((value >= ninety_percent_of(best[task])).sum())
             for task, value in means.items()
         }
         record = {"env": self.env, "best": best, "best_q1_episode": q1, "evaluation": evaluation}
@@ -248,8 +248,9 @@ class Q3:
                 for algorithm in self.cfg.baselines.algorithms:
                     yield "baseline", (algorithm, task)
 
-    def run(self) -> None:
-        deadline = stop_time(self.cfg.stop_at)
+    def run(self, deadline: float | None = None) -> None:
+        """Every missing run, in order; none started that would not end before ``deadline``
+        (seconds since the epoch; see :func:`stop_time`)."""
         self.dataset_reference()
         for kind, key in self.units():
             name = "_".join(str(part) for part in (kind, *key))
@@ -556,7 +557,7 @@ def main(cfg: DictConfig) -> None:
         if deadline is not None and deadline <= time.time():
             print(f"[{cfg.env}] nothing started: stop_at {cfg.stop_at} UTC has passed")
             return
-        Q3(cfg, records).run()
+        Q3(cfg, records).run(deadline)
     write_report(cfg, records.root, results_dir)
 
 

@@ -69,6 +69,11 @@ def load_curves(records_root: Path, budget: int) -> dict[str, dict[str, list[dic
     return curves
 
 
+def ninety_percent_of(best: float) -> float:
+    """The return counted as reaching 90 % of ``best`` (10 % of its size below it)."""
+    return best - 0.1 * abs(best)
+
+
 def summary(runs: list[dict], budget: int, best: float, points: int) -> dict:
     """A method's table row: final return, returns at budget fractions, steps to 90 % of best."""
     row = {"runs": len(runs)}
@@ -78,8 +83,7 @@ def summary(runs: list[dict], budget: int, best: float, points: int) -> dict:
         row[fraction] = mean_interval(np.array([value_at(c, fraction * budget) for c in runs]))
     grid = np.linspace(0, budget, points + 1)
     mean = np.array([mean_interval(np.array([value_at(c, x) for c in runs]))[0] for x in grid])
-    target = best - 0.1 * abs(best)
-    reached = np.nonzero(mean >= target)[0]
+    reached = np.nonzero(mean >= ninety_percent_of(best))[0]
     row["to_90"] = float(grid[reached[0]]) if len(reached) else None
     return row
 
