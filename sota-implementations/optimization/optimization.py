@@ -243,9 +243,9 @@ class Q3:
                         yield "latent", (family, int(dim), int(seed))
         if "parameter" in parts:
             yield "parameter", ()
-        if "baseline" in parts:  # every seed of a method and task at once
-            for task in self.tasks:
-                for algorithm in self.cfg.baselines.algorithms:
+        if "baseline" in parts:  # every seed of a method and task at once; every task has
+            for algorithm in self.cfg.baselines.algorithms:  # the first baseline before the next
+                for task in self.tasks:
                     yield "baseline", (algorithm, task)
 
     def run(self, deadline: float | None = None) -> None:
