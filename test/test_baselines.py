@@ -5,10 +5,17 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_opc.baselines import ALGORITHMS, SeedGSDENoise, make_baseline_trainer
+from torchrl_opc.baselines import (
+    ALGORITHMS,
+    SeedGSDENoise,
+    SeedLinear,
+    make_baseline_trainer,
+    stacked_over_seeds,
+)
 from torchrl_opc.modules import PolicySpec
 
 
@@ -101,11 +108,42 @@ def test_actor_has_the_compressed_policy_shape() -> None:
     trainer = make_baseline_trainer(
         "td3", "hopper", "forward", total_frames=32, init_random_frames=32, progress_bar=False
     )
-    linear = [
-        m for m in trainer.loss_module.actor_network.modules() if isinstance(m, torch.nn.Linear)
-    ]
-    assert [(m.in_features, m.out_features) for m in linear] == [(11, 32), (32, 32), (32, 3)]
+    linear = [m for m in trainer.loss_module.actor_network.modules() if isinstance(m, SeedLinear)]
+    assert [tuple(m.weight.shape) for m in linear] == [(1, 32, 11), (1, 32, 32), (1, 3, 32)]
     assert any(isinstance(m, torch.nn.ELU) for m in trainer.loss_module.actor_network.modules())
+
+
+def test_seed_linear_is_each_seeds_layer_and_vmaps_floats() -> None:
+    gen = torch.Generator().manual_seed(0)
+    layers = [torch.nn.Linear(6, 4) for _ in range(3)]
+    stacked = SeedLinear(layers)
+    x = torch.randn(3, 2, 5, 6, generator=gen, requires_grad=True)
+    y = stacked(x)
+    assert y.shape == (3, 2, 5, 4)
+    for s, layer in enumerate(layers):
+        torch.testing.assert_close(y[s], layer(x[s]))
+    flat = x.reshape(3, 10, 6)
+    by_vmap = torch.vmap(torch.nn.functional.linear)(flat, stacked.weight, stacked.bias)
+    assert torch.equal(y.reshape(3, 10, 4), by_vmap)  # EnsembleModule's floats
+    y[1].sum().backward()  # seed 1's output: seed 1's weights and inputs only
+    assert stacked.weight.grad[[0, 2]].abs().sum() == 0 and stacked.weight.grad[1].abs().sum() > 0
+    assert x.grad[[0, 2]].abs().sum() == 0
+
+
+def test_stacked_over_seeds_keeps_the_structure() -> None:
+    mlps = [torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ELU(), torch.nn.Linear(8, 2))]
+    mlps.append(torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ELU(), torch.nn.Linear(8, 2)))
+    copies = [TensorDictModule(mlp, ["x"], ["y"]) for mlp in mlps]
+    stacked = stacked_over_seeds(copies)
+    x = torch.randn(2, 7, 3)
+    y = stacked(TensorDict(x=x, batch_size=[2, 7]))["y"]
+    for s, copy in enumerate(copies):
+        torch.testing.assert_close(y[s], copy(TensorDict(x=x[s], batch_size=[7]))["y"])
+    assert isinstance(stacked.module[1], torch.nn.ELU)
+    with pytest.raises(ValueError, match="one weight shape"):
+        SeedLinear([torch.nn.Linear(3, 2), torch.nn.Linear(3, 4)])
+    with pytest.raises(ValueError, match="nn.Linear layers"):
+        stacked_over_seeds([TensorDictModule(torch.nn.ELU(), ["x"], ["y"])])
 
 
 def test_unknown_algorithm() -> None:
@@ -114,10 +152,8 @@ def test_unknown_algorithm() -> None:
 
 
 def _stacked(params) -> dict:
-    """The seed-stacked entries of a loss's parameters, by name."""
-    return {
-        key: value.detach().clone() for key, value in params.items(True, True) if "params_td" in key
-    }
+    """A loss's parameters (every one stacked over seeds), by name."""
+    return {key: value.detach().clone() for key, value in params.items(True, True)}
 
 
 def _small(algorithm: str, seed, **kwargs):

@@ -19,6 +19,7 @@ used knowingly, and their prototype warning is not repeated here.
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from collections.abc import Sequence
@@ -28,7 +29,6 @@ from typing import Literal
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import (
-    EnsembleModule,
     NormalParamExtractor,
     TensorDictModule,
     TensorDictModuleBase,
@@ -80,6 +80,7 @@ __all__ = [
     "NUM_QVALUE_NETS",
     "SeedGSDE",
     "SeedGSDENoise",
+    "SeedLinear",
     "SeedReplayBuffers",
     "make_baseline_trainer",
     "observation_norm",
@@ -154,14 +155,58 @@ def _critic(spec: PolicySpec, cells: int, generator: torch.Generator) -> ValueOp
     return ValueOperator(net, in_keys=["observation", "action"])
 
 
-def stacked_over_seeds(modules: Sequence[TensorDictModuleBase]) -> EnsembleModule:
+class SeedLinear(nn.Module):
+    """S linear layers at once: layer ``s`` maps entry ``s`` of the input's leading dimension.
+
+    The layers' weights ``[S, out, in]`` and biases ``[S, out]`` are stacked
+    parameters, and one call is one batched product (``torch.baddbmm``) over
+    ``[S, *B, in]`` inputs. Each seed's gradient therefore comes from its own
+    entries alone. It gives the floats ``torch.vmap`` of ``nn.functional.linear``
+    over the stacked parameters gives, without vmap's per-call cost (measured
+    in ``benchmarks/README.md``).
+
+    Args:
+        layers: one ``nn.Linear`` per seed, all of one shape.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.baselines import SeedLinear
+        >>> layers = [torch.nn.Linear(3, 2) for _ in range(4)]
+        >>> x = torch.randn(4, 5, 3)
+        >>> y = SeedLinear(layers)(x)
+        >>> y.shape, torch.allclose(y[1], layers[1](x[1]))
+        (torch.Size([4, 5, 2]), True)
+    """
+
+    def __init__(self, layers: Sequence[nn.Linear]) -> None:
+        super().__init__()
+        if not layers or not all(isinstance(layer, nn.Linear) for layer in layers):
+            raise TypeError(f"layers must be a non-empty sequence of nn.Linear, got {layers!r}.")
+        shapes = {tuple(layer.weight.shape) for layer in layers}
+        if len(shapes) != 1 or any(layer.bias is None for layer in layers):
+            raise ValueError(
+                f"layers must share one weight shape and have biases, got shapes {sorted(shapes)}."
+            )
+        self.weight = nn.Parameter(torch.stack([layer.weight.detach() for layer in layers]))
+        self.bias = nn.Parameter(torch.stack([layer.bias.detach() for layer in layers]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x [S, *B, in]`` -> ``[S, *B, out]``: seed ``s``'s layer on ``x[s]``."""
+        flat = x.reshape(x.shape[0], -1, x.shape[-1])
+        out = torch.baddbmm(self.bias.unsqueeze(-2), flat, self.weight.transpose(-1, -2))
+        return out.reshape(*x.shape[:-1], out.shape[-1])
+
+
+def stacked_over_seeds(modules: Sequence[TensorDictModuleBase]) -> TensorDictModuleBase:
     """One module acting for S seeds at once: copy ``s`` has ``modules[s]``'s weights.
 
-    tensordict's :class:`~tensordict.nn.EnsembleModule` (``torch.vmap`` over
-    parameters stacked along a leading seed dimension) with
-    ``expand_input=False``: its input carries that dimension, and entry ``s``
-    of it is seen by copy ``s`` only. Each seed's gradient therefore comes from
-    its own entries alone.
+    ``modules[0]``'s structure with every ``nn.Linear`` replaced by a
+    :class:`SeedLinear` of the seeds' layers at that place: its input carries
+    a leading seed dimension, and entry ``s`` of it is seen by seed ``s``'s
+    weights only (the layers between, activations and the like, act entry by
+    entry). It replaces tensordict's :class:`~tensordict.nn.EnsembleModule`
+    (``torch.vmap`` over parameters swapped in per call), whose per-call cost
+    was the larger part of a small seed set's update, with the same floats.
 
     Examples:
         >>> import torch
@@ -177,19 +222,18 @@ def stacked_over_seeds(modules: Sequence[TensorDictModuleBase]) -> EnsembleModul
     """
     if not modules:
         raise ValueError("modules must hold one module per seed, got none.")
-    stacked = _SeedStacked(modules[0], len(modules), expand_input=False)
-    stacked.params_td.data.copy_(TensorDict.from_modules(*modules).data)
+    stacked = copy.deepcopy(modules[0])
+    linear = [name for name, m in stacked.named_modules() if isinstance(m, nn.Linear)]
+    if not linear:
+        raise ValueError(f"modules must hold nn.Linear layers to stack, got {modules[0]!r}.")
+    for name in linear:
+        parent, _, child = name.rpartition(".")
+        layers = [module.get_submodule(name) for module in modules]
+        setattr(stacked.get_submodule(parent), child, SeedLinear(layers))
     return stacked
 
 
-class _SeedStacked(EnsembleModule):
-    """An ``EnsembleModule`` that writes its outputs into its input, as TorchRL's losses expect."""
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return tensordict.update(super().forward(tensordict).select(*self.out_keys))
-
-
-def _set_qvalue_copies(loss, copies: Sequence[EnsembleModule]) -> None:
+def _set_qvalue_copies(loss, copies: Sequence[TensorDictModuleBase]) -> None:
     """The loss's critic copies (and their targets): ``copies``' weights, not re-drawn ones.
 
     TorchRL's losses take the critic copies as one module expanded over copies
@@ -296,7 +340,7 @@ class SeedGSDE(TensorDictModuleBase):
     and, when present, ``"_eps_gSDE"`` ``[S, *B, A, F]`` (absent: no noise, the
     loss's and the evaluation's case); writes ``"loc"``, ``"scale"`` and
     ``"action"``. The seeds' parameters are stacked in :attr:`params_td`
-    (``[S]``), as :class:`~tensordict.nn.EnsembleModule` keeps them.
+    (``[S]``), as :class:`SeedLinear` keeps its layers'.
 
     The action it writes is the gSDE action, which a ``ProbabilisticActor``
     over it keeps (the distribution is not sampled again when the key is
@@ -333,7 +377,7 @@ class SeedGSDE(TensorDictModuleBase):
             action_dim, feature_dim, sigma_init=log_sigma, transform=TanhTransform()
         )
         self.module.log_sigma.data.fill_(log_sigma)
-        # the seeds' parameters stacked, as EnsembleModule keeps them (TorchRL's losses then
+        # the seeds' parameters stacked, as SeedLinear keeps them (TorchRL's losses then
         # train these very tensors, which the collector's policy acts with)
         stacked = TensorDict.from_module(self.module).expand(num_seeds).clone()
         self.params_td = TensorDictParams(stacked)
@@ -527,8 +571,8 @@ def make_baseline_trainer(
 
     Many seeds train at once as one computation (``seed=[0, 1, ...]``): the
     env has one slot per seed; the actor and critics are stacked over seeds
-    (:func:`stacked_over_seeds`: every call is one ``torch.vmap`` over the
-    seeds' parameters); each seed stores its own transitions in its own replay
+    (:func:`stacked_over_seeds`: every layer is one batched product over the
+    seeds' stacked weights); each seed stores its own transitions in its own replay
     buffer, sampled with its own generator (:class:`SeedReplayBuffers`); the
     loss averages over seeds and Adam's ``eps`` is divided by their number, so
     each seed's update is the one it would make alone (Adam is invariant to
