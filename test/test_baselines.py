@@ -6,6 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.record.loggers import CSVLogger
 
@@ -13,6 +14,7 @@ from torchrl_opc.baselines import (
     ALGORITHMS,
     SeedGSDENoise,
     SeedLinear,
+    SeedReplayBuffer,
     make_baseline_trainer,
     stacked_over_seeds,
 )
@@ -144,6 +146,36 @@ def test_stacked_over_seeds_keeps_the_structure() -> None:
         SeedLinear([torch.nn.Linear(3, 2), torch.nn.Linear(3, 4)])
     with pytest.raises(ValueError, match="nn.Linear layers"):
         stacked_over_seeds([TensorDictModule(torch.nn.ELU(), ["x"], ["y"])])
+
+
+def test_seed_replay_buffer_samples_what_each_seeds_own_torchrl_buffer_samples() -> None:
+    seeds, steps = 3, 40
+    data = TensorDict(
+        x=torch.randn(seeds, steps, 2),
+        next=TensorDict(r=torch.randn(seeds, steps, 1)),
+        batch_size=[seeds, steps],
+    )
+    together = SeedReplayBuffer(30, 16, [torch.Generator().manual_seed(s) for s in range(seeds)])
+    alone = [
+        TensorDictReplayBuffer(
+            storage=LazyTensorStorage(30), batch_size=16, generator=torch.Generator().manual_seed(s)
+        )
+        for s in range(seeds)
+    ]
+    for part in (slice(0, 15), slice(15, steps)):  # the second write wraps: 30 kept of 40
+        together.extend(data[:, part])
+        for s, buffer in enumerate(alone):
+            buffer.extend(data[s, part])
+        assert together.write_count == alone[0].write_count
+        for _ in range(3):
+            sample = together.sample(None)
+            assert sample.shape == (seeds, 16)
+            for s, buffer in enumerate(alone):
+                expected = buffer.sample()
+                assert torch.equal(sample[s]["x"], expected["x"])
+                assert torch.equal(sample[s]["next", "r"], expected["next", "r"])
+    with pytest.raises(ValueError, match="one row per seed"):
+        together.extend(data[:2])
 
 
 def test_unknown_algorithm() -> None:

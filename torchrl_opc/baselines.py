@@ -38,6 +38,7 @@ from torch import nn
 from torch.distributions import TanhTransform
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs import (
     Compose,
     ExplorationType,
@@ -59,7 +60,6 @@ from torchrl.modules.utils import inv_softplus
 from torchrl.objectives import DDPGLoss, SACLoss, SoftUpdate, TD3Loss
 from torchrl.record.loggers import Logger
 from torchrl.trainers import (
-    ReplayBufferTrainer,
     TargetNetUpdaterHook,
     Trainer,
 )
@@ -81,7 +81,8 @@ __all__ = [
     "SeedGSDE",
     "SeedGSDENoise",
     "SeedLinear",
-    "SeedReplayBuffers",
+    "SeedReplayBuffer",
+    "SeedSampler",
     "make_baseline_trainer",
     "observation_norm",
     "stacked_over_seeds",
@@ -248,59 +249,126 @@ def _set_qvalue_copies(loss, copies: Sequence[TensorDictModuleBase]) -> None:
         getattr(loss, name).data.copy_(stacked)
 
 
-class SeedReplayBuffers:
-    """One TorchRL replay buffer per seed of a seed-stacked trainer, as trainer hooks.
+class SeedSampler(Sampler):
+    """TorchRL sampler of a seed-stacked replay buffer: each seed's batch from its own generator.
 
-    Each seed's transitions (its own env slot's) go to its own buffer, sampled
-    with its own generator by TorchRL's :class:`~torchrl.trainers.ReplayBufferTrainer`;
-    a sample is the seeds' samples stacked, ``[S, batch_size]``.
+    The storage holds one entry per env step of the seed set (entry ``t``: every
+    seed's transition ``t``, ``[S]``). A sample of ``batch_size`` is, for each
+    seed ``s``, ``batch_size`` entries drawn uniformly with replacement from
+    ``generators[s]`` as TorchRL's :class:`~torchrl.data.RandomSampler` draws
+    them for a buffer of one seed (the same indices, hence the same
+    transitions), returned as ``(entry, seed)`` index pairs, seed-major:
+    ``S * batch_size`` transitions in all.
 
     Args:
-        buffers: the seeds' replay buffers, in the order of the seed dimension.
+        generators: one ``torch.Generator`` per seed, in the order of the seed dimension.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-        >>> from torchrl_opc.baselines import SeedReplayBuffers
-        >>> buffers = SeedReplayBuffers(
-        ...     [TensorDictReplayBuffer(storage=LazyTensorStorage(8), batch_size=4) for _ in "ab"]
-        ... )
-        >>> batch = TensorDict(
-        ...     x=torch.arange(6.0).reshape(2, 3), next=TensorDict(truncated=torch.zeros(2, 3, 1)),
-        ...     batch_size=[2, 3],
-        ... )
-        >>> _ = buffers.extend(batch)
-        >>> sample = buffers.sample(None)
-        >>> sample.shape, bool((sample["x"][1] >= 3).all())
+        >>> from torchrl_opc.baselines import SeedSampler
+        >>> sampler = SeedSampler([torch.Generator().manual_seed(s) for s in range(2)])
+        >>> buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(8), sampler=sampler)
+        >>> _ = buffer.extend(TensorDict(x=torch.arange(6.0).reshape(3, 2), batch_size=[3, 2]))
+        >>> x = buffer.sample(4)["x"]  # entry t, seed s holds 2 t + s
+        >>> x.shape, bool((x[:4] % 2 == 0).all() and (x[4:] % 2 == 1).all())
+        (torch.Size([8]), True)
+    """
+
+    def __init__(self, generators: Sequence[torch.Generator]) -> None:
+        super().__init__()
+        if not generators or not all(isinstance(g, torch.Generator) for g in generators):
+            raise TypeError(
+                f"generators must be a non-empty sequence of torch.Generator, got {generators!r}."
+            )
+        self.generators = list(generators)
+
+    def sample(self, storage, batch_size: int) -> tuple[tuple[torch.Tensor, torch.Tensor], dict]:
+        """``S * batch_size`` ``(entry, seed)`` pairs, seed ``s``'s entries from its generator."""
+        if len(storage) == 0:
+            raise RuntimeError("Cannot sample from an empty storage.")
+        entries = torch.cat(
+            [torch.randint(0, len(storage), (batch_size,), generator=g) for g in self.generators]
+        )
+        seeds = torch.arange(len(self.generators)).repeat_interleave(batch_size)
+        return (entries, seeds), {}
+
+    def _empty(self) -> None:
+        pass
+
+    def dumps(self, path) -> None:
+        """Nothing to save (as TorchRL's ``RandomSampler``)."""
+
+    def loads(self, path) -> None:
+        """Nothing to load (as TorchRL's ``RandomSampler``)."""
+
+    def state_dict(self) -> dict:
+        """Empty (as TorchRL's ``RandomSampler``: the generators are the caller's)."""
+        return {}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Nothing to load (as TorchRL's ``RandomSampler``)."""
+
+
+class SeedReplayBuffer:
+    """Every seed's transitions in one TorchRL replay buffer, as trainer hooks.
+
+    A collection ``[S, T]`` (one env slot per seed) is stored as ``T`` entries
+    of ``[S]``; each seed's sample is drawn from its own generator
+    (:class:`SeedSampler`), and a sample is ``[S, batch_size]``, row ``s``
+    seed ``s``'s transitions only. Each seed sees the buffer it would have
+    alone (of ``buffer_size`` transitions), in one sampling call for the set.
+
+    Args:
+        buffer_size: transitions kept per seed.
+        batch_size: each seed's sample size.
+        generators: one ``torch.Generator`` per seed, in the order of the seed dimension.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.baselines import SeedReplayBuffer
+        >>> gens = [torch.Generator().manual_seed(s) for s in range(2)]
+        >>> buffer = SeedReplayBuffer(buffer_size=8, batch_size=4, generators=gens)
+        >>> _ = buffer.extend(TensorDict(x=torch.arange(6.0).reshape(2, 3), batch_size=[2, 3]))
+        >>> sample = buffer.sample(None)
+        >>> sample.shape, bool((sample["x"][0] < 3).all() and (sample["x"][1] >= 3).all())
         (torch.Size([2, 4]), True)
     """
 
-    def __init__(self, buffers: Sequence[TensorDictReplayBuffer]) -> None:
-        self.hooks = [
-            ReplayBufferTrainer(buffer, flatten_tensordicts=True, iterate=True)
-            for buffer in buffers
-        ]
+    def __init__(
+        self, buffer_size: int, batch_size: int, generators: Sequence[torch.Generator]
+    ) -> None:
+        self.num_seeds = len(generators)
+        self.replay_buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(check_positive_int("buffer_size", buffer_size)),
+            sampler=SeedSampler(generators),
+            batch_size=check_positive_int("batch_size", batch_size),
+        )
 
     @property
     def write_count(self) -> int:
-        """Transitions written per seed (every seed's buffer gets as many)."""
-        return self.hooks[0].replay_buffer.write_count
+        """Transitions written per seed."""
+        return self.replay_buffer.write_count
 
     @property
     def batch_size(self) -> int:
         """Each seed's sample size (TorchRL's update-to-data log is then per seed)."""
-        return self.hooks[0].replay_buffer.batch_size
+        return self.replay_buffer.batch_size
 
     def extend(self, batch: TensorDictBase) -> TensorDictBase:
-        """Store ``batch [S, T]``: row ``s`` in seed ``s``'s buffer (a ``pre_epoch`` hook)."""
-        for index, hook in enumerate(self.hooks):
-            hook.extend(batch[index])
+        """Store ``batch [S, T]``, entry ``t`` every seed's step ``t`` (a ``pre_epoch`` hook)."""
+        if batch.ndim != 2 or batch.shape[0] != self.num_seeds:
+            raise ValueError(
+                f"batch must be [{self.num_seeds}, T] (one row per seed), got {list(batch.shape)}."
+            )
+        self.replay_buffer.extend(batch.transpose(0, 1).cpu())
         return batch
 
     def sample(self, batch: TensorDictBase | None) -> TensorDictBase:
-        """Each seed's sample, stacked ``[S, batch_size]`` (a ``process_optim_batch`` hook)."""
-        return torch.stack([hook.sample(batch) for hook in self.hooks])
+        """Each seed's sample, ``[S, batch_size]`` (a ``process_optim_batch`` hook)."""
+        return self.replay_buffer.sample().reshape(self.num_seeds, -1)
 
     def register(self, trainer: Trainer) -> None:
         """Store at ``pre_epoch`` and sample at ``process_optim_batch`` of ``trainer``."""
@@ -572,8 +640,8 @@ def make_baseline_trainer(
     Many seeds train at once as one computation (``seed=[0, 1, ...]``): the
     env has one slot per seed; the actor and critics are stacked over seeds
     (:func:`stacked_over_seeds`: every layer is one batched product over the
-    seeds' stacked weights); each seed stores its own transitions in its own replay
-    buffer, sampled with its own generator (:class:`SeedReplayBuffers`); the
+    seeds' stacked weights); each seed stores its own transitions in one replay
+    buffer, sampled with its own generator (:class:`SeedReplayBuffer`); the
     loss averages over seeds and Adam's ``eps`` is divided by their number, so
     each seed's update is the one it would make alone (Adam is invariant to
     the gradient's scale but for ``eps``). ``total_frames``,
@@ -742,15 +810,10 @@ def make_baseline_trainer(
                 auto_register_policy_transforms=False,
             )
         collector.set_seed(seeds[0] if num_seeds == 1 else derive_seed(*seeds))
-        buffers = SeedReplayBuffers(
-            [
-                TensorDictReplayBuffer(
-                    storage=LazyTensorStorage(buffer_size),
-                    batch_size=batch_size,
-                    generator=torch.Generator().manual_seed(derive_seed(s, _REPLAY_SEED)),
-                )
-                for s in seeds
-            ]
+        buffers = SeedReplayBuffer(
+            buffer_size,
+            batch_size,
+            [torch.Generator().manual_seed(derive_seed(s, _REPLAY_SEED)) for s in seeds],
         )
         with warnings.catch_warnings():  # chosen knowingly: see the module docstring
             warnings.filterwarnings("ignore", _PROTOTYPE_TRAINER, UserWarning)
