@@ -82,12 +82,16 @@ TINY_COMPRESSION = [
     "yardstick.policies=6",
     "yardstick.trajectories_per_policy=1",
     "grid.size=4",
+    "grid.size_3d=3",
     "grid.trajectories_per_cell=1",
 ]
 
 
 def test_compression_tiny(tmp_path, run_python):
+    import json
     from pathlib import Path
+
+    import torch
 
     curation = tiny_curation(run_python, "reacher", tmp_path)
     committed = _committed("compression")
@@ -95,6 +99,7 @@ def test_compression_tiny(tmp_path, run_python):
     overrides = [
         "envs=[reacher]",
         "seeds=[888,999]",
+        "latent_dims_per_env.reacher=[2,3]",  # the 3-dim maps (hopper's ablation) too
         *TINY_COMPRESSION,
         "+train.iterations_per_env.reacher=6",
         f"paths.curation_dir={curation}",
@@ -106,17 +111,25 @@ def test_compression_tiny(tmp_path, run_python):
     results = tmp_path / "work" / "results"
     for seed in (888, 999):
         for box in ("minmax", "quantile"):
-            assert (results / f"q2_reacher_seed{seed}_{box}.png").stat().st_size > 10_000
+            for suffix in ("", "_d3"):
+                figure = results / f"q2_reacher_seed{seed}_{box}{suffix}.png"
+                assert figure.stat().st_size > 10_000
     table = (results / "q2_table.md").read_text()
     for combo in ("| APC | action_kl | 888 |", "| OPC | occupancy_kl | 999 |"):
-        assert table.count(combo) == 8  # one row per reacher task and box
+        assert table.count(combo) == 16  # one row per reacher task, box and latent dim
+    assert table.count("| reacher | 3 |") == 4 * 8 * 2  # 4 tasks x 8 runs x 2 boxes
     ruler = (results / "q2_yardstick.md").read_text()
     for name in ("untrained autoencoder", "zero mean actions", "dataset mean policy"):
-        assert ruler.count(f"| {name} |") == 2  # one per dataset
-    assert ruler.count("| occupancy KL (OPC) |") == 4
-    assert stdout.count("6 iterations x 2 steps") == 8
-    logged = tmp_path / "work" / "reacher" / "OPC_occupancy_kl_seed888" / "logs"
-    scalars = logged / "OPC_occupancy_kl_seed888" / "scalars"
+        assert ruler.count(f"| {name} |") == 4  # one per dataset and latent dim
+    assert ruler.count("| occupancy KL (OPC) |") == 8
+    assert stdout.count("6 iterations x 2 steps") == 16
+    records = results / "records" / "reacher"
+    run = json.loads((records / "runs" / "OPC_occupancy_kl_d3_seed999.json").read_text())
+    assert run["latent_dim"] == 3 and len(run["encoded"][0]) == 3
+    assert torch.tensor(run["returns"]["minmax"]["speed"]).shape == (3, 3, 3)
+    assert run["made_with"]["commit"]
+    logged = tmp_path / "work" / "reacher" / "OPC_occupancy_kl_d2_seed888" / "logs"
+    scalars = logged / "OPC_occupancy_kl_d2_seed888" / "scalars"
     assert (scalars / "loss_occupancy_kl.csv").read_text().startswith("3,")
     assert (scalars / "mean_action_error.csv").is_file()
     # a rerun reads the cached results instead of training again

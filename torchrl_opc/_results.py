@@ -9,15 +9,27 @@ to a folder of its own. Not part of the package's API.
 from __future__ import annotations
 
 import csv
+import functools
 import os
-from collections.abc import Iterable
+import platform
+import subprocess
+import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchrl_opc._io import read_json, write_json_atomic
 
 __all__ = [
     "NEUTRAL_OVERRIDES",
+    "RunRecords",
     "choose_results_dir",
     "format_value",
     "is_committed_configuration",
+    "json_tree",
+    "made_with",
     "markdown_table",
     "write_csv",
 ]
@@ -113,3 +125,83 @@ def markdown_table(header: list[str], lines: list[list[str]]) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(cells) + " |" for cells in lines]
     return "\n".join(out) + "\n"
+
+
+@functools.cache
+def made_with() -> dict:
+    """The code and machine a run record was made with.
+
+    Read once, when the process first asks: a commit made while it runs is not
+    the code it runs.
+    """
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = bool(
+            subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout.strip()
+        )
+    except (OSError, subprocess.CalledProcessError):
+        commit, dirty = "unknown", False
+    return {
+        "commit": commit + ("-dirty" if dirty else ""),
+        "machine": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+    }
+
+
+def json_tree(tree: Any) -> Any:
+    """A nested dict with tensors as (nested) lists of floats: what JSON holds."""
+    if isinstance(tree, dict):
+        return {key: json_tree(value) for key, value in tree.items()}
+    if isinstance(tree, torch.Tensor):
+        return tree.tolist()
+    return tree
+
+
+class RunRecords:
+    """An experiment's small per-run records of one env: ``<root>/<env>/<kind>/<name>.json``.
+
+    Each finished run writes one (atomically, with :func:`made_with` and the
+    date); a driver skips the runs whose record exists and rebuilds its tables
+    and figures from the records alone, so they can be committed as they finish.
+
+    Args:
+        root: the records folder (``results/records`` for the committed configuration).
+        env_name: the env.
+        experiment: its name in error messages (e.g. ``"Q3"``).
+    """
+
+    def __init__(self, root: Path, env_name: str, experiment: str) -> None:
+        self.root = Path(root) / env_name
+        self.experiment = experiment
+
+    def path(self, kind: str, name: str) -> Path:
+        """Where the record ``name`` of ``kind`` is."""
+        return self.root / kind / f"{name}.json"
+
+    def has(self, kind: str, name: str) -> bool:
+        """Whether the record exists."""
+        return self.path(kind, name).is_file()
+
+    def write(self, kind: str, name: str, record: dict) -> None:
+        """Write ``record`` (JSON-ready) with ``made_with`` added."""
+        path = self.path(kind, name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        made = {**made_with(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+        write_json_atomic(path, {**record, "made_with": made})
+        print(f"record {path}")
+
+    def read(self, kind: str, name: str) -> dict:
+        """The record ``name`` of ``kind``."""
+        return read_json(self.path(kind, name), f"a {self.experiment} {kind} record")
+
+    def read_all(self, kind: str) -> Iterator[dict]:
+        """Every record of ``kind``, by name."""
+        for path in sorted((self.root / kind).glob("*.json")):
+            yield read_json(path, f"a {self.experiment} {kind} record")

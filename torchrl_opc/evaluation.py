@@ -406,19 +406,19 @@ class CompressionYardstick:
 def latent_grid(
     encoded: torch.Tensor, size: int, quantiles: tuple[float, float] = (0.0, 1.0)
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """A uniform ``size x size`` grid over a box of the encoded codes ``[D, 2]``.
+    """A uniform grid of ``size`` cells per coordinate over a box of the encoded codes ``[D, d]``.
 
     The box spans the ``quantiles`` of each coordinate (``(0, 1)``: min to max):
     the latent maps of Q2 and the quickstart decode and roll out its codes.
 
     Args:
-        encoded: ``[D, 2]`` codes of a dataset.
+        encoded: ``[D, d]`` codes of a dataset.
         size: cells per coordinate.
         quantiles: the box's quantiles of each coordinate.
 
     Returns:
-        ``[size * size, 2]`` codes (row-major: the first latent coordinate is the
-        slow index) and the ``[2, 2]`` box ``[[low_0, high_0], [low_1, high_1]]``.
+        ``[size ** d, d]`` codes (row-major: the first latent coordinate is the
+        slowest index) and the ``[d, 2]`` box ``[[low_0, high_0], [low_1, high_1], ...]``.
 
     Examples:
         >>> import torch
@@ -426,11 +426,15 @@ def latent_grid(
         >>> codes, box = latent_grid(torch.tensor([[0.0, -1.0], [2.0, 1.0]]), 3)
         >>> codes[:4].tolist(), box.tolist()
         ([[0.0, -1.0], [0.0, 0.0], [0.0, 1.0], [1.0, -1.0]], [[0.0, 2.0], [-1.0, 1.0]])
+        >>> latent_grid(torch.rand(10, 3), 4)[0].shape
+        torch.Size([64, 3])
     """
-    if encoded.ndim != 2 or encoded.shape[1] != 2:
-        raise ValueError(f"the grid needs 2-dim codes [D, 2], got {list(encoded.shape)}.")
+    if encoded.ndim != 2 or encoded.shape[1] < 1:
+        raise ValueError(f"the grid needs codes [D, d], got {list(encoded.shape)}.")
+    check_positive_int("size", size)
     box = torch.quantile(encoded.double(), torch.tensor(quantiles, dtype=torch.float64), dim=0)
-    box = box.T.to(encoded.dtype)  # [2 coordinates, (low, high)]
+    box = box.T.to(encoded.dtype)  # [d coordinates, (low, high)]
     axes = [torch.linspace(low, high, size) for low, high in box.tolist()]
-    codes = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 2)
+    grids = torch.meshgrid(*axes, indexing="ij")
+    codes = torch.stack(grids, dim=-1).reshape(-1, encoded.shape[1])
     return codes, box

@@ -2,9 +2,10 @@
 
 Per env (Sec. 5.2, Fig. 2, App. F.2): for each curated dataset of the Q1 script
 (top 5 % by the APC novelty and by the OPC uniqueness), collect 20 trajectories
-per policy, and for each seed (888, 999) train a ``PolicyAutoencoder`` with
-latent_dim = 2 by Alg. 1 with the APC loss (``ActionKLLoss``) and with the OPC
-loss (``OccupancyKLLoss``). Each latent space is judged by
+per policy, and for each seed (888, 999) and latent dim (2; on hopper also 3,
+App. F's ablation) train a ``PolicyAutoencoder`` by Alg. 1 with the APC loss
+(``ActionKLLoss``) and with the OPC loss (``OccupancyKLLoss``). Each latent
+space is judged by
 
 * the rollout yardstick (:func:`torchrl_opc.evaluation.compression_yardstick`):
   a seeded subset of the dataset and its reconstructions rolled out from the
@@ -19,12 +20,17 @@ loss (``OccupancyKLLoss``). Each latent space is judged by
     python sota-implementations/compression/compression.py    # paper scale
     python sota-implementations/compression/compression.py scores=[OPC] torch_threads=1
 
-Every stage is resumable: trajectory stores resume by chunk, training from its
-checkpoint, and finished evaluations are cached under ``paths.work_dir``; a run
-over a subset (e.g. one score per process) adds to the same cache. Tables and
-figures go to ``results/`` beside this script only for the committed
-configuration (no overrides but ``paths.*`` and ``torch_threads``); any other
-run writes them to ``<work_dir>/results`` unless ``paths.results_dir`` is set.
+Each finished run writes a small record (its settings, yardstick, grid returns
+and encoded dataset; JSON) under ``results/records/<env>/``, which can be
+committed as it finishes; a run whose record exists is skipped, and the tables
+and figures are rebuilt from the records alone. Training resumes from its
+checkpoint and trajectory stores by chunk under ``paths.work_dir``. A run of
+part of the configuration (``envs=``, ``scores=``: e.g. one score per process)
+writes the same records, and its tables and figures to ``<work_dir>/results``;
+the committed tables are written only by the whole configuration (no overrides
+but ``paths.*``, ``torch_threads`` and those two). Any other configuration
+writes records, tables and figures to ``<work_dir>/results`` unless
+``paths.results_dir`` is set.
 """
 
 from __future__ import annotations
@@ -38,9 +44,9 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from utils import plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
-from torchrl_opc._io import read_json, safe_torch_load, torch_save_atomic, write_json_atomic
+from torchrl_opc._io import DirectoryLock, read_json, write_json_atomic
 from torchrl_opc._loggers import check_logger_backend, quiet_torchrl_info, script_logger
-from torchrl_opc._results import choose_results_dir
+from torchrl_opc._results import NEUTRAL_OVERRIDES, RunRecords, choose_results_dir, json_tree
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore, policy_dataset
@@ -57,6 +63,13 @@ from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.pipeline import compression_loss
 from torchrl_opc.trainers import CompressionTrainer
 
+SUBSET_OVERRIDES = ("envs=", "scores=")
+"""Overrides that run part of the committed configuration: its records are the committed ones
+(each run's record depends on that run's settings only); its tables and figures are not."""
+
+REFERENCES = ("untrained autoencoder", "zero mean actions", "dataset mean policy")
+"""The reconstructions every latent space's yardstick is read against (one set per dataset)."""
+
 
 def _yardstick(cfg: DictConfig, env_name: str, original, reconstructed) -> dict:
     out = compression_yardstick(
@@ -69,9 +82,9 @@ def _yardstick(cfg: DictConfig, env_name: str, original, reconstructed) -> dict:
     return out.to_dict()
 
 
-def run_config(cfg: DictConfig, env_name: str, loss_name: str) -> dict:
+def run_config(cfg: DictConfig, env_name: str, loss_name: str, latent_dim: int) -> dict:
     """What determines a run's results: its data, training and evaluation settings."""
-    train = OmegaConf.to_container(cfg.train)
+    train = {**OmegaConf.to_container(cfg.train), "latent_dim": latent_dim}
     if loss_name != "occupancy_kl":  # the occupancy loss's own settings
         for key in (
             "k",
@@ -94,7 +107,7 @@ def run_config(cfg: DictConfig, env_name: str, loss_name: str) -> dict:
         "collector": OmegaConf.to_container(cfg.collector),
         "train": train,
         "yardstick": OmegaConf.to_container(cfg.yardstick),
-        "grid": OmegaConf.to_container(cfg.grid),
+        "grid": {**OmegaConf.to_container(cfg.grid), "size": grid_size(cfg, latent_dim)},
     }
 
 
@@ -110,7 +123,11 @@ def check_run_config(run_dir: Path, config: dict) -> None:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(path, config)
         return
-    found = read_json(path, "Q2 run configuration")
+    check_same_config(read_json(path, "Q2 run configuration"), config, str(run_dir))
+
+
+def check_same_config(found: dict, config: dict, where: str) -> None:
+    """Refuse a run (its dir or record, ``where``) made with other settings than ``config``."""
     if found != config:
         flat_found, flat_new = _flat(found), _flat(config)
         diff = {
@@ -119,8 +136,8 @@ def check_run_config(run_dir: Path, config: dict) -> None:
             if flat_found.get(key) != flat_new.get(key)
         }
         raise ValueError(
-            f"{str(run_dir)!r} holds a run made with other settings; (found, requested) per "
-            f"differing field: {diff}. Use another paths.work_dir, or delete that run dir."
+            f"{where!r} holds a run made with other settings; (found, requested) per "
+            f"differing field: {diff}. Use another paths.work_dir, or delete that run."
         )
 
 
@@ -151,12 +168,12 @@ def yardstick_kwargs(cfg: DictConfig, env_name: str, params) -> dict:
 
 
 def train_autoencoder(
-    cfg: DictConfig, env_name: str, loss_name: str, data, seed: int, run_dir: Path
+    cfg: DictConfig, env_name: str, loss_name: str, latent_dim: int, data, seed: int, run_dir: Path
 ) -> PolicyAutoencoder:
     """Alg. 1 on one curated dataset; resumes from ``run_dir/checkpoint.pt``."""
     spec = PolicySpec.for_env(env_name)
     torch.manual_seed(seed)
-    autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=cfg.train.latent_dim)
+    autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=latent_dim)
     logger = script_logger(cfg.logger.backend, run_dir / "logs", run_dir.name)  # wandb: its extra
     loss = compression_loss(
         loss_name,
@@ -197,12 +214,21 @@ def train_autoencoder(
     return autoencoder
 
 
+def grid_size(cfg: DictConfig, latent_dim: int) -> int:
+    """Cells per latent coordinate: ``grid.size`` for 2 dims, ``grid.size_3d`` for 3."""
+    sizes = {2: cfg.grid.size, 3: cfg.grid.size_3d}
+    if latent_dim not in sizes:
+        raise ValueError(f"latent maps are drawn for latent_dim 2 or 3, got {latent_dim}.")
+    return int(sizes[latent_dim])
+
+
 def evaluate_grids(cfg: DictConfig, env_name: str, autoencoder, params) -> dict:
-    """Decode the latent grids of both boxes, roll every decoded policy out, per-task returns."""
+    """Decode the latent grids of both boxes, roll every decoded policy out, per-task returns
+    (``[size] * latent_dim`` each, as nested lists) and the encoded dataset."""
     with torch.no_grad():
         encoded = autoencoder.encode(params)
-    out = {"encoded": encoded, "boxes": {}, "returns": {}}
-    size = cfg.grid.size
+    size = grid_size(cfg, encoded.shape[1])
+    out = {"encoded": encoded.round(decimals=4), "size": size, "boxes": {}, "returns": {}}
     for box_name, quantiles in (("minmax", (0.0, 1.0)), ("quantile", tuple(cfg.grid.quantiles))):
         codes, box = latent_grid(encoded, size, quantiles)
         with torch.no_grad():
@@ -213,72 +239,145 @@ def evaluate_grids(cfg: DictConfig, env_name: str, autoencoder, params) -> dict:
         out["boxes"][box_name] = box
         returns = task_returns(env_name, rollouts)
         out["returns"][box_name] = {
-            task: returns[task].reshape(size, size) for task in TASKS[env_name]
+            task: returns[task].reshape([size] * encoded.shape[1]).round(decimals=3)
+            for task in TASKS[env_name]
         }
     return out
 
 
-def run_env(cfg: DictConfig, env_name: str, work_dir: Path) -> tuple[dict, dict]:
-    """All configured combinations of one env: latent-space results and the references."""
+def as_tensors(record: dict) -> dict:
+    """A run record's grids, boxes and codes as tensors again (for the tables and figures)."""
+    return {
+        **record,
+        "encoded": torch.tensor(record["encoded"]),
+        "boxes": {box: torch.tensor(value) for box, value in record["boxes"].items()},
+        "returns": {
+            box: {task: torch.tensor(grid) for task, grid in grids.items()}
+            for box, grids in record["returns"].items()
+        },
+    }
+
+
+def run_name(score: str, loss_name: str, latent_dim: int, seed: int) -> str:
+    return f"{score}_{loss_name}_d{latent_dim}_seed{seed}"
+
+
+def trajectories(cfg: DictConfig, env_name: str, score: str, curated, work_dir: Path):
+    """The stored trajectories of a curated dataset (resumable), as a policy dataset."""
+    start = time.perf_counter()
+    store = PolicyPopulationCollector(
+        env_name,
+        curated.population(PolicySpec.for_env(env_name)),
+        trajectories_per_policy=cfg.collector.trajectories_per_policy,
+        storage_dir=work_dir / f"trajectories_{score}",
+        seed=cfg.seed,
+    ).collect()
+    print(f"[{env_name}] {score}: {len(store)} trajectories ({time.perf_counter() - start:.0f} s)")
+    return policy_dataset(curated.params, store)
+
+
+def train_and_judge(
+    cfg, env_name: str, loss_name: str, dim: int, seed: int, data, evaluation, run_dir: Path
+) -> dict:
+    """One latent space: trained (resumable), its latent maps and its yardstick on the
+    ``evaluation`` policies."""
+    start = time.perf_counter()
+    autoencoder = train_autoencoder(cfg, env_name, loss_name, dim, data, seed, run_dir)
+    train_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    params = data["params"]
+    with torch.no_grad():
+        reconstructed = autoencoder(evaluation)
+    result = {
+        "env": env_name,
+        "loss": loss_name,
+        "latent_dim": dim,
+        "seed": seed,
+        "train_seconds": train_seconds,
+        **evaluate_grids(cfg, env_name, autoencoder, params),
+        "yardstick": _yardstick(cfg, env_name, evaluation, reconstructed),
+    }
+    print(f"[{run_dir.name}] evaluated ({time.perf_counter() - start:.0f} s)")
+    return result
+
+
+def run_env(cfg: DictConfig, env_name: str, work_dir: Path, records: RunRecords) -> tuple:
+    """All configured runs of one env (each skipped if its record exists): latent-space results
+    and the references, read back from the records, and the runs another process held."""
     spec = PolicySpec.for_env(env_name)
     curation_dir = Path(cfg.paths.curation_dir) / env_name
-    reference = TrajectoryStore.load(curation_dir / "trajectories")  # Q1's one trajectory each
-    results, references = {}, {}
+    dims = [int(dim) for dim in cfg.latent_dims_per_env[env_name]]
+    results, references, skipped = {}, {}, []
     for score in cfg.scores:
-        curated = CuratedDataset.load(curation_dir / f"curated_{score}")
-        dataset_returns = {
-            task: reference.episode_returns(task)[curated.policy_ids].mean(-1)
-            for task in TASKS[env_name]
-        }
-        evaluation = seeded_subset(curated.params, cfg.yardstick.policies, cfg.yardstick.seed)
-        ref_file = work_dir / f"{score}_references.pt"
-        if not ref_file.is_file():
-            ref_file.parent.mkdir(parents=True, exist_ok=True)
-            torch.manual_seed(cfg.seeds[0])
-            untrained = PolicyAutoencoder.from_dataset(curated.params, cfg.train.latent_dim)
-            with torch.no_grad():
-                candidates = {
-                    "untrained autoencoder": untrained(evaluation),
-                    "zero mean actions": zero_means(evaluation, spec),
-                    "dataset mean policy": curated.params.mean(0).expand_as(evaluation).clone(),
+        curated = evaluation = dataset_returns = data = None
+        for dim in dims:
+            ref_name = f"{score}_d{dim}"
+            yardstick = OmegaConf.to_container(cfg.yardstick)
+            ref_config = {"seed": cfg.seed, "latent_dim": dim, "yardstick": yardstick}
+            names = [run_name(score, loss, dim, seed) for seed in cfg.seeds for loss in cfg.losses]
+            missing = not records.has("references", ref_name) or not all(
+                records.has("runs", name) for name in names
+            )
+            if missing and curated is None:
+                curated = CuratedDataset.load(curation_dir / f"curated_{score}")
+                reference = TrajectoryStore.load(curation_dir / "trajectories")  # Q1's episodes
+                returns = {
+                    task: reference.episode_returns(task)[curated.policy_ids].mean(-1)
+                    for task in TASKS[env_name]
                 }
-            refs = {k: _yardstick(cfg, env_name, evaluation, v) for k, v in candidates.items()}
-            torch_save_atomic(ref_file, refs)
-        references[score] = safe_torch_load(ref_file, "Q2 references")
-        data = None
-        for seed in cfg.seeds:
-            for loss_name in cfg.losses:
-                run_dir = work_dir / f"{score}_{loss_name}_seed{seed}"
-                check_run_config(run_dir, run_config(cfg, env_name, loss_name))
-                result_file = run_dir / "result.pt"
-                if not result_file.is_file():
-                    if data is None:
-                        start = time.perf_counter()
-                        store = PolicyPopulationCollector(
-                            env_name,
-                            curated.population(spec),
-                            trajectories_per_policy=cfg.collector.trajectories_per_policy,
-                            storage_dir=work_dir / f"trajectories_{score}",
-                            seed=cfg.seed,
-                        ).collect()
-                        data = policy_dataset(curated.params, store)
-                        print(
-                            f"[{env_name}] {score}: {len(store)} trajectories "
-                            f"({time.perf_counter() - start:.0f} s)"
-                        )
-                    autoencoder = train_autoencoder(cfg, env_name, loss_name, data, seed, run_dir)
-                    start = time.perf_counter()
-                    with torch.no_grad():
-                        reconstructed = autoencoder(evaluation)
-                    result = {
-                        **evaluate_grids(cfg, env_name, autoencoder, curated.params),
-                        "yardstick": _yardstick(cfg, env_name, evaluation, reconstructed),
+                dataset_returns = {
+                    task: {"median": value.median().item(), "best": value.max().item()}
+                    for task, value in returns.items()
+                }
+                evaluation = seeded_subset(
+                    curated.params, cfg.yardstick.policies, cfg.yardstick.seed
+                )
+            if not records.has("references", ref_name):
+                torch.manual_seed(cfg.seeds[0])
+                untrained = PolicyAutoencoder.from_dataset(curated.params, dim)
+                with torch.no_grad():
+                    candidates = {
+                        "untrained autoencoder": untrained(evaluation),
+                        "zero mean actions": zero_means(evaluation, spec),
+                        "dataset mean policy": curated.params.mean(0).expand_as(evaluation).clone(),
                     }
-                    torch_save_atomic(result_file, result)
-                    print(f"[{run_dir.name}] evaluated ({time.perf_counter() - start:.0f} s)")
-                result = safe_torch_load(result_file, "Q2 result")
-                results[(score, loss_name, seed)] = {**result, "dataset_returns": dataset_returns}
-    return results, references
+                refs = {k: _yardstick(cfg, env_name, evaluation, v) for k, v in candidates.items()}
+                records.write("references", ref_name, {"config": ref_config, **json_tree(refs)})
+            found = records.read("references", ref_name)
+            check_same_config(
+                found["config"], ref_config, str(records.path("references", ref_name))
+            )
+            references[(score, dim)] = {k: v for k, v in found.items() if k in REFERENCES}
+            for seed in cfg.seeds:
+                for loss_name in cfg.losses:
+                    name = run_name(score, loss_name, dim, seed)
+                    config = run_config(cfg, env_name, loss_name, dim)
+                    if not records.has("runs", name):
+                        if data is None:
+                            data = trajectories(cfg, env_name, score, curated, work_dir)
+                        run_dir = work_dir / name
+                        check_run_config(run_dir, config)
+                        lock = DirectoryLock(run_dir, "training a Q2 run")
+                        try:
+                            lock.acquire()
+                        except RuntimeError as error:  # another process trains it
+                            print(f"[{name}] skipped: {error}")
+                            skipped.append(name)
+                            continue
+                        try:
+                            if not records.has("runs", name):  # or another process did
+                                result = train_and_judge(
+                                    cfg, env_name, loss_name, dim, seed, data, evaluation, run_dir
+                                )
+                                result.update(dataset=score, config=config)
+                                result["dataset_returns"] = dataset_returns
+                                records.write("runs", name, json_tree(result))
+                        finally:
+                            lock.release()
+                    record = records.read("runs", name)
+                    check_same_config(record["config"], config, str(records.path("runs", name)))
+                    results[(score, loss_name, dim, seed)] = as_tensors(record)
+    return results, references, skipped
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
@@ -286,34 +385,47 @@ def main(cfg: DictConfig) -> None:
     check_logger_backend(cfg.logger.backend)  # e.g. wandb not installed: before any work
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    results_dir = choose_results_dir(
-        HydraConfig.get().overrides.task,
+    overrides = HydraConfig.get().overrides.task
+    where = dict(
         explicit=cfg.paths.results_dir,
         committed=Path(__file__).parent / "results",
         elsewhere=Path(cfg.paths.work_dir) / "results",
+        neutral=(*NEUTRAL_OVERRIDES, *SUBSET_OVERRIDES),
     )
+    records_dir = choose_results_dir(overrides, **where) / "records"  # a subset's are the same
+    subset = any(override.lstrip("+~").startswith(SUBSET_OVERRIDES) for override in overrides)
+    results_dir = choose_results_dir(overrides, **where, complete=not subset)
     results_dir.mkdir(parents=True, exist_ok=True)
     rows, ruler = [], []
     for env_name in cfg.envs:
-        results, references = run_env(cfg, env_name, Path(cfg.paths.work_dir) / env_name)
-        for seed in cfg.seeds:
-            for box in ("minmax", "quantile"):
-                plot_env(env_name, results, seed, box, results_dir)
+        records = RunRecords(records_dir, env_name, "Q2")
+        work_dir = Path(cfg.paths.work_dir) / env_name
+        results, references, skipped = run_env(cfg, env_name, work_dir, records)
+        if skipped:  # held by another process: this report is not the whole configuration
+            results_dir = choose_results_dir(overrides, **where, complete=False)
+            results_dir.mkdir(parents=True, exist_ok=True)
+        for dim in cfg.latent_dims_per_env[env_name]:
+            for seed in cfg.seeds:
+                for box in ("minmax", "quantile"):
+                    plot_env(env_name, results, int(dim), seed, box, results_dir)
         rows += summary_rows(env_name, results)
         ruler += yardstick_rows(env_name, results, references)
     train = cfg.train
     scale = (
-        f"Made at: envs {list(cfg.envs)}, seeds {list(cfg.seeds)}, the Q1 datasets of "
+        f"Made at: envs {list(cfg.envs)}, latent dims per env "
+        f"{ {env: list(cfg.latent_dims_per_env[env]) for env in cfg.envs} }, seeds "
+        f"{list(cfg.seeds)}, the Q1 datasets of "
         f"{cfg.paths.curation_dir}, {cfg.collector.trajectories_per_policy} trajectories per "
-        f"policy, latent_dim {train.latent_dim}, P = {train.batch_size}, I = {train.inner_steps}, "
+        f"policy, P = {train.batch_size}, I = {train.inner_steps}, "
         f"lr {train.lr}, coverage {train.coverage} (iterations per env: "
         f"{dict(train.iterations_per_env) or 'the coverage rule'}), occupancy loss k = {train.k}, "
         f"{train.action_std} std (bandwidth {train.bandwidth}), self_normalized "
         f"{train.self_normalized}, length_normalized {train.length_normalized}, likelihood "
         f"stride per env {dict(train.likelihood_stride_per_env) or 1}; "
         f"yardstick on {cfg.yardstick.policies} policies x "
-        f"{cfg.yardstick.trajectories_per_policy} episodes; grids {cfg.grid.size} x "
-        f"{cfg.grid.size} x {cfg.grid.trajectories_per_cell} episodes."
+        f"{cfg.yardstick.trajectories_per_policy} episodes; grids {cfg.grid.size} per "
+        f"coordinate at 2 dims, {cfg.grid.size_3d} at 3, x {cfg.grid.trajectories_per_cell} "
+        "episodes."
     )
     write_tables(rows, ruler, results_dir, scale)
     print((results_dir / "q2_yardstick.md").read_text())

@@ -1,4 +1,4 @@
-# Q2 of the paper (Sec. 5.2, Fig. 2, App. F.2): latent spaces of size 2 trained on the
+# Q2 of the paper (Sec. 5.2, Fig. 2, App. F.2): latent spaces of size 2 (hopper also 3) on the
 # APC- and OPC-curated datasets with the APC (action KL) and OPC (occupancy KL) losses,
 # judged by rollouts of the reconstructed policies (the yardstick) and by latent grids.
 envs: [reacher, mountain_car, hopper]
@@ -11,8 +11,12 @@ losses: [action_kl, occupancy_kl]
 collector:
   trajectories_per_policy: 20          # App. E; every step is stored
 
+latent_dims_per_env:         # 2: Fig. 2's maps; hopper also 3 (App. F's ablation, 3-D maps)
+  reacher: [2]
+  mountain_car: [2]
+  hopper: [2, 3]
+
 train:                       # Alg. 1, App. E
-  latent_dim: 2
   batch_size: 5
   inner_steps: 5             # I (the paper does not give it)
   k: 30
@@ -35,7 +39,8 @@ yardstick:                   # rollouts of originals and reconstructions from th
   seed: 1
 
 grid:                        # decoded latent grids over boxes of the encoded dataset
-  size: 21
+  size: 21                   # cells per latent coordinate at latent_dim 2
+  size_3d: 11                # ... at latent_dim 3 (1,331 cells)
   trajectories_per_cell: 5
   quantiles: [0.01, 0.99]    # the quantile box; the min-max box is always evaluated too
 

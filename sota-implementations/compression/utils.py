@@ -28,41 +28,42 @@ def zero_means(params: torch.Tensor, spec: PolicySpec) -> torch.Tensor:
 
 
 def summary_rows(env_name: str, results: dict) -> list[dict]:
-    """Per combination, seed, box and task: the dataset's median and best, the grid's best
-    and mean, and the fraction of grid cells beating the dataset's median."""
+    """Per combination, latent dim, seed, box and task: the dataset's median and best, the
+    grid's best and mean, and the fraction of grid cells beating the dataset's median."""
     rows = []
-    for (score, loss_name, seed), result in results.items():
+    for (score, loss_name, dim, seed), result in results.items():
         for box, grids in result["returns"].items():
             for task, grid in grids.items():
                 dataset = result["dataset_returns"][task]
-                median = dataset.median().item()
                 rows.append(
                     {
                         "env": env_name,
                         "dataset": score,
                         "loss": loss_name,
+                        "latent_dim": dim,
                         "seed": seed,
                         "box": box,
                         "task": task,
-                        "dataset_median": median,
-                        "dataset_best": dataset.max().item(),
+                        "dataset_median": dataset["median"],
+                        "dataset_best": dataset["best"],
                         "grid_best": grid.max().item(),
                         "grid_mean": grid.mean().item(),
-                        "grid_above_median": (grid > median).float().mean().item(),
+                        "grid_above_median": (grid > dataset["median"]).float().mean().item(),
                     }
                 )
     return rows
 
 
 def yardstick_rows(env_name: str, results: dict, references: dict) -> list[dict]:
-    """The yardstick of every latent space, and of the references of its dataset."""
+    """The yardstick of every latent space, and of the references of its dataset and dim."""
     rows = []
 
-    def row(score: str, name: str, seed, values: dict) -> dict:
+    def row(score: str, dim: int, name: str, seed, values: dict) -> dict:
         errors = values["return_error"]
         return {
             "env": env_name,
             "dataset": score,
+            "latent_dim": dim,
             "reconstruction": name,
             "seed": seed,
             "kl_forward": float(values["kl_forward"]),
@@ -76,11 +77,12 @@ def yardstick_rows(env_name: str, results: dict, references: dict) -> list[dict]
             },
         }
 
-    for score, refs in references.items():
+    for (score, dim), refs in references.items():
         for name, values in refs.items():
-            rows.append(row(score, name, "", values))
-    for (score, loss_name, seed), result in results.items():
-        rows.append(row(score, LOSS_NAMES[loss_name], seed, result["yardstick"]))
+            rows.append(row(score, dim, name, "", values))
+        for (r_score, loss_name, r_dim, seed), result in results.items():
+            if (r_score, r_dim) == (score, dim):
+                rows.append(row(score, dim, LOSS_NAMES[loss_name], seed, result["yardstick"]))
     return rows
 
 
@@ -91,9 +93,9 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: 
     """
     write_csv(rows, results_dir / "q2_table.csv")
     write_csv(ruler, results_dir / "q2_yardstick.csv")
-    header = ["env", "task", "box", "dataset", "loss", "seed", "dataset median", "dataset best"]
-    header += ["grid best", "grid mean", "cells > median"]
-    order = ("env", "task", "box", "dataset", "loss", "seed")
+    header = ["env", "latent dim", "task", "box", "dataset", "loss", "seed", "dataset median"]
+    header += ["dataset best", "grid best", "grid mean", "cells > median"]
+    order = ("env", "latent_dim", "task", "box", "dataset", "loss", "seed")
     lines = []
     for row in sorted(rows, key=lambda r: tuple(str(r[c]) for c in order)):
         cells = [str(row[c]) for c in order]
@@ -104,7 +106,8 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: 
         cells.append(f"{row['grid_above_median']:.0%}")
         lines.append(cells)
     (results_dir / "q2_table.md").write_text(scale + "\n\n" + markdown_table(header, lines))
-    header = ["env", "dataset", "reconstruction", "seed", "KL fwd", "KL rev", "KL per policy"]
+    header = ["env", "latent dim", "dataset", "reconstruction", "seed", "KL fwd", "KL rev"]
+    header += ["KL per policy"]
     header += ["mean return error per task", "mean return per task: originals -> reconstructions"]
     lines = []
     for row in ruler:
@@ -117,43 +120,52 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: 
             f"{format_value(row[f'return_reconstructed_{task}'])}"
             for task in tasks
         )
-        cells = [row["env"], row["dataset"], row["reconstruction"], str(row["seed"])]
+        cells = [row["env"], str(row["latent_dim"]), row["dataset"], row["reconstruction"]]
+        cells.append(str(row["seed"]))
         cells += [format_value(row[c]) for c in ("kl_forward", "kl_reverse", "kl_per_policy")]
         lines.append([*cells, errors, means])
     (results_dir / "q2_yardstick.md").write_text(scale + "\n\n" + markdown_table(header, lines))
 
 
-def plot_env(env_name: str, results: dict, seed: int, box: str, results_dir: Path) -> None:
-    """Fig. 2 / App. F.2 for one env, seed and box: latent maps colored by return.
+def plot_env(
+    env_name: str, results: dict, dim: int, seed: int, box: str, results_dir: Path
+) -> None:
+    """Fig. 2 / App. F.2 for one env, latent dim, seed and box: latent maps colored by return.
 
     One row per (dataset, loss), one column per task; the color scale of a task
-    is shared by all rows; the black dots are the encoded dataset.
+    is shared by all rows; the black dots are the encoded dataset. At 2 dims
+    each map is an image of the grid; at 3 dims a 3-D scatter of its cells.
     """
-    combos = [combo for combo in results if combo[2] == seed]
+    combos = [combo for combo in results if combo[2:] == (dim, seed)]
     if not combos:
         return
     tasks = list(results[combos[0]]["returns"][box])
-    fig, axes = plt.subplots(
-        len(combos), len(tasks), figsize=(3.2 * len(tasks), 3 * len(combos)), squeeze=False
-    )
+    three_d = dim == 3
+    fig = plt.figure(figsize=(3.4 * len(tasks), 3.1 * len(combos)))
     for col, task in enumerate(tasks):
         low = min(results[c]["returns"][box][task].min().item() for c in combos)
         high = max(results[c]["returns"][box][task].max().item() for c in combos)
         for row, combo in enumerate(combos):
             result = results[combo]
-            ax = axes[row, col]
-            extent = result["boxes"][box]
-            image = ax.imshow(
-                result["returns"][box][task].T.numpy(),  # rows: second coordinate
-                origin="lower",
-                extent=(*extent[0].tolist(), *extent[1].tolist()),
-                aspect="auto",
-                vmin=low,
-                vmax=high,
-                cmap="viridis",
-            )
+            index = row * len(tasks) + col + 1
+            ax = fig.add_subplot(len(combos), len(tasks), index, **_projection(three_d))
+            extent, grid = result["boxes"][box], result["returns"][box][task]
             codes = result["encoded"]
-            ax.scatter(codes[:, 0], codes[:, 1], s=1, c="k", alpha=0.15, linewidths=0)
+            if three_d:
+                image = _scatter_cells(ax, grid, extent, low, high)
+                ax.scatter(*codes.T, s=1, c="k", alpha=0.1, linewidths=0)
+                ax.set_zlabel("latent 3", fontsize=7)
+            else:
+                image = ax.imshow(
+                    grid.T.numpy(),  # rows: second coordinate
+                    origin="lower",
+                    extent=(*extent[0].tolist(), *extent[1].tolist()),
+                    aspect="auto",
+                    vmin=low,
+                    vmax=high,
+                    cmap="viridis",
+                )
+                ax.scatter(codes[:, 0], codes[:, 1], s=1, c="k", alpha=0.15, linewidths=0)
             ax.set_xlim(*extent[0].tolist())
             ax.set_ylim(*extent[1].tolist())
             ax.set_title(f"{combo[0]} data, {LOSS_NAMES[combo[1]]}\n{task}", fontsize=8)
@@ -162,8 +174,32 @@ def plot_env(env_name: str, results: dict, seed: int, box: str, results_dir: Pat
             ax.tick_params(labelsize=6)
             fig.colorbar(image, ax=ax, fraction=0.046, label="return")
     fig.suptitle(
-        f"{env_name}: latent maps (latent_dim = 2, seed {seed}, {BOX_NAMES[box]}) colored by return"
+        f"{env_name}: latent maps (latent_dim = {dim}, seed {seed}, {BOX_NAMES[box]}) colored "
+        "by return"
     )
     fig.tight_layout()
-    fig.savefig(results_dir / f"q2_{env_name}_seed{seed}_{box}.png", dpi=110)
+    suffix = "" if dim == 2 else f"_d{dim}"
+    fig.savefig(results_dir / f"q2_{env_name}_seed{seed}_{box}{suffix}.png", dpi=110)
     plt.close(fig)
+
+
+def _projection(three_d: bool) -> dict:
+    return {"projection": "3d"} if three_d else {}
+
+
+def _scatter_cells(ax, grid: torch.Tensor, extent: torch.Tensor, low: float, high: float):
+    """The cells of a 3-dim grid as colored points, the better ones more opaque."""
+    axes = [torch.linspace(lo, hi, grid.shape[i]) for i, (lo, hi) in enumerate(extent.tolist())]
+    cells = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+    values = grid.reshape(-1)
+    scaled = (values - low) / max(high - low, 1e-12)
+    return ax.scatter(
+        *cells.T,
+        c=values,
+        s=6 + 30 * scaled,
+        alpha=0.6,
+        vmin=low,
+        vmax=high,
+        cmap="viridis",
+        linewidths=0,
+    )

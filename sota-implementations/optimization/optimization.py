@@ -27,9 +27,6 @@ only) and ``<work_dir>/results`` for any other, unless ``paths.results_dir`` is 
 from __future__ import annotations
 
 import calendar
-import functools
-import platform
-import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -40,9 +37,15 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from utils import ninety_percent_of, write_report
 
-from torchrl_opc._io import DirectoryLock, read_json, tensor_digest, write_json_atomic
+from torchrl_opc._io import DirectoryLock, read_json, tensor_digest
 from torchrl_opc._loggers import quiet_torchrl_info
-from torchrl_opc._results import NEUTRAL_OVERRIDES, choose_results_dir
+from torchrl_opc._results import (
+    NEUTRAL_OVERRIDES,
+    RunRecords,
+    choose_results_dir,
+    json_tree,
+    made_with,
+)
 from torchrl_opc.baselines import make_baseline_trainer
 from torchrl_opc.collectors import PolicyPopulationCollector, Search
 from torchrl_opc.curation import CuratedDataset
@@ -57,55 +60,6 @@ from torchrl_opc.trainers.evaluation import evaluation_returns
 from torchrl_opc.trainers.pgpe import latent_warm_start
 
 NEUTRAL = (*NEUTRAL_OVERRIDES, "env=", "part=", "report_only=", "stop_at=")
-
-
-@functools.cache
-def made_with() -> dict:
-    """The code and machine a record was made with: read once, when the process starts its
-    first record's run (a commit made while it runs is not the code it runs)."""
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = bool(
-            subprocess.run(
-                ["git", "status", "--porcelain", "--untracked-files=no"],
-                capture_output=True,
-                text=True,
-                check=True,
-            ).stdout.strip()
-        )
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = "unknown", False
-    return {
-        "commit": commit + ("-dirty" if dirty else ""),
-        "machine": platform.processor() or platform.machine(),
-        "torch": torch.__version__,
-    }
-
-
-class Records:
-    """The run records of one env: ``<records>/<env>/<kind>/<name>.json``."""
-
-    def __init__(self, root: Path, env_name: str) -> None:
-        self.root = root / env_name
-
-    def path(self, kind: str, name: str) -> Path:
-        return self.root / kind / f"{name}.json"
-
-    def has(self, kind: str, name: str) -> bool:
-        return self.path(kind, name).is_file()
-
-    def write(self, kind: str, name: str, record: dict) -> None:
-        path = self.path(kind, name)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        made = {**made_with(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
-        write_json_atomic(path, {**record, "made_with": made})
-        print(f"record {path}")
-
-    def read_all(self, kind: str) -> Iterator[dict]:
-        for path in sorted((self.root / kind).glob("*.json")):
-            yield read_json(path, f"a Q3 {kind} record")
 
 
 def stop_time(stop_at: str | None) -> float | None:
@@ -133,7 +87,7 @@ def curve_of(search: Search) -> dict:
 class Q3:
     """The runs of one env: what to do, in order, and how each is done."""
 
-    def __init__(self, cfg: DictConfig, records: Records) -> None:
+    def __init__(self, cfg: DictConfig, records: RunRecords) -> None:
         self.cfg, self.env, self.records = cfg, cfg.env, records
         self.work_dir = Path(cfg.paths.work_dir) / self.env
         self.spec = PolicySpec.for_env(self.env)
@@ -370,7 +324,7 @@ class Q3:
                     "loss": settings.loss,
                     "train": OmegaConf.to_container(train),
                     "train_seconds": train_seconds,
-                    "yardstick": _plain(judged.to_dict()),
+                    "yardstick": json_tree(judged.to_dict()),
                 },
             )
         with torch.no_grad():
@@ -530,15 +484,6 @@ class Q3:
             )
 
 
-def _plain(tree):
-    """Tensors of a nested dict as floats / lists (JSON)."""
-    if isinstance(tree, dict):
-        return {key: _plain(value) for key, value in tree.items()}
-    if isinstance(tree, torch.Tensor):
-        return tree.tolist()
-    return tree
-
-
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     if cfg.torch_threads:
@@ -550,7 +495,7 @@ def main(cfg: DictConfig) -> None:
         elsewhere=Path(cfg.paths.work_dir) / "results",
         neutral=NEUTRAL,
     )
-    records = Records(results_dir / "records", cfg.env)
+    records = RunRecords(results_dir / "records", cfg.env, "Q3")
     made_with()  # the code this process runs
     if not cfg.report_only:
         deadline = stop_time(cfg.stop_at)  # a bad value is refused before any work
