@@ -179,6 +179,8 @@ def test_optimization_tiny(tmp_path, run_python):
     import time
     from pathlib import Path
 
+    import torch
+
     curation = tiny_curation(run_python, "mountain_car", tmp_path)
     overrides = [
         "env=mountain_car",
@@ -223,6 +225,8 @@ def test_optimization_tiny(tmp_path, run_python):
     assert names == [
         "baselines/standard_ddpg_s0.json",
         "baselines/standard_ddpg_s1.json",
+        "kept/A_d1_s0.json",
+        "kept/O_d1_s0.json",
         "latent/A_d1_s0.json",
         "latent/O_d1_s0.json",
         "reference/dataset_best.json",
@@ -252,8 +256,19 @@ def test_optimization_tiny(tmp_path, run_python):
         evaluation_returns(make_env("mountain_car", "standard", num_envs=2), population[i], 0)
         for i in range(len(population))
     ]
-    assert reference["best"]["standard"] == pytest.approx(max(r.mean().item() for r in alone))
+    means = torch.tensor([r.mean().item() for r in alone])
+    assert reference["best"]["standard"] == pytest.approx(means.max().item())
     assert "standard" in reference["best_q1_episode"]
+    top = reference["top_policies"]["standard"]  # the best ones, each evaluated alone
+    assert len(top["index"]) == min(10, len(means))
+    assert top["mean"] == pytest.approx(means[top["index"]].tolist())
+    assert top["mean"] == sorted(top["mean"], reverse=True)
+    # their reconstructions by each latent space, on the same episodes
+    kept = json.loads((records / "kept" / "O_d1_s0.json").read_text())
+    standard = kept["tasks"]["standard"]
+    assert standard["index"] == top["index"] and standard["original"] == top["mean"]
+    assert len(standard["reconstructed"]) == len(top["index"])
+    assert "| standard | O | 1 | 1 |" in (results / "q3_mountain_car_kept.md").read_text()
     table = (results / "q3_mountain_car.md").read_text()
     assert table.startswith("Made at: mountain_car, budget 1,200 env steps")
     for method, runs in (("WS-O-PGPE d1", 1), ("O-PGPE d1", 1), ("A-PGPE d1", 1), ("ddpg", 2)):
@@ -262,6 +277,12 @@ def test_optimization_tiny(tmp_path, run_python):
     assert stdout.count(": done (") == 1  # the ddpg seeds
     again = run_python("sota-implementations/optimization/optimization.py", *overrides)
     assert ": done (" not in again  # every run has its record
+    # a latent space's "kept" record is made again from its checkpoint, to the same numbers
+    (records / "kept" / "O_d1_s0.json").unlink()
+    backfill = run_python(script, *overrides, "part=[kept]")
+    assert backfill.count(": done (") == 1  # O only: A's record is there
+    again_kept = json.loads((records / "kept" / "O_d1_s0.json").read_text())
+    assert again_kept["tasks"] == kept["tasks"]
     # records of another budget are refused by name, not mixed into the table
     script = (
         Path(__file__).resolve().parents[1] / "sota-implementations/optimization/optimization.py"

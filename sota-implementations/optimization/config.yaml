@@ -2,7 +2,8 @@
 # One run = one record under results/records/<env>/ (JSON: settings, learning curve, wall time);
 # finished records are skipped, and every table and figure is rebuilt from the records alone.
 env: hopper
-part: [latent, parameter, baseline]   # which kinds of runs to do (report: none, see report_only)
+part: [latent, parameter, baseline]   # which kinds of runs to do (report: none, see report_only);
+                                      # kept: the "kept" records of latent spaces trained before them
 report_only: false                    # true: rebuild the tables and figures from the records
 
 latent:                      # latent spaces (App. E: 10 seeds per latent dim) and their searches

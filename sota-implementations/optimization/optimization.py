@@ -52,7 +52,7 @@ from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.envs import ENV_CLASSES, TASKS, check_task, make_env
 from torchrl_opc.evaluation import compression_yardstick, seeded_subset
-from torchrl_opc.modules import LatentDecoderActor, PolicySpec
+from torchrl_opc.modules import LatentDecoderActor, PolicyPopulation, PolicySpec
 from torchrl_opc.optim import PGPE
 from torchrl_opc.pipeline import train_autoencoder
 from torchrl_opc.trainers import PGPESearchTrainer
@@ -60,6 +60,10 @@ from torchrl_opc.trainers.evaluation import evaluation_returns
 from torchrl_opc.trainers.pgpe import latent_warm_start
 
 NEUTRAL = (*NEUTRAL_OVERRIDES, "env=", "part=", "report_only=", "stop_at=")
+
+TOP_POLICIES = 10
+"""Per task, the best curated policies whose reconstructions each latent space's ``kept``
+record measures: does the latent space hold the dataset's best behaviors?"""
 
 
 def stop_time(stop_at: str | None) -> float | None:
@@ -127,7 +131,8 @@ class Q3:
         OPC-curated policies acting deterministically on the shared seeded evaluation
         episodes (``best``). Q1's one episode per policy gives ``best_q1_episode``, kept
         beside it. A reference record of other evaluation settings (or of the first format,
-        Q1's episodes as the line) is measured again. Records made on another machine join
+        Q1's episodes as the line, or without the ``top_policies`` of each task) is measured
+        again. Records made on another machine join
         these only if its curation gave the same datasets: a reference record of other
         digests is refused, naming the file.
         """
@@ -151,7 +156,7 @@ class Q3:
                     "comparable with new runs; curate with the committed Q1 configuration, or "
                     "write to another results_dir."
                 )
-            if record.get("evaluation") == evaluation:
+            if record.get("evaluation") == evaluation and "top_policies" in record:
                 return  # else measured (again) on this configuration's evaluation episodes
         reference = TrajectoryStore.load(
             Path(self.cfg.paths.curation_dir) / self.env / "trajectories"
@@ -161,7 +166,9 @@ class Q3:
             task: float(reference.episode_returns(task).mean(-1)[opc.policy_ids].max())
             for task in self.tasks
         }
-        means = {task: self.means_on_evaluation(opc, task) for task in self.tasks}
+        means = {
+            task: self.means_on_evaluation(opc.population(self.spec), task) for task in self.tasks
+        }
         best = {task: float(value.max()) for task, value in means.items()}
         near = {  # how rare the best behavior is in the dataset
             task: int((value >= ninety_percent_of(best[task])).sum())
@@ -169,14 +176,17 @@ class Q3:
         }
         record = {"env": self.env, "best": best, "best_q1_episode": q1, "evaluation": evaluation}
         record["policies_within_90pct_of_best"] = near
+        record["top_policies"] = {  # the best ones, whose reconstructions "kept" records judge
+            task: {"index": top.indices.tolist(), "mean": top.values.tolist()}
+            for task, top in ((t, v.topk(min(TOP_POLICIES, len(v)))) for t, v in means.items())
+        }
         record["curated_params_sha256"] = digests
         self.records.write("reference", "dataset_best", record)
 
-    def means_on_evaluation(self, curated: CuratedDataset, task: str) -> torch.Tensor:
-        """``[M]``: the mean return of each of ``curated``'s policies on the shared evaluation
+    def means_on_evaluation(self, population: PolicyPopulation, task: str) -> torch.Tensor:
+        """``[M]``: the mean return of each policy of ``population`` on the shared evaluation
         episodes."""
         episodes = self.cfg.evaluation.episodes
-        population = curated.population(self.spec)
         chunk = max(1, 2500 // episodes)  # policies per batched env
         means = []
         for start in range(0, len(population), chunk):
@@ -195,6 +205,11 @@ class Q3:
                 for seed in self.cfg.latent.seeds:
                     for family in self.cfg.latent.families:
                         yield "latent", (family, int(dim), int(seed))
+        if "kept" in parts:  # for latent spaces trained before their "kept" records existed
+            for dim in self.cfg.latent.dims_per_env[self.env]:
+                for seed in self.cfg.latent.seeds:
+                    for family in self.cfg.latent.families:
+                        yield "kept", (family, int(dim), int(seed))
         if "parameter" in parts:
             yield "parameter", ()
         if "baseline" in parts:  # every seed of a method and task at once; every task has
@@ -252,6 +267,12 @@ class Q3:
                 for task in self.tasks
                 for method in self.latent_methods(family)
             ]
+        elif kind == "kept":  # a finished latent space whose checkpoint is still here
+            family, dim, seed = key
+            name = f"{family}_d{dim}_s{seed}"
+            checkpoint = self.work_dir / "runs" / f"latent_{family}_{dim}_{seed}" / "checkpoint.pt"
+            done = self.records.has("latent", name) and checkpoint.is_file()
+            return done and not self.records.has("kept", name)
         elif kind == "parameter":
             names = [
                 ("searches", search_name(task, "P-PGPE", None, seed))
@@ -274,33 +295,12 @@ class Q3:
         """One latent space: train it (resumable), judge it, search it on every task."""
         settings = self.cfg.latent.families[family]
         curated = self.curated(settings.dataset)
-        train = self.cfg.latent.train
         start = time.perf_counter()
-        autoencoder = train_autoencoder(
-            self.env,
-            curated.params,
-            self.store(settings.dataset, curated),
-            folder / "checkpoint.pt",
-            loss=settings.loss,
-            latent_dim=dim,
-            batch_size=train.batch_size,
-            inner_steps=train.inner_steps,
-            k=train.k,
-            action_std=train.action_std,
-            bandwidth=train.bandwidth,
-            particle_stride=train.particle_stride_per_env.get(self.env, 1),
-            likelihood_stride=train.likelihood_stride_per_env.get(self.env, 1),
-            self_normalized=train.self_normalized,
-            length_normalized=train.length_normalized,
-            lr=train.lr,
-            iterations=train.iterations_per_env.get(self.env),
-            seed=seed,
-            progress=False,
-        )
+        autoencoder = self.autoencoder(family, dim, seed, folder / "checkpoint.pt")
         train_seconds = time.perf_counter() - start
-        autoencoder.eval()
         name = f"{family}_d{dim}_s{seed}"
         if not self.records.has("latent", name):
+            train = self.cfg.latent.train
             yardstick = self.cfg.latent.yardstick
             evaluation = seeded_subset(curated.params, yardstick.policies, yardstick.seed)
             with torch.no_grad():
@@ -327,6 +327,8 @@ class Q3:
                     "yardstick": json_tree(judged.to_dict()),
                 },
             )
+        if not self.records.has("kept", name):
+            self.record_kept(name, family, dim, seed, autoencoder)
         with torch.no_grad():
             encoded = autoencoder.encode(curated.params)
         searches, names = [], []
@@ -337,6 +339,61 @@ class Q3:
                 searches.append(self.latent_search(method, task, autoencoder, encoded))
                 names.append((task, method))
         self.search(searches, names, dim, folder, extra={"latent_seed": seed})
+
+    def autoencoder(self, family: str, dim: int, seed: int, checkpoint: Path):
+        """The latent space of ``family``, ``dim`` and ``seed``: trained from ``checkpoint``
+        on (a finished one is loaded), in eval mode."""
+        settings, train = self.cfg.latent.families[family], self.cfg.latent.train
+        curated = self.curated(settings.dataset)
+        autoencoder = train_autoencoder(
+            self.env,
+            curated.params,
+            self.store(settings.dataset, curated),
+            checkpoint,
+            loss=settings.loss,
+            latent_dim=dim,
+            batch_size=train.batch_size,
+            inner_steps=train.inner_steps,
+            k=train.k,
+            action_std=train.action_std,
+            bandwidth=train.bandwidth,
+            particle_stride=train.particle_stride_per_env.get(self.env, 1),
+            likelihood_stride=train.likelihood_stride_per_env.get(self.env, 1),
+            self_normalized=train.self_normalized,
+            length_normalized=train.length_normalized,
+            lr=train.lr,
+            iterations=train.iterations_per_env.get(self.env),
+            seed=seed,
+            progress=False,
+        )
+        return autoencoder.eval()
+
+    def record_kept(self, name: str, family: str, dim: int, seed: int, autoencoder) -> None:
+        """Does the latent space hold the dataset's best behaviors? Per task, the mean returns
+        on the shared evaluation episodes of the reference's best OPC-curated policies
+        (``TOP_POLICIES``) and of their reconstructions (for the A family, whose training data
+        is the APC-curated one, these policies may be new to it)."""
+        top_policies = self.records.read("reference", "dataset_best")["top_policies"]
+        opc = self.curated("OPC")
+        tasks = {}
+        for task in self.tasks:
+            top = top_policies[task]
+            with torch.no_grad():
+                reconstructed = autoencoder(opc.params[top["index"]])
+            means = self.means_on_evaluation(PolicyPopulation(self.spec, reconstructed), task)
+            tasks[task] = {
+                "index": top["index"],
+                "original": top["mean"],
+                "reconstructed": means.tolist(),
+            }
+        record = {"env": self.env, "family": family, "latent_dim": dim, "seed": seed}
+        self.records.write("kept", name, {**record, "dataset": "OPC", "tasks": tasks})
+
+    def run_kept(self, family: str, dim: int, seed: int, folder: Path) -> None:
+        """The ``kept`` record of a finished latent space, from its checkpoint."""
+        checkpoint = self.work_dir / "runs" / f"latent_{family}_{dim}_{seed}" / "checkpoint.pt"
+        autoencoder = self.autoencoder(family, dim, seed, checkpoint)
+        self.record_kept(f"{family}_d{dim}_s{seed}", family, dim, seed, autoencoder)
 
     def latent_search(self, method: str, task: str, autoencoder, encoded: torch.Tensor) -> Search:
         """One search of a latent space; WS-O-PGPE's warm-start episodes count."""

@@ -162,6 +162,44 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
         plot_family(env, fam, curves, dataset_best, budget, points, results_dir)
     write_tables(rows, results_dir, env, made_at(cfg, records_root))
     print((results_dir / f"q3_{env}.md").read_text())
+    write_kept_table(records_root, results_dir, env)
+
+
+def write_kept_table(records_root: Path, results_dir: Path, env: str) -> None:
+    """``q3_<env>_kept.md``: per task, family and latent dim, how much of the dataset's best
+    behaviors the latent spaces hold (their ``kept`` records; none: no table)."""
+    records = [
+        read_json(path, "a Q3 kept record") for path in (records_root / "kept").glob("*.json")
+    ]
+    if not records:
+        return
+    groups: dict = {}
+    for record in records:
+        for task, kept in record["tasks"].items():
+            key = (task, record["family"], record["latent_dim"])
+            groups.setdefault(key, []).append(kept)
+    lines = [
+        f"{env}: per task, the best OPC-curated policies (mean return on the shared evaluation "
+        "episodes) and their reconstructions by each latent space; means over the latent "
+        "spaces (runs).",
+        "",
+        "| task | family | latent dim | runs | best original | its reconstruction | best "
+        "reconstruction of the top ones | reconstructions >= 90 % of the best original |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (task, fam, dim), kept in sorted(groups.items()):
+        best = kept[0]["original"][0]
+        own = np.mean([k["reconstructed"][0] for k in kept])
+        top = np.mean([max(k["reconstructed"]) for k in kept])
+        near = np.mean(
+            [sum(r >= ninety_percent_of(best) for r in k["reconstructed"]) for k in kept]
+        )
+        lines.append(
+            f"| {task} | {fam} | {dim} | {len(kept)} | {best:.1f} | {own:.1f} | {top:.1f} | "
+            f"{near:.1f} |"
+        )
+    (results_dir / f"q3_{env}_kept.md").write_text("\n".join(lines) + "\n")
+    print((results_dir / f"q3_{env}_kept.md").read_text())
 
 
 def band(runs: list[dict], budget: int, points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
