@@ -126,7 +126,10 @@ def test_seed_linear_is_each_seeds_layer_and_vmaps_floats() -> None:
         torch.testing.assert_close(y[s], layer(x[s]))
     flat = x.reshape(3, 10, 6)
     by_vmap = torch.vmap(torch.nn.functional.linear)(flat, stacked.weight, stacked.bias)
-    assert torch.equal(y.reshape(3, 10, 4), by_vmap)  # EnsembleModule's floats
+    torch.testing.assert_close(y.reshape(3, 10, 4), by_vmap)  # EnsembleModule's computation
+    wide = SeedLinear([torch.nn.Linear(256, 256) for _ in range(2)])  # App. E's critic width
+    w = torch.randn(2, 64, 256, generator=gen)
+    torch.testing.assert_close(wide(w)[1], w[1] @ wide.weight[1].T + wide.bias[1])
     y[1].sum().backward()  # seed 1's output: seed 1's weights and inputs only
     assert stacked.weight.grad[[0, 2]].abs().sum() == 0 and stacked.weight.grad[1].abs().sum() > 0
     assert x.grad[[0, 2]].abs().sum() == 0
@@ -146,6 +149,9 @@ def test_stacked_over_seeds_keeps_the_structure() -> None:
         SeedLinear([torch.nn.Linear(3, 2), torch.nn.Linear(3, 4)])
     with pytest.raises(ValueError, match="nn.Linear layers"):
         stacked_over_seeds([TensorDictModule(torch.nn.ELU(), ["x"], ["y"])])
+    with_norm = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.LayerNorm(4))
+    with pytest.raises(ValueError, match="parameters in nn.Linear"):
+        stacked_over_seeds([TensorDictModule(with_norm, ["x"], ["y"])])
 
 
 def test_seed_replay_buffer_samples_what_each_seeds_own_torchrl_buffer_samples() -> None:

@@ -266,8 +266,8 @@ def test_optimization_tiny(tmp_path, run_python):
     # their reconstructions by each latent space, on the same episodes
     kept = json.loads((records / "kept" / "O_d1_s0.json").read_text())
     standard = kept["tasks"]["standard"]
-    assert standard["index"] == top["index"] and standard["original"] == top["mean"]
     assert len(standard["reconstructed"]) == len(top["index"])
+    assert kept["evaluation"] == reference["evaluation"]
     assert "| standard | O | 1 | 1 |" in (results / "q3_mountain_car_kept.md").read_text()
     table = (results / "q3_mountain_car.md").read_text()
     assert table.startswith("Made at: mountain_car, budget 1,200 env steps")

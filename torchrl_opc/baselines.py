@@ -162,9 +162,11 @@ class SeedLinear(nn.Module):
     The layers' weights ``[S, out, in]`` and biases ``[S, out]`` are stacked
     parameters, and one call is one batched product (``torch.baddbmm``) over
     ``[S, *B, in]`` inputs. Each seed's gradient therefore comes from its own
-    entries alone. It gives the floats ``torch.vmap`` of ``nn.functional.linear``
-    over the stacked parameters gives, without vmap's per-call cost (measured
-    in ``benchmarks/README.md``).
+    entries alone. Measured here (``benchmarks/README.md``): each seed's output
+    equal to its own ``nn.Linear``'s; equal to ``torch.vmap`` of
+    ``nn.functional.linear`` over the stacked parameters at the widths of Q3's
+    networks (32 and 64 cells) and within ~1e-6 of it at 256, without vmap's
+    per-call cost. Other BLAS kernels may round differently.
 
     Args:
         layers: one ``nn.Linear`` per seed, all of one shape.
@@ -205,9 +207,10 @@ def stacked_over_seeds(modules: Sequence[TensorDictModuleBase]) -> TensorDictMod
     :class:`SeedLinear` of the seeds' layers at that place: its input carries
     a leading seed dimension, and entry ``s`` of it is seen by seed ``s``'s
     weights only (the layers between, activations and the like, act entry by
-    entry). It replaces tensordict's :class:`~tensordict.nn.EnsembleModule`
-    (``torch.vmap`` over parameters swapped in per call), whose per-call cost
-    was the larger part of a small seed set's update, with the same floats.
+    entry; a module with parameters outside its linear layers is refused). It
+    replaces tensordict's :class:`~tensordict.nn.EnsembleModule` (``torch.vmap``
+    over parameters swapped in per call), whose per-call cost was the larger
+    part of a small seed set's update (the floats: :class:`SeedLinear`).
 
     Examples:
         >>> import torch
@@ -231,6 +234,14 @@ def stacked_over_seeds(modules: Sequence[TensorDictModuleBase]) -> TensorDictMod
         parent, _, child = name.rpartition(".")
         layers = [module.get_submodule(name) for module in modules]
         setattr(stacked.get_submodule(parent), child, SeedLinear(layers))
+    shared = [
+        name
+        for name, module in stacked.named_modules()
+        if not isinstance(module, SeedLinear)
+        and any(True for _ in module.parameters(recurse=False))
+    ]
+    if shared:  # they would be one seed's, shared by all
+        raise ValueError(f"modules must keep their parameters in nn.Linear layers, got {shared}.")
     return stacked
 
 
@@ -319,6 +330,11 @@ class SeedReplayBuffer:
     (:class:`SeedSampler`), and a sample is ``[S, batch_size]``, row ``s``
     seed ``s``'s transitions only. Each seed sees the buffer it would have
     alone (of ``buffer_size`` transitions), in one sampling call for the set.
+    Unlike TorchRL's ``ReplayBufferTrainer`` with ``flatten_tensordicts=True``
+    (the previous version, one buffer per seed), it leaves the stored
+    ``("next", "truncated")`` flags as collected (the losses' TD(0) targets
+    read ``terminated`` only), and a sample's ``"index"`` holds the
+    ``(entry, seed)`` pairs, ``[S, batch_size, 2]``.
 
     Args:
         buffer_size: transitions kept per seed.

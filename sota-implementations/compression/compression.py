@@ -44,9 +44,15 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from utils import plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
-from torchrl_opc._io import DirectoryLock, read_json, write_json_atomic
+from torchrl_opc._io import DirectoryLock, read_json, tensor_digest, write_json_atomic
 from torchrl_opc._loggers import check_logger_backend, quiet_torchrl_info, script_logger
-from torchrl_opc._results import NEUTRAL_OVERRIDES, RunRecords, choose_results_dir, json_tree
+from torchrl_opc._results import (
+    NEUTRAL_OVERRIDES,
+    RunRecords,
+    choose_results_dir,
+    json_tree,
+    made_with,
+)
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.data import TrajectoryStore, policy_dataset
@@ -82,8 +88,11 @@ def _yardstick(cfg: DictConfig, env_name: str, original, reconstructed) -> dict:
     return out.to_dict()
 
 
-def run_config(cfg: DictConfig, env_name: str, loss_name: str, latent_dim: int) -> dict:
-    """What determines a run's results: its data, training and evaluation settings."""
+def run_config(
+    cfg: DictConfig, env_name: str, loss_name: str, latent_dim: int, dataset_digest: str
+) -> dict:
+    """What determines a run's results: its data (the curated parameters' digest), training
+    and evaluation settings."""
     train = {**OmegaConf.to_container(cfg.train), "latent_dim": latent_dim}
     if loss_name != "occupancy_kl":  # the occupancy loss's own settings
         for key in (
@@ -102,12 +111,15 @@ def run_config(cfg: DictConfig, env_name: str, loss_name: str, latent_dim: int) 
     train["iterations_per_env"] = train["iterations_per_env"].get(env_name)
     for key in ("log_interval", "checkpoint_interval", "yardstick_interval"):
         train.pop(key, None)  # logging only
+    grid = OmegaConf.to_container(cfg.grid)
+    grid.pop("size_3d")  # the run's own grid size only
     return {
         "seed": cfg.seed,
+        "curated_params_sha256": dataset_digest,
         "collector": OmegaConf.to_container(cfg.collector),
         "train": train,
         "yardstick": OmegaConf.to_container(cfg.yardstick),
-        "grid": {**OmegaConf.to_container(cfg.grid), "size": grid_size(cfg, latent_dim)},
+        "grid": {**grid, "size": grid_size(cfg, latent_dim)},
     }
 
 
@@ -115,7 +127,7 @@ def check_run_config(run_dir: Path, config: dict) -> None:
     """Record ``config`` in a new run dir; refuse a run dir made with another one."""
     path = run_dir / "config.json"
     if not path.is_file():
-        if run_dir.is_dir() and any(run_dir.iterdir()):
+        if run_dir.is_dir() and any(f.name != ".lock" for f in run_dir.iterdir()):
             raise ValueError(
                 f"{str(run_dir)!r} holds a run without a recorded configuration (made by an "
                 "older version): delete that run dir, or use another paths.work_dir."
@@ -276,6 +288,16 @@ def trajectories(cfg: DictConfig, env_name: str, score: str, curated, work_dir: 
     return policy_dataset(curated.params, store)
 
 
+def returns_of(curation_dir: Path, curated, env_name: str) -> dict:
+    """The curated policies' median and best return per task (Q1's one episode each)."""
+    reference = TrajectoryStore.load(curation_dir / "trajectories")
+    out = {}
+    for task in TASKS[env_name]:
+        returns = reference.episode_returns(task)[curated.policy_ids].mean(-1)
+        out[task] = {"median": returns.median().item(), "best": returns.max().item()}
+    return out
+
+
 def train_and_judge(
     cfg, env_name: str, loss_name: str, dim: int, seed: int, data, evaluation, run_dir: Path
 ) -> dict:
@@ -309,29 +331,19 @@ def run_env(cfg: DictConfig, env_name: str, work_dir: Path, records: RunRecords)
     dims = [int(dim) for dim in cfg.latent_dims_per_env[env_name]]
     results, references, skipped = {}, {}, []
     for score in cfg.scores:
-        curated = evaluation = dataset_returns = data = None
+        curated = CuratedDataset.load(curation_dir / f"curated_{score}")
+        digest = tensor_digest(curated.params.to(torch.float32))
+        evaluation = seeded_subset(curated.params, cfg.yardstick.policies, cfg.yardstick.seed)
+        dataset_returns = data = None
         for dim in dims:
             ref_name = f"{score}_d{dim}"
-            yardstick = OmegaConf.to_container(cfg.yardstick)
-            ref_config = {"seed": cfg.seed, "latent_dim": dim, "yardstick": yardstick}
-            names = [run_name(score, loss, dim, seed) for seed in cfg.seeds for loss in cfg.losses]
-            missing = not records.has("references", ref_name) or not all(
-                records.has("runs", name) for name in names
-            )
-            if missing and curated is None:
-                curated = CuratedDataset.load(curation_dir / f"curated_{score}")
-                reference = TrajectoryStore.load(curation_dir / "trajectories")  # Q1's episodes
-                returns = {
-                    task: reference.episode_returns(task)[curated.policy_ids].mean(-1)
-                    for task in TASKS[env_name]
-                }
-                dataset_returns = {
-                    task: {"median": value.median().item(), "best": value.max().item()}
-                    for task, value in returns.items()
-                }
-                evaluation = seeded_subset(
-                    curated.params, cfg.yardstick.policies, cfg.yardstick.seed
-                )
+            ref_config = {
+                "seed": cfg.seed,
+                "curated_params_sha256": digest,
+                "latent_dim": dim,
+                "untrained_seed": int(cfg.seeds[0]),  # the untrained autoencoder's weights
+                "yardstick": OmegaConf.to_container(cfg.yardstick),
+            }
             if not records.has("references", ref_name):
                 torch.manual_seed(cfg.seeds[0])
                 untrained = PolicyAutoencoder.from_dataset(curated.params, dim)
@@ -344,19 +356,16 @@ def run_env(cfg: DictConfig, env_name: str, work_dir: Path, records: RunRecords)
                 refs = {k: _yardstick(cfg, env_name, evaluation, v) for k, v in candidates.items()}
                 records.write("references", ref_name, {"config": ref_config, **json_tree(refs)})
             found = records.read("references", ref_name)
-            check_same_config(
-                found["config"], ref_config, str(records.path("references", ref_name))
-            )
+            where = str(records.path("references", ref_name))
+            check_same_config(found["config"], ref_config, where)
             references[(score, dim)] = {k: v for k, v in found.items() if k in REFERENCES}
             for seed in cfg.seeds:
                 for loss_name in cfg.losses:
                     name = run_name(score, loss_name, dim, seed)
-                    config = run_config(cfg, env_name, loss_name, dim)
+                    config = run_config(cfg, env_name, loss_name, dim, digest)
                     if not records.has("runs", name):
-                        if data is None:
-                            data = trajectories(cfg, env_name, score, curated, work_dir)
                         run_dir = work_dir / name
-                        check_run_config(run_dir, config)
+                        run_dir.mkdir(parents=True, exist_ok=True)
                         lock = DirectoryLock(run_dir, "training a Q2 run")
                         try:
                             lock.acquire()
@@ -366,6 +375,10 @@ def run_env(cfg: DictConfig, env_name: str, work_dir: Path, records: RunRecords)
                             continue
                         try:
                             if not records.has("runs", name):  # or another process did
+                                check_run_config(run_dir, config)
+                                if data is None:
+                                    data = trajectories(cfg, env_name, score, curated, work_dir)
+                                    dataset_returns = returns_of(curation_dir, curated, env_name)
                                 result = train_and_judge(
                                     cfg, env_name, loss_name, dim, seed, data, evaluation, run_dir
                                 )
@@ -383,6 +396,7 @@ def run_env(cfg: DictConfig, env_name: str, work_dir: Path, records: RunRecords)
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     check_logger_backend(cfg.logger.backend)  # e.g. wandb not installed: before any work
+    made_with()  # the code this process runs, read before any record is written
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     overrides = HydraConfig.get().overrides.task

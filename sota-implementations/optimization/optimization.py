@@ -131,8 +131,8 @@ class Q3:
         OPC-curated policies acting deterministically on the shared seeded evaluation
         episodes (``best``). Q1's one episode per policy gives ``best_q1_episode``, kept
         beside it. A reference record of other evaluation settings (or of the first format,
-        Q1's episodes as the line, or without the ``top_policies`` of each task) is measured
-        again. Records made on another machine join
+        Q1's episodes as the line, or without the ``top_policies`` of every configured task)
+        is measured again. Records made on another machine join
         these only if its curation gave the same datasets: a reference record of other
         digests is refused, naming the file.
         """
@@ -156,7 +156,8 @@ class Q3:
                     "comparable with new runs; curate with the committed Q1 configuration, or "
                     "write to another results_dir."
                 )
-            if record.get("evaluation") == evaluation and "top_policies" in record:
+            has = set(record.get("top_policies", {}))
+            if record.get("evaluation") == evaluation and set(self.tasks) <= has:
                 return  # else measured (again) on this configuration's evaluation episodes
         reference = TrajectoryStore.load(
             Path(self.cfg.paths.curation_dir) / self.env / "trajectories"
@@ -271,8 +272,11 @@ class Q3:
             family, dim, seed = key
             name = f"{family}_d{dim}_s{seed}"
             checkpoint = self.work_dir / "runs" / f"latent_{family}_{dim}_{seed}" / "checkpoint.pt"
-            done = self.records.has("latent", name) and checkpoint.is_file()
-            return done and not self.records.has("kept", name)
+            if self.records.has("kept", name) or not self.records.has("latent", name):
+                return False
+            if not checkpoint.is_file():
+                print(f"[{self.env}] kept_{family}_{dim}_{seed}: no checkpoint {checkpoint}")
+            return checkpoint.is_file()
         elif kind == "parameter":
             names = [
                 ("searches", search_name(task, "P-PGPE", None, seed))
@@ -373,7 +377,8 @@ class Q3:
         on the shared evaluation episodes of the reference's best OPC-curated policies
         (``TOP_POLICIES``) and of their reconstructions (for the A family, whose training data
         is the APC-curated one, these policies may be new to it)."""
-        top_policies = self.records.read("reference", "dataset_best")["top_policies"]
+        reference = self.records.read("reference", "dataset_best")
+        top_policies = reference["top_policies"]
         opc = self.curated("OPC")
         tasks = {}
         for task in self.tasks:
@@ -387,7 +392,8 @@ class Q3:
                 "reconstructed": means.tolist(),
             }
         record = {"env": self.env, "family": family, "latent_dim": dim, "seed": seed}
-        self.records.write("kept", name, {**record, "dataset": "OPC", "tasks": tasks})
+        record.update(dataset="OPC", evaluation=reference["evaluation"], tasks=tasks)
+        self.records.write("kept", name, record)
 
     def run_kept(self, family: str, dim: int, seed: int, folder: Path) -> None:
         """The ``kept`` record of a finished latent space, from its checkpoint."""

@@ -168,13 +168,19 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
 def write_kept_table(records_root: Path, results_dir: Path, env: str) -> None:
     """``q3_<env>_kept.md``: per task, family and latent dim, how much of the dataset's best
     behaviors the latent spaces hold (their ``kept`` records; none: no table)."""
-    records = [
-        read_json(path, "a Q3 kept record") for path in (records_root / "kept").glob("*.json")
-    ]
-    if not records:
+    paths = sorted((records_root / "kept").glob("*.json"))
+    if not paths:
         return
+    reference = read_json(records_root / "reference" / "dataset_best.json", "a Q3 record")
     groups: dict = {}
-    for record in records:
+    for path in paths:
+        record = read_json(path, "a Q3 kept record")
+        if record["evaluation"] != reference["evaluation"]:
+            raise ValueError(
+                f"{str(path)!r} was measured on other evaluation episodes "
+                f"({record['evaluation']}) than the reference ({reference['evaluation']}): "
+                "delete it and make it again with part=[kept]."
+            )
         for task, kept in record["tasks"].items():
             key = (task, record["family"], record["latent_dim"])
             groups.setdefault(key, []).append(kept)
