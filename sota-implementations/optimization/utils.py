@@ -30,9 +30,10 @@ def value_at(curve: dict, steps: float) -> float:
 
 
 def mean_interval(values: np.ndarray) -> tuple[float, float]:
-    """Mean and 95 % t-interval half-width over runs (NaN-free values; 0 for one run)."""
-    values = values[~np.isnan(values)]
-    if not len(values):
+    """Mean and 95 % t-interval half-width over runs (0 for one run); NaN if any run has no
+    value there (e.g. still inside its warm start): a mean over the runs that are past it
+    would compare a different set of runs."""
+    if not len(values) or np.isnan(values).any():
         return float("nan"), float("nan")
     if len(values) < 2:
         return float(values.mean()), 0.0
