@@ -306,7 +306,7 @@ class SeedSampler(Sampler):
         return (entries, seeds), {}
 
     def _empty(self) -> None:
-        pass
+        """Nothing to empty: the sampler keeps no state of the storage (as ``RandomSampler``)."""
 
     def dumps(self, path) -> None:
         """Nothing to save (as TorchRL's ``RandomSampler``)."""
