@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -236,6 +238,20 @@ def test_a_seed_set_starts_from_each_seeds_own_weights(algorithm) -> None:
         for key in a:  # seed 0 is copy 1 of the set
             assert torch.equal(b[key].select(dim, 1), a[key].select(dim, 0))
             assert not torch.equal(b[key].select(dim, 0), b[key].select(dim, 1))
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_the_target_updater_is_associated_before_the_targets_are_written(algorithm) -> None:
+    with warnings.catch_warnings():  # TorchRL warns when targets are read without an updater
+        warnings.filterwarnings("error", "No target network updater", UserWarning)
+        trainer = _small(algorithm, [0, 1])
+    targets = [name for name in _parameter_sets(trainer.loss_module) if "target" in name]
+    assert targets  # the critic's targets start as the critic copies' own weights
+    loss = trainer.loss_module
+    for name in targets:
+        source = _stacked(getattr(loss, name.replace("target_", "")))
+        assert _stacked(getattr(loss, name)).keys() == source.keys()
+        assert all(torch.equal(v, source[k]) for k, v in _stacked(getattr(loss, name)).items())
 
 
 def _replay_like(trainer, generator: torch.Generator):

@@ -813,6 +813,7 @@ def make_baseline_trainer(
             else:
                 loss = DDPGLoss(actor, qvalues[0])
                 trainer_cls = _unsynced_trainer
+        target_net_updater = SoftUpdate(loss, tau=tau)  # before the targets are written
         _set_qvalue_copies(loss, qvalues)
         loss.make_value_estimator(gamma=gamma)
         with warnings.catch_warnings():  # the rounding is documented above
@@ -843,7 +844,7 @@ def make_baseline_trainer(
                 optimizer=torch.optim.Adam(loss.parameters(), lr=lr, eps=1e-8 / num_seeds),
                 replay_buffer=None,  # the seeds' own buffers, registered below
                 batch_size=batch_size,
-                target_net_updater=SoftUpdate(loss, tau=tau),
+                target_net_updater=target_net_updater,
                 logger=logger,
                 log_interval=frames_per_batch * num_seeds - 1,  # log after every collection
                 progress_bar=progress_bar and interactive(),  # none in a log file
