@@ -35,7 +35,7 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from utils import ninety_percent_of, write_report
+from utils import latent_methods, ninety_percent_of, write_report
 
 from torchrl_opc._io import DirectoryLock, read_json, tensor_digest
 from torchrl_opc._loggers import quiet_torchrl_info
@@ -266,7 +266,7 @@ class Q3:
             names = [("latent", f"{family}_d{dim}_s{seed}")] + [
                 ("searches", search_name(task, method, dim, seed))
                 for task in self.tasks
-                for method in self.latent_methods(family)
+                for method in latent_methods(family)
             ]
         elif kind == "kept":  # a finished latent space whose checkpoint is still here
             family, dim, seed = key
@@ -289,10 +289,6 @@ class Q3:
                 ("baselines", f"{task}_{algorithm}_s{seed}") for seed in self.cfg.baselines.seeds
             ]
         return not all(self.records.has(*name) for name in names)
-
-    @staticmethod
-    def latent_methods(family: str) -> list[str]:
-        return [f"{family}-PGPE"] + (["WS-O-PGPE"] if family == "O" else [])
 
     # ------------------------------------------------------------------ latent spaces
     def run_latent(self, family: str, dim: int, seed: int, folder: Path) -> None:
@@ -337,7 +333,7 @@ class Q3:
             encoded = autoencoder.encode(curated.params)
         searches, names = [], []
         for task in self.tasks:
-            for method in self.latent_methods(family):
+            for method in latent_methods(family):
                 if self.records.has("searches", search_name(task, method, dim, seed)):
                     continue
                 searches.append(self.latent_search(method, task, autoencoder, encoded))

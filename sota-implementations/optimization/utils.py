@@ -51,6 +51,24 @@ def family(method_label: str) -> str:
     return method_label.split(" ")[0]
 
 
+def latent_methods(family_name: str) -> list[str]:
+    """The searches of a latent space of ``family_name`` (``O``: also the warm-started one)."""
+    return [f"{family_name}-PGPE"] + (["WS-O-PGPE"] if family_name == "O" else [])
+
+
+def planned_runs(cfg: DictConfig) -> dict[str, int]:
+    """Per method label, the runs per task the configuration makes (its seeds)."""
+    planned = {}
+    for dim in cfg.latent.dims_per_env[cfg.env]:
+        for family_name in cfg.latent.families:
+            for method in latent_methods(family_name):
+                planned[f"{method} d{dim}"] = len(cfg.latent.seeds)
+    planned["P-PGPE"] = len(cfg.pgpe.parameter_seeds)
+    for algorithm in cfg.baselines.algorithms:
+        planned[algorithm] = len(cfg.baselines.seeds)
+    return planned
+
+
 def load_curves(records_root: Path, budget: int) -> dict[str, dict[str, list[dict]]]:
     """``task -> method label -> [curve]`` of every search and baseline record.
 
@@ -164,6 +182,28 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
     write_tables(rows, results_dir, env, made_at(cfg, records_root))
     print((results_dir / f"q3_{env}.md").read_text())
     write_kept_table(records_root, results_dir, env)
+    write_coverage(cfg, curves, list(cfg.tasks or dataset_best), results_dir)
+
+
+def write_coverage(cfg: DictConfig, curves: dict, tasks: list[str], results_dir: Path) -> None:
+    """``q3_<env>_coverage.md``: per method and task, the finished runs of those the
+    configuration makes; what the tables do not yet hold is read here, not guessed."""
+    planned = planned_runs(cfg)
+    finished = {m: [len(curves.get(t, {}).get(m, [])) for t in tasks] for m in planned}
+    done = sum(map(sum, finished.values()))
+    lines = [
+        f"{cfg.env}: finished runs of the configured ones, per method and task "
+        f"({done:,} of {sum(planned.values()) * len(tasks):,}; the tables average the "
+        "finished ones).",
+        "",
+        "| method | " + " | ".join(tasks) + " |",
+        "|---|" + "---|" * len(tasks),
+    ]
+    lines += [
+        f"| {m} | " + " | ".join(f"{n} / {planned[m]}" for n in finished[m]) + " |"
+        for m in sorted(planned, key=lambda m: (FAMILIES.index(family(m)), m))
+    ]
+    (results_dir / f"q3_{cfg.env}_coverage.md").write_text("\n".join(lines) + "\n")
 
 
 def write_kept_table(records_root: Path, results_dir: Path, env: str) -> None:
