@@ -249,9 +249,9 @@ def test_the_target_updater_is_associated_before_the_targets_are_written(algorit
     assert targets  # the critic's targets start as the critic copies' own weights
     loss = trainer.loss_module
     for name in targets:
-        source = _stacked(getattr(loss, name.replace("target_", "")))
-        assert _stacked(getattr(loss, name)).keys() == source.keys()
-        assert all(torch.equal(v, source[k]) for k, v in _stacked(getattr(loss, name)).items())
+        source, target = (_stacked(getattr(loss, n)) for n in (name.replace("target_", ""), name))
+        assert target.keys() == source.keys()
+        assert all(torch.equal(v, source[k]) for k, v in target.items())
 
 
 def _replay_like(trainer, generator: torch.Generator):

@@ -218,9 +218,10 @@ def test_optimization_tiny(tmp_path, run_python):
     assert early.count(": done (") == 3  # the two latent spaces, P-PGPE
     assert f"baseline_ddpg_standard: not started (stop_at {soon} UTC" in early
     coverage = tmp_path / "work" / "results" / "q3_mountain_car_coverage.md"
-    assert "(4 of 6;" in coverage.read_text()  # what the table does not hold yet is said
-    assert "| ddpg | 0 / 2 |" in coverage.read_text()
-    assert "| WS-O-PGPE d1 | 1 / 1 |" in coverage.read_text()
+    partial = coverage.read_text()
+    assert "(4 of 6;" in partial  # what the table does not hold yet is said
+    assert "| ddpg | 0 / 2 |" in partial
+    assert "| WS-O-PGPE d1 | 1 / 1 |" in partial
     stdout = run_python(script, *overrides)
     assert _digests(_committed("optimization")) == before  # a trial never writes results/
     results = tmp_path / "work" / "results"
@@ -278,7 +279,8 @@ def test_optimization_tiny(tmp_path, run_python):
     for method, runs in (("WS-O-PGPE d1", 1), ("O-PGPE d1", 1), ("A-PGPE d1", 1), ("ddpg", 2)):
         assert f"| standard | **{method}** | {runs} |" in table
     assert (results / "q3_mountain_car_standard.png").stat().st_size > 10_000
-    assert "(6 of 6;" in coverage.read_text() and "| ddpg | 2 / 2 |" in coverage.read_text()
+    complete = coverage.read_text()
+    assert "(6 of 6;" in complete and "| ddpg | 2 / 2 |" in complete
     assert stdout.count(": done (") == 1  # the ddpg seeds
     again = run_python("sota-implementations/optimization/optimization.py", *overrides)
     assert ": done (" not in again  # every run has its record

@@ -51,6 +51,11 @@ def family(method_label: str) -> str:
     return method_label.split(" ")[0]
 
 
+def table_order(method_label: str) -> tuple[int, str]:
+    """Sort key of the tables' rows: by family (``FAMILIES``), then by label (latent dim)."""
+    return FAMILIES.index(family(method_label)), method_label
+
+
 def latent_methods(family_name: str) -> list[str]:
     """The searches of a latent space of ``family_name`` (``O``: also the warm-started one)."""
     return [f"{family_name}-PGPE"] + (["WS-O-PGPE"] if family_name == "O" else [])
@@ -142,8 +147,9 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
     dataset_best = read_json(best_file, "the Q3 dataset reference")["best"]
     curves = load_curves(records_root, budget)
     results_dir.mkdir(parents=True, exist_ok=True)
+    tasks = list(cfg.tasks or dataset_best)
     rows = []
-    for task in cfg.tasks or dataset_best:
+    for task in tasks:
         methods = curves.get(task, {})
         summaries = {
             m: summary(runs, budget, dataset_best[task], points) for m, runs in methods.items()
@@ -153,7 +159,7 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
             fam = family(method)
             if fam not in best_of or row["final"][0] > summaries[best_of[fam]]["final"][0]:
                 best_of[fam] = method
-        for method in sorted(summaries, key=lambda m: (FAMILIES.index(family(m)), m)):
+        for method in sorted(summaries, key=table_order):
             row = summaries[method]
             rows.append(
                 {
@@ -182,7 +188,7 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
     write_tables(rows, results_dir, env, made_at(cfg, records_root))
     print((results_dir / f"q3_{env}.md").read_text())
     write_kept_table(records_root, results_dir, env)
-    write_coverage(cfg, curves, list(cfg.tasks or dataset_best), results_dir)
+    write_coverage(cfg, curves, tasks, results_dir)
 
 
 def write_coverage(cfg: DictConfig, curves: dict, tasks: list[str], results_dir: Path) -> None:
@@ -201,7 +207,7 @@ def write_coverage(cfg: DictConfig, curves: dict, tasks: list[str], results_dir:
     ]
     lines += [
         f"| {m} | " + " | ".join(f"{n} / {planned[m]}" for n in finished[m]) + " |"
-        for m in sorted(planned, key=lambda m: (FAMILIES.index(family(m)), m))
+        for m in sorted(planned, key=table_order)
     ]
     (results_dir / f"q3_{cfg.env}_coverage.md").write_text("\n".join(lines) + "\n")
 
