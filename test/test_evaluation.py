@@ -10,7 +10,9 @@ from torchrl_opc.data import MASK_KEY
 from torchrl_opc.envs import TASKS
 from torchrl_opc.evaluation import (
     CompressionYardstick,
+    box_grid,
     compression_yardstick,
+    latent_grid,
     occupancy_divergences,
     rollout_policies,
 )
@@ -118,3 +120,21 @@ def test_yardstick_callable_and_bad_input() -> None:
         rollout_policies("mountain_car", params[0])
     with pytest.raises(ValueError, match="trajectories_per_policy"):
         rollout_policies("mountain_car", params, trajectories_per_policy=0)
+
+
+def test_latent_grid_spans_the_codes_box_row_major() -> None:
+    encoded = torch.tensor([[0.0, -1.0, 2.0], [3.0, 1.0, 4.0], [1.0, 0.0, 3.0]])
+    codes, box = latent_grid(encoded, 4)
+    assert box.tolist() == [[0.0, 3.0], [-1.0, 1.0], [2.0, 4.0]]
+    expected = [  # a direct loop: the first coordinate is the slowest
+        [lo + (hi - lo) * step / 3 for (lo, hi), step in zip(box.tolist(), (i, j, k), strict=True)]
+        for i in range(4)
+        for j in range(4)
+        for k in range(4)
+    ]
+    torch.testing.assert_close(codes, torch.tensor(expected))
+    torch.testing.assert_close(box_grid(box, 4), codes)
+    with pytest.raises(ValueError, match=r"box must be \[d, 2\]"):
+        box_grid(torch.zeros(3), 4)
+    with pytest.raises(ValueError, match="size"):
+        box_grid(box, 0)

@@ -37,6 +37,7 @@ from torchrl_opc.objectives.functional import two_sample_knn_kl_divergence
 
 __all__ = [
     "CompressionYardstick",
+    "box_grid",
     "latent_grid",
     "seeded_subset",
     "compression_yardstick",
@@ -434,7 +435,30 @@ def latent_grid(
     check_positive_int("size", size)
     box = torch.quantile(encoded.double(), torch.tensor(quantiles, dtype=torch.float64), dim=0)
     box = box.T.to(encoded.dtype)  # [d coordinates, (low, high)]
-    axes = [torch.linspace(low, high, size) for low, high in box.tolist()]
-    grids = torch.meshgrid(*axes, indexing="ij")
-    codes = torch.stack(grids, dim=-1).reshape(-1, encoded.shape[1])
-    return codes, box
+    return box_grid(box, size), box
+
+
+def box_grid(box: torch.Tensor, size: int) -> torch.Tensor:
+    """The ``[size ** d, d]`` cells of a uniform grid over the ``[d, 2]`` box ``box``.
+
+    Row-major: the first coordinate is the slowest index; each coordinate runs from
+    its low to its high end in ``size`` steps (the grid of :func:`latent_grid`).
+
+    Args:
+        box: ``[d, 2]`` low and high end of each coordinate.
+        size: cells per coordinate.
+
+    Returns:
+        The ``[size ** d, d]`` cells, in ``box``'s dtype.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.evaluation import box_grid
+        >>> box_grid(torch.tensor([[0.0, 1.0], [-1.0, 1.0]]), 2).tolist()
+        [[0.0, -1.0], [0.0, 1.0], [1.0, -1.0], [1.0, 1.0]]
+    """
+    if box.ndim != 2 or box.shape[1] != 2:
+        raise ValueError(f"box must be [d, 2] (low, high per coordinate), got {list(box.shape)}.")
+    check_positive_int("size", size)
+    axes = [torch.linspace(low, high, size, dtype=box.dtype) for low, high in box.tolist()]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, box.shape[0])

@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from torchrl_opc._results import format_value, markdown_table, write_csv  # noqa: E402
+from torchrl_opc.evaluation import box_grid  # noqa: E402
 from torchrl_opc.modules import PolicySpec  # noqa: E402
 
 LOSS_NAMES = {"action_kl": "action KL (APC)", "occupancy_kl": "occupancy KL (OPC)"}
@@ -189,8 +190,7 @@ def _projection(three_d: bool) -> dict:
 
 def _scatter_cells(ax, grid: torch.Tensor, extent: torch.Tensor, low: float, high: float):
     """The cells of a 3-dim grid as colored points, the better ones more opaque."""
-    axes = [torch.linspace(lo, hi, grid.shape[i]) for i, (lo, hi) in enumerate(extent.tolist())]
-    cells = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+    cells = box_grid(extent, grid.shape[0])  # the grid latent_grid decoded
     values = grid.reshape(-1)
     scaled = (values - low) / max(high - low, 1e-12)
     return ax.scatter(

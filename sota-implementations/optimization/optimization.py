@@ -103,12 +103,15 @@ class Q3:
         self.budget = int(cfg.budget_per_env[self.env])
         self.interval = max(1, self.budget // cfg.evaluation.points)
         self.threads = cfg.torch_threads
+        self._curated: dict[str, CuratedDataset] = {}
 
     # ------------------------------------------------------------------ data
     def curated(self, dataset: str) -> CuratedDataset:
-        return CuratedDataset.load(
-            Path(self.cfg.paths.curation_dir) / self.env / f"curated_{dataset}"
-        )
+        """The curated dataset ``dataset`` (``"OPC"`` or ``"APC"``) of Q1, read once."""
+        if dataset not in self._curated:
+            folder = Path(self.cfg.paths.curation_dir) / self.env / f"curated_{dataset}"
+            self._curated[dataset] = CuratedDataset.load(folder)
+        return self._curated[dataset]
 
     def store(self, dataset: str, curated: CuratedDataset) -> TrajectoryStore:
         """The stored trajectories every latent space of ``dataset`` is trained on (as Q2)."""
