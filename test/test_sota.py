@@ -207,7 +207,8 @@ def test_optimization_tiny(tmp_path, run_python):
         f"paths.curation_dir={curation}",
         f"paths.work_dir={tmp_path / 'work'}",
     ]
-    before = _digests(_committed("optimization"))
+    committed_records = _committed("optimization") / "records"
+    before = _digests(committed_records)
     # a session's end: past it nothing starts; before it, the resumable runs start and a
     # baseline unit (no finished one yet: 2 h expected) does not
     script = "sota-implementations/optimization/optimization.py"
@@ -223,7 +224,14 @@ def test_optimization_tiny(tmp_path, run_python):
     assert "| ddpg | 0 / 2 |" in partial
     assert "| WS-O-PGPE d1 | 1 / 1 |" in partial
     stdout = run_python(script, *overrides)
-    assert _digests(_committed("optimization")) == before  # a trial never writes results/
+    # a trial never writes results/: its records (and so its tables, which go to the same
+    # folder, read below) are elsewhere, and no committed record changed; records that Q3
+    # workers add to this checkout meanwhile do not matter
+    lines = (early + stdout).splitlines()
+    written = [Path(line.removeprefix("record ")) for line in lines if line.startswith("record ")]
+    assert written and all(path.is_relative_to(tmp_path) for path in written)
+    after = _digests(committed_records)
+    assert {path: after.get(path) for path in before} == before
     results = tmp_path / "work" / "results"
     records = results / "records" / "mountain_car"
     names = sorted(str(p.relative_to(records)) for p in records.rglob("*.json"))
