@@ -432,7 +432,6 @@ def latent_grid(
     """
     if encoded.ndim != 2 or encoded.shape[1] < 1:
         raise ValueError(f"the grid needs codes [D, d], got {list(encoded.shape)}.")
-    check_positive_int("size", size)
     box = torch.quantile(encoded.double(), torch.tensor(quantiles, dtype=torch.float64), dim=0)
     box = box.T.to(encoded.dtype)  # [d coordinates, (low, high)]
     return box_grid(box, size), box
