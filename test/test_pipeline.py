@@ -280,25 +280,38 @@ def test_driver_logs_one_wandb_run_per_stage(tmp_path) -> None:
 
 
 def test_ctrl_c_says_how_to_resume_in_one_line(tmp_path) -> None:
-    """SIGINT mid-run: exit status 130, one line saying to rerun, no traceback."""
+    """SIGINT mid-run: exit status 130, one line saying to rerun, no traceback.
+
+    A shell starts a background job (``pytest ... &``, ``nohup``) with SIGINT ignored, and an
+    ignored signal stays ignored across ``exec``, so the script would never see the interrupt.
+    A handled one is reset to the default: the script is started while this process handles
+    SIGINT. It is killed if the test fails (with 100,000 iterations it would run for hours).
+    """
     import signal
-    import time
 
     script = str(ROOT / "sota-implementations/pipeline/pipeline.py")
     work = tmp_path / "work"
     overrides = [*TINY, f"paths.work_dir={work}", "compression.iterations=100000"]
-    process = subprocess.Popen(
-        [sys.executable, script, *overrides],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    for line in process.stdout:  # interrupted in the (long) compression stage
-        if line.startswith("[2/3 compression] occupancy_kl"):
-            break
-    time.sleep(3)
-    process.send_signal(signal.SIGINT)
-    stdout, stderr = process.communicate(timeout=120)
+    handler = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        process = subprocess.Popen(
+            [sys.executable, script, *overrides],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+    finally:
+        signal.signal(signal.SIGINT, handler)
+    try:
+        for line in process.stdout:  # interrupted in the (long) compression stage
+            if line.startswith("[2/3 compression] occupancy_kl"):
+                break
+        time.sleep(3)
+        process.send_signal(signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
+        process.wait()
     assert process.returncode == 130, stderr[-4000:]
     assert "Traceback" not in stderr, stderr[-4000:]
     assert stderr.strip().splitlines()[-1] == (
