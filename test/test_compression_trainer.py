@@ -28,7 +28,7 @@ def test_coverage_iterations_is_the_smallest_sufficient(num_policies, batch_size
     gen = torch.Generator().manual_seed(0)
     drawn = torch.zeros(200, num_policies, dtype=torch.bool)
     for _ in range(n):
-        idx = torch.rand(200, num_policies, generator=gen).argsort(1)[:, :batch_size]
+        idx = torch.rand(200, num_policies, generator=gen).topk(batch_size, dim=1).indices
         drawn.scatter_(1, idx, True)
     assert drawn.float().mean() > 0.985
 

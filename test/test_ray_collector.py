@@ -18,6 +18,9 @@ from torchrl_opc.modules import PolicyPopulation, PolicySpec
 
 ray = pytest.importorskip("ray")
 
+# One worker runs the module (`pytest -n auto --dist loadgroup`): one local Ray, not one per worker.
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 @pytest.fixture(scope="module", autouse=True)
 def local_ray():
@@ -25,11 +28,20 @@ def local_ray():
 
     Its session files (logs, sockets) go to a temp dir of its own, removed after: Ray
     otherwise leaves a ``ray/session_*`` folder in the system temp dir. The dir is made
-    by ``mkdtemp`` (a short path: Ray's socket paths must stay under 108 bytes).
+    by ``mkdtemp`` (a short path: Ray's socket paths must stay under 108 bytes). Its workers
+    run at the tests' own priority: Ray's default niceness (15) starves them beside a busy
+    core (another pytest worker under ``-n auto``, a running experiment): its tests then took
+    minutes each instead of seconds.
     """
     temp_dir = tempfile.mkdtemp(prefix="ray_")
     try:
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _temp_dir=temp_dir)
+        ray.init(
+            num_cpus=2,
+            include_dashboard=False,
+            log_to_driver=False,
+            _temp_dir=temp_dir,
+            _system_config={"worker_niceness": 0},
+        )
         yield
     finally:
         ray.shutdown()
