@@ -37,6 +37,25 @@ def _committed(experiment: str):
     return Path(__file__).resolve().parents[1] / "sota-implementations" / experiment / "results"
 
 
+def assert_committable(records, experiment: str) -> None:
+    """Every record a trial wrote under ``records`` would be tracked by git at its committed
+    place: a .gitignore pattern once hid Q2's run records (a bare ``runs/`` matched their
+    ``records/<env>/runs/`` folder), and they were lost with the machine."""
+    import shutil
+    import subprocess
+
+    root = _committed(experiment).parents[2]
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    written = sorted(records.rglob("*.json"))
+    assert written
+    places = [str(_committed(experiment) / "records" / p.relative_to(records)) for p in written]
+    ignored = subprocess.run(
+        ["git", "check-ignore", "--no-index", *places], cwd=root, capture_output=True, text=True
+    )
+    assert ignored.returncode == 1, f"git ignores committed records: {ignored.stdout}"
+
+
 def test_curation_readme_example_leaves_the_committed_results(tmp_path, run_python):
     """The curation README's small command writes beside its work dir, saying its scale."""
     before = _digests(_committed("curation"))
@@ -124,6 +143,7 @@ def test_compression_tiny(tmp_path, run_python):
     assert ruler.count("| occupancy KL (OPC) |") == 8
     assert stdout.count("6 iterations x 2 steps") == 16
     records = results / "records" / "reacher"
+    assert_committable(results / "records", "compression")
     run = json.loads((records / "runs" / "OPC_occupancy_kl_d3_seed999.json").read_text())
     assert run["latent_dim"] == 3 and len(run["encoded"][0]) == 3
     assert torch.tensor(run["returns"]["minmax"]["speed"]).shape == (3, 3, 3)
@@ -248,6 +268,7 @@ def test_optimization_tiny(tmp_path, run_python):
         "searches/standard_P-PGPE_s0.json",
         "searches/standard_WS-O-PGPE_d1_s0.json",
     ]
+    assert_committable(results / "records", "optimization")
     search = json.loads((records / "searches" / "standard_WS-O-PGPE_d1_s0.json").read_text())
     curve = search["curve"]
     assert curve["env_steps"][0] == search["pgpe"]["warm_start_steps"] > 0  # the warm start counts
