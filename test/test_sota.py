@@ -44,12 +44,13 @@ def assert_committable(records, experiment: str) -> None:
     import shutil
     import subprocess
 
-    root = _committed(experiment).parents[2]
+    committed = _committed(experiment) / "records"
+    root = committed.parents[3]
     if shutil.which("git") is None or not (root / ".git").exists():
         pytest.skip("not a git checkout")
     written = sorted(records.rglob("*.json"))
     assert written
-    places = [str(_committed(experiment) / "records" / p.relative_to(records)) for p in written]
+    places = [str(committed / p.relative_to(records)) for p in written]
     ignored = subprocess.run(
         ["git", "check-ignore", "--no-index", *places], cwd=root, capture_output=True, text=True
     )
