@@ -320,6 +320,22 @@ def test_optimization_tiny(tmp_path, run_python):
     assert backfill.count(": done (") == 1  # O only: A's record is there
     again_kept = json.loads((records / "kept" / "O_d1_s0.json").read_text())
     assert again_kept["tasks"] == kept["tasks"]
+    # the bold picks among a family's rows with the most runs: a dim of one finished run
+    # (here d2, far ahead) is not set above a dim at two
+    import shutil
+
+    edited = tmp_path / "edited"
+    shutil.copytree(records, edited / "records" / "mountain_car")
+    searches = edited / "records" / "mountain_car" / "searches"
+    one = json.loads((searches / "standard_O-PGPE_d1_s0.json").read_text())
+    (searches / "standard_O-PGPE_d1_s1.json").write_text(json.dumps(one))
+    one["latent_dim"] = 2
+    one["curve"]["return_mean"] = [r + 1000.0 for r in one["curve"]["return_mean"]]
+    (searches / "standard_O-PGPE_d2_s0.json").write_text(json.dumps(one))
+    run_python(script, *overrides, f"paths.results_dir={edited}", "report_only=true")
+    rebuilt = (edited / "q3_mountain_car.md").read_text()
+    assert "| standard | **O-PGPE d1** | 2 |" in rebuilt
+    assert "| standard | O-PGPE d2 | 1 |" in rebuilt
     # records of another budget are refused by name, not mixed into the table
     script = (
         Path(__file__).resolve().parents[1] / "sota-implementations/optimization/optimization.py"

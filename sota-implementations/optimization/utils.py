@@ -112,6 +112,21 @@ def summary(runs: list[dict], budget: int, best: float, points: int) -> dict:
     return row
 
 
+def best_of_family(summaries: dict[str, dict]) -> dict[str, str]:
+    """Per family, its method (latent dim) with the highest final mean among the family's
+    rows with the most runs: a dim with one finished run is not set against dims at ten."""
+    best_of: dict[str, str] = {}
+    for method, row in summaries.items():
+        fam = family(method)
+        if fam not in best_of:
+            best_of[fam] = method
+            continue
+        best = summaries[best_of[fam]]
+        if (row["runs"], row["final"][0]) > (best["runs"], best["final"][0]):
+            best_of[fam] = method
+    return best_of
+
+
 def fmt(pair: tuple[float, float], runs: int) -> str:
     """``mean ± half-width``; the mean alone for one run (no interval)."""
     mean, half = pair
@@ -154,11 +169,7 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
         summaries = {
             m: summary(runs, budget, dataset_best[task], points) for m, runs in methods.items()
         }
-        best_of = {}
-        for method, row in summaries.items():
-            fam = family(method)
-            if fam not in best_of or row["final"][0] > summaries[best_of[fam]]["final"][0]:
-                best_of[fam] = method
+        best_of = best_of_family(summaries)
         for method in sorted(summaries, key=table_order):
             row = summaries[method]
             rows.append(
@@ -348,7 +359,8 @@ def write_tables(rows: list[dict], results_dir: Path, env: str, scale: str) -> N
         "| task | method | runs | final | at 25 % | at 50 % | at 100 % | env steps to 90 % of "
         "the best curated | best curated |"
     )
-    lines = [scale, "", header, "|" + "---|" * len(columns)]
+    bold = "In bold: each family's best final mean among its rows with the most runs."
+    lines = [scale, "", bold, "", header, "|" + "---|" * len(columns)]
     for row in rows:
         cells = [fmt(row[c], row["runs"]) for c in ("final", "at_25", "at_50", "at_100")]
         method = f"**{row['method']}**" if row["best_of_family"] else row["method"]
