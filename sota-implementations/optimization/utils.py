@@ -115,16 +115,13 @@ def summary(runs: list[dict], budget: int, best: float, points: int) -> dict:
 def best_of_family(summaries: dict[str, dict]) -> dict[str, str]:
     """Per family, its method (latent dim) with the highest final mean among the family's
     rows with the most runs: a dim with one finished run is not set against dims at ten."""
-    best_of: dict[str, str] = {}
-    for method, row in summaries.items():
-        fam = family(method)
-        if fam not in best_of:
-            best_of[fam] = method
-            continue
-        best = summaries[best_of[fam]]
-        if (row["runs"], row["final"][0]) > (best["runs"], best["final"][0]):
-            best_of[fam] = method
-    return best_of
+    members = defaultdict(list)
+    for method in summaries:
+        members[family(method)].append(method)
+    return {
+        fam: max(methods, key=lambda m: (summaries[m]["runs"], summaries[m]["final"][0]))
+        for fam, methods in members.items()
+    }
 
 
 def fmt(pair: tuple[float, float], runs: int) -> str:
