@@ -26,10 +26,26 @@ def run_python():
     """Run a repository script (path relative to the repo root) as a user would; return stdout."""
 
     def run(script: str, *args: str) -> str:
-        out = subprocess.run(
-            [sys.executable, str(ROOT / script), *args], capture_output=True, text=True, timeout=600
-        )
+        out = _run(script, *args)
         assert out.returncode == 0, out.stderr[-4000:]
         return out.stdout
 
     return run
+
+
+@pytest.fixture
+def refused_python():
+    """Run a repository script that must fail (path relative to the repo root); return stderr."""
+
+    def run(script: str, *args: str) -> str:
+        out = _run(script, *args)
+        assert out.returncode != 0, out.stdout[-4000:]
+        return out.stderr
+
+    return run
+
+
+def _run(script: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / script), *args], capture_output=True, text=True, timeout=600
+    )

@@ -107,9 +107,9 @@ TINY_COMPRESSION = [
 ]
 
 
-def test_compression_tiny(tmp_path, run_python):
+def test_compression_tiny(tmp_path, run_python, refused_python):
     import json
-    from pathlib import Path
+    import time
 
     import torch
 
@@ -143,6 +143,10 @@ def test_compression_tiny(tmp_path, run_python):
         assert ruler.count(f"| {name} |") == 4  # one per dataset and latent dim
     assert ruler.count("| occupancy KL (OPC) |") == 8
     assert stdout.count("6 iterations x 2 steps") == 16
+    late = run_python(
+        "sota-implementations/compression/compression.py", *overrides, 'stop_at="2000-01-01 00:00"'
+    )
+    assert "nothing started: stop_at 2000-01-01 00:00 UTC has passed" in late
     records = results / "records" / "reacher"
     assert_committable(results / "records", "compression")
     run = json.loads((records / "runs" / "OPC_occupancy_kl_d3_seed999.json").read_text())
@@ -156,18 +160,30 @@ def test_compression_tiny(tmp_path, run_python):
     # a rerun reads the cached results instead of training again
     again = run_python("sota-implementations/compression/compression.py", *overrides)
     assert "iterations x" not in again
-    # other settings on the same work dir are refused, naming the field
-    import subprocess
-    import sys
+    # with a session's end, a run starts only if the longest finished one of its loss and dim
+    # fits: the occupancy run of a new seed does not, the action run does
+    import shutil
 
-    script = Path(__file__).resolve().parents[1] / "sota-implementations/compression/compression.py"
-    other = subprocess.run(
-        [sys.executable, str(script), *overrides, "train.bandwidth=0.3"],
-        capture_output=True,
-        text=True,
-        timeout=600,
+    edited = tmp_path / "edited"
+    shutil.copytree(results / "records", edited / "records")
+    path = edited / "records" / "reacher" / "runs" / "APC_occupancy_kl_d2_seed888.json"
+    run = json.loads(path.read_text())
+    run["train_seconds"] = 100_000.0
+    path.write_text(json.dumps(run))
+    soon = time.strftime("%Y-%m-%d %H:%M", time.gmtime(time.time() + 3600))
+    extra = ["seeds=[888,999,777]", "scores=[OPC]", "latent_dims_per_env.reacher=[2]"]
+    later = run_python(
+        "sota-implementations/compression/compression.py",
+        *overrides,
+        *extra,
+        f"paths.results_dir={edited}",
+        f'stop_at="{soon}"',
     )
-    assert other.returncode != 0 and "train.bandwidth" in other.stderr
+    assert f"[OPC_occupancy_kl_d2_seed777] not started (stop_at {soon} UTC: " in later
+    assert later.count("6 iterations x 2 steps") == 1  # OPC_action_kl_d2_seed777
+    # other settings on the same work dir are refused, naming the field
+    script = "sota-implementations/compression/compression.py"
+    assert "train.bandwidth" in refused_python(script, *overrides, "train.bandwidth=0.3")
 
 
 def test_pipeline_reaches_the_goal(tmp_path, run_python):
@@ -192,11 +208,9 @@ def test_pipeline_reaches_the_goal(tmp_path, run_python):
     assert "[3/3 optimization] 25 generations" in again  # resumed from the saved result
 
 
-def test_optimization_tiny(tmp_path, run_python):
+def test_optimization_tiny(tmp_path, run_python, refused_python):
     """Q3 on tiny latent spaces: every method runs once, records its run, lands in the table."""
     import json
-    import subprocess
-    import sys
     import time
     from pathlib import Path
 
@@ -336,20 +350,23 @@ def test_optimization_tiny(tmp_path, run_python):
     rebuilt = (edited / "q3_mountain_car.md").read_text()
     assert "| standard | **O-PGPE d1** | 2 |" in rebuilt
     assert "| standard | O-PGPE d2 | 1 |" in rebuilt
+    # a latent space starts only if the longest finished one of its family and dim fits (on
+    # a new machine a stopped one resumes nothing)
+    for family in ("O", "A"):
+        path = edited / "records" / "mountain_car" / "latent" / f"{family}_d1_s0.json"
+        latent = json.loads(path.read_text())
+        latent["train_seconds"] = 100_000.0
+        path.write_text(json.dumps(latent))
+    later = run_python(
+        script, *overrides, "latent.seeds=[0,1]", f"paths.results_dir={edited}", f'stop_at="{soon}"'
+    )
+    for family in ("O", "A"):
+        assert f"latent_{family}_1_1: not started (stop_at {soon} UTC: " in later
+    assert ": done (" not in later
     # records of another budget are refused by name, not mixed into the table
-    script = (
-        Path(__file__).resolve().parents[1] / "sota-implementations/optimization/optimization.py"
+    other = refused_python(
+        script, *overrides, "budget_per_env.mountain_car=999", "report_only=true"
     )
-    other = subprocess.run(
-        [
-            sys.executable,
-            str(script),
-            *overrides,
-            "budget_per_env.mountain_car=999",
-            "report_only=true",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert other.returncode != 0 and "standard_" in other.stderr and "budget" in other.stderr
+    assert "standard_" in other and "budget" in other
+    # a part that is not a list of kinds is refused, not read letter by letter
+    assert "part must be a list of" in refused_python(script, *overrides, "part=latent")

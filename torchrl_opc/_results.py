@@ -8,6 +8,7 @@ to a folder of its own. Not part of the package's API.
 
 from __future__ import annotations
 
+import calendar
 import csv
 import functools
 import os
@@ -31,6 +32,8 @@ __all__ = [
     "json_tree",
     "made_with",
     "markdown_table",
+    "stop_reason",
+    "stop_time",
     "write_csv",
 ]
 
@@ -55,6 +58,45 @@ def is_committed_configuration(
     """
     neutral = tuple(neutral)
     return all(override.lstrip("+~").startswith(neutral) for override in overrides)
+
+
+def stop_time(stop_at: str | None) -> float | None:
+    """A session's end, ``stop_at`` ("YYYY-MM-DD HH:MM", UTC), as seconds since the epoch.
+
+    Examples:
+        >>> from torchrl_opc._results import stop_time
+        >>> stop_time("1970-01-02 00:00"), stop_time(None)
+        (86400.0, None)
+    """
+    if stop_at is None:
+        return None
+    try:
+        return float(calendar.timegm(time.strptime(str(stop_at), "%Y-%m-%d %H:%M")))
+    except ValueError:
+        raise ValueError(f"stop_at must be 'YYYY-MM-DD HH:MM' (UTC), got {stop_at!r}.") from None
+
+
+def stop_reason(deadline: float | None, expected_seconds: float) -> str | None:
+    """Why a run of ``expected_seconds`` must not start before ``deadline`` (or ``None``).
+
+    ``deadline`` is in seconds since the epoch (:func:`stop_time`; ``None``: no
+    end). A run is expected to take its whole time: a session on a new machine loses
+    what an unfinished run kept on disk, resumable or not.
+
+    Examples:
+        >>> import time
+        >>> from torchrl_opc._results import stop_reason
+        >>> stop_reason(time.time() + 3600, 600) is None
+        True
+        >>> stop_reason(time.time() + 3600, 7200)
+        '60 min left, ~120 min needed'
+    """
+    if deadline is None:
+        return None
+    left = deadline - time.time()
+    if left > expected_seconds:
+        return None
+    return f"{max(left, 0) / 60:.0f} min left, ~{expected_seconds / 60:.0f} min needed"
 
 
 def choose_results_dir(

@@ -28,7 +28,10 @@ checkpoint and trajectory stores by chunk under ``paths.work_dir``. A run of
 part of the configuration (``envs=``, ``scores=``: e.g. one score per process)
 writes the same records, and its tables and figures to ``<work_dir>/results``;
 the committed tables are written only by the whole configuration (no overrides
-but ``paths.*``, ``torch_threads`` and those two). Any other configuration
+but ``paths.*``, ``torch_threads``, ``stop_at`` and those two). With
+``stop_at="YYYY-MM-DD HH:MM"`` (UTC, a session's end) a process starts no run
+that would end after it (its expected time: the longest finished run of its
+env, loss and dim) and moves on to the runs that fit. Any other configuration
 writes records, tables and figures to ``<work_dir>/results`` unless
 ``paths.results_dir`` is set.
 """
@@ -52,6 +55,8 @@ from torchrl_opc._results import (
     choose_results_dir,
     json_tree,
     made_with,
+    stop_reason,
+    stop_time,
 )
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
@@ -319,13 +324,30 @@ def train_and_judge(
         **evaluate_grids(cfg, env_name, autoencoder, params),
         "yardstick": _yardstick(cfg, env_name, evaluation, reconstructed),
     }
-    print(f"[{run_dir.name}] evaluated ({time.perf_counter() - start:.0f} s)")
+    result["evaluate_seconds"] = time.perf_counter() - start
+    print(f"[{run_dir.name}] evaluated ({result['evaluate_seconds']:.0f} s)")
     return result
 
 
-def run_env(cfg: DictConfig, env_name: str, work_dir: Path, records: RunRecords) -> tuple:
-    """All configured runs of one env (each skipped if its record exists): latent-space results
-    and the references, read back from the records, and the runs another process held."""
+def expected_seconds(records: RunRecords, loss_name: str, dim: int) -> float:
+    """How long a run takes: the longest finished one of its env, loss and dim, trained and
+    judged (0 with none finished; a dataset's first run also collects its trajectories)."""
+    return max(
+        (
+            record["train_seconds"] + record["evaluate_seconds"]
+            for record in records.read_all("runs")
+            if record["loss"] == loss_name and record["latent_dim"] == dim
+        ),
+        default=0.0,
+    )
+
+
+def run_env(
+    cfg: DictConfig, env_name: str, work_dir: Path, records: RunRecords, deadline: float | None
+) -> tuple:
+    """All configured runs of one env (each skipped if its record exists, none started that
+    would not end before ``deadline``, see :func:`stop_reason`): latent-space results and the
+    references, read back from the records, and the runs left to another process or time."""
     spec = PolicySpec.for_env(env_name)
     curation_dir = Path(cfg.paths.curation_dir) / env_name
     dims = [int(dim) for dim in cfg.latent_dims_per_env[env_name]]
@@ -364,6 +386,11 @@ def run_env(cfg: DictConfig, env_name: str, work_dir: Path, records: RunRecords)
                     name = run_name(score, loss_name, dim, seed)
                     config = run_config(cfg, env_name, loss_name, dim, digest)
                     if not records.has("runs", name):
+                        reason = stop_reason(deadline, expected_seconds(records, loss_name, dim))
+                        if reason is not None:
+                            print(f"[{name}] not started (stop_at {cfg.stop_at} UTC: {reason})")
+                            skipped.append(name)
+                            continue
                         run_dir = work_dir / name
                         run_dir.mkdir(parents=True, exist_ok=True)
                         lock = DirectoryLock(run_dir, "training a Q2 run")
@@ -399,12 +426,16 @@ def main(cfg: DictConfig) -> None:
     made_with()  # the code this process runs, read before any record is written
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
+    deadline = stop_time(cfg.stop_at)  # a bad value is refused before any work
+    if deadline is not None and deadline <= time.time():
+        print(f"nothing started: stop_at {cfg.stop_at} UTC has passed")
+        return
     overrides = HydraConfig.get().overrides.task
     where = dict(
         explicit=cfg.paths.results_dir,
         committed=Path(__file__).parent / "results",
         elsewhere=Path(cfg.paths.work_dir) / "results",
-        neutral=(*NEUTRAL_OVERRIDES, *SUBSET_OVERRIDES),
+        neutral=(*NEUTRAL_OVERRIDES, *SUBSET_OVERRIDES, "stop_at="),
     )
     records_dir = choose_results_dir(overrides, **where) / "records"  # a subset's are the same
     subset = any(override.lstrip("+~").startswith(SUBSET_OVERRIDES) for override in overrides)
@@ -414,8 +445,8 @@ def main(cfg: DictConfig) -> None:
     for env_name in cfg.envs:
         records = RunRecords(records_dir, env_name, "Q2")
         work_dir = Path(cfg.paths.work_dir) / env_name
-        results, references, skipped = run_env(cfg, env_name, work_dir, records)
-        if skipped:  # held by another process: this report is not the whole configuration
+        results, references, skipped = run_env(cfg, env_name, work_dir, records, deadline)
+        if skipped:  # held by another process or not started: not the whole configuration
             results_dir = choose_results_dir(overrides, **where, complete=False)
             results_dir.mkdir(parents=True, exist_ok=True)
         for dim in cfg.latent_dims_per_env[env_name]:

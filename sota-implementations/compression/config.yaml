@@ -5,6 +5,7 @@ envs: [reacher, mountain_car, hopper]
 seed: 0                      # the data: Q1's curation and the trajectory collection
 seeds: [888, 999]            # App. E: the ablation's latent spaces (initialization, batches)
 torch_threads: null          # e.g. 1 when running one process per score side by side
+stop_at: null                # e.g. "2026-12-24 16:50" (UTC): start no run that would end after it
 scores: [APC, OPC]           # curated datasets of sota-implementations/curation
 losses: [action_kl, occupancy_kl]
 

@@ -78,8 +78,8 @@ baselines:                   # SAC / TD3 / DDPG with an actor of the compressed 
   sac_gsde_per_env: {mountain_car: true, reacher: true, hopper: false}   # App. E; Zoo Hopper: none
 
 torch_threads: 1             # one per process: run one process per core side by side
-stop_at: null                # e.g. "2026-12-20 00:10" (UTC): start no run after it, nor a baseline
-                             # unit (not resumable) that would end after it (README: sessions)
+stop_at: null                # e.g. "2026-12-20 00:10" (UTC): start no run that would end after
+                             # it, by the longest finished one like it (README: sessions)
 
 paths:
   curation_dir: runs/curation       # Q1's curated datasets and their trajectories

@@ -26,7 +26,6 @@ only) and ``<work_dir>/results`` for any other, unless ``paths.results_dir`` is 
 
 from __future__ import annotations
 
-import calendar
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -45,6 +44,8 @@ from torchrl_opc._results import (
     choose_results_dir,
     json_tree,
     made_with,
+    stop_reason,
+    stop_time,
 )
 from torchrl_opc.baselines import make_baseline_trainer
 from torchrl_opc.collectors import PolicyPopulationCollector, Search
@@ -61,19 +62,12 @@ from torchrl_opc.trainers.pgpe import latent_warm_start
 
 NEUTRAL = (*NEUTRAL_OVERRIDES, "env=", "part=", "report_only=", "stop_at=")
 
+PARTS = ("latent", "kept", "parameter", "baseline")
+"""The kinds of runs ``part`` chooses from (README: how to run)."""
+
 TOP_POLICIES = 10
 """Per task, the best curated policies whose reconstructions each latent space's ``kept``
 record measures: does the latent space hold the dataset's best behaviors?"""
-
-
-def stop_time(stop_at: str | None) -> float | None:
-    """``stop_at`` ("YYYY-MM-DD HH:MM", UTC) as seconds since the epoch (``None``: no stop)."""
-    if stop_at is None:
-        return None
-    try:
-        return float(calendar.timegm(time.strptime(str(stop_at), "%Y-%m-%d %H:%M")))
-    except ValueError:
-        raise ValueError(f"stop_at must be 'YYYY-MM-DD HH:MM' (UTC), got {stop_at!r}.") from None
 
 
 def search_name(task: str, method: str, dim: int | None, seed: int) -> str:
@@ -93,6 +87,10 @@ class Q3:
 
     def __init__(self, cfg: DictConfig, records: RunRecords) -> None:
         self.cfg, self.env, self.records = cfg, cfg.env, records
+        if isinstance(cfg.part, str) or not set(cfg.part) <= set(PARTS):
+            raise ValueError(
+                f"part must be a list of {PARTS}, e.g. part=[latent]; got {cfg.part!r}."
+            )
         self.work_dir = Path(cfg.paths.work_dir) / self.env
         self.spec = PolicySpec.for_env(self.env)
         tasks = list(cfg.tasks) if cfg.tasks else list(TASKS[self.env])
@@ -229,14 +227,11 @@ class Q3:
             name = "_".join(str(part) for part in (kind, *key))
             if not self.missing(kind, key):
                 continue
-            if deadline is not None:
-                left, needed = deadline - time.time(), self.unresumable_seconds(kind, key)
-                if left <= needed:
-                    print(
-                        f"[{self.env}] {name}: not started (stop_at {self.cfg.stop_at} UTC: "
-                        f"{max(left, 0) / 60:.0f} min left, ~{needed / 60:.0f} min needed)"
-                    )
-                    continue
+            reason = stop_reason(deadline, self.expected_seconds(kind, key))
+            if reason is not None:
+                stop_at = self.cfg.stop_at
+                print(f"[{self.env}] {name}: not started (stop_at {stop_at} UTC: {reason})")
+                continue
             folder = self.work_dir / "runs" / name
             folder.mkdir(parents=True, exist_ok=True)
             lock = DirectoryLock(folder, "running a Q3 run")
@@ -253,15 +248,30 @@ class Q3:
             finally:
                 lock.release()
 
-    def unresumable_seconds(self, kind: str, key: tuple) -> float:
-        """What a run of ``kind`` loses if stopped: 0 for the resumable ones (latent spaces,
-        searches), a baseline unit's whole time (the longest finished unit of its algorithm,
-        else of any, else 2 h)."""
-        if kind != "baseline":
+    def expected_seconds(self, kind: str, key: tuple) -> float:
+        """How long a run of ``kind`` takes, whole: the longest finished one like it (a latent
+        space of the same family and dim with its searches; a baseline unit of the same
+        algorithm, else of any); with none finished, a baseline unit 2 h, the others 0."""
+        if kind == "baseline":
+            records = list(self.records.read_all("baselines"))
+            own = [r["wall_seconds_all_seeds"] for r in records if r["method"] == key[0]]
+            return max(own or [r["wall_seconds_all_seeds"] for r in records], default=7200.0)
+        if kind != "latent":
             return 0.0
-        records = list(self.records.read_all("baselines"))
-        own = [r["wall_seconds_all_seeds"] for r in records if r["method"] == key[0]]
-        return max(own or [r["wall_seconds_all_seeds"] for r in records], default=7200.0)
+        family, dim, _ = key
+        searching = {}  # latent seed -> the seconds its searches took (one batched env)
+        for record in self.records.read_all("searches"):
+            if record["method"] in latent_methods(family) and record["latent_dim"] == dim:
+                seed, seconds = record["latent_seed"], record["wall_seconds_all_searches"]
+                searching[seed] = max(searching.get(seed, 0.0), seconds)
+        return max(
+            (
+                record["train_seconds"] + searching.get(record["seed"], 0.0)
+                for record in self.records.read_all("latent")
+                if record["family"] == family and record["latent_dim"] == dim
+            ),
+            default=0.0,
+        )
 
     def missing(self, kind: str, key: tuple) -> bool:
         if kind == "latent":
