@@ -76,12 +76,12 @@ def stop_time(stop_at: str | None) -> float | None:
         raise ValueError(f"stop_at must be 'YYYY-MM-DD HH:MM' (UTC), got {stop_at!r}.") from None
 
 
-def stop_reason(deadline: float | None, expected_seconds: float) -> str | None:
+def stop_reason(deadline: float, expected_seconds: float) -> str | None:
     """Why a run of ``expected_seconds`` must not start before ``deadline`` (or ``None``).
 
-    ``deadline`` is in seconds since the epoch (:func:`stop_time`; ``None``: no
-    end). A run is expected to take its whole time: a session on a new machine loses
-    what an unfinished run kept on disk, resumable or not.
+    ``deadline`` is in seconds since the epoch (:func:`stop_time`). A run is
+    expected to take its whole time: a session on a new machine loses what an
+    unfinished run kept on disk, resumable or not.
 
     Examples:
         >>> import time
@@ -91,8 +91,6 @@ def stop_reason(deadline: float | None, expected_seconds: float) -> str | None:
         >>> stop_reason(time.time() + 3600, 7200)
         '60 min left, ~120 min needed'
     """
-    if deadline is None:
-        return None
     left = deadline - time.time()
     if left > expected_seconds:
         return None

@@ -386,7 +386,11 @@ def run_env(
                     name = run_name(score, loss_name, dim, seed)
                     config = run_config(cfg, env_name, loss_name, dim, digest)
                     if not records.has("runs", name):
-                        reason = stop_reason(deadline, expected_seconds(records, loss_name, dim))
+                        reason = (
+                            None
+                            if deadline is None
+                            else stop_reason(deadline, expected_seconds(records, loss_name, dim))
+                        )  # the estimate reads every run record: only with an end
                         if reason is not None:
                             print(f"[{name}] not started (stop_at {cfg.stop_at} UTC: {reason})")
                             skipped.append(name)

@@ -227,7 +227,12 @@ class Q3:
             name = "_".join(str(part) for part in (kind, *key))
             if not self.missing(kind, key):
                 continue
-            reason = stop_reason(deadline, self.expected_seconds(kind, key))
+            # the estimate reads the records: only for a session with an end
+            reason = (
+                None
+                if deadline is None
+                else stop_reason(deadline, self.expected_seconds(kind, key))
+            )
             if reason is not None:
                 stop_at = self.cfg.stop_at
                 print(f"[{self.env}] {name}: not started (stop_at {stop_at} UTC: {reason})")
