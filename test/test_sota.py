@@ -351,17 +351,23 @@ def test_optimization_tiny(tmp_path, run_python, refused_python):
     assert "| standard | **O-PGPE d1** | 2 |" in rebuilt
     assert "| standard | O-PGPE d2 | 1 |" in rebuilt
     # a latent space starts only if the longest finished one of its family and dim fits (on
-    # a new machine a stopped one resumes nothing)
+    # a new machine a stopped one resumes nothing), else of its family at another dim
     for family in ("O", "A"):
         path = edited / "records" / "mountain_car" / "latent" / f"{family}_d1_s0.json"
         latent = json.loads(path.read_text())
         latent["train_seconds"] = 100_000.0
         path.write_text(json.dumps(latent))
     later = run_python(
-        script, *overrides, "latent.seeds=[0,1]", f"paths.results_dir={edited}", f'stop_at="{soon}"'
+        script,
+        *overrides,
+        "latent.seeds=[0,1]",
+        "latent.dims_per_env.mountain_car=[1,2]",
+        f"paths.results_dir={edited}",
+        f'stop_at="{soon}"',
     )
     for family in ("O", "A"):
         assert f"latent_{family}_1_1: not started (stop_at {soon} UTC: " in later
+        assert f"latent_{family}_2_0: not started (stop_at {soon} UTC: " in later
     assert ": done (" not in later
     # records of another budget are refused by name, not mixed into the table
     other = refused_python(

@@ -255,8 +255,9 @@ class Q3:
 
     def expected_seconds(self, kind: str, key: tuple) -> float:
         """How long a run of ``kind`` takes, whole: the longest finished one like it (a latent
-        space of the same family and dim with its searches; a baseline unit of the same
-        algorithm, else of any); with none finished, a baseline unit 2 h, the others 0."""
+        space of the same family and dim with its searches, else of the same family at any
+        dim; a baseline unit of the same algorithm, else of any); with none finished, a
+        baseline unit 2 h, the others 0."""
         if kind == "baseline":
             records = list(self.records.read_all("baselines"))
             own = [r["wall_seconds_all_seeds"] for r in records if r["method"] == key[0]]
@@ -264,19 +265,20 @@ class Q3:
         if kind != "latent":
             return 0.0
         family, dim, _ = key
-        searching = {}  # latent seed -> the seconds its searches took (one batched env)
+        searching = {}  # (dim, latent seed) -> the seconds its searches took (one batched env)
         for record in self.records.read_all("searches"):
-            if record["method"] in latent_methods(family) and record["latent_dim"] == dim:
-                seed, seconds = record["latent_seed"], record["wall_seconds_all_searches"]
-                searching[seed] = max(searching.get(seed, 0.0), seconds)
-        return max(
-            (
-                record["train_seconds"] + searching.get(record["seed"], 0.0)
-                for record in self.records.read_all("latent")
-                if record["family"] == family and record["latent_dim"] == dim
-            ),
-            default=0.0,
-        )
+            if record["method"] in latent_methods(family):
+                space = (record["latent_dim"], record["latent_seed"])
+                searching[space] = max(
+                    searching.get(space, 0.0), record["wall_seconds_all_searches"]
+                )
+        spaces = [  # (dim, seconds) of every finished latent space of the family
+            (r["latent_dim"], r["train_seconds"] + searching.get((r["latent_dim"], r["seed"]), 0.0))
+            for r in self.records.read_all("latent")
+            if r["family"] == family
+        ]
+        own = [seconds for space_dim, seconds in spaces if space_dim == dim]
+        return max(own or [seconds for _, seconds in spaces], default=0.0)
 
     def missing(self, kind: str, key: tuple) -> bool:
         if kind == "latent":
