@@ -15,7 +15,7 @@ import os
 import platform
 import subprocess
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -76,25 +76,31 @@ def stop_time(stop_at: str | None) -> float | None:
         raise ValueError(f"stop_at must be 'YYYY-MM-DD HH:MM' (UTC), got {stop_at!r}.") from None
 
 
-def stop_reason(deadline: float, expected_seconds: float) -> str | None:
-    """Why a run of ``expected_seconds`` must not start before ``deadline`` (or ``None``).
+def stop_reason(deadline: float | None, expected_seconds: Callable[[], float]) -> str | None:
+    """Why a run must not start before ``deadline`` (or ``None``).
 
-    ``deadline`` is in seconds since the epoch (:func:`stop_time`). A run is
-    expected to take its whole time: a session on a new machine loses what an
-    unfinished run kept on disk, resumable or not.
+    ``deadline`` is in seconds since the epoch (:func:`stop_time`; ``None``: no
+    end). ``expected_seconds`` estimates the run's time; it is called only with a
+    deadline, since estimates read the run records. A run is expected to take its
+    whole time: a session on a new machine loses what an unfinished run kept on
+    disk, resumable or not.
 
     Examples:
         >>> import time
         >>> from torchrl_opc._results import stop_reason
-        >>> stop_reason(time.time() + 3600, 600) is None
+        >>> stop_reason(time.time() + 3600, lambda: 600) is None
         True
-        >>> stop_reason(time.time() + 3600, 7200)
+        >>> stop_reason(time.time() + 3600, lambda: 7200)
         '60 min left, ~120 min needed'
+        >>> stop_reason(None, lambda: 1 / 0) is None  # no end: nothing estimated
+        True
     """
-    left = deadline - time.time()
-    if left > expected_seconds:
+    if deadline is None:
         return None
-    return f"{max(left, 0) / 60:.0f} min left, ~{expected_seconds / 60:.0f} min needed"
+    left, expected = deadline - time.time(), expected_seconds()
+    if left > expected:
+        return None
+    return f"{max(left, 0) / 60:.0f} min left, ~{expected / 60:.0f} min needed"
 
 
 def choose_results_dir(

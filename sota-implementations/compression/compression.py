@@ -38,6 +38,7 @@ writes records, tables and figures to ``<work_dir>/results`` unless
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -386,11 +387,9 @@ def run_env(
                     name = run_name(score, loss_name, dim, seed)
                     config = run_config(cfg, env_name, loss_name, dim, digest)
                     if not records.has("runs", name):
-                        reason = (
-                            None
-                            if deadline is None
-                            else stop_reason(deadline, expected_seconds(records, loss_name, dim))
-                        )  # the estimate reads every run record: only with an end
+                        reason = stop_reason(
+                            deadline, functools.partial(expected_seconds, records, loss_name, dim)
+                        )
                         if reason is not None:
                             print(f"[{name}] not started (stop_at {cfg.stop_at} UTC: {reason})")
                             skipped.append(name)

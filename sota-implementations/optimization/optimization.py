@@ -26,6 +26,7 @@ only) and ``<work_dir>/results`` for any other, unless ``paths.results_dir`` is 
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -227,12 +228,7 @@ class Q3:
             name = "_".join(str(part) for part in (kind, *key))
             if not self.missing(kind, key):
                 continue
-            # the estimate reads the records: only for a session with an end
-            reason = (
-                None
-                if deadline is None
-                else stop_reason(deadline, self.expected_seconds(kind, key))
-            )
+            reason = stop_reason(deadline, functools.partial(self.expected_seconds, kind, key))
             if reason is not None:
                 stop_at = self.cfg.stop_at
                 print(f"[{self.env}] {name}: not started (stop_at {stop_at} UTC: {reason})")

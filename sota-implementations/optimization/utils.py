@@ -356,13 +356,13 @@ def write_tables(rows: list[dict], results_dir: Path, env: str, scale: str) -> N
         "| task | method | runs | final | at 25 % | at 50 % | at 100 % | env steps to 90 % of "
         "the best curated | best curated |"
     )
-    bold = (
+    legend = (
         "final: each run's last evaluation (a PGPE search ends with its last generation, up to "
         "one generation's env steps past the budget); at 100 %: its last evaluation at or "
         "before the budget. In bold: each family's best final mean among its rows with the "
         "most runs."
     )
-    lines = [scale, "", bold, "", header, "|" + "---|" * len(columns)]
+    lines = [scale, "", legend, "", header, "|" + "---|" * len(columns)]
     for row in rows:
         cells = [fmt(row[c], row["runs"]) for c in ("final", "at_25", "at_50", "at_100")]
         method = f"**{row['method']}**" if row["best_of_family"] else row["method"]
