@@ -184,6 +184,19 @@ def test_compression_tiny(tmp_path, run_python, refused_python):
     # other settings on the same work dir are refused, naming the field
     script = "sota-implementations/compression/compression.py"
     assert "train.bandwidth" in refused_python(script, *overrides, "train.bandwidth=0.3")
+    # a worker leaves the runs whose trajectories another process collects to it, and goes on
+    from torchrl_opc._io import DirectoryLock
+    from torchrl_opc.data.trajectory_store import LOCK_FILE
+
+    busy = tmp_path / "busy"
+    store = busy / "reacher" / "trajectories_APC"
+    store.mkdir(parents=True)
+    one = ["seeds=[888]", "latent_dims_per_env.reacher=[2]", f"paths.work_dir={busy}"]
+    with DirectoryLock(store, "collecting in another process", LOCK_FILE):
+        shared = run_python(script, *overrides, *one)
+    for loss in ("action_kl", "occupancy_kl"):
+        assert f"[APC_{loss}_d2_seed888] skipped: {str(store)!r} is locked" in shared
+    assert shared.count("6 iterations x 2 steps") == 2  # the OPC runs are trained
 
 
 def test_pipeline_reaches_the_goal(tmp_path, run_python):
@@ -249,15 +262,23 @@ def test_optimization_tiny(tmp_path, run_python, refused_python):
     script = "sota-implementations/optimization/optimization.py"
     late = run_python(script, *overrides, 'stop_at="2000-01-01 00:00"')
     assert "nothing started: stop_at 2000-01-01 00:00 UTC has passed" in late
+    # the occupancy latent space is left to the process collecting its trajectories
+    from torchrl_opc._io import DirectoryLock
+    from torchrl_opc.data.trajectory_store import LOCK_FILE
+
+    store = tmp_path / "work" / "mountain_car" / "trajectories_OPC"
+    store.mkdir(parents=True)
     soon = time.strftime("%Y-%m-%d %H:%M", time.gmtime(time.time() + 3600))
-    early = run_python(script, *overrides, f'stop_at="{soon}"')
-    assert early.count(": done (") == 3  # the two latent spaces, P-PGPE
+    with DirectoryLock(store, "collecting in another process", LOCK_FILE):
+        early = run_python(script, *overrides, f'stop_at="{soon}"')
+    assert f"latent_O_1_0: skipped: {str(store)!r} is locked" in early
+    assert early.count(": done (") == 2  # the action latent space, P-PGPE
     assert f"baseline_ddpg_standard: not started (stop_at {soon} UTC" in early
     coverage = tmp_path / "work" / "results" / "q3_mountain_car_coverage.md"
     partial = coverage.read_text()
-    assert "(4 of 6;" in partial  # what the table does not hold yet is said
+    assert "(2 of 6;" in partial  # what the table does not hold yet is said
     assert "| ddpg | 0 / 2 |" in partial
-    assert "| WS-O-PGPE d1 | 1 / 1 |" in partial
+    assert "| WS-O-PGPE d1 | 0 / 1 |" in partial and "| A-PGPE d1 | 1 / 1 |" in partial
     stdout = run_python(script, *overrides)
     # a trial never writes results/: its records (and so its tables, which go to the same
     # folder, read below) are elsewhere, and no committed record changed; records that Q3
@@ -325,7 +346,7 @@ def test_optimization_tiny(tmp_path, run_python, refused_python):
     assert (results / "q3_mountain_car_standard.png").stat().st_size > 10_000
     complete = coverage.read_text()
     assert "(6 of 6;" in complete and "| ddpg | 2 / 2 |" in complete
-    assert stdout.count(": done (") == 1  # the ddpg seeds
+    assert stdout.count(": done (") == 2  # the occupancy latent space, the ddpg seeds
     again = run_python("sota-implementations/optimization/optimization.py", *overrides)
     assert ": done (" not in again  # every run has its record
     # a latent space's "kept" record is made again from its checkpoint, to the same numbers

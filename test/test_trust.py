@@ -26,6 +26,7 @@ import torch
 from torchrl_opc._checks import check_seed
 from torchrl_opc._io import (
     DirectoryLock,
+    LockedError,
     atomic_write,
     read_json,
     write_json_atomic,
@@ -531,7 +532,7 @@ def test_second_collector_on_one_directory_is_refused(tmp_path, reference):
     path = tmp_path / "store"
     first = iter(collector(path))
     next(first)  # the first collector is mid-collection
-    with pytest.raises(RuntimeError, match=r"store.*locked by another writer"):
+    with pytest.raises(LockedError, match=r"store.*locked by another writer"):
         list(collector(path))
     first.close()  # abandoning the iteration releases the lock
     assert (collector(path).collect().trajectories() == reference[1]).all()
@@ -552,9 +553,9 @@ def test_a_lock_held_by_another_process_is_refused(tmp_path):
     )
     try:
         assert holder.stdout.readline().strip() == "locked"
-        with pytest.raises(RuntimeError, match="locked by another writer"):
+        with pytest.raises(LockedError, match="locked by another writer"):
             collector(path).collect()
-        with pytest.raises(RuntimeError, match="locked by another writer"):
+        with pytest.raises(LockedError, match="locked by another writer"):
             DirectoryLock(path, "testing").acquire()
     finally:
         holder.kill()

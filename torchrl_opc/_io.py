@@ -15,7 +15,8 @@
   value serialized with its size and SHA-256, and its checked reading;
 * :func:`safe_torch_load`: ``torch.load(weights_only=True)`` (tensors and plain
   containers only, never arbitrary pickled objects), its errors naming the file;
-* :class:`DirectoryLock`: an advisory, non-blocking ``flock`` on a file of a directory.
+* :class:`DirectoryLock`: an advisory, non-blocking ``flock`` on a file of a directory,
+  refused with a :class:`LockedError` while another holder has it.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import torch
 
 __all__ = [
     "DirectoryLock",
+    "LockedError",
     "atomic_write",
     "check_format_version",
     "damaged_error",
@@ -387,13 +389,22 @@ def safe_torch_load(source: str | os.PathLike | bytes, what: str, name: str | No
         ) from None
 
 
+class LockedError(RuntimeError):
+    """Raised by :meth:`DirectoryLock.acquire` when another holder has the lock.
+
+    A ``RuntimeError``, so that callers catching that keep working; drivers that
+    share work between processes catch this one to leave the work to its holder.
+    """
+
+
 class DirectoryLock:
     """An advisory, non-blocking, exclusive lock on a directory (``fcntl.flock``).
 
     Use as a context manager. The lock is a file ``name`` in ``directory``
     (created if missing, never deleted); the operating system releases it when
     the holder exits, even if it is killed. A second holder, in this process
-    or another, gets a ``RuntimeError`` naming the directory instead of waiting.
+    or another, gets a :class:`LockedError` naming the directory instead of
+    waiting.
 
     Args:
         directory: the directory (it must exist).
@@ -402,11 +413,11 @@ class DirectoryLock:
 
     Examples:
         >>> import tempfile
-        >>> from torchrl_opc._io import DirectoryLock
+        >>> from torchrl_opc._io import DirectoryLock, LockedError
         >>> with tempfile.TemporaryDirectory() as path, DirectoryLock(path, "writing"):
         ...     try:
         ...         DirectoryLock(path, "writing").acquire()
-        ...     except RuntimeError as error:
+        ...     except LockedError as error:
         ...         print("refused")
         refused
     """
@@ -423,7 +434,7 @@ class DirectoryLock:
         return self._fd is not None
 
     def acquire(self) -> None:
-        """Take the lock, or raise a ``RuntimeError`` if another holder has it."""
+        """Take the lock, or raise a :class:`LockedError` if another holder has it."""
         if self._fd is not None:
             return
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -432,7 +443,7 @@ class DirectoryLock:
         except OSError as error:
             os.close(fd)
             if error.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
-                raise RuntimeError(
+                raise LockedError(
                     f"{str(self.directory)!r} is locked by another writer ({self.purpose} "
                     f"there; lock file {str(self.path)!r}): wait for it to finish, or use "
                     "another directory."

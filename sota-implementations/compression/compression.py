@@ -48,7 +48,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from utils import plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
-from torchrl_opc._io import DirectoryLock, read_json, tensor_digest, write_json_atomic
+from torchrl_opc._io import DirectoryLock, LockedError, read_json, tensor_digest, write_json_atomic
 from torchrl_opc._loggers import check_logger_backend, quiet_torchrl_info, script_logger
 from torchrl_opc._results import (
     NEUTRAL_OVERRIDES,
@@ -399,11 +399,6 @@ def run_env(
                         lock = DirectoryLock(run_dir, "training a Q2 run")
                         try:
                             lock.acquire()
-                        except RuntimeError as error:  # another process trains it
-                            print(f"[{name}] skipped: {error}")
-                            skipped.append(name)
-                            continue
-                        try:
                             if not records.has("runs", name):  # or another process did
                                 check_run_config(run_dir, config)
                                 if data is None:
@@ -415,6 +410,10 @@ def run_env(
                                 result.update(dataset=score, config=config)
                                 result["dataset_returns"] = dataset_returns
                                 records.write("runs", name, json_tree(result))
+                        except LockedError as error:  # another process trains it or collects data
+                            print(f"[{name}] skipped: {error}")
+                            skipped.append(name)
+                            continue
                         finally:
                             lock.release()
                     record = records.read("runs", name)

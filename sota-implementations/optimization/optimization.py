@@ -37,7 +37,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from utils import latent_methods, ninety_percent_of, write_report
 
-from torchrl_opc._io import DirectoryLock, read_json, tensor_digest
+from torchrl_opc._io import DirectoryLock, LockedError, read_json, tensor_digest
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc._results import (
     NEUTRAL_OVERRIDES,
@@ -238,14 +238,12 @@ class Q3:
             lock = DirectoryLock(folder, "running a Q3 run")
             try:
                 lock.acquire()
-            except RuntimeError:
-                print(f"[{self.env}] {name}: another process runs it")
-                continue
-            try:
                 if self.missing(kind, key):  # another process may have finished it
                     start = time.perf_counter()
                     getattr(self, f"run_{kind}")(*key, folder=folder)
                     print(f"[{self.env}] {name}: done ({time.perf_counter() - start:.0f} s)")
+            except LockedError as error:  # another process runs it or collects its data
+                print(f"[{self.env}] {name}: skipped: {error}")
             finally:
                 lock.release()
 
