@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from torchrl_opc._io import read_json, write_json_atomic
+from torchrl_opc._io import DirectoryLock, LockedError, read_json, write_json_atomic
 
 __all__ = [
     "NEUTRAL_OVERRIDES",
@@ -32,6 +32,7 @@ __all__ = [
     "json_tree",
     "made_with",
     "markdown_table",
+    "run_locked",
     "stop_reason",
     "stop_time",
     "write_csv",
@@ -101,6 +102,55 @@ def stop_reason(deadline: float | None, expected_seconds: Callable[[], float]) -
     if left > expected:
         return None
     return f"{max(left, 0) / 60:.0f} min left, ~{expected / 60:.0f} min needed"
+
+
+def run_locked(
+    folder: Path, purpose: str, missing: Callable[[], bool], work: Callable[[], None]
+) -> str | None:
+    """Run one unit of a driver's work under its folder's lock, if it is still missing.
+
+    Processes that share a driver's runs (two workers on one machine) each take a
+    unit's lock before its work: the first does it, the others leave it. ``missing``
+    is asked again once the lock is held (another process may have finished the
+    unit since it was last asked). A :class:`~torchrl_opc._io.LockedError` from the
+    lock or from inside ``work`` (e.g. a trajectory store another process is
+    collecting) leaves the unit to that process.
+
+    Args:
+        folder: the unit's working folder; made if absent, its lock file in it.
+        purpose: what the work does, named in the message another process gets.
+        missing: whether the unit still has to be done (its record is absent).
+        work: the unit's work.
+
+    Returns:
+        ``None`` if the unit is done (by ``work`` or before), else why it was left:
+        the :class:`~torchrl_opc._io.LockedError`'s message.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_opc._io import DirectoryLock
+        >>> from torchrl_opc._results import run_locked
+        >>> done = []
+        >>> with tempfile.TemporaryDirectory() as path:
+        ...     unit = Path(path) / "unit"
+        ...     first = run_locked(unit, "testing", lambda: not done, lambda: done.append(1))
+        ...     with DirectoryLock(unit, "testing elsewhere"):
+        ...         second = run_locked(unit, "testing", lambda: True, lambda: done.append(2))
+        >>> first is None, done, "locked" in second
+        (True, [1], True)
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = DirectoryLock(folder, purpose)
+    try:
+        lock.acquire()
+        if missing():
+            work()
+    except LockedError as error:
+        return str(error)
+    finally:
+        lock.release()
+    return None
 
 
 def choose_results_dir(

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import hydra
@@ -48,7 +49,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from utils import plot_env, summary_rows, write_tables, yardstick_rows, zero_means
 
-from torchrl_opc._io import DirectoryLock, LockedError, read_json, tensor_digest, write_json_atomic
+from torchrl_opc._io import read_json, tensor_digest, write_json_atomic
 from torchrl_opc._loggers import check_logger_backend, quiet_torchrl_info, script_logger
 from torchrl_opc._results import (
     NEUTRAL_OVERRIDES,
@@ -56,6 +57,7 @@ from torchrl_opc._results import (
     choose_results_dir,
     json_tree,
     made_with,
+    run_locked,
     stop_reason,
     stop_time,
 )
@@ -304,6 +306,35 @@ def returns_of(curation_dir: Path, curated, env_name: str) -> dict:
     return out
 
 
+def training_data(
+    cfg: DictConfig, env_name: str, score: str, curated, work_dir: Path, curation_dir: Path
+) -> tuple:
+    """A curated dataset's stored trajectories (see :func:`trajectories`) and the curated
+    policies' returns (see :func:`returns_of`)."""
+    data = trajectories(cfg, env_name, score, curated, work_dir)
+    return data, returns_of(curation_dir, curated, env_name)
+
+
+def train_run(
+    cfg: DictConfig,
+    env_name: str,
+    records: RunRecords,
+    key: tuple,
+    config: dict,
+    load_data: Callable[[], tuple],
+    evaluation,
+    run_dir: Path,
+) -> None:
+    """One Q2 run (``key``: score, loss, latent dim, seed) trained and judged in ``run_dir``
+    on the data of ``load_data`` (see :func:`training_data`); its record written."""
+    score, loss_name, dim, seed = key
+    check_run_config(run_dir, config)
+    data, dataset_returns = load_data()
+    result = train_and_judge(cfg, env_name, loss_name, dim, seed, data, evaluation, run_dir)
+    result.update(dataset=score, config=config, dataset_returns=dataset_returns)
+    records.write("runs", run_name(*key), json_tree(result))
+
+
 def train_and_judge(
     cfg, env_name: str, loss_name: str, dim: int, seed: int, data, evaluation, run_dir: Path
 ) -> dict:
@@ -357,7 +388,9 @@ def run_env(
         curated = CuratedDataset.load(curation_dir / f"curated_{score}")
         digest = tensor_digest(curated.params.to(torch.float32))
         evaluation = seeded_subset(curated.params, cfg.yardstick.policies, cfg.yardstick.seed)
-        dataset_returns = data = None
+        load_data = functools.cache(  # the score's trajectories, collected for its first run
+            functools.partial(training_data, cfg, env_name, score, curated, work_dir, curation_dir)
+        )
         for dim in dims:
             ref_name = f"{score}_d{dim}"
             ref_config = {
@@ -394,28 +427,26 @@ def run_env(
                             print(f"[{name}] not started (stop_at {cfg.stop_at} UTC: {reason})")
                             skipped.append(name)
                             continue
-                        run_dir = work_dir / name
-                        run_dir.mkdir(parents=True, exist_ok=True)
-                        lock = DirectoryLock(run_dir, "training a Q2 run")
-                        try:
-                            lock.acquire()
-                            if not records.has("runs", name):  # or another process did
-                                check_run_config(run_dir, config)
-                                if data is None:
-                                    data = trajectories(cfg, env_name, score, curated, work_dir)
-                                    dataset_returns = returns_of(curation_dir, curated, env_name)
-                                result = train_and_judge(
-                                    cfg, env_name, loss_name, dim, seed, data, evaluation, run_dir
-                                )
-                                result.update(dataset=score, config=config)
-                                result["dataset_returns"] = dataset_returns
-                                records.write("runs", name, json_tree(result))
-                        except LockedError as error:  # another process trains it or collects data
-                            print(f"[{name}] skipped: {error}")
+                        left = run_locked(
+                            work_dir / name,
+                            "training a Q2 run",
+                            lambda name=name: not records.has("runs", name),
+                            functools.partial(
+                                train_run,
+                                cfg,
+                                env_name,
+                                records,
+                                (score, loss_name, dim, seed),
+                                config,
+                                load_data,
+                                evaluation,
+                                work_dir / name,
+                            ),
+                        )
+                        if left is not None:  # another process trains it or collects data
+                            print(f"[{name}] skipped: {left}")
                             skipped.append(name)
                             continue
-                        finally:
-                            lock.release()
                     record = records.read("runs", name)
                     check_same_config(record["config"], config, str(records.path("runs", name)))
                     results[(score, loss_name, dim, seed)] = as_tensors(record)

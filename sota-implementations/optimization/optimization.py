@@ -37,7 +37,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from utils import latent_methods, ninety_percent_of, write_report
 
-from torchrl_opc._io import DirectoryLock, LockedError, read_json, tensor_digest
+from torchrl_opc._io import read_json, tensor_digest
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc._results import (
     NEUTRAL_OVERRIDES,
@@ -45,6 +45,7 @@ from torchrl_opc._results import (
     choose_results_dir,
     json_tree,
     made_with,
+    run_locked,
     stop_reason,
     stop_time,
 )
@@ -233,19 +234,20 @@ class Q3:
                 stop_at = self.cfg.stop_at
                 print(f"[{self.env}] {name}: not started (stop_at {stop_at} UTC: {reason})")
                 continue
-            folder = self.work_dir / "runs" / name
-            folder.mkdir(parents=True, exist_ok=True)
-            lock = DirectoryLock(folder, "running a Q3 run")
-            try:
-                lock.acquire()
-                if self.missing(kind, key):  # another process may have finished it
-                    start = time.perf_counter()
-                    getattr(self, f"run_{kind}")(*key, folder=folder)
-                    print(f"[{self.env}] {name}: done ({time.perf_counter() - start:.0f} s)")
-            except LockedError as error:  # another process runs it or collects its data
-                print(f"[{self.env}] {name}: skipped: {error}")
-            finally:
-                lock.release()
+            left = run_locked(
+                self.work_dir / "runs" / name,
+                "running a Q3 run",
+                functools.partial(self.missing, kind, key),
+                functools.partial(self.run_unit, kind, key, name),
+            )
+            if left is not None:  # another process runs it or collects its data
+                print(f"[{self.env}] {name}: skipped: {left}")
+
+    def run_unit(self, kind: str, key: tuple, name: str) -> None:
+        """One unit of :meth:`units`, run in its folder ``runs/<name>``, timed."""
+        start = time.perf_counter()
+        getattr(self, f"run_{kind}")(*key, folder=self.work_dir / "runs" / name)
+        print(f"[{self.env}] {name}: done ({time.perf_counter() - start:.0f} s)")
 
     def expected_seconds(self, kind: str, key: tuple) -> float:
         """How long a run of ``kind`` takes, whole: the longest finished one like it (a latent
