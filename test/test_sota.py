@@ -37,6 +37,16 @@ def _committed(experiment: str):
     return Path(__file__).resolve().parents[1] / "sota-implementations" / experiment / "results"
 
 
+def being_collected(store):
+    """The writer lock of the trajectory store folder ``store`` (made), as another process
+    collecting it holds it."""
+    from torchrl_opc._io import DirectoryLock
+    from torchrl_opc.data.trajectory_store import LOCK_FILE
+
+    store.mkdir(parents=True)
+    return DirectoryLock(store, "collecting in another process", LOCK_FILE)
+
+
 def assert_committable(records, experiment: str) -> None:
     """Every record a trial wrote under ``records`` would be tracked by git at its committed
     place: a .gitignore pattern once hid Q2's run records (a bare ``runs/`` matched their
@@ -185,14 +195,10 @@ def test_compression_tiny(tmp_path, run_python, refused_python):
     script = "sota-implementations/compression/compression.py"
     assert "train.bandwidth" in refused_python(script, *overrides, "train.bandwidth=0.3")
     # a worker leaves the runs whose trajectories another process collects to it, and goes on
-    from torchrl_opc._io import DirectoryLock
-    from torchrl_opc.data.trajectory_store import LOCK_FILE
-
     busy = tmp_path / "busy"
     store = busy / "reacher" / "trajectories_APC"
-    store.mkdir(parents=True)
     one = ["seeds=[888]", "latent_dims_per_env.reacher=[2]", f"paths.work_dir={busy}"]
-    with DirectoryLock(store, "collecting in another process", LOCK_FILE):
+    with being_collected(store):
         shared = run_python(script, *overrides, *one)
     for loss in ("action_kl", "occupancy_kl"):
         assert f"[APC_{loss}_d2_seed888] skipped: {str(store)!r} is locked" in shared
@@ -263,13 +269,9 @@ def test_optimization_tiny(tmp_path, run_python, refused_python):
     late = run_python(script, *overrides, 'stop_at="2000-01-01 00:00"')
     assert "nothing started: stop_at 2000-01-01 00:00 UTC has passed" in late
     # the occupancy latent space is left to the process collecting its trajectories
-    from torchrl_opc._io import DirectoryLock
-    from torchrl_opc.data.trajectory_store import LOCK_FILE
-
     store = tmp_path / "work" / "mountain_car" / "trajectories_OPC"
-    store.mkdir(parents=True)
     soon = time.strftime("%Y-%m-%d %H:%M", time.gmtime(time.time() + 3600))
-    with DirectoryLock(store, "collecting in another process", LOCK_FILE):
+    with being_collected(store):
         early = run_python(script, *overrides, f'stop_at="{soon}"')
     assert f"latent_O_1_0: skipped: {str(store)!r} is locked" in early
     assert early.count(": done (") == 2  # the action latent space, P-PGPE
