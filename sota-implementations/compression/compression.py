@@ -471,17 +471,19 @@ def main(cfg: DictConfig) -> None:
         neutral=(*NEUTRAL_OVERRIDES, *SUBSET_OVERRIDES, "stop_at="),
     )
     records_dir = choose_results_dir(overrides, **where) / "records"  # a subset's are the same
-    subset = any(override.lstrip("+~").startswith(SUBSET_OVERRIDES) for override in overrides)
-    results_dir = choose_results_dir(overrides, **where, complete=not subset)
-    results_dir.mkdir(parents=True, exist_ok=True)
-    rows, ruler = [], []
+    runs = {}  # env -> (results, references, runs skipped)
     for env_name in cfg.envs:
         records = RunRecords(records_dir, env_name, "Q2")
         work_dir = Path(cfg.paths.work_dir) / env_name
-        results, references, skipped = run_env(cfg, env_name, work_dir, records, deadline)
-        if skipped:  # held by another process or not started: not the whole configuration
-            results_dir = choose_results_dir(overrides, **where, complete=False)
-            results_dir.mkdir(parents=True, exist_ok=True)
+        runs[env_name] = run_env(cfg, env_name, work_dir, records, deadline)
+    subset = any(override.lstrip("+~").startswith(SUBSET_OVERRIDES) for override in overrides)
+    # a run held by another process or not started: not the whole configuration, whose
+    # tables and figures are written together, from every record, or not at all
+    complete = not subset and not any(skipped for *_, skipped in runs.values())
+    results_dir = choose_results_dir(overrides, **where, complete=complete)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    rows, ruler = [], []
+    for env_name, (results, references, _) in runs.items():
         for dim in cfg.latent_dims_per_env[env_name]:
             for seed in cfg.seeds:
                 for box in ("minmax", "quantile"):
