@@ -399,3 +399,36 @@ def test_optimization_tiny(tmp_path, run_python, refused_python):
     assert "standard_" in other and "budget" in other
     # a part that is not a list of kinds is refused, not read letter by letter
     assert "part must be a list of" in refused_python(script, *overrides, "part=latent")
+
+
+def test_q2_high_regions_match_a_flood_fill():
+    """Q2's grid table: the cells at half the dataset's best return, their fraction and largest
+    face-connected region, against a direct flood fill on random 2-D and 3-D grids."""
+    import importlib.util
+    import itertools
+
+    import torch
+
+    path = _committed("compression").parent / "utils.py"
+    spec = importlib.util.spec_from_file_location("q2_utils", path)
+    utils = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(utils)
+    generator = torch.Generator().manual_seed(0)
+    for shape in ((21, 21), (11, 11, 11)):
+        grid = torch.rand(shape, generator=generator) * 100
+        high = {cell for cell in itertools.product(*map(range, shape)) if grid[cell] >= 40}
+        largest, unseen = 0, set(high)
+        while unseen:  # one region per start: every cell reached through face neighbors
+            todo, size = [unseen.pop()], 0
+            while todo:
+                cell, size = todo.pop(), size + 1
+                for axis, step in itertools.product(range(len(shape)), (-1, 1)):
+                    near = cell[:axis] + (cell[axis] + step,) + cell[axis + 1 :]
+                    if near in unseen:
+                        unseen.remove(near)
+                        todo.append(near)
+            largest = max(largest, size)
+        fraction, found = utils.high_regions(grid, best=80.0)
+        assert found == largest and 1 < largest < len(high)
+        assert fraction == pytest.approx(len(high) / grid.numel())
+    assert utils.high_regions(grid, best=-5.0)[1] == 0  # no half of a best at or below 0

@@ -8,7 +8,9 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from scipy import ndimage  # noqa: E402
 
 from torchrl_opc._results import format_value, markdown_table, write_csv  # noqa: E402
 from torchrl_opc.evaluation import box_grid  # noqa: E402
@@ -28,14 +30,37 @@ def zero_means(params: torch.Tensor, spec: PolicySpec) -> torch.Tensor:
     return out
 
 
+def high_regions(grid: torch.Tensor, best: float) -> tuple[float, int]:
+    """How the grid cells whose return reaches half the dataset's ``best`` lie: their
+    fraction of the grid, and the cells of the largest face-connected region of them (the
+    paper's Fig. 2 reads "high-reward policies densely clustered in cohesive regions" off the
+    maps; ``scipy.ndimage.label``). ``nan`` and 0 for a ``best`` of 0 or less.
+
+    Examples:
+        >>> import torch
+        >>> grid = torch.tensor([[10.0, 9.0, 0.0], [0.0, 0.0, 0.0], [6.0, 0.0, 0.0]])
+        >>> fraction, largest = high_regions(grid, best=10.0)  # 10 and 9 touch, 6 does not
+        >>> round(fraction, 3), largest
+        (0.333, 2)
+    """
+    if best <= 0:
+        return float("nan"), 0
+    high = (grid >= 0.5 * best).numpy()
+    labels, count = ndimage.label(high)
+    largest = int(np.bincount(labels.ravel())[1:].max()) if count else 0
+    return float(high.mean()), largest
+
+
 def summary_rows(env_name: str, results: dict) -> list[dict]:
     """Per combination, latent dim, seed, box and task: the dataset's median and best, the
-    grid's best and mean, and the fraction of grid cells beating the dataset's median."""
+    grid's best and mean, the fraction of grid cells beating the dataset's median, and the
+    cells of half the dataset's best return (see :func:`high_regions`)."""
     rows = []
     for (score, loss_name, dim, seed), result in results.items():
         for box, grids in result["returns"].items():
             for task, grid in grids.items():
                 dataset = result["dataset_returns"][task]
+                high, largest = high_regions(grid, dataset["best"])
                 rows.append(
                     {
                         "env": env_name,
@@ -50,6 +75,8 @@ def summary_rows(env_name: str, results: dict) -> list[dict]:
                         "grid_best": grid.max().item(),
                         "grid_mean": grid.mean().item(),
                         "grid_above_median": (grid > dataset["median"]).float().mean().item(),
+                        "grid_above_half_best": high,
+                        "largest_high_region": largest,
                     }
                 )
     return rows
@@ -96,6 +123,7 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: 
     write_csv(ruler, results_dir / "q2_yardstick.csv")
     header = ["env", "latent dim", "task", "box", "dataset", "loss", "seed", "dataset median"]
     header += ["dataset best", "grid best", "grid mean", "cells > median"]
+    header += ["cells >= best / 2", "largest region of them"]
     order = ("env", "latent_dim", "task", "box", "dataset", "loss", "seed")
     lines = []
     for row in sorted(rows, key=lambda r: tuple(str(r[c]) for c in order)):
@@ -105,6 +133,8 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: 
             for c in ("dataset_median", "dataset_best", "grid_best", "grid_mean")
         ]
         cells.append(f"{row['grid_above_median']:.0%}")
+        half = row["grid_above_half_best"]
+        cells += ["-" if half != half else f"{half:.1%}", str(row["largest_high_region"])]
         lines.append(cells)
     (results_dir / "q2_table.md").write_text(scale + "\n\n" + markdown_table(header, lines))
     header = ["env", "latent dim", "dataset", "reconstruction", "seed", "KL fwd", "KL rev"]
