@@ -141,15 +141,12 @@ def run_locked(
         (True, [1], True)
     """
     folder.mkdir(parents=True, exist_ok=True)
-    lock = DirectoryLock(folder, purpose)
     try:
-        lock.acquire()
-        if missing():
-            work()
+        with DirectoryLock(folder, purpose):
+            if missing():
+                work()
     except LockedError as error:
         return str(error)
-    finally:
-        lock.release()
     return None
 
 

@@ -427,8 +427,9 @@ def run_env(
                             print(f"[{name}] not started (stop_at {cfg.stop_at} UTC: {reason})")
                             skipped.append(name)
                             continue
+                        run_dir = work_dir / name
                         left = run_locked(
-                            work_dir / name,
+                            run_dir,
                             "training a Q2 run",
                             lambda name=name: not records.has("runs", name),
                             functools.partial(
@@ -440,7 +441,7 @@ def run_env(
                                 config,
                                 load_data,
                                 evaluation,
-                                work_dir / name,
+                                run_dir,
                             ),
                         )
                         if left is not None:  # another process trains it or collects data

@@ -134,7 +134,7 @@ def write_tables(rows: list[dict], ruler: list[dict], results_dir: Path, scale: 
         ]
         cells.append(f"{row['grid_above_median']:.0%}")
         half = row["grid_above_half_best"]
-        cells += ["-" if half != half else f"{half:.1%}", str(row["largest_high_region"])]
+        cells += ["-" if np.isnan(half) else f"{half:.1%}", str(row["largest_high_region"])]
         lines.append(cells)
     (results_dir / "q2_table.md").write_text(scale + "\n\n" + markdown_table(header, lines))
     header = ["env", "latent dim", "dataset", "reconstruction", "seed", "KL fwd", "KL rev"]

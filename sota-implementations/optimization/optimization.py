@@ -234,20 +234,21 @@ class Q3:
                 stop_at = self.cfg.stop_at
                 print(f"[{self.env}] {name}: not started (stop_at {stop_at} UTC: {reason})")
                 continue
+            folder = self.work_dir / "runs" / name
             left = run_locked(
-                self.work_dir / "runs" / name,
+                folder,
                 "running a Q3 run",
                 functools.partial(self.missing, kind, key),
-                functools.partial(self.run_unit, kind, key, name),
+                functools.partial(self.run_unit, kind, key, folder),
             )
             if left is not None:  # another process runs it or collects its data
                 print(f"[{self.env}] {name}: skipped: {left}")
 
-    def run_unit(self, kind: str, key: tuple, name: str) -> None:
-        """One unit of :meth:`units`, run in its folder ``runs/<name>``, timed."""
+    def run_unit(self, kind: str, key: tuple, folder: Path) -> None:
+        """One unit of :meth:`units`, run in its ``folder`` (named after it), timed."""
         start = time.perf_counter()
-        getattr(self, f"run_{kind}")(*key, folder=self.work_dir / "runs" / name)
-        print(f"[{self.env}] {name}: done ({time.perf_counter() - start:.0f} s)")
+        getattr(self, f"run_{kind}")(*key, folder=folder)
+        print(f"[{self.env}] {folder.name}: done ({time.perf_counter() - start:.0f} s)")
 
     def expected_seconds(self, kind: str, key: tuple) -> float:
         """How long a run of ``kind`` takes, whole: the longest finished one like it (a latent
