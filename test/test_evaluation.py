@@ -10,11 +10,15 @@ from torchrl_opc.data import MASK_KEY
 from torchrl_opc.envs import TASKS
 from torchrl_opc.evaluation import (
     CompressionYardstick,
+    KeepMeasure,
     box_grid,
     compression_yardstick,
+    keep_fractions,
     latent_grid,
     occupancy_divergences,
+    return_fraction,
     rollout_policies,
+    task_returns,
 )
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 
@@ -138,3 +142,83 @@ def test_latent_grid_spans_the_codes_box_row_major() -> None:
         box_grid(torch.zeros(3), 4)
     with pytest.raises(ValueError, match="size"):
         box_grid(box, 0)
+
+
+def test_keep_fractions_match_a_direct_loop() -> None:
+    gen = torch.Generator().manual_seed(3)
+    original = TensorDict(
+        a=torch.randn(40, generator=gen) * 10 + 30,
+        b=-torch.rand(40, generator=gen) - 1,
+        batch_size=[40],
+    )
+    reconstructed = TensorDict(
+        a=torch.randn(40, generator=gen) * 10 + 20,
+        b=-torch.rand(40, generator=gen) * 3,
+        batch_size=[40],
+    )
+    kept = keep_fractions(original, reconstructed, top=7)
+    for task in ("a", "b"):
+        pairs = sorted(
+            zip(original[task].tolist(), reconstructed[task].tolist(), strict=True), reverse=True
+        )
+        best = pairs[0][0]
+        fractions = [1 - (best - r) / abs(best) for _, r in pairs[:7]]
+        assert kept["best_original", task].item() == pytest.approx(best)
+        assert kept["best_reconstructed", task].item() == pytest.approx(pairs[0][1])
+        assert kept["keep_best", task].item() == pytest.approx(fractions[0])
+        assert kept["keep_top", task].item() == pytest.approx(max(fractions))
+    # a negative best: 10 % of its size below it is 90 %, above it more than 100 %
+    assert return_fraction(
+        torch.tensor([-11.0, -5.0]), torch.tensor(-10.0)
+    ).tolist() == pytest.approx([0.9, 1.5])
+    assert torch.isnan(return_fraction(torch.tensor(1.0), torch.tensor(0.0)))
+    with pytest.raises(ValueError, match="same policies and tasks"):
+        keep_fractions(original, reconstructed[:5])
+    with pytest.raises(ValueError, match="top"):
+        keep_fractions(original, reconstructed, top=0)
+
+
+class _Constant(torch.nn.Module):
+    """Every policy reconstructed as the same one."""
+
+    def __init__(self, theta: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("theta", theta)
+
+    def forward(self, params: torch.Tensor) -> torch.Tensor:
+        return self.theta.expand_as(params)
+
+
+def test_keep_measure_ranks_the_dataset_and_judges_the_best() -> None:
+    params = _params("reacher", 30, seed=2)
+    keep = KeepMeasure("reacher", params, top=4, trajectories_per_policy=2, seed=1)
+    ranking = task_returns(
+        "reacher", rollout_policies("reacher", params, trajectories_per_policy=2, seed=1)
+    )
+    for task in TASKS["reacher"]:
+        assert keep.top_indices[task].tolist() == ranking[task].topk(4).indices.tolist()
+    exact = keep(torch.nn.Identity())
+    for task in TASKS["reacher"]:
+        assert exact["keep_best", task].item() == 1.0 and exact["keep_top", task].item() == 1.0
+    # everyone reconstructed as the best clockwise policy: it keeps that one (same initial
+    # states, same return), and loses the best of a task it is poor at
+    best = keep.top_indices["clockwise"][0]
+    collapsed = keep(_Constant(params[best]))
+    assert collapsed["keep_best", "clockwise"].item() == 1.0
+    assert min(collapsed["keep_top", task].item() for task in TASKS["reacher"]) < 0.5
+    # the originals roll out once: a second call gives the same numbers
+    assert (keep(_Constant(params[best])) == collapsed).all()
+    with pytest.raises(ValueError, match="reconstruct"):
+        keep(torch.nn.Linear(params.shape[1], 3))
+
+
+def test_yardstick_reports_the_keep_measure_of_its_policies() -> None:
+    params = _params("reacher", 10, seed=4)
+    exact = compression_yardstick("reacher", params, params, trajectories_per_policy=2)
+    zero = params.clone()
+    zero[:, :-66] = 0
+    worse = compression_yardstick("reacher", params, zero, trajectories_per_policy=2)
+    for task in TASKS["reacher"]:
+        assert exact["keep_best", task].item() == 1.0
+        assert exact["best_original", task] == worse["best_original", task]
+    assert min(worse["keep_top", task].item() for task in TASKS["reacher"]) < 1.0

@@ -665,3 +665,80 @@ def test_action_loss_reductions() -> None:
     torch.testing.assert_close(per_policy.sum(), total)
     with pytest.raises(ValueError, match="reduction"):
         ActionKLLoss(ae, SPEC, reduction="max")
+
+
+def direct_per_policy_kl(
+    autoencoder: nn.Module, spec: PolicySpec, td: TensorDict, bandwidth: float = 0.1
+) -> torch.Tensor:
+    """Each reconstruction on its own policy's trajectories, step by step: the mean over
+    trajectories of ``sum_t ||a_t - mean_hat(s_t)||^2 / (2 bandwidth^2)``, each tempered to
+    the batch's mean valid length (the default ``length_normalized``)."""
+    params, obs, action, mask = td["params"], td["observation"], td["action"], td[MASK_KEY]
+    recon = autoencoder(params)
+    mean_length = mask.sum(-1).double().mean()
+    terms = []
+    for i in range(len(params)):
+        for j in range(obs.shape[1]):
+            s, a = obs[i, j][mask[i, j]], action[i, j][mask[i, j]]
+            mean = PolicyPopulation(spec, recon[i : i + 1]).mean_action(s)[0]
+            gap = ((a - mean).double().pow(2).sum() / (2 * bandwidth**2)) * mean_length / len(s)
+            terms.append(gap)
+    return torch.stack(terms).mean()
+
+
+def test_per_policy_kl_matches_direct_computation_and_its_gradient() -> None:
+    """The per-policy term is the trajectory KL of each reconstruction on its own policy's
+    trajectories (fixed kernel, mean-action data): value and gradient of a direct loop."""
+    spec = PolicySpec.for_env("reacher")
+    td = make_batch(spec, num_policies=3, num_traj=2, horizon=40, low=-2.5, high=2.5, seed=5)
+    grads = []
+    for compute in ("loss", "direct"):
+        torch.manual_seed(0)
+        ae = PolicyAutoencoder.from_dataset(td["params"], 2)
+        if compute == "loss":
+            out = OccupancyKLLoss(ae, spec, k=5, per_policy_weight=0.5)(td)
+            value = out["loss_per_policy_kl"]
+            torch.testing.assert_close(value.detach(), 0.5 * out["per_policy_kl"])
+        else:
+            value = 0.5 * direct_per_policy_kl(ae, spec, td).float()
+        value.backward()
+        grads.append((value.detach(), [p.grad.clone() for p in ae.parameters()]))
+    (value, loss_grads), (expected, direct_grads) = grads
+    torch.testing.assert_close(value, expected, rtol=1e-4, atol=1e-4)
+    assert value > 1.0  # an untrained autoencoder is far from every policy
+    scale = max(g.abs().max().item() for g in direct_grads)
+    for got, want in zip(loss_grads, direct_grads, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-5 * scale)
+
+
+def test_per_policy_kl_tells_a_permutation_from_the_policies() -> None:
+    """The mixture term cannot tell a permuted batch from the exact one; the per-policy term
+    does, and is 0 at the exact reconstruction only."""
+    td = make_batch(num_policies=3, num_traj=2, horizon=12)
+    exact = OccupancyKLLoss(Fixed(td["params"]), SPEC, k=5, per_policy_weight=1.0)(td)
+    permuted = OccupancyKLLoss(Fixed(td["params"].roll(1, 0)), SPEC, k=5, per_policy_weight=1.0)(td)
+    assert exact["per_policy_kl"].item() == pytest.approx(0.0, abs=1e-6)
+    assert permuted["loss_occupancy_kl"].item() == pytest.approx(0.0, abs=1e-6)
+    assert permuted["per_policy_kl"].item() > 1.0
+
+
+def test_per_policy_weight_zero_is_the_mixture_loss() -> None:
+    """Weight 0 (the default): the term is a detached 0, the mixture loss and its gradient are
+    those of the paper's loss, and the diagnostic is still reported."""
+    td = make_batch(num_policies=3, num_traj=2, horizon=12)
+    torch.manual_seed(0)
+    ae = PolicyAutoencoder.from_dataset(td["params"], 2)
+    out = OccupancyKLLoss(ae, SPEC, k=5)(td)
+    assert out["loss_per_policy_kl"].item() == 0.0
+    assert not out["loss_per_policy_kl"].requires_grad
+    assert out["per_policy_kl"].item() > 0
+    weighted = OccupancyKLLoss(ae, SPEC, k=5, per_policy_weight=2.0)(td)
+    torch.testing.assert_close(weighted["loss_occupancy_kl"], out["loss_occupancy_kl"])
+    torch.testing.assert_close(weighted["loss_per_policy_kl"].detach(), 2 * out["per_policy_kl"])
+
+
+def test_per_policy_weight_refused() -> None:
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    for bad in (-0.1, float("nan"), float("inf"), "1", True):
+        with pytest.raises(ValueError, match="per_policy_weight"):
+            OccupancyKLLoss(ae, SPEC, per_policy_weight=bad)

@@ -16,7 +16,11 @@ judged here by rollouts, with no importance weight involved:
   and the returns of both on every task of the env;
 * :class:`CompressionYardstick`: the same on a fixed evaluation subset, as a
   callable of the autoencoder (what :class:`~torchrl_opc.trainers.CompressionTrainer`
-  logs every ``yardstick_interval`` iterations).
+  logs every ``yardstick_interval`` iterations);
+* :func:`keep_fractions` and :class:`KeepMeasure`: the keep measure, whether a
+  latent space holds the dataset's best behaviors: per task, the best policy's
+  reconstructed return as a fraction of its own, and the best fraction among
+  the reconstructions of the top ones.
 """
 
 from __future__ import annotations
@@ -37,6 +41,9 @@ from torchrl_opc.objectives.functional import two_sample_knn_kl_divergence
 
 __all__ = [
     "CompressionYardstick",
+    "KeepMeasure",
+    "keep_fractions",
+    "return_fraction",
     "box_grid",
     "latent_grid",
     "seeded_subset",
@@ -224,6 +231,80 @@ def task_returns(env_name: str, rollouts: TensorDictBase) -> TensorDict:
     return TensorDict(returns, batch_size=rollouts.shape[:1])
 
 
+def return_fraction(returns: torch.Tensor, best: torch.Tensor) -> torch.Tensor:
+    """``returns`` as a fraction of ``best``: ``1 - (best - returns) / |best|``.
+
+    ``returns / best`` when ``best > 0``; for a negative ``best`` a return 10 %
+    of its size below it is 0.9 as well (Q3's "90 % of the best"). NaN where
+    ``best`` is 0.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.evaluation import return_fraction
+        >>> return_fraction(torch.tensor([45.0, -11.0]), torch.tensor([50.0, -10.0])).tolist()
+        [0.9, 0.9]
+    """
+    best = best.to(torch.float64)
+    fraction = 1 - (best - returns.to(torch.float64)) / best.abs()
+    return torch.where(best == 0, torch.full_like(fraction, math.nan), fraction)
+
+
+def keep_fractions(
+    returns_original: TensorDictBase, returns_reconstructed: TensorDictBase, *, top: int = 10
+) -> TensorDict:
+    """The keep measure: do the reconstructions hold the originals' best behaviors?
+
+    Per task of the ``[M]`` returns (one entry per task, e.g. :func:`task_returns`
+    of originals and of their reconstructions from the same initial states):
+    the best original policy, its reconstruction's return as a fraction of the
+    best return (:func:`return_fraction`), and the best fraction among the
+    reconstructions of the ``top`` best originals.
+
+    Args:
+        returns_original: ``[M]`` per-task returns of the original policies.
+        returns_reconstructed: ``[M]`` per-task returns of their reconstructions.
+        top: how many of the best originals of each task ``keep_top`` looks at.
+
+    Returns:
+        A ``TensorDict(batch_size=[])`` of per-task float64 scalars:
+        ``("best_original", task)``, ``("best_reconstructed", task)`` (the
+        reconstruction of that best policy), ``("keep_best", task)`` (its
+        fraction) and ``("keep_top", task)`` (the largest fraction among the
+        ``top``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.evaluation import keep_fractions
+        >>> original = TensorDict(run=torch.tensor([10.0, 40.0, 20.0]), batch_size=[3])
+        >>> reconstructed = TensorDict(run=torch.tensor([9.0, 20.0, 38.0]), batch_size=[3])
+        >>> kept = keep_fractions(original, reconstructed, top=2)
+        >>> kept["keep_best", "run"].item(), kept["keep_top", "run"].item()
+        (0.5, 0.95)
+    """
+    top = check_positive_int("top", top)
+    if returns_original.batch_size != returns_reconstructed.batch_size or (
+        set(returns_original.keys()) != set(returns_reconstructed.keys())
+    ):
+        raise ValueError(
+            "returns_original and returns_reconstructed must hold the same policies and tasks, "
+            f"got {list(returns_original.batch_size)} {sorted(returns_original.keys())} and "
+            f"{list(returns_reconstructed.batch_size)} {sorted(returns_reconstructed.keys())}."
+        )
+    out = {name: {} for name in ("best_original", "best_reconstructed", "keep_best", "keep_top")}
+    for task in returns_original.keys():
+        original = returns_original[task].to(torch.float64)
+        reconstructed = returns_reconstructed[task].to(torch.float64)
+        ranked = original.topk(min(top, len(original))).indices
+        best = original[ranked[0]]
+        fractions = return_fraction(reconstructed[ranked], best)
+        out["best_original"][task] = best
+        out["best_reconstructed"][task] = reconstructed[ranked[0]]
+        out["keep_best"][task] = fractions[0]
+        out["keep_top"][task] = fractions.max()
+    return TensorDict(out, batch_size=[])
+
+
 def compression_yardstick(
     env_name: str,
     original: torch.Tensor,
@@ -256,9 +337,11 @@ def compression_yardstick(
     Returns:
         A ``TensorDict(batch_size=[])``: ``kl_forward``, ``kl_reverse``,
         ``kl_per_policy`` (lower is better), and per task ``("return_original",
-        task)`` and ``("return_reconstructed", task)`` (means over policies) and
+        task)`` and ``("return_reconstructed", task)`` (means over policies),
         ``("return_error", task)``, the mean over policies of
-        ``|R(theta_i) - R(theta_hat_i)|``.
+        ``|R(theta_i) - R(theta_hat_i)|``, and the keep measure of these
+        policies (:func:`keep_fractions`: ``best_original``,
+        ``best_reconstructed``, ``keep_best``, ``keep_top``, per task).
 
     Examples:
         >>> import torch
@@ -319,6 +402,7 @@ def _judge(
     out["return_original"] = returns_p.to(torch.float64).mean(0)
     out["return_reconstructed"] = returns_q.to(torch.float64).mean(0)
     out["return_error"] = (returns_p - returns_q).abs().to(torch.float64).mean(0)
+    out.update(keep_fractions(returns_p, returns_q))
     return out
 
 
@@ -345,7 +429,8 @@ class CompressionYardstick:
         >>> yardstick = CompressionYardstick("mountain_car", params, trajectories_per_policy=1)
         >>> out = yardstick(PolicyAutoencoder.from_dataset(params, latent_dim=2))
         >>> sorted(out.keys())  # doctest: +NORMALIZE_WHITESPACE
-        ['kl_forward', 'kl_per_policy', 'kl_reverse', 'return_error', 'return_original',
+        ['best_original', 'best_reconstructed', 'keep_best', 'keep_top', 'kl_forward',
+         'kl_per_policy', 'kl_reverse', 'return_error', 'return_original',
          'return_reconstructed']
     """
 
@@ -402,6 +487,110 @@ class CompressionYardstick:
             seed=self.seed,
             **self.kwargs,
         )
+
+
+class KeepMeasure:
+    """Does a latent space hold the dataset's best behaviors? The keep measure on a dataset.
+
+    Every policy of ``params`` is rolled out once (``trajectories_per_policy``
+    deterministic episodes, :func:`rollout_policies` with ``seed``) to rank
+    them on every task; each call then rolls out the ``top`` best of each task
+    and their reconstructions by the autoencoder from the same initial states
+    (the originals once, at the first call), and reports :func:`keep_fractions`
+    of each task's own ``top``. A yardstick on a seeded subset seldom holds a
+    task's best policy: this one always does.
+
+    Args:
+        env_name: the env.
+        params: ``[D, num_params]`` the dataset (e.g. the curated policies).
+
+    Keyword Args:
+        top: the best policies per task whose reconstructions are judged.
+        trajectories_per_policy: episodes per policy, for the ranking and the
+            measure alike.
+        seed: seed of the initial states.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_opc.evaluation import KeepMeasure
+        >>> from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
+        >>> spec = PolicySpec.for_env("reacher")
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> params = PolicyPopulation.uniform(spec, 12, generator=gen).params
+        >>> keep = KeepMeasure("reacher", params, top=3, trajectories_per_policy=2)
+        >>> sorted(keep.top_indices)
+        ['c-clockwise', 'clockwise', 'radial', 'speed']
+        >>> exact = keep(torch.nn.Identity())  # a perfect reconstruction keeps everything
+        >>> exact["keep_best", "clockwise"].item(), exact["keep_top", "clockwise"].item()
+        (1.0, 1.0)
+    """
+
+    def __init__(
+        self,
+        env_name: str,
+        params: torch.Tensor,
+        *,
+        top: int = 10,
+        trajectories_per_policy: int = 5,
+        seed: int = 0,
+    ) -> None:
+        self.env_name = env_name
+        self.params = params.detach()
+        self.top = check_positive_int("top", top)
+        self.trajectories_per_policy = check_positive_int(
+            "trajectories_per_policy", trajectories_per_policy
+        )
+        self.seed = seed
+        ranking = task_returns(
+            env_name,
+            rollout_policies(
+                env_name, self.params, trajectories_per_policy=trajectories_per_policy, seed=seed
+            ),
+        )
+        self.top_indices = {
+            task: ranking[task].topk(min(self.top, len(self.params))).indices
+            for task in ranking.keys()
+        }
+        """Per task, the dataset indices of its ``top`` best policies, best first."""
+        self._judged = torch.cat(list(self.top_indices.values())).unique()  # sorted
+        self._original: TensorDictBase | None = None  # their returns, the same at every call
+
+    def _returns(self, params: torch.Tensor) -> TensorDictBase:
+        rollouts = rollout_policies(
+            self.env_name,
+            params,
+            trajectories_per_policy=self.trajectories_per_policy,
+            seed=self.seed,
+        )
+        return task_returns(self.env_name, rollouts)
+
+    def __call__(self, autoencoder: nn.Module) -> TensorDict:
+        """:func:`keep_fractions` of each task's ``top`` best policies and their reconstructions."""
+        params = self.params[self._judged]
+        with torch.no_grad():
+            reconstructed = autoencoder(params)
+        if reconstructed.shape != params.shape:
+            raise ValueError(
+                f"the autoencoder must reconstruct [{', '.join(map(str, params.shape))}] "
+                f"parameters, got {list(reconstructed.shape)}."
+            )
+        if self._original is None:
+            self._original = self._returns(params)
+        returns_q = self._returns(reconstructed)
+        out = []
+        for task, indices in self.top_indices.items():
+            rows = torch.searchsorted(self._judged, indices)  # positions among the judged
+            original = self._original.select(task)[rows]
+            out.append(keep_fractions(original, returns_q.select(task)[rows], top=self.top))
+        return _merge(out)
+
+
+def _merge(parts: list[TensorDict]) -> TensorDict:
+    """The per-task entries of several :func:`keep_fractions` outputs in one ``TensorDict``."""
+    merged = parts[0].clone()
+    for part in parts[1:]:
+        merged.update(part)
+    return merged
 
 
 def latent_grid(

@@ -534,6 +534,7 @@ def train_autoencoder(
     likelihood_stride: int = 1,
     self_normalized: bool = False,
     length_normalized: bool = True,
+    per_policy_weight: float = 0.0,
     lr: float = 1e-3,
     iterations: int | None = None,
     logger: Logger | None = None,
@@ -548,8 +549,9 @@ def train_autoencoder(
     each trained from :func:`initial_autoencoder` with ``seed`` (its weights)
     and drawing its mini-batches from the trainer's own generator seeded with
     ``seed``; it resumes from ``checkpoint`` (a finished training is loaded,
-    not rerun). The arguments are :func:`compress`'s; ``device`` is where it
-    trains (:class:`~torchrl_opc.trainers.CompressionTrainer`'s).
+    not rerun). The arguments are :func:`compress`'s; ``per_policy_weight`` is
+    :class:`OccupancyKLLoss`'s (0: the paper's mixture-only loss) and ``device``
+    is where it trains (:class:`~torchrl_opc.trainers.CompressionTrainer`'s).
 
     Returns:
         The trained autoencoder, on the CPU.
@@ -586,6 +588,7 @@ def train_autoencoder(
             self_normalized=self_normalized,
             length_normalized=length_normalized,
             likelihood_stride=likelihood_stride,
+            per_policy_weight=per_policy_weight,
         ),
         policy_dataset(params, store),
         lr=lr,
@@ -616,7 +619,8 @@ def compression_loss(
         spec: the policy architecture.
         **occupancy_kwargs: keyword arguments of :class:`OccupancyKLLoss`
             (``k``, ``action_std``, ``bandwidth``, ``particle_stride``,
-            ``likelihood_stride``, ``self_normalized``, ``length_normalized``); the
+            ``likelihood_stride``, ``self_normalized``, ``length_normalized``,
+            ``per_policy_weight``); the
             action loss takes ``particle_stride`` (the states it compares at) and
             ignores the others.
     """

@@ -30,7 +30,12 @@ from torch import nn
 from torch.distributions import kl_divergence
 from torchrl.objectives import LossModule
 
-from torchrl_opc._checks import available_memory, check_bool, check_positive_int
+from torchrl_opc._checks import (
+    available_memory,
+    check_bool,
+    check_finite_float,
+    check_positive_int,
+)
 from torchrl_opc.data.trajectory_store import MASK_KEY
 from torchrl_opc.modules.autoencoder import PolicyAutoencoder
 from torchrl_opc.modules.policy import PolicyPopulation, PolicySpec
@@ -269,6 +274,12 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             the scale of a trajectory of mean length (default, above); ``False``
             sums over the steps as eq. 1 does. With trajectories of equal
             length the two are the same.
+        per_policy_weight: the weight ``beta`` of a per-policy term added to
+            eq. 1's mixture term (``loss_per_policy_kl``, :meth:`per_policy_kl`):
+            each reconstruction against its own original on the original's
+            trajectories. 0 (default) is the paper's mixture-only loss, which
+            lets a reconstruction stand in for any policy of the batch, and so
+            loses the rare behaviors (``sota-implementations/compression/README.md``).
 
     Input keys (configurable with :meth:`set_keys`; input batch size ``[P]``):
         * ``params``: ``[P, num_params]`` flat parameters of the original policies.
@@ -281,6 +292,11 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
 
     Output entries (``out_keys``):
         * ``loss_occupancy_kl``: the differentiable estimate of eq. 1.
+        * ``loss_per_policy_kl``: ``per_policy_weight`` times ``per_policy_kl``
+          (differentiable; a detached 0 when the weight is 0).
+        * ``per_policy_kl``: :meth:`per_policy_kl`, the mean over the batch's
+          policies of the trajectory KL between each original and its
+          reconstruction (detached).
         * ``effective_sample_size``: ``1 / sum_j w_j^2`` of the ``P * n``
           trajectory weights (detached).
         * ``num_particles``: the number of particles (detached).
@@ -367,6 +383,8 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     tensor_keys: _AcceptedKeys
     DEFAULT_OUT_KEYS = (
         "loss_occupancy_kl",
+        "loss_per_policy_kl",
+        "per_policy_kl",
         "effective_sample_size",
         "num_particles",
         "mean_action_error",
@@ -386,6 +404,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         likelihood_stride: int = 1,
         self_normalized: bool = False,
         length_normalized: bool = True,
+        per_policy_weight: float = 0.0,
     ) -> None:
         super().__init__()
         if not isinstance(autoencoder, nn.Module):
@@ -412,6 +431,9 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         self.likelihood_stride = check_positive_int("likelihood_stride", likelihood_stride)
         self.self_normalized = check_bool("self_normalized", self_normalized)
         self.length_normalized = check_bool("length_normalized", length_normalized)
+        self.per_policy_weight = check_finite_float("per_policy_weight", per_policy_weight)
+        if self.per_policy_weight < 0:
+            raise ValueError(f"per_policy_weight must be >= 0, got {per_policy_weight!r}.")
 
     @property
     def functional(self) -> bool:
@@ -539,6 +561,8 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             weighted = (
                 torch.softmax(full, dim=0) > 0
             )  # [P, num_trajectories]: the pairs that get a gradient
+            if self.per_policy_weight > 0:  # and each policy's own trajectories
+                weighted |= self._own_pairs(data)
         rows = []
         for i in range(len(recon)):
             steps = weighted[i][data.traj_ids]  # [S]: the steps of those trajectories
@@ -602,6 +626,33 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         return torch.arange(data.num_traj, device=data.params.device) // (
             data.num_traj // num_policies
         )
+
+    def _own_pairs(self, data: _Trajectories) -> torch.Tensor:
+        """``[P, num_trajectories]`` bool: ``True`` where trajectory ``j`` is policy ``i``'s own."""
+        num_policies = data.params.shape[0]
+        own = self._traj_policy(data)
+        return own == torch.arange(num_policies, device=own.device)[:, None]
+
+    def per_policy_kl(
+        self, log_prob_target: torch.Tensor, log_prob_behavior: torch.Tensor, data: _Trajectories
+    ) -> torch.Tensor:
+        """The mean over the batch's policies of ``KL(p(tau | psi_i) || p(tau | psi_hat_i))``.
+
+        Each reconstruction against its own original, on the original's own
+        trajectories: the mean over trajectories ``j`` of ``l_{i(j),j} -
+        l'_{i(j),j}`` (``i(j)`` the policy that collected ``tau_j``; the
+        likelihoods of eq. 1's weights, tempered and strided alike), a
+        Monte Carlo estimate of the KL between the trajectory distributions of
+        each policy and its reconstruction. The dynamics cancel as in the
+        weights; by the data-processing inequality it bounds the per-policy
+        occupancy KL (times the horizon). With the fixed kernel and the
+        mean-action trajectories of curation it is ``sum_t ||a_t -
+        mean_hat_i(s_t)||^2 / (2 bandwidth^2)``: it grows with the drift of a
+        reconstruction instead of vanishing like an importance weight.
+        """
+        own = self._own_pairs(data)
+        gap = log_prob_behavior - log_prob_target  # [P, num_trajectories]
+        return gap[own].mean()
 
     def _prepared_neighbors(self, tensordict: TensorDictBase, data: _Trajectories) -> torch.Tensor:
         """The ``neighbors`` entry as ``[num_particles, k]``, or a fresh search without one."""
@@ -683,6 +734,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             self_normalized=self.self_normalized,
             particle_weights=_policy_particle_weights(traj_policy[particle_traj], num_policies),
         )
+        per_policy = self.per_policy_kl(log_prob_target, log_prob_behavior, data)
         with torch.no_grad():
             # each reconstruction on the valid steps of its own policy's trajectories
             own_match = (log_prob_target.detach().argmax(0) == traj_policy).double().mean()
@@ -698,6 +750,12 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         return TensorDict(
             {
                 "loss_occupancy_kl": loss.to(recon.dtype),
+                "loss_per_policy_kl": (
+                    self.per_policy_weight * per_policy
+                    if self.per_policy_weight > 0
+                    else per_policy.detach() * 0.0
+                ).to(recon.dtype),
+                "per_policy_kl": per_policy.detach().to(recon.dtype),
                 "effective_sample_size": effective_sample_size(log_weights.detach()),
                 "num_particles": torch.tensor(num_particles),
                 "mean_action_error": own_error.pow(2).mean().sqrt(),

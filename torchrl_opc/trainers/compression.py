@@ -44,8 +44,12 @@ _LOSS_HYPERPARAMETERS = (
     "likelihood_stride",
     "self_normalized",
     "length_normalized",
+    "per_policy_weight",
 )
 """Attributes of a loss module recorded in a checkpoint's fingerprint, where present."""
+
+_UNRECORDED_DEFAULTS = {"per_policy_weight": 0.0}
+"""Hyperparameters recorded only when set: the fingerprints written before them still match."""
 
 POLICIES_KEY = "policies"
 CHECKPOINT_FORMAT = "torchrl_opc.CompressionTrainer"
@@ -479,6 +483,10 @@ class CompressionTrainer(Trainer):
                 name: getattr(loss, name)
                 for name in _LOSS_HYPERPARAMETERS
                 if isinstance(getattr(loss, name, None), int | float | str)
+                and (
+                    name not in _UNRECORDED_DEFAULTS
+                    or getattr(loss, name) != _UNRECORDED_DEFAULTS[name]
+                )
             },
             "batch_size": self.batch_size,
             "inner_steps": self.inner_steps,
