@@ -6,11 +6,13 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.record.loggers import CSVLogger
 
 from torchrl_opc._io import save_checked
 from torchrl_opc.collectors import PolicyPopulationCollector
-from torchrl_opc.data import MASK_KEY, policy_dataset
+from torchrl_opc.data import MASK_KEY, DistinctPrioritizedSampler, policy_dataset
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import PolicyAutoencoder, PolicyPopulation, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
@@ -126,14 +128,21 @@ def test_action_kl_training_on_trajectory_layout(reacher_data) -> None:
     assert last < 0.5 * first
 
 
-def test_resume_after_interruption_is_exact(reacher_data, tmp_path) -> None:
+@pytest.mark.parametrize("prioritized", [False, True])
+def test_resume_after_interruption_is_exact(reacher_data, tmp_path, prioritized) -> None:
     spec, data = reacher_data
+
+    def sampler():  # a fresh one per trainer; the checkpoint carries its priorities
+        return DistinctPrioritizedSampler(len(data), alpha=1.0, beta=0.5) if prioritized else None
+
     kwargs = dict(batch_size=5, inner_steps=2, iterations=6, seed=3)
-    straight = _trainer(spec, data, **kwargs)
+    straight = _trainer(spec, data, sampler=sampler(), **kwargs)
     straight.train()
 
     path = tmp_path / "ckpt.pt"
-    crashing = _trainer(spec, data, checkpoint_path=path, checkpoint_interval=3, **kwargs)
+    crashing = _trainer(
+        spec, data, checkpoint_path=path, checkpoint_interval=3, sampler=sampler(), **kwargs
+    )
 
     def crash():
         if crashing.iteration == 4:
@@ -144,8 +153,13 @@ def test_resume_after_interruption_is_exact(reacher_data, tmp_path) -> None:
         crashing.train()
     assert read_checkpoint(path)["iteration"] == 3
 
-    resumed = _trainer(spec, data, checkpoint_path=path, init_seed=99, **kwargs)
+    resumed = _trainer(spec, data, checkpoint_path=path, init_seed=99, sampler=sampler(), **kwargs)
     history = resumed.train()
+    assert resumed.sampler.state_dict().keys() == straight.sampler.state_dict().keys()
+    for key, value in straight.sampler.state_dict().items():
+        assert torch.equal(
+            torch.as_tensor(resumed.sampler.state_dict()[key]), torch.as_tensor(value)
+        )
     for key, value in straight.loss_module.state_dict().items():
         torch.testing.assert_close(resumed.loss_module.state_dict()[key], value, rtol=0, atol=0)
     assert (history == torch.stack(straight.history)).all()
@@ -258,6 +272,77 @@ def test_mini_batches_hold_distinct_policies(reacher_data) -> None:
     torch.testing.assert_close(counts / 400, torch.full((8,), 5 / 8), atol=0.08, rtol=0)
     with pytest.raises(ValueError, match="batch_size must not exceed"):
         _trainer(spec, data[:4], batch_size=5, iterations=3)
+
+
+def test_prioritized_sampler_draws_by_priority_with_torchrls_weights() -> None:
+    """Single draws follow ``(p + eps)^alpha`` (never-updated items at the largest priority);
+    batches hold distinct items; the weights are ``(N P(i))^-beta`` over their largest."""
+    sampler = DistinctPrioritizedSampler(6, alpha=0.5, beta=0.7)
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(6),
+        sampler=sampler,
+        generator=torch.Generator().manual_seed(0),
+    )
+    rb.extend(TensorDict(x=torch.arange(6), batch_size=[6]))
+    torch.testing.assert_close(sampler.probabilities(6), torch.full((6,), 1 / 6).double())
+    rb.update_priority(torch.tensor([0, 1, 2, 3]), torch.tensor([1.0, 4.0, 9.0, 0.0]))
+    mass = torch.tensor([1.0, 2.0, 3.0, 0.0, 3.0, 3.0]).double()  # 4, 5 counted at 9
+    mass[3] = 1e-4  # (0 + eps)^0.5
+    expected = mass / mass.sum()
+    torch.testing.assert_close(sampler.probabilities(6), expected)
+    counts = torch.zeros(6)
+    for _ in range(3000):
+        batch = rb.sample(1)
+        counts[batch["x"]] += 1
+        i = int(batch["x"])
+        want = (6 * expected[i]) ** -0.7 / (6 * expected.min()) ** -0.7
+        torch.testing.assert_close(batch["priority_weight"], want.reshape(1))
+    torch.testing.assert_close(counts / 3000, expected.float(), atol=0.03, rtol=0)
+    for _ in range(50):
+        assert len(set(rb.sample(5)["x"].tolist())) == 5
+    with pytest.raises(ValueError, match="priority must be finite"):
+        sampler.update_priority(torch.tensor([0]), torch.tensor([-1.0]))
+    with pytest.raises(ValueError, match="index must lie"):
+        sampler.update_priority(torch.tensor([6]), torch.tensor([1.0]))
+    for name, bad in (("alpha", -1.0), ("beta", float("nan")), ("eps", "0")):
+        with pytest.raises(ValueError, match=name):
+            DistinctPrioritizedSampler(6, **{"alpha": 1.0, "beta": 1.0, name: bad})
+    other = DistinctPrioritizedSampler(6, alpha=1.0, beta=0.7)
+    with pytest.raises(ValueError, match="alpha"):
+        other.load_state_dict(sampler.state_dict())
+    same = DistinctPrioritizedSampler(6, alpha=0.5, beta=0.7)
+    same.load_state_dict(sampler.state_dict())
+    torch.testing.assert_close(same.probabilities(6), expected)
+
+
+def test_prioritized_training_updates_each_drawn_policys_priority(reacher_data) -> None:
+    """After every inner step the buffer holds, for the batch's policies, the per-policy KL
+    the loss wrote; the loss sees the draw's importance weights."""
+    spec, data = reacher_data
+    sampler = DistinctPrioritizedSampler(len(data), alpha=1.0, beta=1.0)
+    trainer = _trainer(spec, data, batch_size=5, inner_steps=2, iterations=4, sampler=sampler)
+    seen = []
+
+    def check(batch):
+        mini_batch = batch["policies"]
+        assert mini_batch["priority_weight"].shape == (5,)
+        seen.append(mini_batch)
+        return batch
+
+    trainer.register_op("batch_process", check)
+    trainer.train()
+    last = seen[-1]
+    assert torch.equal(sampler._priorities[last["index"]], last["td_error"])
+    drawn = torch.cat([batch["index"] for batch in seen]).unique()
+    assert torch.equal(sampler._updated.nonzero().squeeze(-1), drawn)
+    assert trainer.fingerprint()["sampler"] == {"alpha": 1.0, "beta": 1.0, "eps": 1e-8}
+    assert "sampler" not in _trainer(spec, data, iterations=1).fingerprint()
+    with pytest.raises(ValueError, match="max_capacity"):
+        _trainer(spec, data, sampler=DistinctPrioritizedSampler(3, alpha=1.0, beta=1.0))
+    with pytest.raises(ValueError, match="OccupancyKLLoss"):
+        _trainer(spec, data, loss_cls=ActionKLLoss, sampler=DistinctPrioritizedSampler(40, 1, 1))
+    with pytest.raises(TypeError, match="sampler"):
+        _trainer(spec, data, sampler="prioritized")
 
 
 def test_checkpoint_without_fingerprint_is_checked_by_shape(reacher_data, tmp_path) -> None:

@@ -75,11 +75,13 @@ def direct_occupancy_kl(
     self_normalized: bool = False,
     length_normalized: bool = True,
     likelihood_stride: int = 1,
+    policy_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Eq. 1 computed trajectory by trajectory, step by step, with the functional core.
 
     With ``likelihood_stride``, each trajectory's log-likelihood is its sum over
-    every ``likelihood_stride``-th valid step times its valid steps over those.
+    every ``likelihood_stride``-th valid step times its valid steps over those;
+    with ``policy_weights``, policy ``i``'s share of the mixture is proportional to its weight.
     """
     params, obs, action, mask = td["params"], td["observation"], td["action"], td[MASK_KEY]
     recon = autoencoder(params)
@@ -123,6 +125,8 @@ def direct_occupancy_kl(
     # d_Psi, the uniform mixture of the policies' occupancies: 1/P per policy's particles
     per_policy = torch.tensor(lengths).view(num_policies, num_traj).sum(1)
     share = (1.0 / per_policy).repeat_interleave(per_policy).double()
+    if policy_weights is not None:
+        share = share * policy_weights.double().repeat_interleave(per_policy)
     return knn_kl_divergence(
         particles, lam, k=k, self_normalized=self_normalized, particle_weights=share
     ).float()
@@ -304,7 +308,7 @@ def test_losses_expose_keys_and_take_keyword_tensors() -> None:
     assert all(torch.equal(v, out[key]) for v, key in zip(values, loss_fn.out_keys, strict=True))
     loss_fn.select_out_keys("loss_occupancy_kl", "effective_sample_size")
     assert sorted(loss_fn(td).keys()) == ["effective_sample_size", "loss_occupancy_kl"]
-    loss, ess = loss_fn(**td.flatten_keys("_").to_dict())  # collector_mask=...
+    loss, ess = loss_fn(**td.select(*loss_fn.in_keys).flatten_keys("_").to_dict())  # collector_mask
     assert torch.equal(loss, out["loss_occupancy_kl"])
     assert torch.equal(ess, out["effective_sample_size"])
     renamed = td.rename_key_("observation", ("next", "obs"))
@@ -670,20 +674,22 @@ def test_action_loss_reductions() -> None:
 def direct_per_policy_kl(
     autoencoder: nn.Module, spec: PolicySpec, td: TensorDict, bandwidth: float = 0.1
 ) -> torch.Tensor:
-    """Each reconstruction on its own policy's trajectories, step by step: the mean over
-    trajectories of ``sum_t ||a_t - mean_hat(s_t)||^2 / (2 bandwidth^2)``, each tempered to
-    the batch's mean valid length (the default ``length_normalized``)."""
+    """``[P]``: each reconstruction on its own policy's trajectories, step by step: the mean
+    over the policy's trajectories of ``sum_t ||a_t - mean_hat(s_t)||^2 / (2 bandwidth^2)``,
+    each tempered to the batch's mean valid length (the default ``length_normalized``)."""
     params, obs, action, mask = td["params"], td["observation"], td["action"], td[MASK_KEY]
     recon = autoencoder(params)
     mean_length = mask.sum(-1).double().mean()
-    terms = []
+    per_policy = []
     for i in range(len(params)):
+        terms = []
         for j in range(obs.shape[1]):
             s, a = obs[i, j][mask[i, j]], action[i, j][mask[i, j]]
             mean = PolicyPopulation(spec, recon[i : i + 1]).mean_action(s)[0]
             gap = ((a - mean).double().pow(2).sum() / (2 * bandwidth**2)) * mean_length / len(s)
             terms.append(gap)
-    return torch.stack(terms).mean()
+        per_policy.append(torch.stack(terms).mean())
+    return torch.stack(per_policy)
 
 
 def test_per_policy_kl_matches_direct_computation_and_its_gradient() -> None:
@@ -700,7 +706,7 @@ def test_per_policy_kl_matches_direct_computation_and_its_gradient() -> None:
             value = out["loss_per_policy_kl"]
             torch.testing.assert_close(value.detach(), 0.5 * out["per_policy_kl"])
         else:
-            value = 0.5 * direct_per_policy_kl(ae, spec, td).float()
+            value = 0.5 * direct_per_policy_kl(ae, spec, td).mean().float()
         value.backward()
         grads.append((value.detach(), [p.grad.clone() for p in ae.parameters()]))
     (value, loss_grads), (expected, direct_grads) = grads
@@ -742,3 +748,51 @@ def test_per_policy_weight_refused() -> None:
     for bad in (-0.1, float("nan"), float("inf"), "1", True):
         with pytest.raises(ValueError, match="per_policy_weight"):
             OccupancyKLLoss(ae, SPEC, per_policy_weight=bad)
+
+
+def test_priority_is_each_policys_kl_and_weights_correct_both_terms() -> None:
+    """``forward`` writes each policy's own KL as its priority (a direct loop); with
+    ``priority_weight`` in the batch, the per-policy term is the weighted mean and eq. 1's
+    mixture weighs each policy by its weight (the direct computation with those shares);
+    weights all equal change nothing, and ``use_prioritized_weights=False`` ignores them."""
+    spec = PolicySpec.for_env("reacher")
+    td = make_batch(spec, num_policies=3, num_traj=2, horizon=40, low=-2.5, high=2.5, seed=5)
+    torch.manual_seed(0)
+    ae = PolicyAutoencoder.from_dataset(td["params"], 2)
+    loss_fn = OccupancyKLLoss(ae, spec, k=5, per_policy_weight=1.0)
+    with torch.no_grad():
+        each = direct_per_policy_kl(ae, spec, td)
+        plain = loss_fn(td)
+        torch.testing.assert_close(td["td_error"], each.clamp_min(0), rtol=1e-4, atol=1e-4)
+        assert td["td_error"].dtype == torch.float64 and not td["td_error"].requires_grad
+        weights = torch.tensor([0.2, 1.0, 0.5])
+        weighted = loss_fn(td.clone().set("priority_weight", weights))
+        torch.testing.assert_close(
+            weighted["loss_per_policy_kl"].double(),
+            (weights.double() * each).sum() / weights.sum(),
+            rtol=1e-4,
+            atol=1e-4,
+        )
+        torch.testing.assert_close(weighted["per_policy_kl"], plain["per_policy_kl"])
+        expected = direct_occupancy_kl(ae, spec, td, k=5, policy_weights=weights)
+        torch.testing.assert_close(weighted["loss_occupancy_kl"], expected, rtol=1e-4, atol=1e-4)
+        assert not torch.isclose(weighted["loss_occupancy_kl"], plain["loss_occupancy_kl"])
+        equal = loss_fn(td.clone().set("priority_weight", torch.full((3,), 0.3)))
+        torch.testing.assert_close(equal["loss_occupancy_kl"], plain["loss_occupancy_kl"])
+        torch.testing.assert_close(equal["loss_per_policy_kl"], plain["loss_per_policy_kl"])
+        loss_fn.use_prioritized_weights = False
+        ignored = loss_fn(td.clone().set("priority_weight", weights))
+        torch.testing.assert_close(ignored["loss_occupancy_kl"], plain["loss_occupancy_kl"])
+
+
+def test_bad_priority_weights_refused() -> None:
+    td = make_batch(num_policies=3, num_traj=2, horizon=12)
+    loss_fn = OccupancyKLLoss(PolicyAutoencoder(SPEC.num_params, 2), SPEC, k=5)
+    for bad in (
+        torch.ones(3, 2),
+        torch.ones(3, dtype=torch.int64),
+        torch.tensor([1.0, 0.0, 1.0]),
+        torch.tensor([1.0, float("nan"), 1.0]),
+    ):
+        with pytest.raises(ValueError, match="priority_weight"):
+            loss_fn(td.clone().set("priority_weight", bad))

@@ -78,7 +78,7 @@ from torchrl_opc.curation import (
     sample_states,
     select_top,
 )
-from torchrl_opc.data import policy_dataset, trajectory_store
+from torchrl_opc.data import DistinctPrioritizedSampler, policy_dataset, trajectory_store
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
@@ -535,6 +535,8 @@ def train_autoencoder(
     self_normalized: bool = False,
     length_normalized: bool = True,
     per_policy_weight: float = 0.0,
+    priority_alpha: float = 0.0,
+    priority_beta: float = 1.0,
     lr: float = 1e-3,
     iterations: int | None = None,
     logger: Logger | None = None,
@@ -550,8 +552,11 @@ def train_autoencoder(
     and drawing its mini-batches from the trainer's own generator seeded with
     ``seed``; it resumes from ``checkpoint`` (a finished training is loaded,
     not rerun). The arguments are :func:`compress`'s; ``per_policy_weight`` is
-    :class:`OccupancyKLLoss`'s (0: the paper's mixture-only loss) and ``device``
-    is where it trains (:class:`~torchrl_opc.trainers.CompressionTrainer`'s).
+    :class:`OccupancyKLLoss`'s (0: the paper's mixture-only loss); with
+    ``priority_alpha > 0`` mini-batches are drawn by priority
+    (:class:`~torchrl_opc.data.DistinctPrioritizedSampler` with these
+    ``alpha`` and ``beta``; 0: uniform, Alg. 1); ``device`` is where it trains
+    (:class:`~torchrl_opc.trainers.CompressionTrainer`'s).
 
     Returns:
         The trained autoencoder, on the CPU.
@@ -576,6 +581,11 @@ def train_autoencoder(
         2
     """
     autoencoder = initial_autoencoder(params, latent_dim, seed)
+    sampler = (
+        DistinctPrioritizedSampler(len(params), priority_alpha, priority_beta)
+        if priority_alpha != 0
+        else None
+    )
     CompressionTrainer(
         compression_loss(
             loss,
@@ -600,6 +610,7 @@ def train_autoencoder(
         seed=seed,
         progress=progress,
         device=device,
+        sampler=sampler,
         **_yardstick_kwargs(env_name, params, yardstick_interval, seed),
     ).train()
     return autoencoder.cpu()

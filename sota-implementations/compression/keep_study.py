@@ -15,7 +15,9 @@ the Q2 defaults and the paper's stopping rule) and is judged by
 
 beside the untrained autoencoder of the same seed. Variants: ``mixture`` (the
 Q2 / Q3 default, eq. 1 only) and ``per_policy_<beta>`` (eq. 1 plus ``beta``
-times the per-policy trajectory KL, ``OccupancyKLLoss(per_policy_weight=beta)``).
+times the per-policy trajectory KL, ``OccupancyKLLoss(per_policy_weight=beta)``),
+each with uniform mini-batches (Alg. 1) or, with ``+prio_<alpha>_<beta>``, drawn
+by each policy's last per-policy KL (:class:`~torchrl_opc.data.DistinctPrioritizedSampler`).
 
     python sota-implementations/compression/keep_study.py --env hopper \
         --variants mixture per_policy_1
@@ -52,16 +54,31 @@ KEEP_TOP = 10  # Q3's kept records: the best 10 curated policies of each task
 
 
 def variant_settings(variant: str) -> dict:
-    """The loss settings of a variant name: ``mixture`` or ``per_policy_<beta>``."""
-    if variant == "mixture":
-        return {"per_policy_weight": 0.0}
-    prefix = "per_policy_"
-    if variant.startswith(prefix):
-        try:
-            return {"per_policy_weight": float(variant.removeprefix(prefix))}
-        except ValueError:
-            pass
-    raise ValueError(f"variant must be 'mixture' or 'per_policy_<beta>', got {variant!r}.")
+    """The loss and sampler settings of a variant name.
+
+    ``mixture`` or ``per_policy_<beta>`` (the loss), optionally followed by
+    ``+prio_<alpha>_<beta>`` (mini-batches drawn by priority, importance exponent
+    ``beta``); without it, uniform draws.
+    """
+    loss, _, sampler = variant.partition("+")
+    try:
+        if loss == "mixture":
+            out = {"per_policy_weight": 0.0}
+        elif loss.startswith("per_policy_"):
+            out = {"per_policy_weight": float(loss.removeprefix("per_policy_"))}
+        else:
+            raise ValueError(loss)
+        if sampler:
+            alpha, beta = sampler.removeprefix("prio_").split("_")
+            if not sampler.startswith("prio_"):
+                raise ValueError(sampler)
+            out |= {"priority_alpha": float(alpha), "priority_beta": float(beta)}
+    except ValueError:
+        raise ValueError(
+            "variant must be 'mixture' or 'per_policy_<beta>', optionally followed by "
+            f"'+prio_<alpha>_<beta>', got {variant!r}."
+        ) from None
+    return out
 
 
 def settings(args, variant: str) -> dict:
@@ -140,6 +157,8 @@ def run(args) -> None:
             particle_stride=wanted["particle_stride"],
             likelihood_stride=wanted["likelihood_stride"],
             per_policy_weight=wanted["per_policy_weight"],
+            priority_alpha=wanted.get("priority_alpha", 0.0),
+            priority_beta=wanted.get("priority_beta", 1.0),
             iterations=args.iterations,
             seed=args.seed,
             progress=False,

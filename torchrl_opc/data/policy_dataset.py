@@ -3,21 +3,26 @@
 * :func:`policy_dataset`: one TensorDict item per policy, its parameters and
   its stored trajectories (the input of the compression losses);
 * :class:`DistinctRandomSampler`: a TorchRL sampler of ``P`` distinct policies
-  per mini-batch, as Alg. 1 samples them.
+  per mini-batch, as Alg. 1 samples them;
+* :class:`DistinctPrioritizedSampler`: ``P`` distinct policies per mini-batch,
+  drawn by priority (prioritized replay), with importance weights.
 """
 
 from __future__ import annotations
 
+import math
 import warnings
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 from torchrl.data import RandomSampler
+from torchrl.data.replay_buffers import Sampler
 
 from torchrl_opc._io import tensor_digest
 from torchrl_opc.data.trajectory_store import MASK_KEY, TrajectoryStore
 
-__all__ = ["DistinctRandomSampler", "policy_dataset"]
+__all__ = ["DistinctPrioritizedSampler", "DistinctRandomSampler", "policy_dataset"]
 
 
 class DistinctRandomSampler(RandomSampler):
@@ -50,6 +55,183 @@ class DistinctRandomSampler(RandomSampler):
             )
         generator = getattr(storage, "_rng", None)
         return torch.randperm(len(storage), generator=generator)[:batch_size], {}
+
+
+class DistinctPrioritizedSampler(Sampler):
+    """Mini-batches of *distinct* items drawn by priority, with importance weights.
+
+    Prioritized replay (Schaul et al., 2016) as TorchRL's
+    :class:`~torchrl.data.PrioritizedSampler` defines it (``alpha``, ``beta``,
+    ``eps``, ``update_priority``, the ``"priority_weight"`` of each sampled
+    item), drawing each batch without repeats as Alg. 1 samples policies (a
+    policy twice in one batch would put particles at distance 0 in the
+    neighbor search): successive draws without replacement
+    (``torch.multinomial``, with the replay buffer's generator) with first-draw
+    probabilities ``P(i) = p_i^alpha / sum_j p_j^alpha``, ``p_i = priority_i +
+    eps``. An item whose priority was never updated counts at the largest
+    priority given so far (prioritized replay's rule for new data; before any
+    update, every item at 1: uniform draws), so every policy is drawn early.
+    The weights are TorchRL's, ``(N P(i))^-beta`` divided by their largest
+    value over the buffer (for a batch much smaller than the buffer, ``P(i)``
+    is close to the item's inclusion probability over the batch size).
+
+    The priorities are one dense float64 tensor, not TorchRL's segment trees:
+    those live in TorchRL's C++ extension, which does not load with the torch
+    this package pins (TorchRL 0.15 with torch 2.13: an undefined symbol, so
+    ``PrioritizedSampler`` raises), and a dataset of a few thousand policies
+    needs no tree (one draw reads every priority in microseconds).
+    :meth:`state_dict` holds tensors and plain values only, so a trainer's
+    checkpoint of it loads with ``torch.load(weights_only=True)``.
+
+    Args:
+        max_capacity: the number of items (the dataset's policies).
+        alpha: the priority exponent (0: uniform draws, weights 1).
+        beta: the importance-weight exponent (0: no correction, 1: full).
+        eps: added to each priority, so none is 0.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from tensordict import TensorDict
+        >>> from torchrl_opc.data import DistinctPrioritizedSampler
+        >>> rb = TensorDictReplayBuffer(
+        ...     storage=LazyTensorStorage(4),
+        ...     sampler=DistinctPrioritizedSampler(4, alpha=1.0, beta=1.0),
+        ...     batch_size=2,
+        ...     generator=torch.Generator().manual_seed(0),
+        ... )
+        >>> _ = rb.extend(TensorDict(x=torch.arange(4), batch_size=[4]))
+        >>> rb.update_priority(torch.arange(4), torch.tensor([1.0, 1.0, 1.0, 97.0]))
+        >>> batches = [rb.sample() for _ in range(100)]
+        >>> sum(3 in batch["x"] for batch in batches)  # 3 is drawn first 97 % of the time
+        100
+        >>> all(len(set(batch["x"].tolist())) == 2 for batch in batches)
+        True
+        >>> batches[0]["x"], batches[0]["priority_weight"]  # (N P(i))^-beta / its largest
+        (tensor([3, 2]), tensor([0.0103, 1.0000], dtype=torch.float64))
+    """
+
+    def __init__(self, max_capacity: int, alpha: float, beta: float, eps: float = 1e-8) -> None:
+        super().__init__()
+        if isinstance(max_capacity, bool) or not isinstance(max_capacity, int) or max_capacity < 1:
+            raise ValueError(f"max_capacity must be an int >= 1, got {max_capacity!r}.")
+        self.alpha = _non_negative("alpha", alpha)
+        self.beta = _non_negative("beta", beta)
+        self.eps = _non_negative("eps", eps)
+        self.max_capacity = max_capacity
+        self._empty()
+
+    def _empty(self) -> None:
+        self._priorities = torch.zeros(self.max_capacity, dtype=torch.float64)
+        self._updated = torch.zeros(self.max_capacity, dtype=torch.bool)
+
+    @torch.no_grad()
+    def update_priority(
+        self, index: int | torch.Tensor, priority: float | torch.Tensor, *, storage=None
+    ) -> None:
+        """Set the priorities of the items ``index`` (finite, ``>= 0``)."""
+        index = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        priority = torch.as_tensor(priority, dtype=torch.float64).detach().cpu()
+        priority = priority.expand(index.shape) if priority.numel() == 1 else priority.reshape(-1)
+        if priority.shape != index.shape:
+            raise ValueError(
+                f"priority must be one value or one per index ({len(index)}), "
+                f"got {list(priority.shape)}."
+            )
+        if not bool(torch.isfinite(priority).all()) or bool((priority < 0).any()):
+            raise ValueError(f"priority must be finite and >= 0, got {priority.tolist()}.")
+        if len(index) and (int(index.min()) < 0 or int(index.max()) >= self.max_capacity):
+            raise ValueError(f"index must lie in [0, {self.max_capacity}), got {index.tolist()}.")
+        self._priorities[index] = priority
+        self._updated[index] = True
+
+    @property
+    def default_priority(self) -> float:
+        """The priority of an item never updated: the largest given so far (1 before any)."""
+        return float(self._priorities[self._updated].max()) if self._updated.any() else 1.0
+
+    def probabilities(self, num_items: int) -> torch.Tensor:
+        """``[num_items]`` float64: each item's first-draw probability ``P(i)``."""
+        raw = torch.where(
+            self._updated[:num_items], self._priorities[:num_items], self.default_priority
+        )
+        mass = (raw + self.eps).pow(self.alpha)
+        return mass / mass.sum()
+
+    def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        """``batch_size`` distinct indices by priority, and their ``priority_weight``."""
+        if not 0 < len(storage) <= self.max_capacity:
+            raise ValueError(
+                f"the storage must hold 1 to max_capacity={self.max_capacity} items, "
+                f"got {len(storage)}."
+            )
+        if batch_size > len(storage):
+            raise ValueError(
+                f"batch_size ({batch_size}) must not exceed the {len(storage)} stored items."
+            )
+        probabilities = self.probabilities(len(storage))
+        generator = getattr(storage, "_rng", None)
+        index = torch.multinomial(probabilities, batch_size, replacement=False, generator=generator)
+        weight = (probabilities[index] / probabilities.min()).pow(-self.beta)
+        return index, {"priority_weight": weight}
+
+    def state_dict(self) -> dict:
+        """The exponents and the priorities (tensors and plain values only)."""
+        return {
+            "alpha": self.alpha,
+            "beta": self.beta,
+            "eps": self.eps,
+            "priorities": self._priorities.clone(),
+            "updated": self._updated.clone(),
+        }
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Restore a :meth:`state_dict` of a sampler of the same capacity and exponents."""
+        expected = self.state_dict()
+        problems = [
+            key
+            for key, value in expected.items()
+            if not isinstance(state_dict, dict)
+            or (
+                state_dict.get(key) != value
+                if not isinstance(value, torch.Tensor)
+                else not isinstance(state_dict.get(key), torch.Tensor)
+                or state_dict[key].shape != value.shape
+                or state_dict[key].dtype != value.dtype
+            )
+        ]
+        if problems:
+            raise ValueError(
+                f"the sampler state does not fit this sampler (alpha={self.alpha}, "
+                f"beta={self.beta}, eps={self.eps}, {self.max_capacity} items): "
+                f"{', '.join(problems)} differ."
+            )
+        self.update_priority(torch.arange(self.max_capacity), state_dict["priorities"])
+        self._updated.copy_(state_dict["updated"])
+
+    def dumps(self, path) -> None:
+        """Write :meth:`state_dict` to ``path/sampler.pt`` (tensors and plain values)."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        torch.save(self.state_dict(), path / "sampler.pt")
+
+    def loads(self, path) -> None:
+        """Read what :meth:`dumps` wrote (``weights_only``: nothing is unpickled)."""
+        self.load_state_dict(torch.load(Path(path) / "sampler.pt", weights_only=True))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(alpha={self.alpha}, beta={self.beta}, eps={self.eps})"
+
+
+def _non_negative(name: str, value: float) -> float:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, float | int)
+        or not math.isfinite(value)
+        or value < 0
+    ):
+        raise ValueError(f"{name} must be a finite float >= 0, got {value!r}.")
+    return float(value)
 
 
 def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:

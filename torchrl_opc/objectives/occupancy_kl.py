@@ -29,6 +29,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torch.distributions import kl_divergence
 from torchrl.objectives import LossModule
+from torchrl.objectives.utils import _reduce
 
 from torchrl_opc._checks import (
     available_memory,
@@ -240,7 +241,17 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
 
     The input is a mini-batch of :func:`~torchrl_opc.data.policy_dataset`,
     one item per policy (its parameters and its stored trajectories), sampled
-    without repeats by :class:`~torchrl_opc.data.DistinctRandomSampler`.
+    without repeats by :class:`~torchrl_opc.data.DistinctRandomSampler`, or by
+    how badly each policy is reconstructed with
+    :class:`~torchrl_opc.data.DistinctPrioritizedSampler`: ``forward`` writes
+    each policy's per-policy KL under the ``priority`` key (as TorchRL's
+    losses write ``td_error``), and a batch carrying importance weights
+    (``priority_weight``) is corrected with them, as prioritized replay
+    corrects its per-sample losses: the per-policy term becomes their
+    weighted mean (TorchRL's weighted reduction), and the mixture
+    ``d_psi`` of eq. 1 weighs each policy's particles by its weight instead
+    of ``1 / P`` (the self-normalized importance estimate of the uniform
+    mixture over the whole dataset from a prioritized mini-batch).
 
     Args:
         autoencoder: the policy autoencoder ``g o f``; any ``nn.Module`` mapping
@@ -292,11 +303,13 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
 
     Output entries (``out_keys``):
         * ``loss_occupancy_kl``: the differentiable estimate of eq. 1.
-        * ``loss_per_policy_kl``: ``per_policy_weight`` times ``per_policy_kl``
-          (differentiable; a detached 0 when the weight is 0).
-        * ``per_policy_kl``: :meth:`per_policy_kl`, the mean over the batch's
-          policies of the trajectory KL between each original and its
-          reconstruction (detached).
+        * ``loss_per_policy_kl``: ``per_policy_weight`` times the mean over
+          the batch's policies of :meth:`per_policy_kl` (weighted by
+          ``priority_weight`` when present; differentiable; a detached 0 when
+          the weight is 0).
+        * ``per_policy_kl``: the plain mean over the batch's policies of
+          :meth:`per_policy_kl`, the trajectory KL between each original and
+          its reconstruction (detached).
         * ``effective_sample_size``: ``1 / sum_j w_j^2`` of the ``P * n``
           trajectory weights (detached).
         * ``num_particles``: the number of particles (detached).
@@ -370,6 +383,15 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
                 ``action_std="original"``), read when present: the
                 trajectories' log-likelihoods under the originals, float64
                 ``[P, num_trajectories]``.
+            priority: written by ``forward`` (TorchRL's ``td_error``
+                convention): each policy's :meth:`per_policy_kl`, ``[P]``
+                float64, detached, clamped at 0: the priority a prioritized
+                sampler (:class:`~torchrl_opc.data.DistinctPrioritizedSampler`)
+                is updated with.
+            priority_weight: read when present (and ``use_prioritized_weights``
+                is not ``False``, TorchRL's rule): ``[P]`` importance weights of
+                the batch's policies (a prioritized sampler's
+                ``"priority_weight"``), see the class docstring.
         """
 
         params: NestedKey = "params"
@@ -378,6 +400,8 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         mask: NestedKey = MASK_KEY
         neighbors: NestedKey = "knn_neighbors"
         behavior_log_prob: NestedKey = "behavior_log_prob"
+        priority: NestedKey = "td_error"
+        priority_weight: NestedKey = "priority_weight"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -636,11 +660,11 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     def per_policy_kl(
         self, log_prob_target: torch.Tensor, log_prob_behavior: torch.Tensor, data: _Trajectories
     ) -> torch.Tensor:
-        """The mean over the batch's policies of ``KL(p(tau | psi_i) || p(tau | psi_hat_i))``.
+        """``[P]``: each policy's ``KL(p(tau | psi_i) || p(tau | psi_hat_i))``.
 
         Each reconstruction against its own original, on the original's own
-        trajectories: the mean over trajectories ``j`` of ``l_{i(j),j} -
-        l'_{i(j),j}`` (``i(j)`` the policy that collected ``tau_j``; the
+        trajectories: for policy ``i``, the mean over its trajectories ``j`` of
+        ``l_{i,j} - l'_{i,j}`` (the
         likelihoods of eq. 1's weights, tempered and strided alike), a
         Monte Carlo estimate of the KL between the trajectory distributions of
         each policy and its reconstruction. The dynamics cancel as in the
@@ -652,7 +676,23 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         """
         own = self._own_pairs(data)
         gap = log_prob_behavior - log_prob_target  # [P, num_trajectories]
-        return gap[own].mean()
+        return gap[own].reshape(len(own), -1).mean(-1)  # own trajectories are policy-major
+
+    def _policy_weights(self, tensordict: TensorDictBase, num_policies: int) -> torch.Tensor | None:
+        """The batch's ``priority_weight`` entry, checked (``None`` when absent or disabled)."""
+        weights = self._maybe_get_priority_weight(tensordict)
+        if weights is None:
+            return None
+        if (
+            weights.shape != (num_policies,)
+            or not weights.is_floating_point()
+            or not bool(torch.isfinite(weights).all() and (weights > 0).all())
+        ):
+            raise ValueError(
+                f"{self.tensor_keys.priority_weight!r} must hold {num_policies} finite positive "
+                f"importance weights (one per policy), got {weights.dtype} {list(weights.shape)}."
+            )
+        return weights.to(torch.float64)
 
     def _prepared_neighbors(self, tensordict: TensorDictBase, data: _Trajectories) -> torch.Tensor:
         """The ``neighbors`` entry as ``[num_particles, k]``, or a fresh search without one."""
@@ -727,14 +767,21 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         )  # [num_trajectories]
         particle_traj = data.particle_traj
         traj_policy = self._traj_policy(data)
+        particle_policy = traj_policy[particle_traj]
+        particle_weights = _policy_particle_weights(particle_policy, num_policies)
+        policy_weights = self._policy_weights(tensordict, num_policies)
+        if policy_weights is not None:  # the importance-weighted mixture of the batch
+            particle_weights = particle_weights * policy_weights[particle_policy]
         loss = knn_kl_divergence(
             None,
             log_weights[particle_traj],
             neighbors=neighbors,
             self_normalized=self.self_normalized,
-            particle_weights=_policy_particle_weights(traj_policy[particle_traj], num_policies),
+            particle_weights=particle_weights,
         )
-        per_policy = self.per_policy_kl(log_prob_target, log_prob_behavior, data)
+        each_policy = self.per_policy_kl(log_prob_target, log_prob_behavior, data)
+        tensordict.set(self.tensor_keys.priority, each_policy.detach().clamp_min(0.0))
+        per_policy = _reduce(each_policy, "mean", weights=policy_weights)
         with torch.no_grad():
             # each reconstruction on the valid steps of its own policy's trajectories
             own_match = (log_prob_target.detach().argmax(0) == traj_policy).double().mean()
@@ -755,7 +802,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
                     if self.per_policy_weight > 0
                     else per_policy.detach() * 0.0
                 ).to(recon.dtype),
-                "per_policy_kl": per_policy.detach().to(recon.dtype),
+                "per_policy_kl": each_policy.detach().mean().to(recon.dtype),
                 "effective_sample_size": effective_sample_size(log_weights.detach()),
                 "num_particles": torch.tensor(num_particles),
                 "mean_action_error": own_error.pow(2).mean().sqrt(),

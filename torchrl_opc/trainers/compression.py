@@ -32,7 +32,7 @@ from torchrl_opc._checks import check_finite_float, check_positive_int, find_non
 from torchrl_opc._fingerprints import describe_differences, differences
 from torchrl_opc._io import load_checked, save_checked, sha256_bytes, tensor_digest
 from torchrl_opc._progress import close_bar_at_shutdown, interactive
-from torchrl_opc.data.policy_dataset import DistinctRandomSampler
+from torchrl_opc.data.policy_dataset import DistinctPrioritizedSampler, DistinctRandomSampler
 
 __all__ = ["CompressionTrainer", "coverage_iterations"]
 
@@ -145,7 +145,7 @@ def _deterministic_algorithms():
 
 
 class _MiniBatchCollector(BaseCollector):
-    """The data source of :class:`CompressionTrainer`: one uniform mini-batch per iteration.
+    """The data source of :class:`CompressionTrainer`: one mini-batch per iteration.
 
     Yields ``replay_buffer.sample()`` (``[P]`` policies) under
     :data:`POLICIES_KEY` of a batch of size ``[]``, without end: the trainer
@@ -201,7 +201,10 @@ class _InnerStepper(DefaultOptimizationStepper):
     TorchRL's :class:`~torchrl.trainers.DefaultOptimizationStepper` (the sum of
     the ``loss*`` entries, backward, the trainer's ``clip_norm``, the
     optimizer's step), under torch's deterministic algorithms; a non-finite
-    loss or parameter stops the training (the last checkpoint is kept). The
+    loss or parameter stops the training (the last checkpoint is kept). With a
+    prioritized sampler, the priorities the loss wrote into the mini-batch
+    update the replay buffer after every step (TorchRL's steppers own the
+    priority update), so each policy keeps the one of its last step. The
     float outputs of the iteration's steps are kept for their mean.
     """
 
@@ -221,6 +224,9 @@ class _InnerStepper(DefaultOptimizationStepper):
         found = find_non_finite(dict(trainer.loss_module.named_parameters()))
         if found is not None:
             trainer._diverged(inner, f"the gradient step made parameter {found} non-finite")
+        if isinstance(trainer.sampler, DistinctPrioritizedSampler):  # each policy's last loss
+            priority = sub_batch.get(trainer.loss_module.tensor_keys.priority)
+            trainer.replay_buffer.update_priority(sub_batch.get("index"), priority)
         out = out.exclude("grad_norm").float()
         self.outputs.append(out)
         return out.clone()  # the trainer averages into the first step's outputs in place
@@ -237,7 +243,7 @@ class CompressionTrainer(Trainer):
 
     The loop is TorchRL's :class:`~torchrl.trainers.Trainer`'s. Each collected
     batch is one iteration: a mini-batch of ``batch_size`` distinct policies
-    drawn uniformly, independently of the other iterations (a TorchRL replay
+    drawn uniformly (or by priority, below), independently of the other iterations (a TorchRL replay
     buffer with :class:`DistinctRandomSampler` over a
     :class:`~torchrl.data.TensorStorage` that wraps the dataset without a
     copy), collected as one item (batch size ``[]``, the ``[P]`` mini-batch
@@ -267,6 +273,14 @@ class CompressionTrainer(Trainer):
     (``yardstick/...``: the occupancy KLs of the reconstructed policies'
     rollouts, and their return errors), kept in :attr:`yardstick_history`.
     Compression is judged by the yardstick, not by the loss value.
+
+    With ``sampler=DistinctPrioritizedSampler(len(dataset), alpha, beta)``,
+    mini-batches are drawn by how badly each policy is reconstructed instead of
+    uniformly (prioritized replay over the policies): the loss writes each
+    policy's per-policy KL as its priority (``OccupancyKLLoss``'s ``priority``
+    key), the buffer is updated after every inner step, and the importance
+    weights of the draw (``priority_weight`` in the mini-batch) correct the
+    loss. The iterations stay those of the uniform rule.
 
     With ``checkpoint_path``, the trainer writes the loss module, the
     optimizer, the sampling generator and the iteration every
@@ -313,6 +327,10 @@ class CompressionTrainer(Trainer):
             dataset stays where it is. Tested on the CPU only.
         clip_norm: clip each inner step's gradient norm to this (TorchRL's
             ``Trainer`` option), or ``None`` (the paper's Alg. 1: no clipping).
+        sampler: how mini-batches are drawn: ``None`` for
+            :class:`DistinctRandomSampler` (uniform, Alg. 1), or a
+            :class:`~torchrl_opc.data.DistinctPrioritizedSampler` of
+            ``len(dataset)`` items (its priorities are saved in checkpoints).
 
     Examples:
         >>> import torch
@@ -363,6 +381,7 @@ class CompressionTrainer(Trainer):
         yardstick_interval: int | None = None,
         device: torch.device | str | None = None,
         clip_norm: float | None = None,
+        sampler: DistinctRandomSampler | DistinctPrioritizedSampler | None = None,
     ) -> None:
         if not isinstance(loss_module, LossModule):
             raise TypeError(
@@ -408,9 +427,10 @@ class CompressionTrainer(Trainer):
         self.checkpoint_interval = check_positive_int("checkpoint_interval", checkpoint_interval)
         self.progress = progress
         self.generator = torch.Generator().manual_seed(seed)
+        self.sampler = self._check_sampler(sampler, loss_module, len(dataset))
         replay_buffer = TensorDictReplayBuffer(
             storage=TensorStorage(dataset),
-            sampler=DistinctRandomSampler(),
+            sampler=self.sampler,
             batch_size=batch_size,
             generator=self.generator,
         )
@@ -463,6 +483,32 @@ class CompressionTrainer(Trainer):
         self._fingerprint = self._make_fingerprint(dataset, seed)
         self._checkpoint_iteration: int | None = None  # of the last checkpoint written or read
 
+    @staticmethod
+    def _check_sampler(
+        sampler: object, loss_module: LossModule, num_policies: int
+    ) -> DistinctRandomSampler | DistinctPrioritizedSampler:
+        """The mini-batch sampler: uniform by default, or a prioritized one fit for the loss."""
+        if sampler is None:
+            return DistinctRandomSampler()
+        if type(sampler) is DistinctRandomSampler:
+            return sampler
+        if not isinstance(sampler, DistinctPrioritizedSampler):
+            raise TypeError(
+                "sampler must be None, a DistinctRandomSampler or a DistinctPrioritizedSampler "
+                f"(a checkpoint can hold their state), got {type(sampler).__name__}."
+            )
+        if sampler.max_capacity != num_policies:
+            raise ValueError(
+                f"sampler must hold the dataset's {num_policies} policies, got a "
+                f"DistinctPrioritizedSampler of max_capacity={sampler.max_capacity}."
+            )
+        if not hasattr(getattr(loss_module, "tensor_keys", None), "priority"):
+            raise ValueError(
+                "sampler=DistinctPrioritizedSampler needs a loss that writes each policy's "
+                f"priority (OccupancyKLLoss), got {type(loss_module).__name__}."
+            )
+        return sampler
+
     def _make_fingerprint(self, dataset: TensorDictBase, seed: int) -> dict:
         """What determines this run's weights, recorded in (and checked against) checkpoints.
 
@@ -510,6 +556,11 @@ class CompressionTrainer(Trainer):
             "state_shapes": {key: list(value.shape) for key, value in loss.state_dict().items()},
             # recorded when set only: the fingerprints of runs without clipping stay as they were
             **({} if self.clip_norm is None else {"clip_norm": self.clip_norm}),
+            **(
+                {"sampler": {"alpha": sampler.alpha, "beta": sampler.beta, "eps": sampler.eps}}
+                if isinstance(sampler := self.sampler, DistinctPrioritizedSampler)
+                else {}
+            ),
         }
 
     def fingerprint(self) -> dict:
@@ -642,6 +693,7 @@ class CompressionTrainer(Trainer):
             "history": torch.stack(self.history).to_dict() if self.history else None,
             "yardstick_history": self.yardstick_history,
             "fingerprint": self.fingerprint(),
+            "sampler": self.sampler.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -714,6 +766,7 @@ class CompressionTrainer(Trainer):
                 f"({logged} iterations logged, at most {self.iterations}): it is damaged; "
                 "nothing was loaded: delete it to train from the start."
             )
+        self.sampler.load_state_dict(state.get("sampler", {}))  # checks before it writes
         self.loss_module.load_state_dict(state["loss_module"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
