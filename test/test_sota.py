@@ -205,6 +205,44 @@ def test_compression_tiny(tmp_path, run_python, refused_python):
     assert shared.count("6 iterations x 2 steps") == 2  # the OPC runs are trained
 
 
+def test_keep_study_tiny(tmp_path, run_python, refused_python):
+    """The keep study trains each variant, writes one record per run and the reference, skips
+    the runs with a record, refuses a record of other settings (naming it) and a bad variant,
+    and rebuilds its table from the records."""
+    import json
+
+    curation = tiny_curation(run_python, "reacher", tmp_path)
+    script = "sota-implementations/compression/keep_study.py"
+    common = [
+        "--env=reacher",
+        "--latent-dim=2",
+        f"--curation-dir={curation}",
+        f"--work-dir={tmp_path / 'work'}",
+        "--threads=1",
+    ]
+    variants = ["--variants", "mixture", "per_policy_1+prio_1_0.5"]
+    table = run_python(script, *common, "--iterations=3", *variants)
+    records = tmp_path / "work" / "records" / "reacher"
+    assert sorted(path.name for path in (records / "run").iterdir()) == [
+        "mixture_d2_s0.json",
+        "per_policy_1+prio_1_0.5_d2_s0.json",
+    ]
+    run = json.loads((records / "run" / "per_policy_1+prio_1_0.5_d2_s0.json").read_text())
+    assert run["settings"]["priority_alpha"] == 1.0 and run["settings"]["priority_beta"] == 0.5
+    assert set(run["keep"]["keep_best"]) == {"speed", "radial", "clockwise", "c-clockwise"}
+    assert run["yardstick"]["kl_per_policy"] >= 0
+    assert (records / "reference" / "untrained_d2_s0.json").is_file()
+    for name in ("untrained_d2_s0", "mixture_d2_s0", "per_policy_1+prio_1_0.5_d2_s0"):
+        assert f"| {name} |" in table
+    assert (records / "keep_study.md").read_text() in table
+    before = (records / "run" / "mixture_d2_s0.json").read_text()
+    assert "record " not in run_python(script, *common, "--iterations=3", *variants)  # skipped
+    assert (records / "run" / "mixture_d2_s0.json").read_text() == before
+    refused = refused_python(script, *common, "--iterations=4", "--variants", "mixture")
+    assert "mixture_d2_s0.json" in refused and "other settings" in refused
+    assert "variant must be" in refused_python(script, *common, "--variants", "mix")
+
+
 def test_pipeline_reaches_the_goal(tmp_path, run_python):
     """Curate, compress, warm start + PGPE on mountain_car: PGPE keeps reaching the goal."""
     import torch
