@@ -145,6 +145,9 @@ def test_wrong_shapes_raise_value_errors():
         PolicyPopulation(spec, torch.zeros(1218))
     with pytest.raises(TypeError, match="params"):
         PolicyPopulation(spec, [0.0] * 1218)
+    for dtype in (torch.int64, torch.bool):  # integer parameters gave NaN observations
+        with pytest.raises(TypeError, match=f"params must be a floating-point.*{dtype}"):
+            PolicyPopulation(spec, torch.zeros(3, 1218, dtype=dtype))
     pop = PolicyPopulation(spec, torch.zeros(4, 1218))
     with pytest.raises(ValueError, match="observation"):
         pop.mean_action(torch.zeros(4, 3, 5))

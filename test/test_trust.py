@@ -1503,6 +1503,15 @@ def test_deeply_nested_meta_json_is_refused_naming_the_file(tmp_path, reference)
         TrajectoryStore.load(store)
 
 
+def _optimize_with(**kwargs):
+    """``optimize`` of a tiny decoder on hopper (its policies are the largest), nothing saved."""
+    from torchrl_opc.pipeline import optimize
+
+    spec = PolicySpec.for_env("hopper")
+    decoder = PolicyAutoencoder(spec.num_params, 2).decoder
+    return optimize("hopper", "standard", decoder, torch.zeros(4, 2), progress=False, **kwargs)
+
+
 @pytest.mark.parametrize(
     "request_of, argument",
     [
@@ -1510,6 +1519,8 @@ def test_deeply_nested_meta_json_is_refused_naming_the_file(tmp_path, reference)
         (lambda: make_env("mountain_car", num_envs=10**12), "num_envs"),
         (lambda: PGPE(10**12, 8), "dim"),
         (lambda: PGPE(3, 10**12), "popsize"),
+        (lambda: _optimize_with(warm_start_codes=10**8), "warm_start_codes"),  # grew past 15 GB
+        (lambda: _optimize_with(popsize=10**8), "popsize"),
         (
             lambda: PolicyPopulationCollector(
                 ENV, population(), trajectories_per_policy=10**12, storage_dir="unused"

@@ -54,6 +54,7 @@ from torchrl_opc._checks import (
     MAX_SEED,
     check_bool,
     check_finite_float,
+    check_memory_request,
     check_positive_int,
     check_seed,
     is_count,
@@ -259,6 +260,12 @@ def _optimize_arguments(
         or warm_start_codes < 0
     ):
         raise ValueError(f"warm_start_codes must be None or an int >= 0, got {warm_start_codes!r}.")
+    # each evaluated code is decoded into a policy and rolled out: refuse what cannot fit first
+    per_code = 4 * (PolicySpec.for_env(env_name).num_params + ENV_CLASSES[env_name].MAX_STEPS)
+    what = "the decoded policies and their episodes' rewards (float32 [n, num_params + max_steps])"
+    for name, value in (("warm_start_codes", warm_start_codes or 0), ("popsize", popsize)):
+        if isinstance(value, int) and not isinstance(value, bool):
+            check_memory_request(name, value, per_code * value, what)
     # PGPE's own checks of the hyperparameters, on a throwaway instance (cheap)
     PGPE(
         dim,

@@ -329,6 +329,10 @@ class PolicyPopulation(TensorDictModuleBase):
         super().__init__()
         if not isinstance(params, torch.Tensor):
             raise TypeError(f"params must be a torch.Tensor, got {type(params).__name__}.")
+        if not params.is_floating_point():  # an int matmul would give NaN-free garbage or fail
+            raise TypeError(
+                f"params must be a floating-point tensor (float32 or float64), got {params.dtype}."
+            )
         if params.ndim != 2 or params.shape[-1] != spec.num_params or not len(params):
             raise ValueError(
                 f"params must have shape [M >= 1, {spec.num_params}] for this spec, "

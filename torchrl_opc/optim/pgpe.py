@@ -176,8 +176,11 @@ class PGPE(nn.Module):
             raise ValueError(f"popsize must be even (symmetric sampling), got {popsize}.")
         self.popsize = popsize
         check_memory_request("dim", dim, 8 * 6 * dim, "the search's state (float64 [6, dim])")
-        check_memory_request(
-            "popsize", popsize, 8 * popsize * dim, "a generation's codes (float64 [popsize, dim])"
+        check_memory_request(  # ask's codes and noise, tell's fitnesses and gradient terms
+            "popsize",
+            popsize,
+            8 * popsize * (2 * dim + 4),
+            "a generation's codes, noise and fitnesses (float64 [popsize, 2 dim + 4])",
         )
         center_lr = check_finite_float("center_lr", center_lr, positive=True)
         stdev_lr = check_finite_float("stdev_lr", stdev_lr, positive=True)
