@@ -33,12 +33,6 @@ def _entry(meta, key):
     return next(entry for entry in meta["storage"]["keys"] if entry["key"] == key)
 
 
-def _strip_layout_checksums(meta, chunks=None):
-    """Make chunk records look as a store written before the layout checksum existed."""
-    for record in meta["chunks"][:chunks]:
-        del record["layout_sha256"]
-
-
 @pytest.fixture(scope="module")
 def sound(tmp_path_factory):
     """A complete store, its meta.json and its trajectories."""
@@ -105,40 +99,30 @@ def test_every_chunk_records_the_layout_checksum(sound):
     assert len({record["layout_sha256"] for record in records}) == 3  # a chunk's own steps
 
 
-def test_a_store_written_before_the_layout_checksum_loads_and_verifies(sound, tmp_path):
-    """Records without the field are of a store written before it: served as before."""
+@pytest.mark.parametrize(
+    "chunks, first, misspell, edit_dtype",
+    [([0, 1, 2], 0, False, True), ([0, 1, 2], 0, True, True), ([1], 1, False, False)],
+    ids=["deleted-and-int32", "misspelled-and-int32", "one-deleted"],
+)
+def test_a_missing_layout_checksum_is_damage(sound, tmp_path, chunks, first, misspell, edit_dtype):
+    """Deleted (or misspelled) checksums with an edited dtype were served by verify=True:
+    refused, naming meta.json and the first chunk without one, with or without verify."""
     path = _copy(sound, tmp_path)
-    _, _, trajectories = sound
-    _edit_meta(path, _strip_layout_checksums)
-    store = TrajectoryStore.load(path, verify=True)
-    assert (store.trajectories() == trajectories).all()
-    # its layout is not covered: an edit of it is not seen (as before the field existed)
-    _edit_meta(path, lambda m: _entry(m, ["action"]).update(dtype="int32"))
-    TrajectoryStore.load(path, verify=True)
 
+    def strip(meta):
+        for chunk in chunks:
+            value = meta["chunks"][chunk].pop("layout_sha256")
+            if misspell:
+                meta["chunks"][chunk]["layout_sha265"] = value
+        if edit_dtype:
+            _entry(meta, ["action"]).update(dtype="int32")
 
-def test_a_store_resumed_after_the_layout_checksum_existed_loads(sound, tmp_path):
-    """A store begun without the field and resumed with it: the new chunks are covered."""
-    path = _copy(sound, tmp_path)
-    _, _, trajectories = sound
-    steps = TrajectoryStore.load(path).steps().clone()
-    ids = steps[TRAJECTORY_KEY]
-    fresh = TrajectoryStore(
-        tmp_path / "resumed", json.loads(sound[1]) | {"chunks": [], "storage": None}
-    )
-    fresh.write_chunk(0, steps[ids < 4])
-    _edit_meta(fresh.path, lambda m: _strip_layout_checksums(m, 1))  # chunk 0: an older write
-    resumed = TrajectoryStore.load(fresh.path)
-    resumed.write_chunk(1, steps[(ids >= 4) & (ids < 8)])
-    resumed.write_chunk(2, steps[ids >= 8])
-    meta = json.loads((fresh.path / "meta.json").read_text())
-    assert "layout_sha256" not in meta["chunks"][0]
-    assert all("layout_sha256" in record for record in meta["chunks"][1:])
-    loaded = TrajectoryStore.load(fresh.path, verify=True)
-    assert (loaded.trajectories() == trajectories).all()
-    _edit_meta(fresh.path, lambda m: _entry(m, ["action"]).update(dtype="int32"))
-    with pytest.raises(ValueError, match=r"meta\.json.* layout .*chunk 1"):
-        TrajectoryStore.load(fresh.path)
+    _edit_meta(path, strip)
+    for verify in (False, True):
+        with pytest.raises(
+            ValueError, match=rf"meta\.json.* no 'layout_sha256' in the record of chunk {first}"
+        ):
+            TrajectoryStore.load(path, verify=verify)
 
 
 # ---------------------------------------------------------------- trajectory ids

@@ -37,12 +37,11 @@ verify=True)``) also checks every chunk's data checksums. Loading never
 writes, and readers see the files mapped copy-on-write, so an in-place edit of
 what they return changes memory only.
 
-Chunk records written before the layout checksum was added (format version
-3 stores of earlier torchrl_opc builds; the format version is unchanged) have
-no ``"layout_sha256"``: they are read and verified as before, by their data
-checksums only. Only chunks written since (a new store, or the chunks a
-resumed collection adds) have their layout covered; recollect an older store
-to have all of it covered.
+A chunk record without ``"layout_sha256"`` is refused as damage: its key
+deleted or misspelled would otherwise let an edited dtype through even
+``verify=True`` (the data checksums cover the bytes, not how they are read).
+Stores of torchrl_opc builds from before the field existed (format version 3
+as well) are refused the same way, with the advice to collect them again.
 """
 
 from __future__ import annotations
@@ -156,7 +155,7 @@ def layout_digest(meta: dict[str, Any], record: dict[str, Any]) -> str:
 def _layout_field_ok(record: dict[str, Any]) -> bool:
     """Whether a chunk record's layout checksum is a hex SHA-256, or absent.
 
-    Absent: the record was written before the field existed (it is accepted as then).
+    Absent is refused by :meth:`TrajectoryStore._check_layout`, with its own message.
     """
     value = record.get(LAYOUT_FIELD)
     return LAYOUT_FIELD not in record or (isinstance(value, str) and bool(_SHA256.fullmatch(value)))
@@ -358,11 +357,19 @@ class TrajectoryStore:
         """Refuse a ``meta.json`` that no longer describes the bytes as its chunks wrote them.
 
         Cheap (no data is read): each chunk record's :data:`LAYOUT_FIELD` is
-        compared with :func:`layout_digest` of ``meta``. A record without the
-        field was written before it existed and is accepted as it was then.
+        compared with :func:`layout_digest` of ``meta``; a record without it is
+        refused (a deleted checksum is damage, not nothing to check).
         """
         for chunk, record in enumerate(meta["chunks"]):
-            if LAYOUT_FIELD in record and record[LAYOUT_FIELD] != layout_digest(meta, record):
+            if LAYOUT_FIELD not in record:
+                raise _damaged(
+                    meta_file,
+                    meta_file.parent,
+                    f"has no {LAYOUT_FIELD!r} in the record of chunk {chunk} (deleted or "
+                    "misspelled, or the store was written by a torchrl_opc from before that "
+                    "checksum existed), so nothing says its bytes are read as they were written",
+                )
+            if record[LAYOUT_FIELD] != layout_digest(meta, record):
                 raise _damaged(
                     meta_file,
                     meta_file.parent,
