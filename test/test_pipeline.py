@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.modules import PolicyAutoencoder, PolicySpec
 from torchrl_opc.objectives import ActionKLLoss, OccupancyKLLoss
 from torchrl_opc.pipeline import compression_loss, curate
@@ -64,6 +65,22 @@ def test_curate_apc_keeps_the_top_fraction(tmp_path) -> None:
     assert curated.scores.min() >= curated.all_scores.sort(descending=True).values[3]
     again = curate("reacher", tmp_path, num_policies=40, fraction=0.1, score="APC", progress=False)
     assert again.policy_ids.tolist() == curated.policy_ids.tolist()  # loaded, not recomputed
+
+
+def test_curate_completes_a_save_cut_before_its_commit(tmp_path) -> None:
+    """A kill or a full disk between curated_APC/meta.json and tensors.pt left a folder that
+    the next curate refused as its own damage; it holds no dataset, and curate saves it."""
+    args = dict(num_policies=40, fraction=0.1, score="APC", progress=False)
+    curated = curate("reacher", tmp_path, **args)
+    folder = tmp_path / "curated_APC"
+    (folder / "tensors.pt").unlink()  # what a save stopped at its commit leaves
+    assert not CuratedDataset.is_saved(folder)
+    with pytest.raises(ValueError, match="no tensors.pt, so a save there was interrupted"):
+        CuratedDataset.load(folder)
+    again = curate("reacher", tmp_path, **args)
+    assert CuratedDataset.is_saved(folder)
+    assert again.policy_ids.tolist() == curated.policy_ids.tolist()
+    assert CuratedDataset.load(folder).policy_ids.tolist() == curated.policy_ids.tolist()
 
 
 def _run_driver(

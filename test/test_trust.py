@@ -653,6 +653,37 @@ def _write_v2(path, data):
     (path / "meta.json").write_text(json.dumps(meta))
 
 
+def test_a_full_disk_is_named_and_the_next_save_completes(tmp_path):
+    """A write past the file size limit (a full disk's error, without mounting one) inside
+    torch.save said "unexpected pos ..."; it says which file and that the disk is full, and
+    leaves a folder that holds no dataset, which the next save completes."""
+    path = tmp_path / "curated"
+    script = (
+        "import resource, signal, sys, torch\n"
+        "from torchrl_opc.curation import CuratedDataset\n"
+        "from torchrl_opc.modules import PolicyPopulation, PolicySpec\n"
+        "pop = PolicyPopulation.uniform(PolicySpec.for_env('reacher'), 10, "
+        "generator=torch.Generator().manual_seed(0))\n"
+        "data = CuratedDataset.from_scores(pop, torch.arange(10.0), [3, 1], 'APC')\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))\n"
+        "try:\n"
+        "    data.save(sys.argv[1])\n"
+        "except OSError as error:\n"
+        "    print(error)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(path)], capture_output=True, text=True, check=True
+    )
+    assert f"could not write {str(path / 'tensors.pt')!r}: File too large" in out.stdout
+    assert "the disk or the file size limit is full" in out.stdout
+    assert sorted(p.name for p in path.iterdir()) == ["meta.json"]  # no temporary file left
+    assert not CuratedDataset.is_saved(path)
+    data = _dataset()
+    data.save(path)
+    assert _same(CuratedDataset.load(path), data)
+
+
 def test_dataset_save_killed_at_any_step_leaves_the_old_or_the_new(tmp_path, monkeypatch):
     old, new = _dataset((3, 1), "APC"), _dataset((0, 5, 7), "OPC")
     # over a dataset of this version: one rename, the commit
@@ -675,7 +706,7 @@ def test_dataset_save_killed_at_any_step_leaves_the_old_or_the_new(tmp_path, mon
         with pytest.raises(KeyboardInterrupt):
             new.save(fresh)
         monkeypatch.undo()
-        with pytest.raises(ValueError, match="meta.json|tensors.pt.*missing"):
+        with pytest.raises(ValueError, match="meta.json|no tensors.pt, so a save there was"):
             CuratedDataset.load(fresh)
         assert not [p for p in fresh.iterdir() if p.name.endswith(".tmp")]
         new.save(fresh)

@@ -114,18 +114,53 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) ->
     """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    file = None
     try:
         os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, "wb") as file:
+        with os.fdopen(fd, "wb") as raw:
+            file = _WriteErrors(raw)
             write(file)
-            file.flush()
-            os.fsync(file.fileno())
+            raw.flush()
+            os.fsync(raw.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as error:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        cause = error if isinstance(error, OSError) else getattr(file, "error", None)
+        if cause is not None and cause.errno in _FULL:  # say so, naming the file
+            raise OSError(
+                cause.errno,
+                f"could not write {str(path)!r}: {os.strerror(cause.errno)} (the disk or the "
+                "file size limit is full); nothing was replaced: free some space and run again",
+            ) from error
         raise
     _fsync_directory(path.parent)
+
+
+_FULL = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+"""The write errors of a full disk, quota or file size limit."""
+
+
+class _WriteErrors:
+    """A binary file's ``write`` that keeps the ``OSError`` it raised (``.error``).
+
+    ``torch.save`` turns a failed write into a ``RuntimeError`` that names neither
+    the file nor the cause ("unexpected pos 896 vs 790"); this keeps the cause.
+    """
+
+    def __init__(self, file: IO[bytes]) -> None:
+        self._file = file
+        self.error: OSError | None = None
+
+    def write(self, data) -> int:
+        try:
+            return self._file.write(data)
+        except OSError as error:
+            self.error = error
+            raise
+
+    def __getattr__(self, name: str):
+        return getattr(self._file, name)
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:

@@ -481,8 +481,8 @@ def curate(
                 removals.append(stage_cache.store_removal(collector.storage_dir))
         for remove in removals:  # every removal was checked before the first runs
             remove()
-        if problem is None and not store_diff and path.is_dir():
-            return CuratedDataset.load(path)
+        if problem is None and not store_diff and CuratedDataset.is_saved(path):
+            return CuratedDataset.load(path)  # else none, or a save cut before its commit
         write_json_atomic(fingerprint_file, expected)
         store = collector.collect()
         if verify_store:

@@ -10,8 +10,9 @@ Layout of a saved dataset::
 
 Saving replaces ``tensors.pt`` atomically (``os.replace`` of a fully written
 temporary file): that one rename is the commit, so an interrupted save leaves
-the previous dataset (or, for a new one, no dataset) and never a directory
-without one, and two concurrent saves leave one of them whole. Nothing is
+the previous dataset (or, for a new one, no dataset: the directory may hold
+its ``meta.json`` alone, which :meth:`CuratedDataset.is_saved` tells apart and
+the next save completes), and two concurrent saves leave one of them whole. Nothing is
 ever deleted. Loading reads JSON and tensors only, checks the recorded size
 and checksum, and never writes. Saving refuses any existing path other than
 an empty directory or a dataset alone (leftover temporary files of an
@@ -196,6 +197,17 @@ class CuratedDataset:
                 "path."
             )
 
+    @staticmethod
+    def is_saved(path: str | os.PathLike) -> bool:
+        """Whether a save into ``path`` committed (its ``tensors.pt`` exists).
+
+        ``False`` for a directory a save was interrupted in before its commit
+        (a kill or a full disk between ``meta.json`` and ``tensors.pt``): it
+        holds no dataset, and :meth:`save` may write there again. Says nothing
+        of damage: :meth:`load` checks that.
+        """
+        return (Path(path) / TENSORS_FILE).is_file()
+
     def save(self, path: str | os.PathLike) -> None:
         """Write the dataset to directory ``path``, atomically (a complete one or none).
 
@@ -279,7 +291,11 @@ class CuratedDataset:
             check_format_version(meta_file, version, FORMAT_VERSION)
         tensors_file = path / TENSORS_FILE
         if not tensors_file.is_file():
-            raise damaged(tensors_file, "is missing")
+            raise ValueError(
+                f"{str(path)!r} holds no curated dataset: it has its {META_FILE} but no "
+                f"{TENSORS_FILE}, so a save there was interrupted before it completed (a kill "
+                "or a full disk); save (or curate) into it again."
+            )
         payload = tensors_file.read_bytes()
         record = None
         if version == 2:  # meta.json records the size and checksum of a plain tensors.pt
