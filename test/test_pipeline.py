@@ -83,6 +83,31 @@ def test_curate_completes_a_save_cut_before_its_commit(tmp_path) -> None:
     assert CuratedDataset.load(folder).policy_ids.tolist() == curated.policy_ids.tolist()
 
 
+def test_stages_refuse_each_others_work_dir(tmp_path) -> None:
+    """compress(..., overwrite=True) in curate's work dir deleted curate's store (both keep
+    trajectories/ there) and curate was refused later: each stage refuses the other's dir."""
+    from torchrl_opc.pipeline import compress
+
+    args = dict(num_policies=40, fraction=0.1, score="APC", progress=False)
+    curated = curate("reacher", tmp_path / "curation", **args)
+    store = tmp_path / "curation" / "trajectories" / "meta.json"
+    before = store.read_bytes()
+    with pytest.raises(ValueError, match=r"is curate's work dir \(it holds curated_APC\.finger"):
+        compress(
+            "reacher", curated, tmp_path / "curation", batch_size=2, overwrite=True, progress=False
+        )
+    assert store.read_bytes() == before
+    assert not (tmp_path / "curation" / "compression.fingerprint.json").exists()
+    again = curate("reacher", tmp_path / "curation", **args)
+    assert again.policy_ids.tolist() == curated.policy_ids.tolist()
+    compress(
+        "reacher", curated, tmp_path / "compression", trajectories_per_policy=1, batch_size=2,
+        inner_steps=1, k=5, iterations=1, progress=False,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="is compress's work dir .*compression.fingerprint"):
+        curate("reacher", tmp_path / "compression", **args)
+
+
 def _run_driver(
     *overrides: str, env: dict | None = None, cwd: Path | None = None, hide_wandb: bool = False
 ) -> subprocess.CompletedProcess:

@@ -427,6 +427,7 @@ def curate(
     seed = arguments["seed"]  # the checked int (a NumPy integer is not a torch seed)
     check_bool("verify_store", verify_store)
     work_dir = stage_cache.work_dir_path(work_dir)
+    stage_cache.check_own_work_dir(work_dir, "curate")
     work_dir.mkdir(parents=True, exist_ok=True)
     with DirectoryLock(work_dir, "curating", stage_cache.STAGE_LOCK):  # one writer per stage folder
         path = work_dir / f"curated_{score}"
@@ -770,6 +771,7 @@ def compress(
         )
     check_bool("verify_store", verify_store)
     work_dir = stage_cache.work_dir_path(work_dir)
+    stage_cache.check_own_work_dir(work_dir, "compress")
     work_dir.mkdir(parents=True, exist_ok=True)
     with DirectoryLock(
         work_dir, "compressing", stage_cache.STAGE_LOCK

@@ -26,6 +26,7 @@ from torchrl_opc.data import trajectory_store
 __all__ = [
     "FINGERPRINT_VERSION",
     "STAGE_LOCK",
+    "check_own_work_dir",
     "dataset_removal",
     "file_removal",
     "fingerprint_problem",
@@ -225,3 +226,31 @@ def work_dir_path(work_dir: str | Path, name: str = "work_dir") -> Path:
     if path.exists() and not path.is_dir():
         raise ValueError(f"{name} {str(path)!r} is a file, expected a directory (or a new path).")
     return path
+
+
+_STAGE_FINGERPRINTS = {
+    "curate": "curated_*.fingerprint.json",
+    "compress": "compression.fingerprint.json",
+}
+"""The fingerprints that mark the work dir of each stage keeping a ``trajectories/`` store."""
+
+
+def check_own_work_dir(work_dir: Path, stage: str) -> None:
+    """Refuse a ``work_dir`` another stage works in: its ``trajectories/`` store is that stage's.
+
+    :func:`~torchrl_opc.pipeline.curate` and :func:`~torchrl_opc.pipeline.compress`
+    both keep their store at ``work_dir/trajectories``: one of them replacing it
+    (``overwrite=True``) would delete the other's. Stages never remove what
+    another stage wrote, so each needs a work dir of its own.
+
+    Raises:
+        ValueError: naming the other stage's fingerprint file.
+    """
+    for other, pattern in _STAGE_FINGERPRINTS.items():
+        found = sorted(work_dir.glob(pattern)) if other != stage and work_dir.is_dir() else []
+        if found:
+            raise ValueError(
+                f"work_dir {str(work_dir)!r} is {other}'s work dir (it holds {found[0].name}), "
+                f"and its trajectories/ store is {other}'s: give {stage} a work dir of its own "
+                f"(e.g. {str(work_dir / stage)!r}); nothing was written."
+            )
