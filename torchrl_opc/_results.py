@@ -11,6 +11,7 @@ from __future__ import annotations
 import calendar
 import csv
 import functools
+import json
 import os
 import platform
 import subprocess
@@ -21,10 +22,11 @@ from typing import Any
 
 import torch
 
-from torchrl_opc._io import DirectoryLock, LockedError, read_json, write_json_atomic
+from torchrl_opc._io import DirectoryLock, LockedError, read_json, sha256_bytes, write_json_atomic
 
 __all__ = [
     "NEUTRAL_OVERRIDES",
+    "RECORD_DIGEST",
     "RunRecords",
     "choose_results_dir",
     "format_value",
@@ -32,6 +34,8 @@ __all__ = [
     "json_tree",
     "made_with",
     "markdown_table",
+    "read_record",
+    "record_digest",
     "run_locked",
     "stop_reason",
     "stop_time",
@@ -257,6 +261,54 @@ def json_tree(tree: Any) -> Any:
     return tree
 
 
+RECORD_DIGEST = "sha256"
+"""The field of a run record holding :func:`record_digest` of the rest of it."""
+
+
+def record_digest(record: dict) -> str:
+    """SHA-256 of ``record`` without its :data:`RECORD_DIGEST` field, as canonical JSON.
+
+    Canonical: sorted keys, no spaces, ASCII, no NaN, so the digest does not
+    depend on how the file is indented (the records stay indented, one value a
+    line, for git diffs).
+
+    Examples:
+        >>> from torchrl_opc._results import record_digest
+        >>> digest = record_digest({"b": 1, "a": [0.5]})
+        >>> digest == record_digest({"a": [0.5], "b": 1, "sha256": "x"})
+        True
+    """
+    body = {key: value for key, value in record.items() if key != RECORD_DIGEST}
+    text = json.dumps(
+        body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+    )
+    return sha256_bytes(text.encode())
+
+
+def read_record(path: Path, what: str) -> dict:
+    """A run record written by :meth:`RunRecords.write`, checked against its digest.
+
+    Raises:
+        ValueError: naming the file, if it is not a JSON object or its
+            :data:`RECORD_DIGEST` is missing or does not match its content (an
+            edited or damaged record: the tables are rebuilt from the records).
+    """
+    record = read_json(path, what)
+    if not isinstance(record, dict) or not isinstance(record.get(RECORD_DIGEST), str):
+        raise ValueError(
+            f"{str(path)!r} ({what}) has no {RECORD_DIGEST!r} of its content: it was not written "
+            "by a run (or its digest was deleted); restore it (git checkout) or delete it to "
+            "run that run again."
+        )
+    if record[RECORD_DIGEST] != record_digest(record):
+        raise ValueError(
+            f"{str(path)!r} ({what}) does not match its {RECORD_DIGEST!r}: it was edited or "
+            "damaged since its run wrote it; restore it (git checkout) or delete it to run that "
+            "run again."
+        )
+    return record
+
+
 class RunRecords:
     """An experiment's small per-run records of one env: ``<root>/<env>/<kind>/<name>.json``.
 
@@ -287,14 +339,15 @@ class RunRecords:
         path = self.path(kind, name)
         path.parent.mkdir(parents=True, exist_ok=True)
         made = {**made_with(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
-        write_json_atomic(path, {**record, "made_with": made})
+        record = {**record, "made_with": made}
+        write_json_atomic(path, {**record, RECORD_DIGEST: record_digest(record)})
         print(f"record {path}")
 
     def read(self, kind: str, name: str) -> dict:
         """The record ``name`` of ``kind``."""
-        return read_json(self.path(kind, name), f"a {self.experiment} {kind} record")
+        return read_record(self.path(kind, name), f"a {self.experiment} {kind} record")
 
     def read_all(self, kind: str) -> Iterator[dict]:
         """Every record of ``kind``, by name."""
         for path in sorted((self.root / kind).glob("*.json")):
-            yield read_json(path, f"a {self.experiment} {kind} record")
+            yield read_record(path, f"a {self.experiment} {kind} record")

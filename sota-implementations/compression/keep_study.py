@@ -38,9 +38,8 @@ from pathlib import Path
 
 import torch
 
-from torchrl_opc._io import read_json
 from torchrl_opc._loggers import quiet_torchrl_info
-from torchrl_opc._results import RunRecords, json_tree, markdown_table
+from torchrl_opc._results import RunRecords, json_tree, markdown_table, read_record
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.envs import TASKS
@@ -176,7 +175,7 @@ def report(args) -> str:
     lines = []
     for kind in ("reference", "run"):
         for path in sorted((root / kind).glob("*.json")):
-            record = read_json(path, "a keep study record")
+            record = read_record(path, "a keep study record")
             y, kept = record["yardstick"], record["keep"]
             cells = [f"{y['kl_forward']:.2f} / {y['kl_reverse']:.2f} / {y['kl_per_policy']:.2f}"]
             cells += [
@@ -185,7 +184,7 @@ def report(args) -> str:
             lines.append([path.stem, *cells])
     if not lines:
         return ""
-    best = read_json(next((root / "reference").glob("*.json")), "a keep study record")["keep"]
+    best = read_record(next((root / "reference").glob("*.json")), "a keep study record")["keep"]
     caption = (
         f"{args.env}, OPC-curated data: keep measure (the best curated policy's reconstructed "
         "return as a fraction of its own / the best fraction among the top 10) and the "

@@ -37,7 +37,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from utils import latent_methods, ninety_percent_of, write_report
 
-from torchrl_opc._io import read_json, tensor_digest
+from torchrl_opc._io import tensor_digest
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc._results import (
     NEUTRAL_OVERRIDES,
@@ -45,6 +45,7 @@ from torchrl_opc._results import (
     choose_results_dir,
     json_tree,
     made_with,
+    read_record,
     run_locked,
     stop_reason,
     stop_time,
@@ -150,7 +151,7 @@ class Q3:
         evaluation = {"episodes": self.cfg.evaluation.episodes, "seed": self.cfg.evaluation.seed}
         if self.records.has("reference", "dataset_best"):
             path = self.records.path("reference", "dataset_best")
-            record = read_json(path, "the Q3 reference record")
+            record = read_record(path, "the Q3 reference record")
             if record.get("curated_params_sha256") != digests:
                 raise ValueError(
                     f"{str(path)!r} records other curated datasets (digests "

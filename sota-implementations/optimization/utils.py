@@ -11,7 +11,7 @@ import numpy as np
 from omegaconf import DictConfig
 from scipy import stats
 
-from torchrl_opc._io import read_json
+from torchrl_opc._results import read_record
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -83,7 +83,7 @@ def load_curves(records_root: Path, budget: int) -> dict[str, dict[str, list[dic
     curves: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for kind in ("searches", "baselines"):
         for path in sorted((records_root / kind).glob("*.json")):
-            record = read_json(path, f"a Q3 {kind} record")
+            record = read_record(path, f"a Q3 {kind} record")
             if record["budget"] != budget:
                 raise ValueError(
                     f"{str(path)!r} was made at a budget of {record['budget']} env steps, not "
@@ -135,7 +135,7 @@ def fmt(pair: tuple[float, float], runs: int) -> str:
 def made_at(cfg: DictConfig, records_root: Path) -> str:
     commits = sorted(
         {
-            read_json(path, "a Q3 record")["made_with"]["commit"][:12]
+            read_record(path, "a Q3 record")["made_with"]["commit"][:12]
             for path in records_root.glob("*/*.json")
         }
     )
@@ -156,7 +156,7 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
     best_file = records_root / "reference" / "dataset_best.json"
     if not best_file.is_file():
         raise ValueError(f"no Q3 records of {env} under {str(records_root)!r} to report.")
-    dataset_best = read_json(best_file, "the Q3 dataset reference")["best"]
+    dataset_best = read_record(best_file, "the Q3 dataset reference")["best"]
     curves = load_curves(records_root, budget)
     results_dir.mkdir(parents=True, exist_ok=True)
     tasks = list(cfg.tasks or dataset_best)
@@ -226,10 +226,10 @@ def write_kept_table(records_root: Path, results_dir: Path, env: str) -> None:
     paths = sorted((records_root / "kept").glob("*.json"))
     if not paths:
         return
-    reference = read_json(records_root / "reference" / "dataset_best.json", "a Q3 record")
+    reference = read_record(records_root / "reference" / "dataset_best.json", "a Q3 record")
     groups: dict = {}
     for path in paths:
-        record = read_json(path, "a Q3 kept record")
+        record = read_record(path, "a Q3 kept record")
         if record["evaluation"] != reference["evaluation"]:
             raise ValueError(
                 f"{str(path)!r} was measured on other evaluation episodes "
