@@ -132,3 +132,23 @@ def test_bad_inputs():
         PolicyAutoencoder.from_dataset([[0.0]], 1)
     with pytest.raises(ValueError, match="params"):
         PolicyAutoencoder.from_dataset(torch.zeros(4), 1)
+
+
+@pytest.mark.parametrize("hidden_sizes", [(25, 10), (64, 16)])
+def test_reconstructions_lie_in_a_subspace_of_the_last_hidden_width(hidden_sizes) -> None:
+    """The decoder's last layer is linear: 500 decoded codes span an affine subspace of
+    dimension the last decoder width (the first hidden size), far below num_params."""
+    torch.manual_seed(0)
+    ae = PolicyAutoencoder(300, latent_dim=8, hidden_sizes=hidden_sizes).double()
+    assert [m.out_features for m in ae.decoder if isinstance(m, torch.nn.Linear)] == [
+        *reversed(hidden_sizes),
+        300,
+    ]
+    with torch.no_grad():
+        decoded = ae.decode(torch.randn(500, 8, dtype=torch.float64) * 3)
+    rank = torch.linalg.matrix_rank(decoded - decoded.mean(0), rtol=1e-9)
+    assert rank == hidden_sizes[0]
+    with pytest.raises(ValueError, match="hidden_sizes"):
+        PolicyAutoencoder(300, 2, hidden_sizes=(25, 0))
+    with pytest.raises(TypeError, match="hidden_sizes"):
+        PolicyAutoencoder(300, 2, hidden_sizes=25)

@@ -83,6 +83,7 @@ from torchrl_opc.data import DistinctPrioritizedSampler, policy_dataset, traject
 from torchrl_opc.envs import ENV_CLASSES, check_env_name, check_task, make_env
 from torchrl_opc.evaluation import CompressionYardstick
 from torchrl_opc.modules import LatentDecoderActor, PolicyAutoencoder, PolicyPopulation, PolicySpec
+from torchrl_opc.modules.autoencoder import HIDDEN_SIZES
 from torchrl_opc.objectives import (
     ACTION_STD_CHOICES,
     DEFAULT_BANDWIDTH,
@@ -502,7 +503,12 @@ def curate(
         return curated
 
 
-def initial_autoencoder(params: torch.Tensor, latent_dim: int, seed: int) -> PolicyAutoencoder:
+def initial_autoencoder(
+    params: torch.Tensor,
+    latent_dim: int,
+    seed: int,
+    hidden_sizes: tuple[int, ...] = HIDDEN_SIZES,
+) -> PolicyAutoencoder:
     """The autoencoder :func:`compress` starts from: standardized on ``params``, seeded weights.
 
     What a trained one is judged against (the untrained reference of the yardstick).
@@ -511,6 +517,7 @@ def initial_autoencoder(params: torch.Tensor, latent_dim: int, seed: int) -> Pol
         params: ``[D, num_params]`` the dataset's parameters (the standardization's).
         latent_dim: the latent size.
         seed: seed of the weights (drawn from their own generator).
+        hidden_sizes: :class:`~torchrl_opc.modules.PolicyAutoencoder`'s (App. E's by default).
 
     Examples:
         >>> import torch
@@ -521,7 +528,9 @@ def initial_autoencoder(params: torch.Tensor, latent_dim: int, seed: int) -> Pol
         True
     """
     with torch.random.fork_rng(devices=[]):  # building draws weights: not from the caller's RNG
-        autoencoder = PolicyAutoencoder.from_dataset(params, latent_dim=latent_dim)
+        autoencoder = PolicyAutoencoder.from_dataset(
+            params, latent_dim=latent_dim, hidden_sizes=hidden_sizes
+        )
     return init_linear_layers_(autoencoder, torch.Generator().manual_seed(seed))
 
 
@@ -545,6 +554,7 @@ def train_autoencoder(
     per_policy_weight: float = 0.0,
     priority_alpha: float = 0.0,
     priority_beta: float = 1.0,
+    hidden_sizes: tuple[int, ...] = HIDDEN_SIZES,
     lr: float = 1e-3,
     iterations: int | None = None,
     logger: Logger | None = None,
@@ -563,7 +573,8 @@ def train_autoencoder(
     :class:`OccupancyKLLoss`'s (0: the paper's mixture-only loss); with
     ``priority_alpha > 0`` mini-batches are drawn by priority
     (:class:`~torchrl_opc.data.DistinctPrioritizedSampler` with these
-    ``alpha`` and ``beta``; 0: uniform, Alg. 1); ``device`` is where it trains
+    ``alpha`` and ``beta``; 0: uniform, Alg. 1); ``hidden_sizes`` are the
+    autoencoder's (App. E's by default); ``device`` is where it trains
     (:class:`~torchrl_opc.trainers.CompressionTrainer`'s).
 
     Returns:
@@ -588,7 +599,7 @@ def train_autoencoder(
         >>> ae.latent_dim
         2
     """
-    autoencoder = initial_autoencoder(params, latent_dim, seed)
+    autoencoder = initial_autoencoder(params, latent_dim, seed, hidden_sizes)
     sampler = (
         DistinctPrioritizedSampler(len(params), priority_alpha, priority_beta)
         if priority_alpha != 0

@@ -17,7 +17,9 @@ beside the untrained autoencoder of the same seed. Variants: ``mixture`` (the
 Q2 / Q3 default, eq. 1 only) and ``per_policy_<beta>`` (eq. 1 plus ``beta``
 times the per-policy trajectory KL, ``OccupancyKLLoss(per_policy_weight=beta)``),
 each with uniform mini-batches (Alg. 1) or, with ``+prio_<alpha>_<beta>``, drawn
-by each policy's last per-policy KL (:class:`~torchrl_opc.data.DistinctPrioritizedSampler`).
+by each policy's last per-policy KL (:class:`~torchrl_opc.data.DistinctPrioritizedSampler`),
+and the controls ``+hidden_<h1>_<h2>`` (the autoencoder's widths) and ``+lr_<x>``
+(see :func:`variant_settings`). The untrained reference has App. E's widths.
 
     python sota-implementations/compression/keep_study.py --env hopper \
         --variants mixture per_policy_1
@@ -45,6 +47,7 @@ from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.envs import TASKS
 from torchrl_opc.evaluation import KeepMeasure, compression_yardstick, seeded_subset
 from torchrl_opc.modules import PolicySpec
+from torchrl_opc.modules.autoencoder import HIDDEN_SIZES
 from torchrl_opc.pipeline import initial_autoencoder, train_autoencoder
 
 PARTICLE_STRIDE = {"mountain_car": 10}  # Q2's and Q3's defaults (1 elsewhere)
@@ -52,14 +55,23 @@ LIKELIHOOD_STRIDE = {"mountain_car": 10, "hopper": 4}
 KEEP_TOP = 10  # Q3's kept records: the best 10 curated policies of each task
 
 
-def variant_settings(variant: str) -> dict:
-    """The loss and sampler settings of a variant name.
+OPTIONS = {  # a variant's option -> (its settings' names, how each value is read)
+    "prio": (("priority_alpha", "priority_beta"), float),
+    "hidden": (("hidden_sizes",), int),
+    "lr": (("lr",), float),
+}
 
-    ``mixture`` or ``per_policy_<beta>`` (the loss), optionally followed by
-    ``+prio_<alpha>_<beta>`` (mini-batches drawn by priority, importance exponent
-    ``beta``); without it, uniform draws.
+
+def variant_settings(variant: str) -> dict:
+    """The settings of a variant name, ``<loss>[+<option>...]``.
+
+    ``<loss>``: ``mixture`` or ``per_policy_<beta>``. Options: ``prio_<alpha>_<beta>``
+    (mini-batches drawn by priority, importance exponent ``beta``; without it,
+    uniform draws), ``hidden_<h1>_<h2>...`` (the autoencoder's hidden widths;
+    without it, App. E's 25, 10), ``lr_<x>`` (Adam's learning rate; without it
+    the Q2 / Q3 default 0.001).
     """
-    loss, _, sampler = variant.partition("+")
+    loss, *options = variant.split("+")
     try:
         if loss == "mixture":
             out = {"per_policy_weight": 0.0}
@@ -67,15 +79,19 @@ def variant_settings(variant: str) -> dict:
             out = {"per_policy_weight": float(loss.removeprefix("per_policy_"))}
         else:
             raise ValueError(loss)
-        if sampler:
-            alpha, beta = sampler.removeprefix("prio_").split("_")
-            if not sampler.startswith("prio_"):
-                raise ValueError(sampler)
-            out |= {"priority_alpha": float(alpha), "priority_beta": float(beta)}
-    except ValueError:
+        for option in options:
+            name, *values = option.split("_")
+            keys, cast = OPTIONS[name]
+            if name == "hidden":
+                out["hidden_sizes"] = [cast(value) for value in values]
+            elif len(values) != len(keys):
+                raise ValueError(option)
+            else:
+                out |= {key: cast(value) for key, value in zip(keys, values, strict=True)}
+    except (ValueError, KeyError):
         raise ValueError(
             "variant must be 'mixture' or 'per_policy_<beta>', optionally followed by "
-            f"'+prio_<alpha>_<beta>', got {variant!r}."
+            f"'+prio_<alpha>_<beta>', '+hidden_<h1>_<h2>' or '+lr_<x>', got {variant!r}."
         ) from None
     return out
 
@@ -158,6 +174,8 @@ def run(args) -> None:
             per_policy_weight=wanted["per_policy_weight"],
             priority_alpha=wanted.get("priority_alpha", 0.0),
             priority_beta=wanted.get("priority_beta", 1.0),
+            hidden_sizes=tuple(wanted.get("hidden_sizes", HIDDEN_SIZES)),
+            lr=wanted.get("lr", 1e-3),
             iterations=args.iterations,
             seed=args.seed,
             progress=False,

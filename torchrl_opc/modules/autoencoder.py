@@ -41,9 +41,15 @@ class PolicyAutoencoder(nn.Module):
     the standardization is the identity (mean 0, std 1); set them from a dataset
     with :meth:`from_dataset` or :meth:`set_standardization`.
 
+    The decoder's last layer is linear, so every reconstruction lies in an
+    affine subspace of parameter space of dimension at most the last hidden
+    width (25 for App. E's widths): ``hidden_sizes`` widens it.
+
     Args:
         num_params: the size of a flat policy parameter vector.
         latent_dim: the bottleneck size (the paper uses 1, 2, 3, 5 or 8).
+        hidden_sizes: the encoder's hidden widths, the decoder's reversed
+            (default App. E's ``(25, 10)``).
         param_mean: ``[num_params]`` per-coordinate mean of the dataset (default zeros).
         param_std: ``[num_params]`` per-coordinate positive standard deviation (default ones).
 
@@ -74,14 +80,20 @@ class PolicyAutoencoder(nn.Module):
         num_params: int,
         latent_dim: int,
         *,
+        hidden_sizes: tuple[int, ...] = HIDDEN_SIZES,
         param_mean: torch.Tensor | None = None,
         param_std: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         self.num_params = check_positive_int("num_params", num_params)
         self.latent_dim = check_positive_int("latent_dim", latent_dim)
-        self.encoder = _mlp([num_params, *HIDDEN_SIZES, latent_dim])
-        self.decoder = _mlp([latent_dim, *reversed(HIDDEN_SIZES), num_params])
+        if not isinstance(hidden_sizes, tuple | list):
+            raise TypeError(
+                f"hidden_sizes must be a tuple of ints, got {type(hidden_sizes).__name__}."
+            )
+        self.hidden_sizes = tuple(check_positive_int("hidden_sizes", h) for h in hidden_sizes)
+        self.encoder = _mlp([num_params, *self.hidden_sizes, latent_dim])
+        self.decoder = _mlp([latent_dim, *reversed(self.hidden_sizes), num_params])
         self.register_buffer("param_mean", torch.zeros(num_params))
         self.register_buffer("param_std", torch.ones(num_params))
         if param_mean is not None or param_std is not None:
@@ -109,12 +121,19 @@ class PolicyAutoencoder(nn.Module):
             self.param_std.copy_(std)
 
     @classmethod
-    def from_dataset(cls, params: torch.Tensor, latent_dim: int) -> PolicyAutoencoder:
+    def from_dataset(
+        cls,
+        params: torch.Tensor,
+        latent_dim: int,
+        *,
+        hidden_sizes: tuple[int, ...] = HIDDEN_SIZES,
+    ) -> PolicyAutoencoder:
         """An autoencoder standardizing with the statistics of a ``[D, num_params]`` dataset.
 
         Args:
             params: ``[D, num_params]`` flat parameters of the ``D`` dataset policies.
             latent_dim: the bottleneck size.
+            hidden_sizes: the hidden widths (see the class).
 
         Returns:
             A new :class:`PolicyAutoencoder` with ``num_params = params.shape[1]`` and its
@@ -136,7 +155,7 @@ class PolicyAutoencoder(nn.Module):
             )
         if params.shape[1] < 1:
             raise ValueError(f"params must have at least one column, got {list(params.shape)}.")
-        module = cls(params.shape[1], latent_dim)
+        module = cls(params.shape[1], latent_dim, hidden_sizes=hidden_sizes)
         module.set_standardization(params)
         return module
 
