@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import time
@@ -177,6 +178,8 @@ def test_driver_at_another_scale_writes_its_curve_in_its_work_dir(tmp_path) -> N
     # the compression stage's verdict and latent map; output a log file can read
     assert "[2/3 compression] rollout yardstick on 10 curated policies: forward KL" in out.stdout
     assert "(untrained " in out.stdout
+    kept = r"the best curated standard policy \(-?[0-9.]+\) is reconstructed at -?[0-9]+% "
+    assert re.search(kept + r"of its return, the best of its top 10 at -?[0-9]+%", out.stdout)
     assert (work / "results" / "pipeline_mountain_car_latent_map.png").stat().st_size > 10_000
     assert "\r" not in out.stdout + out.stderr  # no progress bar in a file
     assert all(line.startswith("[") for line in out.stdout.splitlines()), out.stdout

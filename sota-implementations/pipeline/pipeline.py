@@ -38,6 +38,7 @@ from torchrl_opc._results import NEUTRAL_OVERRIDES, choose_results_dir
 from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.evaluation import (
     CompressionYardstick,
+    KeepMeasure,
     latent_grid,
     rollout_policies,
     task_returns,
@@ -96,6 +97,8 @@ def save_captioned(fig: plt.Figure, cfg: DictConfig, path: Path) -> None:
 
 VERDICT_POLICIES = 50
 """Curated policies (a seeded subset) the compression verdict rolls out, 2 episodes each."""
+KEEP_TOP = 10
+"""The best curated policies of the task whose reconstructions the verdict's keep measure judges."""
 MAP_SIZE = 15
 """Cells per coordinate of the latent map (one episode per decoded cell)."""
 
@@ -105,7 +108,9 @@ def compression_verdict(cfg: DictConfig, curated, autoencoder) -> str:
 
     The latent space covers the curated behaviors when the reconstructions'
     forward occupancy KL is below half the untrained autoencoder's (the one
-    ``compress`` started from).
+    ``compress`` started from). The keep measure says whether it also holds
+    the best ones: the best curated policy of the task reconstructed, as a
+    fraction of its return, and the best fraction among the top 10.
     """
     yardstick = CompressionYardstick.on_subset(
         cfg.env,
@@ -124,12 +129,18 @@ def compression_verdict(cfg: DictConfig, curated, autoencoder) -> str:
         else "the latent space covers them poorly (forward KL not below half the untrained "
         "one's): train longer (compression.iterations) or on more trajectories"
     )
+    kept = KeepMeasure(
+        cfg.env, curated.params, top=KEEP_TOP, trajectories_per_policy=2, seed=cfg.seed
+    )(autoencoder)
     return (
         f"rollout yardstick on {len(yardstick.params)} curated policies: forward KL "
         f"{forward:.1f} (untrained {reference:.1f}), reverse KL "
         f"{trained['kl_reverse'].item():.1f} (untrained {untrained['kl_reverse'].item():.1f}), "
         f"{cfg.task} return {trained['return_reconstructed', cfg.task].item():.1f} "
-        f"(originals {trained['return_original', cfg.task].item():.1f}): {verdict}"
+        f"(originals {trained['return_original', cfg.task].item():.1f}): {verdict}; "
+        f"the best curated {cfg.task} policy ({kept['best_original', cfg.task].item():.1f}) "
+        f"is reconstructed at {kept['keep_best', cfg.task].item():.0%} of its return, the best "
+        f"of its top {KEEP_TOP} at {kept['keep_top', cfg.task].item():.0%}"
     )
 
 
