@@ -310,6 +310,31 @@ def test_truncated_or_altered_store_files_are_refused(tmp_path, reference):
         TrajectoryStore.load(path)
 
 
+def _flip_a_bit(file: Path, offset: int = 100) -> None:
+    with open(file, "r+b") as handle:
+        handle.seek(offset)
+        byte = handle.read(1)
+        handle.seek(offset)
+        handle.write(bytes([byte[0] ^ 1]))
+
+
+def test_a_finished_store_is_verified_before_a_collector_serves_it(tmp_path):
+    """A second collect() on a finished store with a flipped bit returned it: refused, naming
+    the file (verify=False serves it, as asked); verified once per process and file state."""
+    path = tmp_path / "store"
+    store = collector(path).collect()
+    store.verify(once=True)  # already verified by collect: a no-op
+    _flip_a_bit(path / "storage" / "action.memmap")
+    with pytest.raises(ValueError, match=r"action\.memmap.*SHA-256"):
+        collector(path).collect()
+    assert collector(path, verify=False).collect().num_steps == store.num_steps
+    # the once-per-process check is keyed by each file's size and time: an edit is seen
+    with pytest.raises(ValueError, match=r"action\.memmap.*SHA-256"):
+        TrajectoryStore.load(path).verify(once=True)
+    with pytest.raises(TypeError, match="verify must be a bool"):
+        collector(path, verify="yes")
+
+
 def test_loading_a_store_never_writes(tmp_path):
     path = tmp_path / "store"
     collector(path).collect()

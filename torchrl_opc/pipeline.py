@@ -444,6 +444,7 @@ def curate(
             storage_dir=work_dir / "trajectories",
             seed=seed,
             progress=progress,
+            verify=verify_store,
             backend=backend,
             backend_options=backend_options,
         )
@@ -486,9 +487,7 @@ def curate(
         if problem is None and not store_diff and CuratedDataset.is_saved(path):
             return CuratedDataset.load(path)  # else none, or a save cut before its commit
         write_json_atomic(fingerprint_file, expected)
-        store = collector.collect()
-        if verify_store:
-            store.verify(once=True)
+        store = collector.collect()  # verified with verify_store
         if score == "OPC":
             scores = occupancy_uniqueness(
                 store, stride=stride, seed=seed, executor=backend, executor_options=backend_options
@@ -796,6 +795,7 @@ def compress(
             storage_dir=work_dir / "trajectories",
             seed=seed,
             progress=progress,
+            verify=verify_store,
         )
         expected = {
             "stage": "compress",
@@ -843,9 +843,7 @@ def compress(
             for remove in removals:  # every removal was checked before the first runs
                 remove()
         write_json_atomic(fingerprint_file, expected)
-        store = collector.collect()
-        if verify_store:
-            store.verify(once=True)
+        store = collector.collect()  # verified with verify_store
         autoencoder = train_autoencoder(
             env_name,
             curated.params,

@@ -298,7 +298,7 @@ def trajectories(cfg: DictConfig, env_name: str, score: str, curated, work_dir: 
 
 def returns_of(curation_dir: Path, curated, env_name: str) -> dict:
     """The curated policies' median and best return per task (Q1's one episode each)."""
-    reference = TrajectoryStore.load(curation_dir / "trajectories")
+    reference = TrajectoryStore.load(curation_dir / "trajectories", verify=True)
     out = {}
     for task in TASKS[env_name]:
         returns = reference.episode_returns(task)[curated.policy_ids].mean(-1)

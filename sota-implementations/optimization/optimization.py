@@ -164,7 +164,7 @@ class Q3:
             if record.get("evaluation") == evaluation and set(self.tasks) <= has:
                 return  # else measured (again) on this configuration's evaluation episodes
         reference = TrajectoryStore.load(
-            Path(self.cfg.paths.curation_dir) / self.env / "trajectories"
+            Path(self.cfg.paths.curation_dir) / self.env / "trajectories", verify=True
         )
         opc = datasets["OPC"]
         q1 = {

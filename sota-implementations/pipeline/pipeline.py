@@ -238,7 +238,8 @@ def run(cfg: DictConfig) -> None:
     curated = curate(
         cfg.env, work_dir / "curation", seed=cfg.seed, overwrite=overwrite, **cfg.curation
     )
-    returns = TrajectoryStore.load(work_dir / "curation" / "trajectories").episode_returns(cfg.task)
+    store = TrajectoryStore.load(work_dir / "curation" / "trajectories", verify=True)
+    returns = store.episode_returns(cfg.task)
     all_returns, kept = returns.mean(-1), returns.mean(-1)[curated.policy_ids]
     print(
         f"[1/3 curation] kept {len(curated.policy_ids)}; {cfg.task} return: "

@@ -16,6 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector
 
 from torchrl_opc._checks import (
+    check_bool,
     check_memory_request,
     check_positive_int,
     check_seed,
@@ -115,6 +116,8 @@ class PolicyPopulationCollector(BaseCollector):
             ``ray_init_config`` (``ray.init`` arguments, e.g.
             ``{"address": "auto"}``), ``remote_config`` (each task's resources,
             default ``{"num_cpus": 1}``), ``max_inflight``, ``max_retries``.
+        verify: verify the store :meth:`collect` returns (reads all its data,
+            once per process and state of its files).
 
     Examples:
         >>> import torch
@@ -152,8 +155,10 @@ class PolicyPopulationCollector(BaseCollector):
         progress: bool = True,
         backend: str = "local",
         backend_options: dict[str, Any] | None = None,
+        verify: bool = True,
     ) -> None:
         super().__init__()
+        self.verify = check_bool("verify", verify)
         check_task(check_env_name(env_name), task)
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}.")
@@ -347,11 +352,20 @@ class PolicyPopulationCollector(BaseCollector):
     def collect(self) -> TrajectoryStore:
         """Run the collection to the end (resuming if interrupted) and return the store.
 
-        The store's views are copy-on-write: editing them (or extending its
-        buffer) changes memory only, never the files.
+        With ``verify`` (the default), the store is verified before it is
+        returned (:meth:`~torchrl_opc.data.TrajectoryStore.verify` with
+        ``once=True``: every chunk's checksums, once per process and state of
+        its files), so a finished store that was damaged since is refused, not
+        served. The store's views are copy-on-write: editing them (or extending
+        its buffer) changes memory only, never the files.
+
+        Raises:
+            ValueError: naming the file, if the store is damaged.
         """
         for _ in self:  # each chunk is written to the store as soon as it is collected
             continue
+        if self.verify:
+            self.store.verify(once=True)
         return self.store
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:

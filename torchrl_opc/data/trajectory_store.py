@@ -165,8 +165,9 @@ def _row_bytes(entry: dict[str, Any]) -> int:
     return math.prod(entry["shape"]) * torch.empty((), dtype=_DTYPES[entry["dtype"]]).element_size()
 
 
-_VERIFIED: set[tuple[str, str]] = set()
-"""(path, SHA-256 of its meta.json) of every store this process verified."""
+_VERIFIED: set[tuple] = set()
+"""(path, SHA-256 of its meta.json, size and mtime of each data file) of every store this
+process verified: a file changed since (a notebook's process outlives an edit) is verified again."""
 
 
 class TrajectoryStore:
@@ -481,8 +482,10 @@ class TrajectoryStore:
 
         Args:
             once: skip the check if this process has verified the store at this
-                path with this ``meta.json`` already (the pipeline's stages and a
-                resumed collection verify once per process and store).
+                path with this ``meta.json`` and its data files at their present
+                sizes and modification times already (the pipeline's stages, a
+                collector's :meth:`collect` and a resumed collection verify once
+                per process and state of the files).
 
         Raises:
             ValueError: naming ``meta.json`` if it no longer describes a chunk's
@@ -491,9 +494,15 @@ class TrajectoryStore:
         """
         if not self.num_steps:
             return
+        files = tuple(
+            (str(file), stat.st_size, stat.st_mtime_ns)
+            for _, file, _, _, _ in self._entries()
+            for stat in [file.stat()]
+        )
         verified = (
             str(self.path.resolve()),
             sha256_bytes(json.dumps(self.meta, sort_keys=True).encode()),
+            files,
         )
         if once and verified in _VERIFIED:
             return
