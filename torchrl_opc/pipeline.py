@@ -73,6 +73,7 @@ from torchrl_opc._seeding import init_linear_layers_
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import (
     DEFAULT_NUM_NEIGHBORS,
+    DEFAULT_REFERENCE_SIZE,
     CuratedDataset,
     action_novelty,
     occupancy_uniqueness,
@@ -132,6 +133,7 @@ def _curate_arguments(
     stride: int = 1,
     k: int = DEFAULT_NUM_NEIGHBORS,
     seed: int = 0,
+    **score_options: Any,
 ) -> dict[str, Any]:
     """Check :func:`curate`'s arguments; return those that determine its output."""
     check_env_name(env_name)
@@ -161,7 +163,32 @@ def _curate_arguments(
             )
         if k != DEFAULT_NUM_NEIGHBORS:  # recorded only when set: older fingerprints still match
             arguments["k"] = k
+    own = SCORE_OPTIONS[score]
+    for name, value in score_options.items():
+        if name not in SCORE_OPTIONS["OPC"] | SCORE_OPTIONS["APC"]:
+            raise TypeError(f"curate() got an unexpected keyword argument {name!r}.")
+        default, choices = (SCORE_OPTIONS["OPC"] | SCORE_OPTIONS["APC"])[name]
+        if choices is None:
+            check_positive_int(name, value)
+        elif value not in choices:
+            raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}.")
+        if name in own and value != default:  # recorded only when set, for its own score
+            arguments[name] = value
     return arguments
+
+
+SCORE_OPTIONS = {
+    "OPC": {
+        "num_components": (3, None),
+        "covariance_type": ("full", ("full", "diag")),
+        "mixture_backend": ("torch", ("torch", "sklearn")),
+        "reference": (DEFAULT_REFERENCE_SIZE, None),
+        "num_particles": (128, None),
+    },
+    "APC": {"num_states": (100, None)},
+}
+"""Each score's options of :func:`curate` beyond ``stride`` / ``k``: (default, choices or None
+for a positive int)."""
 
 
 def _compress_arguments(
@@ -366,6 +393,12 @@ def curate(
     score: Literal["OPC", "APC"] = "OPC",
     stride: int = 1,
     k: int = DEFAULT_NUM_NEIGHBORS,
+    num_components: int = 3,
+    covariance_type: str = "full",
+    mixture_backend: str = "torch",
+    reference: int = DEFAULT_REFERENCE_SIZE,
+    num_particles: int = 128,
+    num_states: int = 100,
     seed: int = 0,
     progress: bool = True,
     overwrite: bool = False,
@@ -392,6 +425,13 @@ def curate(
         k: nearest neighbors of the APC score (``k_n``, default
             :data:`~torchrl_opc.curation.DEFAULT_NUM_NEIGHBORS`), smaller than
             ``num_policies``; the OPC score does not use it.
+        num_components: the OPC score's mixture components per policy (App. B).
+        covariance_type: the OPC mixtures' covariances, ``"full"`` or ``"diag"``.
+        mixture_backend: who fits the OPC mixtures, ``"torch"`` or ``"sklearn"``
+            (:func:`~torchrl_opc.curation.fit_gmm`).
+        reference: the OPC score's reference subset of policies (App. B.3).
+        num_particles: the OPC score's Monte Carlo particles per KL.
+        num_states: the APC score's shared states.
         seed: seed of the population, the collection and the score (an int,
             or a NumPy integer: it is used as the int it is).
         progress: progress bars.
@@ -424,6 +464,12 @@ def curate(
         stride=stride,
         k=k,
         seed=seed,
+        num_components=num_components,
+        covariance_type=covariance_type,
+        mixture_backend=mixture_backend,
+        reference=reference,
+        num_particles=num_particles,
+        num_states=num_states,
     )
     seed = arguments["seed"]  # the checked int (a NumPy integer is not a torch seed)
     check_bool("verify_store", verify_store)
@@ -490,11 +536,20 @@ def curate(
         store = collector.collect()  # verified with verify_store
         if score == "OPC":
             scores = occupancy_uniqueness(
-                store, stride=stride, seed=seed, executor=backend, executor_options=backend_options
+                store,
+                num_components=num_components,
+                covariance_type=covariance_type,
+                backend=mixture_backend,
+                reference=reference,
+                num_particles=num_particles,
+                stride=stride,
+                seed=seed,
+                executor=backend,
+                executor_options=backend_options,
             )["score"]
         else:
-            trajectories = store.trajectories(["observation"])
-            scores = action_novelty(population, sample_states(trajectories, 100, seed=seed), k=k)
+            states = sample_states(store.trajectories(["observation"]), num_states, seed=seed)
+            scores = action_novelty(population, states, k=k)
         curated = CuratedDataset.from_scores(
             population, scores, select_top(scores, fraction), score
         )

@@ -7,10 +7,6 @@ population:
   num_policies: 50000        # per env; override per env below if it does not fit
   num_policies_per_env: {}   # e.g. {hopper: 10000}
 
-collector:
-  trajectories_per_policy: 1
-  policies_per_chunk: null   # default: chunks of at most 8,192 env slots
-
 curation:
   fraction: 0.05
 
@@ -26,6 +22,7 @@ apc:                         # action_novelty (eq. 2)
   num_states: 100
   k: 15                      # k_n nearest policies
 
+overwrite: false             # true: replace curated datasets of other settings in work_dir
 torch_threads: null           # e.g. 1 on a shared machine; null: torch's default
 
 paths:

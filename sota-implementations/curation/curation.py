@@ -9,8 +9,11 @@ distributions of the three sets on every task of the env.
     python sota-implementations/curation/curation.py envs=[reacher] population.num_policies=2000 \
         paths.work_dir=runs/curation_reacher_2000
 
-Every stage is resumable: the trajectory store resumes by chunk, scores and
-curated datasets are cached under ``paths.work_dir``. Tables and figures go to
+Every stage is resumable: the trajectory store resumes by chunk, and the curated
+datasets are cached under ``paths.work_dir`` by the pipeline's
+:func:`~torchrl_opc.pipeline.curate`, fingerprinted by every setting that shapes
+them: a rerun with other settings there is refused, naming them, unless
+``overwrite=true``. Tables and figures go to
 ``results/`` beside this script only for the committed configuration (no
 overrides but ``paths.*`` and ``torch_threads``); any other run writes them to
 ``<work_dir>/results`` unless ``paths.results_dir`` is set. Each table says the
@@ -30,68 +33,53 @@ from utils import plot_env, summary_rows, write_tables
 
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc._results import choose_results_dir
-from torchrl_opc.collectors import PolicyPopulationCollector
-from torchrl_opc.curation import (
-    CuratedDataset,
-    action_novelty,
-    occupancy_uniqueness,
-    sample_states,
-    select_top,
-)
+from torchrl_opc.data import TrajectoryStore
 from torchrl_opc.envs import TASKS
-from torchrl_opc.modules import PolicyPopulation, PolicySpec
+from torchrl_opc.pipeline import curate
 
 
 def score_env(cfg: DictConfig, env_name: str, work_dir: Path) -> dict:
-    """Collect, score and curate one env; returns what the figures and table need."""
-    num_policies = cfg.population.num_policies_per_env.get(env_name, cfg.population.num_policies)
-    population = PolicyPopulation.uniform(
-        PolicySpec.for_env(env_name),
-        num_policies,
-        generator=torch.Generator().manual_seed(cfg.seed),
-    )
-    start = time.perf_counter()
-    store = PolicyPopulationCollector(
-        env_name,
-        population,
-        trajectories_per_policy=cfg.collector.trajectories_per_policy,
-        policies_per_chunk=cfg.collector.policies_per_chunk,
-        storage_dir=work_dir / "trajectories",
-        seed=cfg.seed,
-    ).collect()
-    print(f"[{env_name}] {len(store)} trajectories ({time.perf_counter() - start:.0f} s)")
+    """Collect, score and curate one env with the pipeline's stage (:func:`curate`, one per
+    score on one store); returns what the figures and table need.
 
-    scores = {}
+    The stage fingerprints every setting that shapes a dataset, so a rerun with other
+    settings in the same work dir is refused, naming them (``overwrite=true`` replaces them).
+    """
+    num_policies = cfg.population.num_policies_per_env.get(env_name, cfg.population.num_policies)
+    common = dict(
+        num_policies=num_policies,
+        fraction=cfg.curation.fraction,
+        seed=cfg.seed,
+        overwrite=cfg.overwrite,
+        progress=True,
+    )
+    options = {
+        "OPC": dict(
+            stride=cfg.opc.stride_per_env.get(env_name, 1),
+            num_components=cfg.opc.num_components,
+            covariance_type=cfg.opc.covariance_type,
+            mixture_backend=cfg.opc.backend,
+            reference=cfg.opc.reference,
+            num_particles=cfg.opc.num_particles,
+        ),
+        "APC": dict(num_states=cfg.apc.num_states, k=cfg.apc.k),
+    }
+    curated = {}
     for name in ("APC", "OPC"):
-        path = work_dir / f"curated_{name}"
-        if (path / "meta.json").is_file():
-            scores[name] = CuratedDataset.load(path).all_scores
-            continue
-        start = time.perf_counter()
-        if name == "OPC":
-            score = occupancy_uniqueness(
-                store,  # fitted chunk by chunk
-                num_components=cfg.opc.num_components,
-                covariance_type=cfg.opc.covariance_type,
-                backend=cfg.opc.backend,
-                reference=cfg.opc.reference,
-                num_particles=cfg.opc.num_particles,
-                stride=cfg.opc.stride_per_env.get(env_name, 1),
-                seed=cfg.seed,
-            )["score"]
-        else:
-            padded = store.trajectories(["observation"])
-            states = sample_states(padded, cfg.apc.num_states, seed=cfg.seed)
-            score = action_novelty(population, states, k=cfg.apc.k)
-        ids = select_top(score, cfg.curation.fraction)
-        CuratedDataset.from_scores(population, score, ids, name=name).save(path)
-        scores[name] = score
-        print(f"[{env_name}] {name} scores ({time.perf_counter() - start:.0f} s)")
-    curated = {name: select_top(score, cfg.curation.fraction) for name, score in scores.items()}
+        start, saved = time.perf_counter(), work_dir / f"curated_{name}" / "tensors.pt"
+        before = saved.stat().st_mtime_ns if saved.is_file() else None
+        curated[name] = curate(env_name, work_dir, score=name, **common, **options[name])
+        seconds = time.perf_counter() - start
+        loaded = before is not None and saved.stat().st_mtime_ns == before
+        done = "dataset loaded" if loaded else f"scores ({seconds:.0f} s)"
+        print(f"[{env_name}] {name} {done}")
+    store = TrajectoryStore.load(work_dir / "trajectories", verify=True)
     returns = {
         task: store.episode_returns(task).mean(-1) for task in TASKS[env_name]
     }  # mean over the policy's trajectories
-    return {"returns": returns, "scores": scores, "curated": curated}
+    scores = {name: dataset.all_scores for name, dataset in curated.items()}
+    kept = {name: dataset.policy_ids for name, dataset in curated.items()}
+    return {"returns": returns, "scores": scores, "curated": kept}
 
 
 def scale(cfg: DictConfig) -> str:
@@ -102,8 +90,7 @@ def scale(cfg: DictConfig) -> str:
     }
     opc, apc = cfg.opc, cfg.apc
     return (
-        f"Made at: policies per env {sizes}, seed {cfg.seed}, "
-        f"{cfg.collector.trajectories_per_policy} trajectory per policy, top "
+        f"Made at: policies per env {sizes}, seed {cfg.seed}, 1 trajectory per policy, top "
         f"{cfg.curation.fraction:.0%} kept; OPC: {opc.num_components} {opc.covariance_type} "
         f"components, reference {opc.reference}, {opc.num_particles} particles, stride "
         f"{dict(opc.stride_per_env)}; APC: {apc.num_states} states, k_n = {apc.k}."
