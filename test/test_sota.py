@@ -267,6 +267,34 @@ def test_keep_study_tiny(tmp_path, run_python, refused_python):
     assert "variant must be" in refused_python(script, *common, "--variants", "mix")
 
 
+def test_likelihood_study_cache_is_keyed_by_its_settings(tmp_path, run_python, refused_python):
+    """Rerun with --iterations 8 or --lr 0.01, the study left its results.json unchanged under
+    a header naming the new values: its cache holds its settings, and other ones are refused."""
+    import json
+
+    script = "sota-implementations/compression/likelihood_study.py"
+    args = [
+        "--envs=mountain_car",
+        "--variants=fixed_0.1",
+        "--num-policies=200",
+        "--trajectories=2",
+        "--iterations=2",
+        "--k=5",
+        "--eval-policies=4",
+        "--threads=1",
+        f"--work-dir={tmp_path / 'work'}",
+    ]
+    first = run_python(script, *args)
+    assert "| mountain_car | fixed_0.1 |" in first
+    cache = json.loads((tmp_path / "work" / "mountain_car" / "results.json").read_text())
+    assert cache["settings"]["iterations"] == 2 and "fixed_0.1" in cache["results"]
+    assert "[mountain_car] fixed_0.1:" not in run_python(script, *args)  # cached
+    for changed, field in (("--iterations=3", "iterations"), ("--lr=0.01", "lr")):
+        refused = refused_python(script, *args, changed)
+        assert "results.json" in refused and field in refused and "other settings" in refused
+        assert field in refused_python(script, *args, changed, "--report-only")
+
+
 def test_pipeline_reaches_the_goal(tmp_path, run_python):
     """Curate, compress, warm start + PGPE on mountain_car: PGPE keeps reaching the goal."""
     import torch

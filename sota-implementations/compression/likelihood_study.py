@@ -14,19 +14,22 @@ actions are all zero, and the dataset's mean policy given to everyone.
     python sota-implementations/compression/likelihood_study.py --envs reacher --iterations 50
 
 Everything is cached under ``--work-dir`` (rerunning skips finished variants);
-the table is printed, and written to ``--results`` only when that is given.
+each env's ``results.json`` holds the settings it was made with, and a rerun (or
+``--report-only``, ``--merge``) with other settings is refused, naming them. The
+table is printed, and written to ``--results`` only when that is given.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import torch
 from utils import zero_means
 
+from torchrl_opc._fingerprints import describe_differences, differences
+from torchrl_opc._io import read_json, write_json_atomic
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.data import policy_dataset
@@ -95,6 +98,54 @@ def _work(args, env_name: str, work_dir: str | None = None) -> Path:
     return Path(work_dir or args.work_dir) / f"{env_name}{suffix}"
 
 
+CACHE_FORMAT = "torchrl_opc.likelihood_study"
+
+
+def cache_settings(args, env_name: str) -> dict:
+    """Every setting that shapes an env's cached results (what its cache is keyed by)."""
+    return {
+        "format": CACHE_FORMAT,
+        "env": env_name,
+        **{
+            name: getattr(args, name)
+            for name in (
+                "num_policies",
+                "trajectories",
+                "iterations",
+                "inner_steps",
+                "k",
+                "lr",
+                "eval_policies",
+                "seed",
+                "score",
+            )
+        },
+    }
+
+
+def read_cache(cache: Path, args, env_name: str) -> dict:
+    """The cached results of ``cache`` (``{}`` if none), refused if made with other settings."""
+    if not cache.is_file():
+        return {}
+    found = read_json(cache, "likelihood study results")
+    wanted = cache_settings(args, env_name)
+    settings = found.get("settings") if isinstance(found, dict) else None
+    if settings != wanted or not isinstance(found.get("results"), dict):
+        diff = describe_differences(
+            differences(settings if isinstance(settings, dict) else {}, wanted)
+        )
+        raise ValueError(
+            f"{str(cache)!r} holds results made with other settings ({diff or 'no settings'}): "
+            "move it away, or choose another --work-dir for these settings."
+        )
+    return found["results"]
+
+
+def write_cache(cache: Path, args, env_name: str, results: dict) -> None:
+    """Write ``results`` with the settings they were made with, atomically."""
+    write_json_atomic(cache, {"settings": cache_settings(args, env_name), "results": results})
+
+
 def run_env(env_name: str, args) -> dict:
     work = (
         Path(args.work_dir) / env_name
@@ -128,10 +179,8 @@ def run_env(env_name: str, args) -> dict:
         )
         return summarize(env_name, out)
 
-    results = {}
     cache = work / "results.json"
-    if cache.is_file():
-        results = json.loads(cache.read_text())
+    results = read_cache(cache, args, env_name)
     torch.manual_seed(args.seed)
     untrained = PolicyAutoencoder.from_dataset(curated.params, latent_dim=2)
     references = {
@@ -151,8 +200,8 @@ def run_env(env_name: str, args) -> dict:
         with torch.no_grad():
             results[variant] = {**yardstick(autoencoder(evaluation)), "train_seconds": seconds}
         print(f"[{env_name}] {variant}: {results[variant]}", flush=True)
-        cache.write_text(json.dumps(results, indent=1))
-    cache.write_text(json.dumps(results, indent=1))
+        write_cache(cache, args, env_name, results)
+    write_cache(cache, args, env_name, results)
     return results
 
 
@@ -204,16 +253,16 @@ def main() -> None:
     if args.report_only:  # the cached results only: nothing is curated, collected or trained
         all_results = {}
         for env_name in args.envs:
-            cache = _work(args, env_name) / "results.json"
-            all_results[env_name] = json.loads(cache.read_text()) if cache.is_file() else {}
+            all_results[env_name] = read_cache(
+                _work(args, env_name) / "results.json", args, env_name
+            )
     else:
         all_results = {env_name: run_env(env_name, args) for env_name in args.envs}
     for other in args.merge:  # variants run by other processes (one cache per process)
         for env_name, results in all_results.items():
             cache = _work(args, env_name, other) / "results.json"
-            if cache.is_file():
-                for name, row in json.loads(cache.read_text()).items():
-                    results.setdefault(name, row)
+            for name, row in read_cache(cache, args, env_name).items():
+                results.setdefault(name, row)
     text = table(all_results, args)
     print(text)
     if args.results:
