@@ -284,3 +284,36 @@ def test_search_collector_refuses_a_static_seed_and_weights():
     collector.update_policy_weights_()  # nothing to sync
     with pytest.raises(TypeError, match="no policy weights"):
         collector.update_policy_weights_(TensorDict(x=torch.zeros(1)))
+
+
+def test_searches_of_other_popsizes_and_episodes_share_a_batch():
+    """Generations of other popsizes (and episodes per solution) ending together failed in
+    the batch's stack: they come as a lazy stack, and each search trained in the set equals
+    itself alone, bit for bit, through the trainer."""
+    decoder = PolicyAutoencoder(PolicySpec.for_env("reacher").num_params, 2).decode
+
+    def searches():  # reacher's episodes all last 50 steps: the generations end together
+        return [
+            Search(PGPE(2, 4, seed=0), "speed", env_steps=800, decoder=decoder, seed=0),
+            Search(
+                PGPE(2, 8, seed=1),
+                "radial",
+                env_steps=1600,
+                decoder=decoder,
+                seed=1,
+                episodes_per_solution=2,
+            ),
+        ]
+
+    batch = next(iter(SearchCollector("reacher", searches())))
+    assert batch.batch_size == (2,)
+    assert [row["fitness"].shape for row in batch.unbind(0)] == [(4,), (8,)]
+    assert batch[1]["returns"].shape == (8, 2)
+    together = searches()
+    PGPESearchTrainer("reacher", together, progress_bar=False).train()
+    for index, search in enumerate(together):
+        alone = searches()[index : index + 1]
+        PGPESearchTrainer("reacher", alone, progress_bar=False).train()
+        assert torch.equal(alone[0].pgpe.center, search.pgpe.center)
+        assert alone[0].env_steps_used == search.env_steps_used
+        assert alone[0].curve == search.curve

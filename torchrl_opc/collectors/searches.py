@@ -19,7 +19,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 from torchrl.collectors import BaseCollector
 from torchrl.envs.utils import step_mdp
 
@@ -130,8 +130,12 @@ class SearchCollector(BaseCollector):
     ``[K]`` TensorDict with ``"search"`` (each generation's search index),
     ``"generation"``, ``"fitness"`` (``[K, popsize]``, the mean return of
     each solution's episodes, in the order of its ``ask()``), ``"returns"``
-    and ``"lengths"`` (``[K, popsize, episodes_per_solution]``) and
-    ``"env_steps"`` (the search's training env steps after it). The consumer
+    and ``"lengths"`` (``[K, popsize, episodes_per_solution]``),
+    ``"env_steps"`` (the search's training env steps after it) and TorchRL's
+    ``("collector", "mask")`` of the valid steps (``[K, E, max_steps]``, each
+    generation's episodes flattened, padded to the batch's most episodes ``E``).
+    Searches of other popsizes or episodes per solution ending together give a
+    lazy stack: row ``k`` holds generation ``k``'s own shapes (``batch[k]``). The consumer
     tells each of these searches its fitnesses (``search.pgpe.tell``, or a
     :class:`~torchrl_opc.trainers.PGPESearchTrainer` step) before asking for
     the next batch: the collector then queues each one's next generation
@@ -440,26 +444,35 @@ class SearchCollector(BaseCollector):
             rows.append((index, key[1], returns, lengths, search.env_steps_used))
         self._yielded = [(r[0], r[1], r[2].mean(-1).mean().item()) for r in rows]
         record_batch(self, sum(int(r[3].sum()) for r in rows), sum(r[3].numel() for r in rows))
-        return torch.stack(  # dense; a lazy stack when searches differ in popsize
-            [
-                TensorDict(
-                    {
-                        "search": torch.tensor(index),
-                        "generation": torch.tensor(generation),
-                        "fitness": returns.mean(-1).float(),
-                        "returns": returns,
-                        "lengths": lengths,
-                        "env_steps": torch.tensor(env_steps),
-                        MASK_KEY: self._valid_steps(lengths),
-                    }
-                )
-                for index, generation, returns, lengths, env_steps in rows
-            ]
-        )
+        episodes = max(r[3].numel() for r in rows)  # the most episodes of one generation
+        generations = [
+            TensorDict(
+                {
+                    "search": torch.tensor(index),
+                    "generation": torch.tensor(generation),
+                    "fitness": returns.mean(-1).float(),
+                    "returns": returns,
+                    "lengths": lengths,
+                    "env_steps": torch.tensor(env_steps),
+                    MASK_KEY: self._valid_steps(lengths, episodes),
+                }
+            )
+            for index, generation, returns, lengths, env_steps in rows
+        ]
+        if len({generation["returns"].shape for generation in generations}) == 1:
+            return torch.stack(generations)  # dense
+        # searches of other popsizes or episodes per solution: row k is generation k's own
+        return LazyStackedTensorDict.lazy_stack(generations)
 
-    def _valid_steps(self, lengths: torch.Tensor) -> torch.Tensor:
-        """TorchRL's ``("collector", "mask")`` of episodes of ``lengths``: ``[..., max_steps]``."""
-        return torch.arange(self.max_steps) < lengths.unsqueeze(-1)
+    def _valid_steps(self, lengths: torch.Tensor, episodes: int) -> torch.Tensor:
+        """TorchRL's ``("collector", "mask")`` of episodes of ``lengths``: ``[episodes, T]``.
+
+        The generation's episodes flattened (in ``lengths``' order) and padded with
+        invalid ones to the batch's ``episodes``, so every generation's mask has one
+        shape and TorchRL counts a batch's frames, a lazy stack's too.
+        """
+        mask = torch.arange(self.max_steps) < lengths.reshape(-1, 1)
+        return torch.cat([mask, mask.new_zeros(episodes - len(mask), self.max_steps)])
 
     def _continue_yielded(self) -> None:
         """Queue the next generation (and evaluation) of each search of the last batch."""

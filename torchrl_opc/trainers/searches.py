@@ -53,7 +53,8 @@ class PGPESearchLoss(LossKeysMixin, LossModule):
 
     Input keys (configurable with :meth:`set_keys`; batch size ``[K]``):
         * ``search``: each generation's search index ``[K]``.
-        * ``fitness``: each generation's fitnesses ``[K, popsize]``.
+        * ``fitness``: each generation's fitnesses ``[K, popsize]`` (a lazy stack
+          when the searches differ in popsize: row ``k`` is ``[popsize_k]``).
 
     Output entries: ``loss_pgpe`` and the detached ``fitness_mean`` (over the
     batch's solutions) and ``generations`` (``K``).
@@ -106,11 +107,15 @@ class PGPESearchLoss(LossKeysMixin, LossModule):
                 f"the batch's {self.tensor_keys.search!r} must hold distinct indices in "
                 f"[0, {len(self.searches)}), got {indices}."
             )
-        fitness = tensordict.get(self.tensor_keys.fitness)
+        fitness = self._fitness(tensordict)
         return [
             (self.searches[i], self.searches[i].surrogate_loss(fitness[k]))
             for k, i in enumerate(indices)
         ]
+
+    def _fitness(self, tensordict: TensorDictBase) -> list[torch.Tensor]:
+        """Each generation's ``[popsize]`` fitnesses (rows of a lazy stack may differ)."""
+        return [row.get(self.tensor_keys.fitness) for row in tensordict.unbind(0)]
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -126,10 +131,10 @@ class PGPESearchLoss(LossKeysMixin, LossModule):
 
     def outputs(self, tensordict: TensorDictBase, losses: list[torch.Tensor]) -> TensorDict:
         """The output entries of the batch ``tensordict`` whose surrogates are ``losses``."""
-        fitness = tensordict.get(self.tensor_keys.fitness)
+        fitness = torch.cat([row.float().flatten() for row in self._fitness(tensordict)])
         return TensorDict(
             loss_pgpe=torch.stack(losses).sum(),
-            fitness_mean=fitness.float().mean().detach(),
+            fitness_mean=fitness.mean().detach(),
             generations=torch.tensor(len(losses)),
             batch_size=[],
         )
