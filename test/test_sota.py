@@ -433,6 +433,9 @@ def test_optimization_tiny(tmp_path, run_python, refused_python):
     assert "| standard | O | 1 | 1 |" in (results / "q3_mountain_car_kept.md").read_text()
     table = (results / "q3_mountain_car.md").read_text()
     assert table.startswith("Made at: mountain_car, budget 1,200 env steps")
+    made = table.splitlines()[0]  # every table of the env says what it was made at
+    for name in ("kept", "coverage"):
+        assert (results / f"q3_mountain_car_{name}.md").read_text().startswith(made + "\n")
     for method, runs in (("WS-O-PGPE d1", 1), ("O-PGPE d1", 1), ("A-PGPE d1", 1), ("ddpg", 2)):
         assert f"| standard | **{method}** | {runs} |" in table
     assert (results / "q3_mountain_car_standard.png").stat().st_size > 10_000

@@ -193,19 +193,25 @@ def write_report(cfg: DictConfig, records_root: Path, results_dir: Path) -> None
             )
     for fam in ("O-PGPE", "WS-O-PGPE", "A-PGPE"):
         plot_family(env, fam, curves, dataset_best, budget, points, results_dir)
-    write_tables(rows, results_dir, env, made_at(cfg, records_root))
+    made = made_at(cfg, records_root)
+    write_tables(rows, results_dir, env, made)
     print((results_dir / f"q3_{env}.md").read_text())
-    write_kept_table(records_root, results_dir, env)
-    write_coverage(cfg, curves, tasks, results_dir)
+    write_kept_table(records_root, results_dir, env, made)
+    write_coverage(cfg, curves, tasks, results_dir, made)
 
 
-def write_coverage(cfg: DictConfig, curves: dict, tasks: list[str], results_dir: Path) -> None:
+def write_coverage(
+    cfg: DictConfig, curves: dict, tasks: list[str], results_dir: Path, made: str
+) -> None:
     """``q3_<env>_coverage.md``: per method and task, the finished runs of those the
-    configuration makes; what the tables do not yet hold is read here, not guessed."""
+    configuration makes; what the tables do not yet hold is read here, not guessed.
+    ``made``: the tables' "Made at" line, its first."""
     planned = planned_runs(cfg)
     finished = {m: [len(curves.get(t, {}).get(m, [])) for t in tasks] for m in planned}
     done = sum(map(sum, finished.values()))
     lines = [
+        made,
+        "",
         f"{cfg.env}: finished runs of the configured ones, per method and task "
         f"({done:,} of {sum(planned.values()) * len(tasks):,}; the tables average the "
         "finished ones).",
@@ -220,9 +226,10 @@ def write_coverage(cfg: DictConfig, curves: dict, tasks: list[str], results_dir:
     (results_dir / f"q3_{cfg.env}_coverage.md").write_text("\n".join(lines) + "\n")
 
 
-def write_kept_table(records_root: Path, results_dir: Path, env: str) -> None:
+def write_kept_table(records_root: Path, results_dir: Path, env: str, made: str) -> None:
     """``q3_<env>_kept.md``: per task, family and latent dim, how much of the dataset's best
-    behaviors the latent spaces hold (their ``kept`` records; none: no table)."""
+    behaviors the latent spaces hold (their ``kept`` records; none: no table). ``made``: the
+    tables' "Made at" line, its first."""
     paths = sorted((records_root / "kept").glob("*.json"))
     if not paths:
         return
@@ -240,6 +247,8 @@ def write_kept_table(records_root: Path, results_dir: Path, env: str) -> None:
             key = (task, record["family"], record["latent_dim"])
             groups.setdefault(key, []).append(kept)
     lines = [
+        made,
+        "",
         f"{env}: per task, the best OPC-curated policies (mean return on the shared evaluation "
         "episodes) and their reconstructions by each latent space; means over the latent "
         "spaces (runs).",
