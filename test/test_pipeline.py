@@ -109,6 +109,31 @@ def test_stages_refuse_each_others_work_dir(tmp_path) -> None:
         curate("reacher", tmp_path / "compression", **args)
 
 
+def test_stage_arguments_are_refused_before_any_folder(tmp_path) -> None:
+    """A bogus or absent device and a k beyond any mini-batch's particles were refused only
+    after the fingerprint was written and the trajectories collected; num_policies=10**9 left a
+    .stage.lock: every one is refused first, and no folder is made."""
+    from torchrl_opc.modules import PolicyPopulation
+    from torchrl_opc.pipeline import compress
+
+    pop = PolicyPopulation.uniform(
+        PolicySpec.for_env("reacher"), 8, generator=torch.Generator().manual_seed(0)
+    )
+    curated = CuratedDataset.from_scores(pop, torch.zeros(8), [0, 1, 2, 3], "OPC")
+    work = tmp_path / "work"
+    bad = [({"device": "bogus"}, "device must be a torch device")]
+    if not torch.cuda.is_available():
+        bad.append(({"device": "cuda"}, "has no CUDA"))
+    bad.append(({"k": 10**6, "batch_size": 2}, "k must not exceed the particles"))
+    for kwargs, match in bad:
+        with pytest.raises(ValueError, match=match):
+            compress("reacher", curated, work, trajectories_per_policy=1, progress=False, **kwargs)
+        assert not work.exists()
+    with pytest.raises(ValueError, match="num_policies=1000000000 asks for"):
+        curate("reacher", work, num_policies=10**9, progress=False)
+    assert not work.exists()
+
+
 def _run_driver(
     *overrides: str, env: dict | None = None, cwd: Path | None = None, hide_wandb: bool = False
 ) -> subprocess.CompletedProcess:

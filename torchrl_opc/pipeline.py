@@ -138,6 +138,10 @@ def _curate_arguments(
     """Check :func:`curate`'s arguments; return those that determine its output."""
     check_env_name(env_name)
     check_positive_int("num_policies", num_policies)
+    num_params = PolicySpec.for_env(env_name).num_params
+    check_memory_request(
+        "num_policies", num_policies, 4 * num_params * num_policies, "the population's parameters"
+    )
     fraction = check_finite_float("fraction", fraction)
     if not 0 < fraction <= 1:
         raise ValueError(f"fraction must be in (0, 1], got {fraction!r}.")
@@ -235,6 +239,18 @@ def _compress_arguments(
         "particle_stride": check_positive_int("particle_stride", particle_stride),
     }
     check_positive_int("k", k)
+    most = (
+        batch_size
+        * trajectories_per_policy
+        * -(-ENV_CLASSES[env_name].MAX_STEPS // particle_stride)
+    )
+    if loss == "occupancy_kl" and k > most:
+        raise ValueError(
+            f"k must not exceed the particles of a mini-batch, at most {most:,} here (batch_size "
+            f"{batch_size} x trajectories_per_policy {trajectories_per_policy} x "
+            f"{ENV_CLASSES[env_name].MAX_STEPS} steps / particle_stride {particle_stride}), "
+            f"got {k}."
+        )
     if action_std not in ACTION_STD_CHOICES:
         raise ValueError(
             f"action_std must be one of {list(ACTION_STD_CHOICES)}, got {action_std!r}."
@@ -254,6 +270,18 @@ def _compress_arguments(
         if likelihood_stride != 1:  # recorded only when set: older fingerprints still match
             arguments["likelihood_stride"] = likelihood_stride
     return arguments
+
+
+def _check_device(device: torch.device | str | None) -> None:
+    """Refuse, before any work, a ``device`` torch does not know or this machine lacks."""
+    if device is None:
+        return
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as error:
+        raise ValueError(f"device must be a torch device, got {device!r} ({error}).") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {str(device)!r} was asked for, and this machine has no CUDA.")
 
 
 def _optimize_arguments(
@@ -822,6 +850,7 @@ def compress(
     )
     seed = arguments["seed"]  # the checked int (a NumPy integer is not a torch seed)
     spec = PolicySpec.for_env(env_name)
+    _check_device(device)
     if not isinstance(curated, CuratedDataset):
         raise TypeError(f"curated must be a CuratedDataset, got {type(curated).__name__}.")
     if curated.params.ndim != 2 or curated.params.shape[1] != spec.num_params:
