@@ -379,6 +379,9 @@ def test_damaged_trainer_checkpoint_is_refused(tmp_path):
     damaged.write_bytes(data[: len(data) - 200])
     with pytest.raises(ValueError, match="damaged"):
         fresh.load_from_file(damaged)
+    # resuming into it said "not a PGPETrainer checkpoint ... choose another path"
+    with pytest.raises(ValueError, match=r"damaged.*cannot be read \(truncated or overwritten\)"):
+        _pgpe_trainer(2, damaged)
     flipped = bytearray(data)
     flipped[len(data) // 2] ^= 0xFF
     damaged.write_bytes(bytes(flipped))

@@ -400,6 +400,22 @@ def is_checked_record(path: str | os.PathLike, format: str) -> bool:
         return False
 
 
+def names_format(path: str | os.PathLike, format: str) -> bool:
+    """Whether ``path`` starts as a ``torch.save`` zip naming ``format`` in its first 64 KiB.
+
+    True for a :func:`pack_checked` record whose archive is cut or damaged (so
+    :func:`is_checked_record` cannot read it): torch stores the record's small
+    pickle uncompressed at the start, where its ``format`` string still is. Tells
+    a damaged checkpoint from another program's file.
+    """
+    try:
+        with open(path, "rb") as file:
+            head = file.read(_MAX_RECORD_PICKLE)
+    except OSError:
+        return False
+    return head.startswith(_ZIP_MAGIC) and format.encode() in head
+
+
 def safe_torch_load(source: str | os.PathLike | bytes, what: str, name: str | None = None) -> Any:
     """``torch.load(source, weights_only=True)``: tensors and plain containers only.
 

@@ -21,6 +21,7 @@ from torchrl_opc._checks import find_non_finite, is_count
 from torchrl_opc._io import (
     damaged_error,
     is_checked_record,
+    names_format,
     pack_checked,
     safe_torch_load,
     torch_save_atomic,
@@ -92,6 +93,13 @@ class CheckpointedTrainer(Trainer):
         if path.is_symlink() or not path.is_file():
             problem = "it is not a regular file"
         elif not cls._looks_like_checkpoint(path):
+            if names_format(path, cls.CHECKPOINT_FORMAT):  # its own, cut or overwritten
+                raise damaged_error(
+                    path,
+                    "cannot be read (truncated or overwritten)",
+                    f"the {cls.__name__} checkpoint",
+                    "delete it to restart the run, or restore it from a backup",
+                )
             problem = f"it has no {cls.CHECKPOINT_FORMAT!r} record"
         else:
             stat = path.stat()
