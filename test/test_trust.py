@@ -380,7 +380,8 @@ def test_damaged_trainer_checkpoint_is_refused(tmp_path):
     with pytest.raises(ValueError, match="damaged"):
         fresh.load_from_file(damaged)
     # resuming into it said "not a PGPETrainer checkpoint ... choose another path"
-    with pytest.raises(ValueError, match=r"damaged.*cannot be read \(truncated or overwritten\)"):
+    message = r"cannot be read \(truncated or overwritten\): the PGPETrainer checkpoint is damaged"
+    with pytest.raises(ValueError, match=message):
         _pgpe_trainer(2, damaged)
     flipped = bytearray(data)
     flipped[len(data) // 2] ^= 0xFF
