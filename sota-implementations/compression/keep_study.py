@@ -96,6 +96,30 @@ def variant_settings(variant: str) -> dict:
     return out
 
 
+class Projection(torch.nn.Module):
+    """The best rank-``k`` linear reconstruction of a dataset: its top ``k`` principal components.
+
+    Each policy, standardized per coordinate as the autoencoder standardizes it, is
+    projected onto the span of the top ``k`` right singular vectors of the standardized
+    dataset and mapped back. The App. E decoder's last layer is linear, so its
+    reconstructions lie in an affine subspace of dimension 25; this reference shows what
+    the best subspace of a dimension keeps (best in parameter distance, not behavior).
+    """
+
+    def __init__(self, params: torch.Tensor, k: int) -> None:
+        super().__init__()
+        data = params.double()
+        self.register_buffer("mean", data.mean(0))
+        std = data.std(0, correction=0)
+        self.register_buffer("std", torch.where(std > 0, std, torch.ones_like(std)))
+        _, _, vh = torch.linalg.svd((data - self.mean) / self.std, full_matrices=False)
+        self.register_buffer("basis", vh[:k])  # [k, num_params]
+
+    def forward(self, params: torch.Tensor) -> torch.Tensor:
+        z = (params.double() - self.mean) / self.std
+        return ((z @ self.basis.T @ self.basis) * self.std + self.mean).to(params.dtype)
+
+
 def settings(args, variant: str) -> dict:
     """Everything that shapes a run's numbers (its record holds them)."""
     return {
@@ -146,6 +170,14 @@ def run(args) -> None:
                 )
             continue
         todo.append((name, wanted))
+    keep = None
+    for k in args.projections:  # references without training: the best rank-k subspaces
+        if not records.has("reference", f"projection_{k}"):
+            keep = keep or KeepMeasure(
+                args.env, curated.params, top=KEEP_TOP, trajectories_per_policy=5, seed=0
+            )
+            judged = judge(args, curated.params, Projection(curated.params, k), keep)
+            records.write("reference", f"projection_{k}", judged)
     if not todo:
         return
     store = PolicyPopulationCollector(
@@ -156,7 +188,9 @@ def run(args) -> None:
         seed=0,
         progress=False,
     ).collect()
-    keep = KeepMeasure(args.env, curated.params, top=KEEP_TOP, trajectories_per_policy=5, seed=0)
+    keep = keep or KeepMeasure(
+        args.env, curated.params, top=KEEP_TOP, trajectories_per_policy=5, seed=0
+    )
     reference = f"untrained_d{args.latent_dim}_s{args.seed}"
     if not records.has("reference", reference):
         untrained = initial_autoencoder(curated.params, args.latent_dim, args.seed)
@@ -218,7 +252,7 @@ def report(args) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--env", required=True, choices=sorted(TASKS))
-    parser.add_argument("--variants", nargs="+", default=["mixture", "per_policy_1"])
+    parser.add_argument("--variants", nargs="*", default=["mixture", "per_policy_1"])
     parser.add_argument("--latent-dim", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=None, help="default: the coverage rule")
@@ -227,6 +261,13 @@ def main() -> None:
     parser.add_argument("--records", default=None)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument(
+        "--projections",
+        nargs="*",
+        type=int,
+        default=[],
+        help="references: each policy projected on the dataset's top k principal components",
+    )
     args = parser.parse_args()
     args.records = args.records or str(Path(args.work_dir) / "records")
     for variant in args.variants:
