@@ -796,3 +796,11 @@ def test_bad_priority_weights_refused() -> None:
     ):
         with pytest.raises(ValueError, match="priority_weight"):
             loss_fn(td.clone().set("priority_weight", bad))
+
+
+@pytest.mark.parametrize("loss_class", [OccupancyKLLoss, ActionKLLoss])
+def test_an_autoencoder_of_another_size_is_refused_at_construction(loss_class) -> None:
+    """A spec of other policies was accepted until the loss's first use."""
+    with pytest.raises(ValueError, match=r"policies of 100 parameters.*policy_spec's have"):
+        loss_class(PolicyAutoencoder(100, 2), SPEC)
+    loss_class(PolicyAutoencoder(SPEC.num_params, 2), SPEC)  # the right size

@@ -67,7 +67,6 @@ from torchrl_opc._io import (
     module_digest,
     save_checked,
     tensor_digest,
-    write_json_atomic,
 )
 from torchrl_opc._seeding import init_linear_layers_
 from torchrl_opc.collectors import PolicyPopulationCollector
@@ -560,7 +559,7 @@ def curate(
             remove()
         if problem is None and not store_diff and CuratedDataset.is_saved(path):
             return CuratedDataset.load(path)  # else none, or a save cut before its commit
-        write_json_atomic(fingerprint_file, expected)
+        stage_cache.write_fingerprint(fingerprint_file, expected)
         store = collector.collect()  # verified with verify_store
         if score == "OPC":
             scores = occupancy_uniqueness(
@@ -926,7 +925,7 @@ def compress(
                 removals.append(stage_cache.store_removal(collector.storage_dir))
             for remove in removals:  # every removal was checked before the first runs
                 remove()
-        write_json_atomic(fingerprint_file, expected)
+        stage_cache.write_fingerprint(fingerprint_file, expected)
         store = collector.collect()  # verified with verify_store
         autoencoder = train_autoencoder(
             env_name,
@@ -1234,7 +1233,7 @@ def optimize(
                     "a PGPE result",
                     "rerun with overwrite=True to compute it again",
                 )
-            write_json_atomic(fingerprint_file, expected)
+            stage_cache.write_fingerprint(fingerprint_file, expected)
         spec = PolicySpec.for_env(env_name)
         max_steps = ENV_CLASSES[env_name].MAX_STEPS
         actor = LatentDecoderActor(decoder, spec)

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from torchrl_opc._fingerprints import describe_differences, differences
-from torchrl_opc._io import DirectoryLock, read_json, safe_torch_load
+from torchrl_opc._io import DirectoryLock, read_json, safe_torch_load, write_json_atomic
 from torchrl_opc.collectors import PolicyPopulationCollector
 from torchrl_opc.curation import CuratedDataset
 from torchrl_opc.curation import dataset as curated_dataset
@@ -39,6 +39,7 @@ __all__ = [
     "store_problem",
     "store_removal",
     "work_dir_path",
+    "write_fingerprint",
 ]
 
 STAGE_LOCK = ".stage.lock"
@@ -66,6 +67,19 @@ def read_fingerprint(path: Path) -> dict | None:
             "expected a JSON object: it is damaged; pass overwrite=True or use another work_dir."
         )
     return found
+
+
+def write_fingerprint(path: Path, expected: dict) -> None:
+    """Write the stage fingerprint ``expected`` to ``path`` unless it holds it already.
+
+    A rerun of a finished stage writes nothing (its files keep their times).
+    """
+    try:
+        if read_fingerprint(path) == expected:
+            return
+    except ValueError:
+        pass  # a damaged one is replaced (the caller has decided to write)
+    write_json_atomic(path, expected)
 
 
 def fingerprint_problem(path: Path, expected: dict, has_outputs: bool) -> str | None:

@@ -106,6 +106,16 @@ def _policy_particle_weights(particle_policy: torch.Tensor, num_policies: int) -
     return counts[particle_policy].reciprocal()
 
 
+def _check_sizes(autoencoder: nn.Module, spec: PolicySpec) -> None:
+    """Refuse, at construction, an autoencoder of policies of another size than ``spec``'s."""
+    size = getattr(autoencoder, "num_params", None)
+    if isinstance(size, int) and size != spec.num_params:
+        raise ValueError(
+            f"autoencoder reconstructs policies of {size} parameters, but policy_spec's have "
+            f"{spec.num_params}: they are of other architectures or envs."
+        )
+
+
 def _check_params(params: torch.Tensor, key: NestedKey, spec: PolicySpec) -> None:
     if params.ndim != 2 or params.shape[1] != spec.num_params or not params.is_floating_point():
         raise ValueError(
@@ -435,6 +445,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             raise TypeError(f"autoencoder must be an nn.Module, got {type(autoencoder).__name__}.")
         if not isinstance(policy_spec, PolicySpec):
             raise TypeError(f"policy_spec must be a PolicySpec, got {type(policy_spec).__name__}.")
+        _check_sizes(autoencoder, policy_spec)
         if action_std not in ACTION_STD_CHOICES:
             raise ValueError(
                 f"action_std must be one of {list(ACTION_STD_CHOICES)}, got {action_std!r}."
@@ -910,6 +921,7 @@ class ActionKLLoss(LossKeysMixin, LossModule):
             raise TypeError(f"autoencoder must be an nn.Module, got {type(autoencoder).__name__}.")
         if not isinstance(policy_spec, PolicySpec):
             raise TypeError(f"policy_spec must be a PolicySpec, got {type(policy_spec).__name__}.")
+        _check_sizes(autoencoder, policy_spec)
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
         self.autoencoder = autoencoder
