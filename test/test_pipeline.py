@@ -101,11 +101,11 @@ def test_stages_refuse_each_others_work_dir(tmp_path) -> None:
     assert not (tmp_path / "curation" / "compression.fingerprint.json").exists()
     again = curate("reacher", tmp_path / "curation", **args)
     assert again.policy_ids.tolist() == curated.policy_ids.tolist()
-    args = dict(trajectories_per_policy=1, batch_size=2, inner_steps=1, k=5, iterations=1)
-    compress("reacher", curated, tmp_path / "compression", progress=False, **args)
+    tiny = dict(trajectories_per_policy=1, batch_size=2, inner_steps=1, k=5, iterations=1)
+    compress("reacher", curated, tmp_path / "compression", progress=False, **tiny)
     fingerprint = tmp_path / "compression" / "compression.fingerprint.json"
     written = fingerprint.stat().st_mtime_ns
-    compress("reacher", curated, tmp_path / "compression", progress=False, **args)
+    compress("reacher", curated, tmp_path / "compression", progress=False, **tiny)
     assert fingerprint.stat().st_mtime_ns == written  # a rerun rewrote it every time
     with pytest.raises(ValueError, match="is compress's work dir .*compression.fingerprint"):
         curate("reacher", tmp_path / "compression", **args)
