@@ -567,6 +567,46 @@ def test_second_collector_on_one_directory_is_refused(tmp_path, reference):
     assert (collector(path).collect().trajectories() == reference[1]).all()
 
 
+def test_lock_files_that_are_links_and_linked_work_dirs_are_refused(tmp_path):
+    """A dangling .stage.lock link was followed (a file made outside the work dir); a work
+    dir that is a loop of links gave a bare FileExistsError."""
+    from torchrl_opc.pipeline import curate
+
+    work = tmp_path / "work"
+    work.mkdir()
+    outside = tmp_path / "outside.txt"
+    (work / ".stage.lock").symlink_to(outside)
+    with pytest.raises(ValueError, match=r"\.stage\.lock.* is a symbolic link; refusing"):
+        curate(ENV, work, num_policies=20, score="APC", k=3, progress=False)
+    assert not outside.exists()
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    with pytest.raises(ValueError, match="symbolic link to nowhere"):
+        curate(ENV, loop, num_policies=20, score="APC", k=3, progress=False)
+
+
+def test_a_finished_stage_reads_back_on_a_read_only_file_system(tmp_path, monkeypatch):
+    """Creating .stage.lock failed with EROFS, so a finished stage could not be read back."""
+    import errno
+
+    from torchrl_opc import _io
+    from torchrl_opc.pipeline import curate
+
+    args = dict(num_policies=20, fraction=0.2, score="APC", k=3, progress=False)
+    made = curate(ENV, tmp_path / "work", **args)
+    (tmp_path / "work" / ".stage.lock").unlink()  # as if copied to a read-only mount
+    real_open = os.open
+
+    def read_only(path, flags, *rest):
+        if flags & (os.O_RDWR | os.O_WRONLY | os.O_CREAT):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+        return real_open(path, flags, *rest)
+
+    monkeypatch.setattr(_io.os, "open", read_only)
+    again = curate(ENV, tmp_path / "work", **args)
+    assert torch.equal(again.policy_ids, made.policy_ids)
+
+
 def test_a_lock_held_by_another_process_is_refused(tmp_path):
     path = tmp_path / "store"
     path.mkdir()

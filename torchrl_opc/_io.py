@@ -455,7 +455,11 @@ class DirectoryLock:
     (created if missing, never deleted); the operating system releases it when
     the holder exits, even if it is killed. A second holder, in this process
     or another, gets a :class:`LockedError` naming the directory instead of
-    waiting.
+    waiting. A lock file that is a symbolic link is refused (never followed
+    out of the directory). On a read-only file system the lock is taken on
+    the lock file opened for reading, or, without one, not at all (nothing
+    can write there: a finished stage is read back, and a write fails saying
+    the file system is read-only).
 
     Args:
         directory: the directory (it must exist).
@@ -488,7 +492,20 @@ class DirectoryLock:
         """Take the lock, or raise a :class:`LockedError` if another holder has it."""
         if self._fd is not None:
             return
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as error:
+            if error.errno == errno.ELOOP:
+                raise ValueError(
+                    f"the lock file {str(self.path)!r} is a symbolic link; refusing to follow it "
+                    "(it could make a file outside the directory): remove it."
+                ) from None
+            if error.errno != errno.EROFS:
+                raise
+            if not self.path.is_file():
+                self._fd = -1  # a read-only file system: no writer can come
+                return
+            fd = os.open(self.path, os.O_RDONLY | os.O_NOFOLLOW)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as error:
@@ -506,6 +523,8 @@ class DirectoryLock:
         """Give the lock back (a no-op if not held)."""
         if self._fd is not None:
             fd, self._fd = self._fd, None
+            if fd < 0:  # read-only, without a lock file
+                return
             try:
                 fcntl.flock(fd, fcntl.LOCK_UN)
             finally:

@@ -239,6 +239,11 @@ def work_dir_path(work_dir: str | Path, name: str = "work_dir") -> Path:
     path = Path(work_dir)
     if path.exists() and not path.is_dir():
         raise ValueError(f"{name} {str(path)!r} is a file, expected a directory (or a new path).")
+    if path.is_symlink() and not path.exists():
+        raise ValueError(
+            f"{name} {str(path)!r} is a symbolic link to nowhere (or a loop of links), expected "
+            "a directory (or a new path)."
+        )
     return path
 
 
