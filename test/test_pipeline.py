@@ -176,6 +176,33 @@ def _left_in_temp(tmp_path: Path) -> list:
     return left + [p for p in temp.rglob("*") if not p.is_dir()]
 
 
+@pytest.mark.parametrize("experiment", ["pipeline", "curation", "compression", "optimization"])
+def test_a_plain_run_writes_no_tracked_file(experiment) -> None:
+    """The quickstart rewrote the committed figures on every newcomer's machine: each script's
+    committed configuration writes results/ only with refresh_results=true."""
+    from omegaconf import OmegaConf
+
+    from torchrl_opc._results import choose_results_dir
+
+    script_dir = ROOT / "sota-implementations" / experiment
+    cfg = OmegaConf.load(script_dir / "config.yaml")
+    assert cfg.refresh_results is False and cfg.paths.results_dir is None
+    where = dict(explicit=None, committed=script_dir / "results", elsewhere="work/results")
+    assert choose_results_dir([], **where, refresh=cfg.refresh_results) == Path("work/results")
+    assert choose_results_dir([], **where, refresh=True) == script_dir / "results"
+
+
+def test_refreshing_the_committed_results_from_another_configuration_is_refused(tmp_path):
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    before = _digests(COMMITTED)
+    out = _run_driver(*TINY, "refresh_results=true", cwd=cwd, env=_temp_env(tmp_path))
+    assert out.returncode != 0
+    assert "refresh_results=true writes the committed results/" in out.stderr
+    assert "curation.num_policies=200" in out.stderr
+    assert _digests(COMMITTED) == before
+
+
 def test_driver_refuses_an_unknown_env_before_making_any_folder(tmp_path) -> None:
     cwd = tmp_path / "cwd"
     cwd.mkdir()

@@ -42,7 +42,7 @@ __all__ = [
     "write_csv",
 ]
 
-NEUTRAL_OVERRIDES = ("paths.", "torch_threads")
+NEUTRAL_OVERRIDES = ("paths.", "torch_threads", "refresh_results")
 """Override prefixes that do not change what a run computes (where it keeps files, threads)."""
 
 
@@ -162,33 +162,51 @@ def choose_results_dir(
     elsewhere: str | os.PathLike,
     neutral: Iterable[str] = NEUTRAL_OVERRIDES,
     complete: bool = True,
+    refresh: bool = False,
 ) -> Path:
     """The folder a script's tables and figures go to.
+
+    The committed ``results/`` only when asked for (``refresh_results=true``,
+    ``refresh``) at the committed configuration: a plain run of a script, a
+    newcomer's first one included, never rewrites tracked files.
 
     Args:
         overrides: the run's command-line overrides.
         explicit: ``paths.results_dir`` when set: used as given.
-        committed: the committed ``results/`` folder, for the committed
-            configuration (see :func:`is_committed_configuration`).
-        elsewhere: where any other configuration's results go (e.g.
-            ``<work_dir>/results``).
+        committed: the committed ``results/`` folder, for a refresh of the
+            committed configuration (see :func:`is_committed_configuration`).
+        elsewhere: where any other run's results go (e.g. ``<work_dir>/results``).
         neutral: the override prefixes that keep the committed configuration.
         complete: whether the run covers its whole configuration (a report of
             some of its runs only is never written over the committed one).
+        refresh: the script's ``refresh_results``: write the committed folder.
+
+    Raises:
+        ValueError: if ``refresh`` is asked for by a run of another configuration.
 
     Examples:
         >>> from torchrl_opc._results import choose_results_dir
         >>> dirs = dict(explicit=None, committed="results", elsewhere="runs/results")
+        >>> str(choose_results_dir(["paths.work_dir=runs"], **dirs))
+        'runs/results'
+        >>> str(choose_results_dir(["paths.work_dir=runs"], **dirs, refresh=True))
+        'results'
         >>> str(choose_results_dir(["seeds=[0]"], **dirs))
         'runs/results'
-        >>> str(choose_results_dir(["paths.work_dir=runs"], **dirs))
-        'results'
     """
     if explicit:
         return Path(explicit)
-    if complete and is_committed_configuration(overrides, neutral):
+    committed_configuration = is_committed_configuration(overrides, neutral)
+    if refresh and not committed_configuration:
+        changed = [o for o in overrides if not o.lstrip("+~").startswith(tuple(neutral))]
+        raise ValueError(
+            f"refresh_results=true writes the committed results/, which hold the committed "
+            f"configuration's numbers only, and this run changes it ({changed}): drop those "
+            "overrides, or refresh_results."
+        )
+    if refresh and complete:
         return Path(committed)
-    return Path(elsewhere)  # a run of another configuration never touches results/
+    return Path(elsewhere)  # a plain run, or another configuration, never touches results/
 
 
 def format_value(value: object) -> str:

@@ -470,6 +470,7 @@ def main(cfg: DictConfig) -> None:
         committed=Path(__file__).parent / "results",
         elsewhere=Path(cfg.paths.work_dir) / "results",
         neutral=(*NEUTRAL_OVERRIDES, *SUBSET_OVERRIDES, "stop_at="),
+        refresh=cfg.refresh_results,
     )
     records_dir = choose_results_dir(overrides, **where) / "records"  # a subset's are the same
     runs = {}  # env -> (results, references, runs skipped)

@@ -51,8 +51,10 @@ logger:
 paths:
   curation_dir: runs/curation   # where curation.py wrote curated_{APC,OPC} per env
   work_dir: runs/compression    # trajectory stores, checkpoints, logs (resumable)
-  results_dir: null             # tables and figures; null: results/ beside this script at
-                                # this config (paths.*, threads overridden), else work_dir/results
+  results_dir: null             # tables, figures, records; null: work_dir/results, or with
+                                # refresh_results the committed results/ beside this script
+
+refresh_results: false          # true: write the committed results/ (this configuration only)
 
 defaults:                    # Hydra makes no folder or file of its own (README, Development)
   - override hydra/job_logging: none   # it configures no logging: no <script>.log file

@@ -27,8 +27,10 @@ torch_threads: null           # e.g. 1 on a shared machine; null: torch's defaul
 
 paths:
   work_dir: runs/curation    # trajectory stores and scores (large, resumable), from the launch dir
-  results_dir: null          # tables and figures; null: results/ beside this script at
-                             # this config (paths.*, threads overridden), else work_dir/results
+  results_dir: null          # tables and figures; null: work_dir/results, or with
+                             # refresh_results the committed results/ beside this script
+
+refresh_results: false       # true: write the committed results/ (this configuration only)
 
 defaults:                    # Hydra makes no folder or file of its own (README, Development)
   - override hydra/job_logging: none   # it configures no logging: no <script>.log file

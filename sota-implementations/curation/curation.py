@@ -105,6 +105,7 @@ def main(cfg: DictConfig) -> None:
         HydraConfig.get().overrides.task,
         explicit=cfg.paths.results_dir,
         committed=Path(__file__).parent / "results",
+        refresh=cfg.refresh_results,
         elsewhere=Path(cfg.paths.work_dir) / "results",
     )
     results_dir.mkdir(parents=True, exist_ok=True)

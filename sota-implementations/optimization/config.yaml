@@ -84,7 +84,10 @@ stop_at: null                # e.g. "2026-12-20 00:10" (UTC): start no run that 
 paths:
   curation_dir: runs/curation       # Q1's curated datasets and their trajectories
   work_dir: runs/q3                 # trajectory stores, checkpoints (resumable; not committed)
-  results_dir: null                 # null: results/ beside this script at this configuration
+  results_dir: null                 # null: work_dir/results, or with refresh_results the
+                                    # committed results/ beside this script (records too)
+
+refresh_results: false              # true: write the committed results/ (this configuration only)
 
 defaults:                    # Hydra makes no folder or file of its own (README, Development)
   - override hydra/job_logging: none

@@ -569,6 +569,7 @@ def main(cfg: DictConfig) -> None:
         HydraConfig.get().overrides.task,
         explicit=cfg.paths.results_dir,
         committed=Path(__file__).parent / "results",
+        refresh=cfg.refresh_results,
         elsewhere=Path(cfg.paths.work_dir) / "results",
         neutral=NEUTRAL,
     )

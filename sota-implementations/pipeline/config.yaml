@@ -40,8 +40,10 @@ logger:
 
 paths:
   work_dir: runs/pipeline/${env}   # every stage resumes from here
-  results_dir: null                # the plot; null: results/ beside this script at this
-                                   # config (paths.*, logger.* overridden), else work_dir/results
+  results_dir: null                # the plots; null: work_dir/results, or with
+                                   # refresh_results the committed results/ beside this script
+
+refresh_results: false             # true: write the committed results/ (this configuration only)
 
 defaults:                    # Hydra makes no folder or file of its own (README, Development)
   - override hydra/job_logging: none   # it configures no logging: no <script>.log file

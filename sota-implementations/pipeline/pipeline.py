@@ -223,6 +223,7 @@ def run(cfg: DictConfig) -> None:
         HydraConfig.get().overrides.task,
         explicit=cfg.paths.results_dir,
         committed=Path(__file__).parent / "results",
+        refresh=cfg.refresh_results,
         elsewhere=work_dir / "results",
         neutral=NEUTRAL,
     )
