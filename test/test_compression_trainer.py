@@ -166,6 +166,32 @@ def test_resume_after_interruption_is_exact(reacher_data, tmp_path, prioritized)
     assert not path.with_name(path.name + ".tmp").exists()
 
 
+def test_checkpoints_by_time_lose_at_most_that_much_work(reacher_data, tmp_path) -> None:
+    """A Ctrl-C at iteration 3 of 228 reran from 0 (checkpoints every 100 iterations): with
+    checkpoint_seconds the last finished iteration is saved, and the resumed run is exact."""
+    spec, data = reacher_data
+    kwargs = dict(batch_size=5, inner_steps=2, iterations=6, seed=3)
+    straight = _trainer(spec, data, **kwargs)
+    straight.train()
+    path = tmp_path / "ckpt.pt"
+    crashing = _trainer(spec, data, checkpoint_path=path, checkpoint_seconds=0.0, **kwargs)
+
+    def crash():
+        if crashing.iteration == 4:
+            raise KeyboardInterrupt
+
+    crashing.register_op("post_steps", crash)
+    with pytest.raises(KeyboardInterrupt):
+        crashing.train()
+    assert read_checkpoint(path)["iteration"] == 4  # not 0: the interval is 100
+    resumed = _trainer(spec, data, checkpoint_path=path, **kwargs)
+    resumed.train()
+    for key, value in straight.loss_module.state_dict().items():
+        assert torch.equal(resumed.loss_module.state_dict()[key], value), key
+    with pytest.raises(ValueError, match="checkpoint_seconds"):
+        _trainer(spec, data, checkpoint_seconds=-1.0)
+
+
 def test_checkpoint_of_another_run_refused(reacher_data, tmp_path) -> None:
     spec, data = reacher_data
     path = tmp_path / "ckpt.pt"

@@ -14,6 +14,7 @@ import contextlib
 import copy
 import math
 import os
+import time
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
@@ -284,7 +285,8 @@ class CompressionTrainer(Trainer):
 
     With ``checkpoint_path``, the trainer writes the loss module, the
     optimizer, the sampling generator and the iteration every
-    ``checkpoint_interval`` iterations and at the end (the trainer's
+    ``checkpoint_interval`` iterations, every ``checkpoint_seconds`` of
+    training (60 by default) and at the end (the trainer's
     ``save_trainer_file``, atomically: a temporary file moved into place), and
     :meth:`train` starts from that file when it exists, so an interrupted run
     resumes and ends with the same weights as an uninterrupted one.
@@ -315,6 +317,9 @@ class CompressionTrainer(Trainer):
         log_interval: iterations per logged point.
         checkpoint_path: checkpoint file, or ``None`` for none.
         checkpoint_interval: iterations between checkpoints.
+        checkpoint_seconds: also checkpoint once this many seconds of training
+            passed since the last checkpoint (``None``: by iterations only), so
+            a stop loses at most about that much work.
         seed: seed of the mini-batch draws.
         progress: show a tqdm progress bar.
         eval_batch: a held-out ``[P']`` mini-batch of the dataset's layout, or ``None``.
@@ -374,6 +379,7 @@ class CompressionTrainer(Trainer):
         log_interval: int = 10,
         checkpoint_path: str | os.PathLike | None = None,
         checkpoint_interval: int = 100,
+        checkpoint_seconds: float | None = 60.0,
         seed: int = 0,
         progress: bool = True,
         eval_batch: TensorDictBase | None = None,
@@ -425,6 +431,14 @@ class CompressionTrainer(Trainer):
         self.log_interval = check_positive_int("log_interval", log_interval)
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         self.checkpoint_interval = check_positive_int("checkpoint_interval", checkpoint_interval)
+        self.checkpoint_seconds = (
+            None
+            if checkpoint_seconds is None
+            else check_finite_float("checkpoint_seconds", checkpoint_seconds)
+        )
+        if self.checkpoint_seconds is not None and self.checkpoint_seconds < 0:
+            raise ValueError(f"checkpoint_seconds must be >= 0, got {checkpoint_seconds!r}.")
+        self._saved_at = time.monotonic()  # of the last checkpoint (or of the start of train)
         self.progress = progress
         self.generator = torch.Generator().manual_seed(seed)
         self.sampler = self._check_sampler(sampler, loss_module, len(dataset))
@@ -581,6 +595,11 @@ class CompressionTrainer(Trainer):
         self.iteration += 1
         self.history.append(out)
         self._window.append(out)
+        due = self.checkpoint_seconds is not None and (
+            time.monotonic() - self._saved_at >= self.checkpoint_seconds
+        )
+        if self.checkpoint_path is not None and due and self.iteration < self.iterations:
+            self._save_trainer()  # by time, between the interval's checkpoints
 
     def _log_point(self) -> bool:
         return self.iteration % self.log_interval == 0 or self.iteration == self.iterations
@@ -643,6 +662,7 @@ class CompressionTrainer(Trainer):
         """
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
             self.load_from_file(self.checkpoint_path)
+        self._saved_at = time.monotonic()  # the time-based checkpoints count from here
         if self.iteration < self.iterations:
             super().train()
         return torch.stack(self.history)
@@ -676,6 +696,7 @@ class CompressionTrainer(Trainer):
         """The trainer's scheduled checkpoint: :meth:`save` to :attr:`checkpoint_path`."""
         self.save(self.checkpoint_path)
         self._checkpoint_iteration = self.iteration
+        self._saved_at = time.monotonic()
 
     def evaluate(self, batch: TensorDictBase) -> TensorDict:
         """The loss outputs on ``batch`` without gradient (e.g. a held-out mini-batch)."""
