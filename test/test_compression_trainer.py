@@ -128,6 +128,18 @@ def test_action_kl_training_on_trajectory_layout(reacher_data) -> None:
     assert last < 0.5 * first
 
 
+def _stopped_at(trainer: CompressionTrainer, iteration: int) -> None:
+    """Train ``trainer`` until a Ctrl-C right after ``iteration`` (its ``post_steps`` hooks ran)."""
+
+    def stop():
+        if trainer.iteration == iteration:
+            raise KeyboardInterrupt
+
+    trainer.register_op("post_steps", stop)
+    with pytest.raises(KeyboardInterrupt):
+        trainer.train()
+
+
 @pytest.mark.parametrize("prioritized", [False, True])
 def test_resume_after_interruption_is_exact(reacher_data, tmp_path, prioritized) -> None:
     spec, data = reacher_data
@@ -143,14 +155,7 @@ def test_resume_after_interruption_is_exact(reacher_data, tmp_path, prioritized)
     crashing = _trainer(
         spec, data, checkpoint_path=path, checkpoint_interval=3, sampler=sampler(), **kwargs
     )
-
-    def crash():
-        if crashing.iteration == 4:
-            raise KeyboardInterrupt
-
-    crashing.register_op("post_steps", crash)
-    with pytest.raises(KeyboardInterrupt):
-        crashing.train()
+    _stopped_at(crashing, 4)
     assert read_checkpoint(path)["iteration"] == 3
 
     resumed = _trainer(spec, data, checkpoint_path=path, init_seed=99, sampler=sampler(), **kwargs)
@@ -175,14 +180,7 @@ def test_checkpoints_by_time_lose_at_most_that_much_work(reacher_data, tmp_path)
     straight.train()
     path = tmp_path / "ckpt.pt"
     crashing = _trainer(spec, data, checkpoint_path=path, checkpoint_seconds=0.0, **kwargs)
-
-    def crash():
-        if crashing.iteration == 4:
-            raise KeyboardInterrupt
-
-    crashing.register_op("post_steps", crash)
-    with pytest.raises(KeyboardInterrupt):
-        crashing.train()
+    _stopped_at(crashing, 4)
     assert read_checkpoint(path)["iteration"] == 4  # not 0: the interval is 100
     resumed = _trainer(spec, data, checkpoint_path=path, **kwargs)
     resumed.train()
