@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -188,6 +189,18 @@ def test_checkpoints_by_time_lose_at_most_that_much_work(reacher_data, tmp_path)
         assert torch.equal(resumed.loss_module.state_dict()[key], value), key
     with pytest.raises(ValueError, match="checkpoint_seconds"):
         _trainer(spec, data, checkpoint_seconds=-1.0)
+
+
+def test_progress_without_a_terminal_is_plain_lines(reacher_data, capsys) -> None:
+    """With output to a file the log said nothing for 47 minutes: a plain line every 30 s (and
+    at the end) names the stage, the iterations done, the time elapsed and the ETA."""
+    spec, data = reacher_data
+    trainer = _trainer(spec, data, batch_size=5, inner_steps=1, iterations=3)
+    trainer.progress = True  # as a script's trainer
+    trainer.train()
+    out = capsys.readouterr().out
+    assert re.search(r"^\[compression\] 3 / 3 iterations, \d+:\d\d elapsed, ETA 0:00$", out, re.M)
+    assert "\r" not in out
 
 
 def test_checkpoint_of_another_run_refused(reacher_data, tmp_path) -> None:

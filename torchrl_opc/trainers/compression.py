@@ -32,7 +32,7 @@ from torchrl.trainers import DefaultOptimizationStepper, Trainer
 from torchrl_opc._checks import check_finite_float, check_positive_int, find_non_finite, is_count
 from torchrl_opc._fingerprints import describe_differences, differences
 from torchrl_opc._io import load_checked, save_checked, sha256_bytes, tensor_digest
-from torchrl_opc._progress import close_bar_at_shutdown, interactive
+from torchrl_opc._progress import ProgressLines, close_bar_at_shutdown, interactive
 from torchrl_opc.data.policy_dataset import DistinctPrioritizedSampler, DistinctRandomSampler
 
 __all__ = ["CompressionTrainer", "coverage_iterations"]
@@ -321,7 +321,8 @@ class CompressionTrainer(Trainer):
             passed since the last checkpoint (``None``: by iterations only), so
             a stop loses at most about that much work.
         seed: seed of the mini-batch draws.
-        progress: show a tqdm progress bar.
+        progress: show a tqdm progress bar (on a terminal; else a plain progress
+            line every 30 s).
         eval_batch: a held-out ``[P']`` mini-batch of the dataset's layout, or ``None``.
         yardstick: a callable mapping the autoencoder to a ``TensorDict`` of
             scalars (:class:`~torchrl_opc.evaluation.CompressionYardstick`), or ``None``.
@@ -439,6 +440,9 @@ class CompressionTrainer(Trainer):
         if self.checkpoint_seconds is not None and self.checkpoint_seconds < 0:
             raise ValueError(f"checkpoint_seconds must be >= 0, got {checkpoint_seconds!r}.")
         self._saved_at = time.monotonic()  # of the last checkpoint (or of the start of train)
+        self._lines = ProgressLines(
+            "compression", self.iterations, unit="iterations", enabled=False
+        )
         self.progress = progress
         self.generator = torch.Generator().manual_seed(seed)
         self.sampler = self._check_sampler(sampler, loss_module, len(dataset))
@@ -600,6 +604,7 @@ class CompressionTrainer(Trainer):
         )
         if self.checkpoint_path is not None and due and self.iteration < self.iterations:
             self._save_trainer()  # by time, between the interval's checkpoints
+        self._lines.update(self.iteration)
 
     def _log_point(self) -> bool:
         return self.iteration % self.log_interval == 0 or self.iteration == self.iterations
@@ -663,6 +668,13 @@ class CompressionTrainer(Trainer):
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
             self.load_from_file(self.checkpoint_path)
         self._saved_at = time.monotonic()  # the time-based checkpoints count from here
+        self._lines = ProgressLines(  # without a terminal: a line every 30 s
+            "compression",
+            self.iterations,
+            unit="iterations",
+            done=self.iteration,
+            enabled=self.progress,
+        )
         if self.iteration < self.iterations:
             super().train()
         return torch.stack(self.history)
