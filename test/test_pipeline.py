@@ -234,6 +234,11 @@ def test_driver_at_another_scale_writes_its_curve_in_its_work_dir(tmp_path) -> N
     assert "(untrained " in out.stdout
     kept = r"the best curated standard policy \(-?[0-9.]+\) is reconstructed at -?[0-9]+% "
     assert re.search(kept + r"of its return, the best of its top 10 at -?[0-9]+%", out.stdout)
+    # it ends with a three-line summary of the whole run
+    last = out.stdout.splitlines()[-3:]
+    assert last[0].startswith("[summary] curation kept 10 of 200"), last
+    assert last[1] == f"[summary] figures in {figure.parent.relative_to(cwd)}", last
+    assert re.fullmatch(r"\[summary\] healthy: (yes|no: .+)", last[2]), last
     assert (work / "results" / "pipeline_mountain_car_latent_map.png").stat().st_size > 10_000
     assert "\r" not in out.stdout + out.stderr  # no progress bar in a file
     assert all(line.startswith("[") for line in out.stdout.splitlines()), out.stdout

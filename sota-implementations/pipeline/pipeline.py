@@ -40,6 +40,7 @@ from torchrl_opc.evaluation import (
     CompressionYardstick,
     KeepMeasure,
     latent_grid,
+    return_fraction,
     rollout_policies,
     task_returns,
 )
@@ -97,20 +98,23 @@ def save_captioned(fig: plt.Figure, cfg: DictConfig, path: Path) -> None:
 
 VERDICT_POLICIES = 50
 """Curated policies (a seeded subset) the compression verdict rolls out, 2 episodes each."""
+HEALTHY_FRACTION = 0.9
+"""A healthy run's best generation reaches this fraction of the best curated policy's return."""
 KEEP_TOP = 10
 """The best curated policies of the task whose reconstructions the verdict's keep measure judges."""
 MAP_SIZE = 15
 """Cells per coordinate of the latent map (one episode per decoded cell)."""
 
 
-def compression_verdict(cfg: DictConfig, curated, autoencoder) -> str:
+def compression_verdict(cfg: DictConfig, curated, autoencoder) -> tuple[str, bool]:
     """The rollout yardstick of the trained autoencoder beside the untrained one's, in words.
 
     The latent space covers the curated behaviors when the reconstructions'
     forward occupancy KL is below half the untrained autoencoder's (the one
     ``compress`` started from). The keep measure says whether it also holds
     the best ones: the best curated policy of the task reconstructed, as a
-    fraction of its return, and the best fraction among the top 10.
+    fraction of its return, and the best fraction among the top 10. Returns
+    the verdict in words and whether the latent space covers the behaviors.
     """
     yardstick = CompressionYardstick.on_subset(
         cfg.env,
@@ -123,9 +127,10 @@ def compression_verdict(cfg: DictConfig, curated, autoencoder) -> str:
     trained = yardstick(autoencoder)
     untrained = yardstick(initial_autoencoder(curated.params, cfg.compression.latent_dim, cfg.seed))
     forward, reference = trained["kl_forward"].item(), untrained["kl_forward"].item()
+    covers = forward < 0.5 * reference
     verdict = (
         "the latent space covers the curated behaviors"
-        if forward < 0.5 * reference
+        if covers
         else "the latent space covers them poorly (forward KL not below half the untrained "
         "one's): train longer (compression.iterations) or on more trajectories"
     )
@@ -140,7 +145,8 @@ def compression_verdict(cfg: DictConfig, curated, autoencoder) -> str:
         f"(originals {trained['return_original', cfg.task].item():.1f}): {verdict}; "
         f"the best curated {cfg.task} policy ({kept['best_original', cfg.task].item():.1f}) "
         f"is reconstructed at {kept['keep_best', cfg.task].item():.0%} of its return, the best "
-        f"of its top {KEEP_TOP} at {kept['keep_top', cfg.task].item():.0%}"
+        f"of its top {KEEP_TOP} at {kept['keep_top', cfg.task].item():.0%}",
+        covers,
     )
 
 
@@ -266,7 +272,8 @@ def run(cfg: DictConfig) -> None:
         f"{[[round(v, 2) for v in row] for row in box.tolist()]} "
         f"({time.perf_counter() - start:.0f} s)"
     )
-    print(f"[2/3 compression] {compression_verdict(cfg, curated, autoencoder)}")
+    verdict, covers = compression_verdict(cfg, curated, autoencoder)
+    print(f"[2/3 compression] {verdict}")
     if cfg.compression.latent_dim == 2:
         map_path = results_dir / f"pipeline_{cfg.env}_latent_map.png"
         plot_latent_map(cfg, autoencoder, codes["latent"], map_path)
@@ -305,6 +312,21 @@ def run(cfg: DictConfig) -> None:
     path = results_dir / f"pipeline_{cfg.env}_{cfg.task}.png"
     plot_curve(cfg, result, kept.max().item(), path)
     print(f"[3/3 optimization] learning curve: {path}")
+    reached = return_fraction(torch.tensor(best), kept.max()).item()
+    print(
+        f"[summary] curation kept {len(curated.policy_ids)} of {cfg.curation.num_policies} "
+        f"(best {cfg.task} {kept.max():.1f}); compression: "
+        f"{'covers' if covers else 'does not cover'} them; optimization: best generation "
+        f"{best:.1f}, {reached:.0%} of the best curated policy"
+    )
+    print(f"[summary] figures in {results_dir}")
+    problems = [
+        "the latent space does not cover the curated behaviors" * (not covers),
+        f"the search stayed below {HEALTHY_FRACTION:.0%} of the best curated policy"
+        * (reached < HEALTHY_FRACTION),
+    ]
+    problems = [problem for problem in problems if problem]
+    print("[summary] healthy: " + ("no: " + "; ".join(problems) if problems else "yes"))
 
 
 if __name__ == "__main__":
