@@ -37,6 +37,15 @@ def _committed(experiment: str):
     return Path(__file__).resolve().parents[1] / "sota-implementations" / experiment / "results"
 
 
+def as_written(path, record: dict) -> None:
+    """Write ``record`` to ``path`` with its digest, as a run would have (records refuse edits)."""
+    from torchrl_opc._io import write_json_atomic
+    from torchrl_opc._results import RECORD_DIGEST, record_digest
+
+    body = {key: value for key, value in record.items() if key != RECORD_DIGEST}
+    write_json_atomic(path, {**body, RECORD_DIGEST: record_digest(body)})
+
+
 def being_collected(store):
     """The writer lock of the trajectory store folder ``store`` (made), as another process
     collecting it holds it."""
@@ -203,7 +212,7 @@ def test_compression_tiny(tmp_path, run_python, refused_python):
     path = edited / "records" / "reacher" / "runs" / "APC_occupancy_kl_d2_seed888.json"
     run = json.loads(path.read_text())
     run["train_seconds"] = 100_000.0
-    path.write_text(json.dumps(run))
+    as_written(path, run)
     soon = time.strftime("%Y-%m-%d %H:%M", time.gmtime(time.time() + 3600))
     extra = ["seeds=[888,999,777]", "scores=[OPC]", "latent_dims_per_env.reacher=[2]"]
     later = run_python(
@@ -462,10 +471,10 @@ def test_optimization_tiny(tmp_path, run_python, refused_python):
     shutil.copytree(records, edited / "records" / "mountain_car")
     searches = edited / "records" / "mountain_car" / "searches"
     one = json.loads((searches / "standard_O-PGPE_d1_s0.json").read_text())
-    (searches / "standard_O-PGPE_d1_s1.json").write_text(json.dumps(one))
+    as_written(searches / "standard_O-PGPE_d1_s1.json", one)
     one["latent_dim"] = 2
     one["curve"]["return_mean"] = [r + 1000.0 for r in one["curve"]["return_mean"]]
-    (searches / "standard_O-PGPE_d2_s0.json").write_text(json.dumps(one))
+    as_written(searches / "standard_O-PGPE_d2_s0.json", one)
     run_python(script, *overrides, f"paths.results_dir={edited}", "report_only=true")
     rebuilt = (edited / "q3_mountain_car.md").read_text()
     assert "| standard | **O-PGPE d1** | 2 |" in rebuilt
@@ -476,7 +485,7 @@ def test_optimization_tiny(tmp_path, run_python, refused_python):
         path = edited / "records" / "mountain_car" / "latent" / f"{family}_d1_s0.json"
         latent = json.loads(path.read_text())
         latent["train_seconds"] = 100_000.0
-        path.write_text(json.dumps(latent))
+        as_written(path, latent)
     later = run_python(
         script,
         *overrides,
