@@ -76,30 +76,6 @@ def assert_committable(records, experiment: str) -> None:
     assert ignored.returncode == 1, f"git ignores committed records: {ignored.stdout}"
 
 
-def test_curation_rerun_with_other_settings_is_refused_naming_them(
-    tmp_path, run_python, refused_python
-):
-    """Q1 reused its curated datasets whatever the settings (a 10 % rerun kept the 5 % set):
-    each dataset is the pipeline's stage, fingerprinted; overwrite=true recomputes."""
-    script = "sota-implementations/curation/curation.py"
-    overrides = [
-        "envs=[mountain_car]",
-        *TINY_CURATION,
-        f"paths.work_dir={tmp_path / 'work'}",
-        f"paths.results_dir={tmp_path / 'results'}",
-    ]
-    run_python(script, *overrides)
-    for changed, field in (
-        ("curation.fraction=0.1", "fraction"),
-        ("opc.num_components=2", "num_components"),
-        ("apc.k=5", "k"),
-    ):
-        assert field in refused_python(script, *overrides, changed), changed
-    again = run_python(script, *overrides, "curation.fraction=0.1", "overwrite=true")
-    assert "APC scores (" in again and "OPC scores (" in again
-    assert "top 10% kept" in (tmp_path / "results" / "q1_table.md").read_text()
-
-
 def test_curation_readme_example_leaves_the_committed_results(tmp_path, run_python):
     """The curation README's small command writes beside its work dir, saying its scale."""
     before = _digests(_committed("curation"))
@@ -117,7 +93,7 @@ def test_curation_readme_example_leaves_the_committed_results(tmp_path, run_pyth
 
 
 @pytest.mark.parametrize("envs", ["[mountain_car]", "[reacher,hopper]"])
-def test_curation_tiny(tmp_path, envs, run_python):
+def test_curation_tiny(tmp_path, envs, run_python, refused_python):
     overrides = [
         f"envs={envs}",
         *TINY_CURATION,
@@ -133,8 +109,22 @@ def test_curation_tiny(tmp_path, envs, run_python):
     assert "OPC top-1% kept" in table
     assert "OPC scores (" in stdout and "APC scores (" in stdout
     # a rerun resumes from the cached store and scores instead of recomputing
-    again = run_python("sota-implementations/curation/curation.py", *overrides)
+    script = "sota-implementations/curation/curation.py"
+    again = run_python(script, *overrides)
     assert "scores (" not in again and "OPC dataset loaded" in again
+    if envs != "[mountain_car]":
+        return
+    # Q1 reused its datasets whatever the settings (a 10 % rerun kept the 5 % set): each is
+    # the pipeline's stage, fingerprinted, so other settings are refused, naming them
+    for changed, field in (
+        ("curation.fraction=0.1", "fraction"),
+        ("opc.num_components=2", "num_components"),
+        ("apc.k=5", "k"),
+    ):
+        assert field in refused_python(script, *overrides, changed), changed
+    replaced = run_python(script, *overrides, "curation.fraction=0.1", "overwrite=true")
+    assert "APC scores (" in replaced and "OPC scores (" in replaced
+    assert "top 10% kept" in (results / "q1_table.md").read_text()
 
 
 TINY_COMPRESSION = [

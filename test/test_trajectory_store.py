@@ -99,14 +99,23 @@ def test_every_chunk_records_the_layout_checksum(sound):
     assert len({record["layout_sha256"] for record in records}) == 3  # a chunk's own steps
 
 
+INT32 = lambda m: _entry(m, ["action"]).update(dtype="int32")  # noqa: E731
+
+
 @pytest.mark.parametrize(
-    "chunks, first, misspell, edit_dtype",
-    [([0, 1, 2], 0, False, True), ([0, 1, 2], 0, True, True), ([1], 1, False, False)],
-    ids=["deleted-and-int32", "misspelled-and-int32", "one-deleted"],
+    "chunks, first, misspell, edit",
+    [
+        ([0, 1, 2], 0, False, INT32),
+        ([0, 1, 2], 0, True, INT32),
+        ([1], 1, False, None),
+        ([0, 1, 2], 0, False, lambda m: m.update(env_name="hopper", max_steps=7)),
+    ],
+    ids=["deleted-and-int32", "misspelled-and-int32", "one-deleted", "deleted-and-env"],
 )
-def test_a_missing_layout_checksum_is_damage(sound, tmp_path, chunks, first, misspell, edit_dtype):
-    """Deleted (or misspelled) checksums with an edited dtype were served by verify=True:
-    refused, naming meta.json and the first chunk without one, with or without verify."""
+def test_a_missing_layout_checksum_is_damage(sound, tmp_path, chunks, first, misspell, edit):
+    """Deleted (or misspelled) checksums with an edited dtype were served by verify=True (and
+    with an edited env or max_steps failed deep in an IndexError): refused, naming meta.json
+    and the first chunk without one, with or without verify."""
     path = _copy(sound, tmp_path)
 
     def strip(meta):
@@ -114,8 +123,8 @@ def test_a_missing_layout_checksum_is_damage(sound, tmp_path, chunks, first, mis
             value = meta["chunks"][chunk].pop("layout_sha256")
             if misspell:
                 meta["chunks"][chunk]["layout_sha265"] = value
-        if edit_dtype:
-            _entry(meta, ["action"]).update(dtype="int32")
+        if edit is not None:
+            edit(meta)
 
     _edit_meta(path, strip)
     for verify in (False, True):
