@@ -71,17 +71,26 @@ def check_seed(name: str, value: object) -> int:
     return int(seed)
 
 
-def check_finite_float(name: str, value: object, *, positive: bool = False) -> float:
-    """Return ``value`` as a ``float`` if it is a finite real number (``> 0`` if ``positive``).
+def check_finite_float(
+    name: str, value: object, *, positive: bool = False, non_negative: bool = False
+) -> float:
+    """Return ``value`` as a ``float`` if it is a finite real number in the asked range.
 
-    Bools, strings and other non-numbers raise a ``ValueError`` naming ``name``, as do NaN,
-    infinities and (with ``positive``) values ``<= 0``.
+    The range: ``> 0`` with ``positive``, ``>= 0`` with ``non_negative``. Bools,
+    strings and other non-numbers raise a ``ValueError`` naming ``name``, as do NaN,
+    infinities and values outside the range.
     """
-    expected = "a finite number > 0" if positive else "a finite number"
+    expected = (
+        "a finite number > 0"
+        if positive
+        else "a finite number >= 0"
+        if non_negative
+        else "a finite number"
+    )
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ValueError(f"{name} must be {expected}, got {value!r}.")
     number = float(value)
-    if not math.isfinite(number) or (positive and number <= 0):
+    if not math.isfinite(number) or (positive and number <= 0) or (non_negative and number < 0):
         raise ValueError(f"{name} must be {expected}, got {value!r}.")
     return number
 

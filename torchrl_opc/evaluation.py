@@ -541,12 +541,7 @@ class KeepMeasure:
             "trajectories_per_policy", trajectories_per_policy
         )
         self.seed = seed
-        ranking = task_returns(
-            env_name,
-            rollout_policies(
-                env_name, self.params, trajectories_per_policy=trajectories_per_policy, seed=seed
-            ),
-        )
+        ranking = self._returns(self.params)
         self.top_indices = {
             task: ranking[task].topk(min(self.top, len(self.params))).indices
             for task in ranking.keys()

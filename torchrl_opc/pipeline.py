@@ -166,16 +166,16 @@ def _curate_arguments(
             )
         if k != DEFAULT_NUM_NEIGHBORS:  # recorded only when set: older fingerprints still match
             arguments["k"] = k
-    own = SCORE_OPTIONS[score]
+    every = SCORE_OPTIONS["OPC"] | SCORE_OPTIONS["APC"]
     for name, value in score_options.items():
-        if name not in SCORE_OPTIONS["OPC"] | SCORE_OPTIONS["APC"]:
+        if name not in every:
             raise TypeError(f"curate() got an unexpected keyword argument {name!r}.")
-        default, choices = (SCORE_OPTIONS["OPC"] | SCORE_OPTIONS["APC"])[name]
+        default, choices = every[name]
         if choices is None:
             check_positive_int(name, value)
         elif value not in choices:
             raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}.")
-        if name in own and value != default:  # recorded only when set, for its own score
+        if name in SCORE_OPTIONS[score] and value != default:  # recorded when set, own score
             arguments[name] = value
     return arguments
 

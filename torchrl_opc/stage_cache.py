@@ -12,6 +12,7 @@ writer per folder.
 
 from __future__ import annotations
 
+import contextlib
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -74,11 +75,9 @@ def write_fingerprint(path: Path, expected: dict) -> None:
 
     A rerun of a finished stage writes nothing (its files keep their times).
     """
-    try:
+    with contextlib.suppress(ValueError):  # a damaged one is replaced: the caller decided
         if read_fingerprint(path) == expected:
             return
-    except ValueError:
-        pass  # a damaged one is replaced (the caller has decided to write)
     write_json_atomic(path, expected)
 
 
@@ -265,8 +264,9 @@ def check_own_work_dir(work_dir: Path, stage: str) -> None:
     Raises:
         ValueError: naming the other stage's fingerprint file.
     """
-    for other, pattern in _STAGE_FINGERPRINTS.items():
-        found = sorted(work_dir.glob(pattern)) if other != stage and work_dir.is_dir() else []
+    others = {other: pattern for other, pattern in _STAGE_FINGERPRINTS.items() if other != stage}
+    for other, pattern in others.items():
+        found = sorted(work_dir.glob(pattern))  # none if work_dir does not exist
         if found:
             raise ValueError(
                 f"work_dir {str(work_dir)!r} is {other}'s work dir (it holds {found[0].name}), "

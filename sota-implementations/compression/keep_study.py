@@ -35,6 +35,7 @@ another folder (``results/keep_study`` for the committed ones).
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 from pathlib import Path
 
@@ -53,6 +54,9 @@ from torchrl_opc.pipeline import initial_autoencoder, train_autoencoder
 PARTICLE_STRIDE = {"mountain_car": 10}  # Q2's and Q3's defaults (1 elsewhere)
 LIKELIHOOD_STRIDE = {"mountain_car": 10, "hopper": 4}
 KEEP_TOP = 10  # Q3's kept records: the best 10 curated policies of each task
+KEEP = {"top": KEEP_TOP, "trajectories_per_policy": 5, "seed": 0}  # KeepMeasure's arguments
+YARDSTICK = {"policies": 250, "trajectories_per_policy": 5, "seed": 1}  # a seeded subset's
+TRAINING_OPTIONS = ("priority_alpha", "priority_beta", "lr")  # train_autoencoder's, when set
 
 
 OPTIONS = {  # a variant's option -> (its settings' names, how each value is read)
@@ -133,17 +137,21 @@ def settings(args, variant: str) -> dict:
         "trajectories_per_policy": 20,
         "particle_stride": PARTICLE_STRIDE.get(args.env, 1),
         "likelihood_stride": LIKELIHOOD_STRIDE.get(args.env, 1),
-        "keep": {"top": KEEP_TOP, "trajectories_per_policy": 5, "seed": 0},
-        "yardstick": {"policies": 250, "trajectories_per_policy": 5, "seed": 1},
+        "keep": KEEP,
+        "yardstick": YARDSTICK,
     }
 
 
 def judge(args, params: torch.Tensor, reconstructed_by, keep: KeepMeasure) -> dict:
     """The keep measure and the yardstick of one autoencoder, as plain values."""
-    evaluation = seeded_subset(params, 250, seed=1)
+    evaluation = seeded_subset(params, YARDSTICK["policies"], seed=YARDSTICK["seed"])
     with torch.no_grad():
         yardstick = compression_yardstick(
-            args.env, evaluation, reconstructed_by(evaluation), trajectories_per_policy=5, seed=1
+            args.env,
+            evaluation,
+            reconstructed_by(evaluation),
+            trajectories_per_policy=YARDSTICK["trajectories_per_policy"],
+            seed=YARDSTICK["seed"],
         )
     kept = keep(reconstructed_by)
     return {
@@ -170,13 +178,10 @@ def run(args) -> None:
                 )
             continue
         todo.append((name, wanted))
-    keep = None
+    keep = functools.cache(lambda: KeepMeasure(args.env, curated.params, **KEEP))  # ranks once
     for k in args.projections:  # references without training: the best rank-k subspaces
         if not records.has("reference", f"projection_{k}"):
-            keep = keep or KeepMeasure(
-                args.env, curated.params, top=KEEP_TOP, trajectories_per_policy=5, seed=0
-            )
-            judged = judge(args, curated.params, Projection(curated.params, k), keep)
+            judged = judge(args, curated.params, Projection(curated.params, k), keep())
             records.write("reference", f"projection_{k}", judged)
     if not todo:
         return
@@ -188,13 +193,10 @@ def run(args) -> None:
         seed=0,
         progress=False,
     ).collect()
-    keep = keep or KeepMeasure(
-        args.env, curated.params, top=KEEP_TOP, trajectories_per_policy=5, seed=0
-    )
     reference = f"untrained_d{args.latent_dim}_s{args.seed}"
     if not records.has("reference", reference):
         untrained = initial_autoencoder(curated.params, args.latent_dim, args.seed)
-        records.write("reference", reference, judge(args, curated.params, untrained, keep))
+        records.write("reference", reference, judge(args, curated.params, untrained, keep()))
     for name, wanted in todo:
         start = time.perf_counter()
         autoencoder = train_autoencoder(
@@ -206,16 +208,14 @@ def run(args) -> None:
             particle_stride=wanted["particle_stride"],
             likelihood_stride=wanted["likelihood_stride"],
             per_policy_weight=wanted["per_policy_weight"],
-            priority_alpha=wanted.get("priority_alpha", 0.0),
-            priority_beta=wanted.get("priority_beta", 1.0),
             hidden_sizes=tuple(wanted.get("hidden_sizes", HIDDEN_SIZES)),
-            lr=wanted.get("lr", 1e-3),
+            **{option: wanted[option] for option in TRAINING_OPTIONS if option in wanted},
             iterations=args.iterations,
             seed=args.seed,
             progress=False,
         )
         seconds = time.perf_counter() - start
-        judged = judge(args, curated.params, autoencoder, keep)
+        judged = judge(args, curated.params, autoencoder, keep())
         records.write("run", name, {"settings": wanted, "train_seconds": seconds, **judged})
 
 

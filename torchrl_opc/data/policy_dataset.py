@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import math
 import warnings
 from pathlib import Path
 
@@ -19,7 +18,8 @@ from tensordict import TensorDict
 from torchrl.data import RandomSampler
 from torchrl.data.replay_buffers import Sampler
 
-from torchrl_opc._io import tensor_digest
+from torchrl_opc._checks import check_finite_float, check_positive_int
+from torchrl_opc._io import safe_torch_load, tensor_digest, torch_save_atomic
 from torchrl_opc.data.trajectory_store import MASK_KEY, TrajectoryStore
 
 __all__ = ["DistinctPrioritizedSampler", "DistinctRandomSampler", "policy_dataset"]
@@ -113,12 +113,10 @@ class DistinctPrioritizedSampler(Sampler):
 
     def __init__(self, max_capacity: int, alpha: float, beta: float, eps: float = 1e-8) -> None:
         super().__init__()
-        if isinstance(max_capacity, bool) or not isinstance(max_capacity, int) or max_capacity < 1:
-            raise ValueError(f"max_capacity must be an int >= 1, got {max_capacity!r}.")
-        self.alpha = _non_negative("alpha", alpha)
-        self.beta = _non_negative("beta", beta)
-        self.eps = _non_negative("eps", eps)
-        self.max_capacity = max_capacity
+        self.max_capacity = check_positive_int("max_capacity", max_capacity)
+        self.alpha = check_finite_float("alpha", alpha, non_negative=True)
+        self.beta = check_finite_float("beta", beta, non_negative=True)
+        self.eps = check_finite_float("eps", eps, non_negative=True)
         self._empty()
 
     def _empty(self) -> None:
@@ -187,19 +185,19 @@ class DistinctPrioritizedSampler(Sampler):
 
     def load_state_dict(self, state_dict: dict) -> None:
         """Restore a :meth:`state_dict` of a sampler of the same capacity and exponents."""
-        expected = self.state_dict()
-        problems = [
-            key
-            for key, value in expected.items()
-            if not isinstance(state_dict, dict)
-            or (
-                state_dict.get(key) != value
-                if not isinstance(value, torch.Tensor)
-                else not isinstance(state_dict.get(key), torch.Tensor)
-                or state_dict[key].shape != value.shape
-                or state_dict[key].dtype != value.dtype
+        state_dict = state_dict if isinstance(state_dict, dict) else {}
+
+        def fits(key: str, mine: object) -> bool:
+            theirs = state_dict.get(key)
+            if not isinstance(mine, torch.Tensor):
+                return theirs == mine
+            return (
+                isinstance(theirs, torch.Tensor)
+                and theirs.shape == mine.shape
+                and theirs.dtype == mine.dtype
             )
-        ]
+
+        problems = [key for key, mine in self.state_dict().items() if not fits(key, mine)]
         if problems:
             raise ValueError(
                 f"the sampler state does not fit this sampler (alpha={self.alpha}, "
@@ -210,28 +208,18 @@ class DistinctPrioritizedSampler(Sampler):
         self._updated.copy_(state_dict["updated"])
 
     def dumps(self, path) -> None:
-        """Write :meth:`state_dict` to ``path/sampler.pt`` (tensors and plain values)."""
+        """Write :meth:`state_dict` to ``path/sampler.pt`` atomically (tensors, plain values)."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        torch.save(self.state_dict(), path / "sampler.pt")
+        torch_save_atomic(path / "sampler.pt", self.state_dict())
 
     def loads(self, path) -> None:
         """Read what :meth:`dumps` wrote (``weights_only``: nothing is unpickled)."""
-        self.load_state_dict(torch.load(Path(path) / "sampler.pt", weights_only=True))
+        file = Path(path) / "sampler.pt"
+        self.load_state_dict(safe_torch_load(file, "a DistinctPrioritizedSampler state"))
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(alpha={self.alpha}, beta={self.beta}, eps={self.eps})"
-
-
-def _non_negative(name: str, value: float) -> float:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, float | int)
-        or not math.isfinite(value)
-        or value < 0
-    ):
-        raise ValueError(f"{name} must be a finite float >= 0, got {value!r}.")
-    return float(value)
 
 
 def policy_dataset(params: torch.Tensor, store: TrajectoryStore) -> TensorDict:

@@ -243,7 +243,10 @@ class TrajectoryStore:
         Args:
             path: the store's directory.
             batch_size: default sample size of :attr:`buffer`.
-            verify: also check the SHA-256 of every committed chunk (reads all the data).
+            verify: also check the SHA-256 of every committed chunk (reads all the
+                data), once per process and state of the files (:meth:`verify`
+                with ``once=True``: a store a stage or collector verified in this
+                process is not read again; a changed file is).
 
         Raises:
             ValueError: if ``path`` is not a trajectory store, or it is damaged
@@ -260,7 +263,7 @@ class TrajectoryStore:
         cls._check_meta(meta_file, meta)
         store = cls(path, meta, batch_size=batch_size)
         if verify:
-            store.verify()
+            store.verify(once=True)
         return store
 
     @staticmethod
@@ -477,8 +480,8 @@ class TrajectoryStore:
     def verify(self, once: bool = False) -> None:
         """Check every committed chunk's checksums: its layout's, then its bytes' in every file.
 
-        Reads all the data. A chunk record written before the layout checksum
-        existed has its bytes checked only (see the module's docstring).
+        Reads all the data. A chunk record without its layout checksum is
+        refused (see the module's docstring).
 
         Args:
             once: skip the check if this process has verified the store at this

@@ -466,9 +466,9 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         self.likelihood_stride = check_positive_int("likelihood_stride", likelihood_stride)
         self.self_normalized = check_bool("self_normalized", self_normalized)
         self.length_normalized = check_bool("length_normalized", length_normalized)
-        self.per_policy_weight = check_finite_float("per_policy_weight", per_policy_weight)
-        if self.per_policy_weight < 0:
-            raise ValueError(f"per_policy_weight must be >= 0, got {per_policy_weight!r}.")
+        self.per_policy_weight = check_finite_float(
+            "per_policy_weight", per_policy_weight, non_negative=True
+        )
 
     @property
     def functional(self) -> bool:

@@ -435,10 +435,8 @@ class CompressionTrainer(Trainer):
         self.checkpoint_seconds = (
             None
             if checkpoint_seconds is None
-            else check_finite_float("checkpoint_seconds", checkpoint_seconds)
+            else check_finite_float("checkpoint_seconds", checkpoint_seconds, non_negative=True)
         )
-        if self.checkpoint_seconds is not None and self.checkpoint_seconds < 0:
-            raise ValueError(f"checkpoint_seconds must be >= 0, got {checkpoint_seconds!r}.")
         self._saved_at = time.monotonic()  # of the last checkpoint (or of the start of train)
         self._lines = ProgressLines(
             "compression", self.iterations, unit="iterations", enabled=False
