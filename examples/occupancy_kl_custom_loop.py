@@ -39,7 +39,7 @@ import argparse
 import tempfile
 
 import torch
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
 
 from torchrl_opc._loggers import quiet_torchrl_info
 from torchrl_opc.collectors import PolicyPopulationCollector
@@ -81,12 +81,11 @@ def main() -> None:
 
     # 2. a TorchRL replay buffer of policies: batches of P = 5 distinct ones (Alg. 1)
     buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(len(data)),
+        storage=TensorStorage(data),  # the dataset itself, as the buffer's storage
         sampler=DistinctRandomSampler(),
         batch_size=5,
         generator=torch.Generator().manual_seed(args.seed),
     )
-    buffer.extend(data)
 
     # 3. the autoencoder (standardized with the policies' statistics) and the loss (k = 30)
     autoencoder = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)

@@ -362,12 +362,12 @@ def test_driver_logs_one_wandb_run_per_stage(tmp_path) -> None:
     env = {
         **_temp_env(tmp_path),
         "WANDB_MODE": "offline",
-        "WANDB_SILENT": "true",
-        "HOME": str(home),  # wandb's own files (debug logs, settings) stay in this test's dir
-        "WANDB_CACHE_DIR": str(tmp_path / "wandb_cache"),
-        "WANDB_CONFIG_DIR": str(tmp_path / "wandb_config"),
-        "WANDB_DATA_DIR": str(tmp_path / "wandb_data"),
+        "HOME": str(home),  # where wandb would write its debug logs and caches by default
+        "MPLCONFIGDIR": str(tmp_path / "matplotlib"),  # matplotlib's font cache: not ours
     }
+    for variable in ("WANDB_SILENT", "WANDB_CACHE_DIR", "WANDB_CONFIG_DIR", "WANDB_DATA_DIR"):
+        env.pop(variable, None)  # the script's own settings are under test
+    home.mkdir()
     out = _run_driver(
         *TINY,
         "logger.backend=wandb",
@@ -379,7 +379,8 @@ def test_driver_logs_one_wandb_run_per_stage(tmp_path) -> None:
     assert "while a run is active" not in out.stderr
     runs = sorted((work / "logs" / "wandb").glob("offline-run-*"))
     assert len(runs) == 2  # the compression stage's and PGPE's, each finished
-    assert not (home / ".cache" / "wandb").exists() and not (home / ".config" / "wandb").exists()
+    assert list(home.iterdir()) == []  # wandb's debug logs and caches went under the logs
+    assert "wandb:" not in out.stdout + out.stderr  # silent: no banner or summary lines
     assert not _left_in_temp(tmp_path)
 
 

@@ -42,8 +42,8 @@ def _run(code: str, tmp_path: Path, name: str) -> str:
 
 
 def _loss(stdout: str) -> str:
-    """The loss the snippet prints (stdout also has TorchRL's timestamped log lines)."""
-    match = re.search(r"^occupancy KL loss after 10 mini-batches: ([\d.]+)$", stdout, re.M)
+    """The loss the snippet prints, its only line (no TorchRL INFO line: a ``TensorStorage``)."""
+    match = re.fullmatch(r"occupancy KL loss after 10 mini-batches: ([\d.]+)\n", stdout)
     assert match, stdout
     return match.group(1)
 
@@ -51,5 +51,5 @@ def _loss(stdout: str) -> str:
 def test_readme_custom_loop_runs_as_written_and_reruns_to_the_same_numbers(tmp_path):
     code = _custom_loop()
     first = _loss(_run(code, tmp_path, "first"))
-    assert float(first) > 0
+    assert 800 < float(first) < 1250  # the README: 1000.8250 on its machine
     assert _loss(_run(code, tmp_path, "second")) == first  # the seeds the README names suffice

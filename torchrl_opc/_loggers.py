@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 import os
+from pathlib import Path
 
 from torchrl.record.loggers import Logger, get_logger
 
@@ -25,6 +26,9 @@ LOGGER_BACKENDS: dict[str, str | None] = {
 """The backends a script accepts, each with the module it needs (``None``: none)."""
 
 _INSTALL = {"wandb": 'pip install -e ".[wandb]"'}
+
+_WANDB_DIRS = {"WANDB_CACHE_DIR": "cache", "WANDB_CONFIG_DIR": "config", "WANDB_DATA_DIR": "data"}
+"""wandb's folders outside its runs (by default in the home directory), under ``log_dir/wandb``."""
 
 
 def check_logger_backend(backend: str) -> str:
@@ -66,8 +70,12 @@ def check_logger_backend(backend: str) -> str:
 def script_logger(backend: str, log_dir: str | os.PathLike, name: str) -> Logger:
     """A TorchRL logger of ``backend`` writing under ``log_dir``, for the run ``name``.
 
-    wandb runs are offline, in the project ``torchrl_opc``, their files under
-    ``log_dir/wandb``.
+    wandb runs are offline, in the project ``torchrl_opc``, silent (wandb's own
+    banner and summary lines stay off the script's output), with every file
+    under ``log_dir/wandb``: the runs, and wandb's debug logs and caches
+    (``WANDB_CACHE_DIR``, ``WANDB_CONFIG_DIR`` and ``WANDB_DATA_DIR``, set for
+    this process unless the user set them), so a run leaves nothing in the
+    home directory.
 
     Args:
         backend: see :func:`check_logger_backend`.
@@ -91,11 +99,20 @@ def script_logger(backend: str, log_dir: str | os.PathLike, name: str) -> Logger
         'CSVLogger'
     """
     check_logger_backend(backend)
+    wandb_kwargs = {}
+    if backend == "wandb":
+        import wandb
+
+        own = Path(log_dir) / "wandb"
+        for variable, folder in _WANDB_DIRS.items():
+            os.environ.setdefault(variable, str(own / folder))
+        wandb_kwargs = {
+            "offline": True,
+            "project": "torchrl_opc",
+            "settings": wandb.Settings(silent=True),
+        }
     return get_logger(
-        backend,
-        logger_name=str(log_dir),
-        experiment_name=name,
-        wandb_kwargs={"offline": True, "project": "torchrl_opc"},
+        backend, logger_name=str(log_dir), experiment_name=name, wandb_kwargs=wandb_kwargs
     )
 
 
