@@ -84,7 +84,7 @@ def _trainer(spec, data, loss_cls=OccupancyKLLoss, **kwargs) -> CompressionTrain
     torch.manual_seed(kwargs.pop("init_seed", 0))
     ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
     loss = loss_cls(ae, spec, k=10) if loss_cls is OccupancyKLLoss else loss_cls(ae, spec)
-    return CompressionTrainer(loss, data, progress=False, **kwargs)
+    return CompressionTrainer(loss, data, **{"progress": False, **kwargs})
 
 
 def _dataset(env_name: str, num_policies: int, trajectories: int, tmp_path):
@@ -195,12 +195,11 @@ def test_progress_without_a_terminal_is_plain_lines(reacher_data, capsys) -> Non
     """With output to a file the log said nothing for 47 minutes: a plain line every 30 s (and
     at the end) names the stage, the iterations done, the time elapsed and the ETA."""
     spec, data = reacher_data
-    trainer = _trainer(spec, data, batch_size=5, inner_steps=1, iterations=3)
-    trainer.progress = True  # as a script's trainer
+    trainer = _trainer(spec, data, batch_size=5, inner_steps=1, iterations=3, progress=True)
     trainer.train()
-    out = capsys.readouterr().out
-    assert re.search(r"^\[compression\] 3 / 3 iterations, \d+:\d\d elapsed, ETA 0:00$", out, re.M)
-    assert "\r" not in out
+    err = capsys.readouterr().err  # where tqdm draws on a terminal
+    assert re.search(r"^\[compression\] 3 / 3 iterations, \d+:\d\d elapsed, ETA 0:00$", err, re.M)
+    assert "\r" not in err
 
 
 def test_checkpoint_of_another_run_refused(reacher_data, tmp_path) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -200,9 +202,12 @@ def test_progress_bar_counts_generations_and_finishes(capsys, monkeypatch) -> No
         ).train()
         return capsys.readouterr().err
 
-    assert "3/3" not in trained()  # stderr is no terminal here (a log file): no bar
+    err = trained()  # stderr is no terminal here (a log file): plain lines, no bar
+    assert "3/3" not in err and "\r" not in err
+    assert re.search(r"^\[pgpe\] 3 / 3 generations, \d+:\d\d elapsed, ETA 0:00", err, re.M)
     monkeypatch.setattr("torchrl_opc._progress.interactive", lambda: True)  # as on a terminal
-    assert "3/3" in trained()
+    err = trained()
+    assert "pgpe" in err and "3/3" in err and "generations" in err
 
 
 def test_logs_every_generation(tmp_path) -> None:

@@ -1,3 +1,5 @@
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -196,7 +198,7 @@ def trainer_searches(decoder_of):
     return make_searches(kinds, decoder_of)
 
 
-def test_the_trainer_runs_the_searches_as_the_plain_loop_does():
+def test_the_trainer_runs_the_searches_as_the_plain_loop_does(capsys):
     decoder_of = decoders()
     plain = trainer_searches(decoder_of)
     run(plain, num_slots=9)
@@ -207,9 +209,13 @@ def test_the_trainer_runs_the_searches_as_the_plain_loop_does():
         num_slots=9,
         evaluation_episodes=2,
         evaluation_interval=150,
-        progress_bar=False,
     )
+    capsys.readouterr()
     trainer.train()
+    total = sum(search.env_steps for search in searches)  # stderr is no terminal: plain lines
+    assert re.search(
+        rf"^\[searches\] {total:,} / {total:,} env steps, ", capsys.readouterr().err, re.M
+    )
     for a, b in zip(plain, searches, strict=True):
         assert torch.equal(a.pgpe.center, b.pgpe.center)
         assert a.curve == b.curve and a.env_steps_used == b.env_steps_used

@@ -67,7 +67,7 @@ from torchrl.trainers.algorithms import SACTrainer, TD3Trainer
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
 from torchrl_opc._checks import check_positive_int, check_seed
-from torchrl_opc._progress import close_bar_at_shutdown, interactive
+from torchrl_opc._progress import interactive, trainer_progress
 from torchrl_opc._seeding import derive_seed, init_linear_layers_
 from torchrl_opc.envs import make_env
 from torchrl_opc.modules import PolicySpec
@@ -716,7 +716,8 @@ def make_baseline_trainer(
             weights are drawn from their own generator and its replay samples
             from another; the training env's generator is seeded by the seed
             (by the seeds together, for many).
-        progress_bar: TorchRL's tqdm bar.
+        progress_bar: TorchRL's tqdm bar on a terminal (labelled), else a plain progress
+            line every 30 s.
 
     Torch's global RNG is never seeded here, and what building the trainer
     draws from it is drawn in a fork (the caller's RNG is left as it was).
@@ -847,14 +848,16 @@ def make_baseline_trainer(
                 target_net_updater=target_net_updater,
                 logger=logger,
                 log_interval=frames_per_batch * num_seeds - 1,  # log after every collection
-                progress_bar=progress_bar and interactive(),  # none in a log file
+                progress_bar=progress_bar and interactive(),  # a log file gets plain lines
                 log_actions=False,
             )
         buffers.register(trainer)
         if gsde_noise is not None:
             gsde_noise.register(trainer)
         trainer.replay_buffer = buffers  # what TorchRL's update-to-data log reads
-        close_bar_at_shutdown(trainer)
+        trainer_progress(
+            trainer, f"{algorithm} {env_name} {task}", unit="env steps", enabled=progress_bar
+        )
         episodes = check_positive_int("evaluation_episodes", evaluation_episodes)
         trainer.evaluation = SeededEvaluationHook(
             TransformedEnv(

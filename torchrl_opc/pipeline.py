@@ -461,7 +461,7 @@ def curate(
         num_states: the APC score's shared states.
         seed: seed of the population, the collection and the score (an int,
             or a NumPy integer: it is used as the int it is).
-        progress: progress bars.
+        progress: progress bars on a terminal, else a plain progress line every 30 s.
         overwrite: replace a dataset (and a trajectory store) of other
             arguments in ``work_dir`` instead of raising; a store of another
             population takes along the datasets curated from it. Only files
@@ -573,6 +573,7 @@ def curate(
                 seed=seed,
                 executor=backend,
                 executor_options=backend_options,
+                progress=progress,
             )["score"]
         else:
             states = sample_states(store.trajectories(["observation"]), num_states, seed=seed)
@@ -810,7 +811,7 @@ def compress(
         iterations: ``None`` for the coverage rule.
         logger: a TorchRL logger.
         seed: seed of the collection, the initialization and the batches.
-        progress: progress bars.
+        progress: progress bars on a terminal, else a plain progress line every 30 s.
         overwrite: replace a checkpoint (and a trajectory store) of other
             arguments in ``work_dir`` instead of raising; only files this
             stage wrote are removed.
@@ -1134,7 +1135,7 @@ def optimize(
         logger: a TorchRL logger.
         save_trainer_file: checkpoint of the PGPE trainer.
         seed: seed of the warm start, PGPE and the episodes.
-        progress: progress bars.
+        progress: progress bars on a terminal, else a plain progress line every 30 s.
         overwrite: replace a checkpoint and result of other arguments at
             ``save_trainer_file`` instead of raising; only files this stage
             wrote are removed.

@@ -24,7 +24,7 @@ from torchrl_opc._checks import (
 )
 from torchrl_opc._fingerprints import describe_differences, differences
 from torchrl_opc._io import module_digest, tensor_digest
-from torchrl_opc._progress import terminal_bar
+from torchrl_opc._progress import progress_bar
 from torchrl_opc._threads import loop_threads
 from torchrl_opc.collectors._contract import record_batch, update_local_policy
 from torchrl_opc.collectors._ray import check_ray_options, ray_chunks
@@ -106,7 +106,8 @@ class PolicyPopulationCollector(BaseCollector):
             nor its store is referenced any more (or at exit).
         downsample: temporal stride of the stored steps (1 keeps every step).
         seed: seed of the initial states, an int in ``[0, 2**63 - 1]``.
-        progress: show a ``tqdm`` bar.
+        progress: show a ``tqdm`` bar (on a terminal; else a plain progress line every
+            30 s).
         backend: ``"local"`` (this process) or ``"ray"``: every chunk is a
             stateless Ray task on a local Ray or a cluster, the driver (this
             process) the only writer of the store; the store is bit-identical
@@ -296,11 +297,11 @@ class PolicyPopulationCollector(BaseCollector):
 
     def _collect_missing(self, store: TrajectoryStore) -> Iterator[TensorDictBase]:
         first = store.num_complete_chunks
-        with terminal_bar(
-            total=self.num_policies,
+        with progress_bar(
+            f"collecting {self.env_name}",
+            self.num_policies,
+            unit="policies",
             initial=min(first * self.policies_per_chunk, self.num_policies),
-            desc=f"collecting {self.env_name}",
-            unit="policy",
             enabled=self.progress,
         ) as bar:
             if self.backend == "ray":

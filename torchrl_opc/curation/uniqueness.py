@@ -11,12 +11,14 @@ Carlo averages over particles drawn from ``d_i`` (App. B.2).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_opc._checks import check_bool, check_positive_int, check_seed
+from torchrl_opc._progress import progress_bar
 from torchrl_opc._seeding import derive_seed
 from torchrl_opc.collectors._ray import check_ray_options, run_in_order
 from torchrl_opc.curation.gmm import (
@@ -91,6 +93,7 @@ def uniqueness_from_gmms(
     chunk_rows: int = 4096,
     executor: str = "local",
     executor_options: dict[str, Any] | None = None,
+    progress: bool = False,
 ) -> TensorDict:
     """Eq. 5 for fitted occupancy mixtures, by Monte Carlo integration (App. B.2, B.3).
 
@@ -143,6 +146,8 @@ def uniqueness_from_gmms(
             of policies are scored as Ray tasks (the same numbers: each policy's
             particles are keyed by its index).
         executor_options: the Ray options (see :func:`occupancy_uniqueness`).
+        progress: count the policies scored (a tqdm bar on a terminal, else a
+            plain line every 30 s).
 
     Returns:
         A TensorDict ``[M]`` (indexed like the population) of float64
@@ -183,11 +188,14 @@ def uniqueness_from_gmms(
         blocks = [(a, min(a + RAY_SCORE_BLOCK, num)) for a in range(0, num, RAY_SCORE_BLOCK)]
         arguments = ((mixture, gmms[a:b].to_dict(), a, position[a:b], terms) for a, b in blocks)
         parts = run_in_order(_score_task, arguments, check_ray_options(executor_options))
+        with progress_bar("scoring", num, unit="policies", enabled=progress) as bar:
+            parts = list(_counted(parts, bar, [b - a for a, b in blocks]))
         entropy, kl = (torch.cat(part) for part in zip(*parts, strict=True))
     elif executor == "local":
         if executor_options:
             raise ValueError("executor_options are options of executor='ray'.")
-        entropy, kl = _score_policies(mixture, gmms, 0, position, **terms)
+        with progress_bar("scoring", num, unit="policies", enabled=progress) as bar:
+            entropy, kl = _score_policies(mixture, gmms, 0, position, **terms, bar=bar)
     else:
         raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}.")
     return TensorDict(
@@ -220,10 +228,12 @@ def _score_policies(
     include_self: bool,
     seed: int,
     chunk_rows: int,
+    bar: Any = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(H_i, KL_i)`` of the policies ``first_policy, ...`` whose mixtures are ``gmms``.
 
-    ``position[i]`` is policy ``i``'s place in the reference (``-1``: outside).
+    ``position[i]`` is policy ``i``'s place in the reference (``-1``: outside);
+    ``bar`` (a progress bar, or ``None``) counts the policies scored.
     Each policy's particles come from its own generator, keyed by its index:
     how the population is split changes no number.
     """
@@ -262,7 +272,16 @@ def _score_policies(
         )
         log_mix = log_sum - own_count[idx].to(torch.float64).log().unsqueeze(-1)
         kl[idx] = (log_own - log_mix).mean(-1)
+        if bar is not None:
+            bar.update(len(idx))
     return entropy, kl
+
+
+def _counted(parts: Iterable[Any], bar: Any, sizes: list[int]) -> Iterator[Any]:
+    """``parts`` as they come, ``bar`` counting ``sizes[i]`` at the ``i``-th."""
+    for part, size in zip(parts, sizes, strict=True):
+        bar.update(size)
+        yield part
 
 
 def _score_task(
@@ -312,8 +331,9 @@ def _fit_store_chunks(
     fit: dict[str, Any],
     executor: str,
     executor_options: dict[str, Any] | None,
+    bar: Any,
 ) -> TensorDict:
-    """The mixtures of every policy of ``store``, fitted chunk by chunk.
+    """The mixtures of every policy of ``store``, fitted chunk by chunk (``bar`` counts them).
 
     Only one chunk's trajectories are padded at a time; with
     ``executor="ray"`` each chunk is a Ray task that reads the store from its
@@ -323,16 +343,16 @@ def _fit_store_chunks(
     chunks = [(start, min(start + per_chunk, num)) for start in range(0, num, per_chunk)]
     if executor == "ray":
         arguments = ((str(store.path), chunk, keys, fit) for chunk in chunks)
-        fitted = run_in_order(_fit_store_chunk, arguments, check_ray_options(executor_options))
-        parts = [TensorDict.from_dict(part, batch_dims=1) for part in fitted]
+        tasks = run_in_order(_fit_store_chunk, arguments, check_ray_options(executor_options))
+        fitted = (TensorDict.from_dict(part, batch_dims=1) for part in tasks)
     else:
         if executor_options:
             raise ValueError("executor_options are options of executor='ray'.")
-        parts = [
+        fitted = (
             _fit_padded(store.trajectories([keys[0]], policies=slice(*c)), keys, fit, c[0])
             for c in chunks
-        ]
-    return torch.cat(parts)
+        )
+    return torch.cat(list(_counted(fitted, bar, [b - a for a, b in chunks])))
 
 
 def occupancy_uniqueness(
@@ -355,6 +375,7 @@ def occupancy_uniqueness(
     mask_key: str | tuple[str, ...] = ("collector", "mask"),
     executor: str = "local",
     executor_options: dict[str, Any] | None = None,
+    progress: bool = False,
 ) -> TensorDict:
     """The OPC score ``rho = H(d_i) + KL(d_i || d_Psi)`` of every policy (eq. 5, App. B).
 
@@ -398,6 +419,8 @@ def occupancy_uniqueness(
         executor_options: the Ray options, as the population collector's
             ``backend_options`` (``ray_init_config``, ``remote_config``,
             ``max_inflight``, ``max_retries``).
+        progress: count the policies fitted, then those scored (a tqdm bar on a
+            terminal, else a plain line every 30 s).
 
     Returns:
         A TensorDict ``[M]`` of float64 ``"entropy"``, ``"kl"``, ``"score"``,
@@ -433,7 +456,9 @@ def occupancy_uniqueness(
     if isinstance(trajectories, TrajectoryStore):
         if executor not in ("local", "ray"):
             raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}.")
-        gmms = _fit_store_chunks(trajectories, keys, fit, executor, executor_options)
+        num = trajectories.meta["num_policies"]
+        with progress_bar("fitting GMMs", num, unit="policies", enabled=progress) as bar:
+            gmms = _fit_store_chunks(trajectories, keys, fit, executor, executor_options, bar)
     elif isinstance(trajectories, TensorDictBase):
         if executor != "local":
             raise ValueError(
@@ -454,6 +479,7 @@ def occupancy_uniqueness(
         seed=seed,
         executor=executor,
         executor_options=executor_options,
+        progress=progress,
     )
     scores.set("gmm", gmms)
     return scores

@@ -32,7 +32,7 @@ from torchrl.trainers import DefaultOptimizationStepper, Trainer
 from torchrl_opc._checks import check_finite_float, check_positive_int, find_non_finite, is_count
 from torchrl_opc._fingerprints import describe_differences, differences
 from torchrl_opc._io import load_checked, save_checked, sha256_bytes, tensor_digest
-from torchrl_opc._progress import ProgressLines, close_bar_at_shutdown, interactive
+from torchrl_opc._progress import interactive, trainer_progress
 from torchrl_opc.data.policy_dataset import DistinctPrioritizedSampler, DistinctRandomSampler
 
 __all__ = ["CompressionTrainer", "coverage_iterations"]
@@ -438,10 +438,6 @@ class CompressionTrainer(Trainer):
             else check_finite_float("checkpoint_seconds", checkpoint_seconds, non_negative=True)
         )
         self._saved_at = time.monotonic()  # of the last checkpoint (or of the start of train)
-        self._lines = ProgressLines(
-            "compression", self.iterations, unit="iterations", enabled=False
-        )
-        self.progress = progress
         self.generator = torch.Generator().manual_seed(seed)
         self.sampler = self._check_sampler(sampler, loss_module, len(dataset))
         replay_buffer = TensorDictReplayBuffer(
@@ -474,7 +470,7 @@ class CompressionTrainer(Trainer):
             replay_buffer=replay_buffer,
             batch_size=batch_size,
             logger=logger,
-            progress_bar=progress and interactive(),  # a log file gets the logger's lines
+            progress_bar=progress and interactive(),  # a log file gets plain lines instead
             save_trainer_file=self.checkpoint_path,
             save_trainer_interval=self.checkpoint_interval - 1,  # saves once it has elapsed
             log_interval=0,  # the hooks below decide when
@@ -483,7 +479,7 @@ class CompressionTrainer(Trainer):
             if clip_norm is None
             else check_finite_float("clip_norm", clip_norm, positive=True),
         )
-        close_bar_at_shutdown(self)
+        trainer_progress(self, "compression", unit="iterations", enabled=progress)
         if self.device is not None:
             self.register_op("batch_process", self._on_device)
         self._prepare = getattr(loss_module, "prepare", None)
@@ -602,7 +598,6 @@ class CompressionTrainer(Trainer):
         )
         if self.checkpoint_path is not None and due and self.iteration < self.iterations:
             self._save_trainer()  # by time, between the interval's checkpoints
-        self._lines.update(self.iteration)
 
     def _log_point(self) -> bool:
         return self.iteration % self.log_interval == 0 or self.iteration == self.iterations
@@ -666,13 +661,6 @@ class CompressionTrainer(Trainer):
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
             self.load_from_file(self.checkpoint_path)
         self._saved_at = time.monotonic()  # the time-based checkpoints count from here
-        self._lines = ProgressLines(  # without a terminal: a line every 30 s
-            "compression",
-            self.iterations,
-            unit="iterations",
-            done=self.iteration,
-            enabled=self.progress,
-        )
         if self.iteration < self.iterations:
             super().train()
         return torch.stack(self.history)

@@ -31,7 +31,7 @@ from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 from tqdm.auto import tqdm
 
 from torchrl_opc._checks import MAX_SEED, check_positive_int, check_seed
-from torchrl_opc._progress import terminal_bar
+from torchrl_opc._progress import ProgressLines, progress_bar
 from torchrl_opc.collectors import GenerationCollector, rollout_population
 from torchrl_opc.modules.latent_actor import LatentDecoderActor
 from torchrl_opc.objectives.pgpe import PGPELoss, episode_returns
@@ -168,7 +168,8 @@ class PGPETrainer(CheckpointedTrainer):
         save_trainer_file: checkpoint file, or ``None``.
         seed: base seed of the episodes (generation ``g`` is seeded ``seed + g``),
             an int with ``seed + generations <= 2**63 - 1``.
-        progress_bar: show a tqdm bar of the generations.
+        progress_bar: show a tqdm bar of the generations (on a terminal; else a plain
+            progress line every 30 s).
 
     Examples:
         >>> import torch
@@ -242,7 +243,7 @@ class PGPETrainer(CheckpointedTrainer):
         self.generations = generations
         PGPEPopulationHook(pgpe, actor, collector, seed).register(self)
         self.register_op("pre_steps_log", self._log_env_steps)
-        self._bar: tqdm | None = None
+        self._bar: tqdm | ProgressLines | None = None
         if progress_bar:
             self.register_op("setup", self._open_bar)
             self.register_op("post_steps_log", self._advance_bar)
@@ -258,7 +259,9 @@ class PGPETrainer(CheckpointedTrainer):
         return {"env_steps": self.collected_frames}
 
     def _open_bar(self) -> None:
-        self._bar = terminal_bar(total=self.generations, initial=self.pgpe.generation, desc="pgpe")
+        self._bar = progress_bar(
+            "pgpe", self.generations, unit="generations", initial=self.pgpe.generation
+        )
 
     def _advance_bar(self, batch: TensorDictBase) -> None:
         fitness = self.loss_module.fitness(batch)[0]

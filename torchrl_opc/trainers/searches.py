@@ -27,7 +27,7 @@ from torchrl.record.loggers import Logger
 from torchrl.trainers import OptimizationStepper, Trainer
 from tqdm.auto import tqdm
 
-from torchrl_opc._progress import terminal_bar
+from torchrl_opc._progress import ProgressLines, progress_bar
 from torchrl_opc.collectors.searches import Search, SearchCollector
 from torchrl_opc.objectives._keys import LossKeysMixin
 from torchrl_opc.optim.pgpe import PGPE
@@ -189,7 +189,8 @@ class PGPESearchTrainer(CheckpointedTrainer):
         evaluation_seed: seed of the evaluation episodes.
         logger: a TorchRL logger, or ``None``.
         save_trainer_file: checkpoint file, or ``None``.
-        progress_bar: show a tqdm bar of the env steps over all budgets.
+        progress_bar: show a tqdm bar of the env steps over all budgets (on a terminal;
+            else a plain progress line every 30 s).
         num_threads: native threads of a MuJoCo env.
 
     Examples:
@@ -254,7 +255,7 @@ class PGPESearchTrainer(CheckpointedTrainer):
         )
         self.searches = collector.searches
         self.register_op("pre_steps_log", self._log_env_steps)
-        self._bar: tqdm | None = None
+        self._bar: tqdm | ProgressLines | None = None
         if progress_bar:
             self.register_op("setup", self._open_bar)
             self.register_op("post_steps_log", self._advance_bar)
@@ -266,7 +267,7 @@ class PGPESearchTrainer(CheckpointedTrainer):
 
     def _open_bar(self) -> None:
         total = sum(search.env_steps for search in self.searches)
-        self._bar = terminal_bar(total=total, initial=self._budget_used(), desc="searches")
+        self._bar = progress_bar("searches", total, unit="env steps", initial=self._budget_used())
 
     def _budget_used(self) -> int:
         return sum(min(s.env_steps_used, s.env_steps) for s in self.searches)
