@@ -15,15 +15,18 @@ occupancy KL is compared before and after training.
 
     python examples/occupancy_kl_custom_loop.py
 
-What a healthy run prints (seeds 0, 1, 2, measured on 2 CPU cores; ~30 s each):
-the loss very noisy from batch to batch (430 to 3,300: P = 5 policies a batch),
-the ESS of the 20 trajectory weights small (2-4), the mean action error (each
-reconstruction against its own original) between 0.9 and 1.6 without a clear
-trend (OPC matches the *mixture* occupancy of a batch, so it need not fall),
-and the rollout ``KL fwd`` of 20 policies: 25.2 -> 17.4, 22.5 -> 16.3 and
-21.7 -> 21.7 (untrained -> after). 40 mini-batches of 60 random policies is a
-short run: seed 2 did not get below the untrained autoencoder, and a single
-iteration already gave seed 0's 16.8. ``CompressionTrainer`` at the paper's
+What a healthy run prints (seeds 0, 1, 2 on a 2-core AMD EPYC, 2026-12-25;
+~30 s each): the loss very noisy from batch to batch (70 to 2,500 at the
+printed iterations: P = 5 policies a batch), the ESS of the 20 trajectory
+weights small (1-4), the mean action error (each reconstruction against its
+own original) between 0.7 and 1.5 without a clear trend (OPC matches the
+*mixture* occupancy of a batch, so it need not fall), and the rollout ``KL
+fwd`` of 20 policies: 25.2 -> 15.5, 22.5 -> 14.9 and 21.7 -> 13.0 (untrained
+-> after). The untrained numbers do not depend on the CPU; the trained ones
+do, since training amplifies last-bit differences (an earlier version on
+another machine gave 17.4, 16.3 and 21.7): expect them below the untrained
+ones, not these digits. 40 mini-batches of 60 random policies is a short run;
+``CompressionTrainer`` at the paper's
 scale is what compresses (``sota-implementations/compression``). With the
 paper-literal likelihood (``--action-std policy --self-normalized``), the
 reconstructed log-stds drift to a bound and the loss stops depending on what

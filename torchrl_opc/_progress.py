@@ -82,6 +82,7 @@ class ProgressLines:
         self._last = now
         elapsed, progressed = now - self._start, self.n - self._start_done
         eta = elapsed / progressed * (self.total - self.n) if progressed > 0 else math.inf
+        sys.stdout.flush()  # what the stage printed comes first in a log of both streams
         print(
             f"[{self.label}] {self.n:,} / {self.total:,} {self.unit}, {_clock(elapsed)} elapsed, "
             f"ETA {_clock(eta)}{self._postfix}",
