@@ -244,12 +244,17 @@ def test_keep_study_tiny(tmp_path, run_python, refused_python):
         "--threads=1",
     ]
     variants = ["--variants", "mixture", "per_policy_1+prio_1_0.5", "--projections", "2", "10"]
+    variants += ["--perturbations", "0", "0.5"]
     table = run_python(script, *common, "--iterations=3", *variants)
     records = tmp_path / "work" / "records" / "reacher"
     # the 10 curated policies' own span holds them all: their projection keeps every behavior
     full = json.loads((records / "reference" / "projection_10.json").read_text())["keep"]
     assert all(value == pytest.approx(1.0) for value in full["keep_best"].values()), full
     assert (records / "reference" / "projection_2.json").is_file()
+    unperturbed = json.loads((records / "reference" / "perturbation_0.json").read_text())["keep"]
+    assert all(value == 1.0 for value in unperturbed["keep_best"].values()), unperturbed
+    perturbed = json.loads((records / "reference" / "perturbation_0.5.json").read_text())["keep"]
+    assert perturbed["keep_best"] != unperturbed["keep_best"]
     assert sorted(path.name for path in (records / "run").iterdir()) == [
         "mixture_d2_s0.json",
         "per_policy_1+prio_1_0.5_d2_s0.json",

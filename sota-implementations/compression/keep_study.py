@@ -19,7 +19,10 @@ times the per-policy trajectory KL, ``OccupancyKLLoss(per_policy_weight=beta)``)
 each with uniform mini-batches (Alg. 1) or, with ``+prio_<alpha>_<beta>``, drawn
 by each policy's last per-policy KL (:class:`~torchrl_opc.data.DistinctPrioritizedSampler`),
 and the controls ``+hidden_<h1>_<h2>`` (the autoencoder's widths) and ``+lr_<x>``
-(see :func:`variant_settings`). The untrained reference has App. E's widths.
+(see :func:`variant_settings`). The untrained reference has App. E's widths. References
+without training: ``--projections k`` (the best rank-``k`` linear reconstructions,
+:class:`Projection`) and ``--perturbations r`` (each policy plus noise of ``r`` times the
+dataset's spread, :class:`Perturbation`): how precisely parameters must be matched.
 
     python sota-implementations/compression/keep_study.py --env hopper \
         --variants mixture per_policy_1
@@ -124,6 +127,28 @@ class Projection(torch.nn.Module):
         return ((z @ self.basis.T @ self.basis) * self.std + self.mean).to(params.dtype)
 
 
+class Perturbation(torch.nn.Module):
+    """Each policy plus Gaussian noise of ``scale`` times the dataset's spread per coordinate.
+
+    ``psi + scale * std * eps`` with ``eps ~ N(0, I)`` from a generator seeded with 0 at
+    every call (the same policies get the same noise). A reference for how precisely a
+    reconstruction must match a policy's parameters to keep its behavior: the
+    curated policies' coordinates are spread evenly (App. E's uniform initialization), so
+    no low-rank subspace is close to any of them, and the autoencoder's reconstructions
+    must be this close, or behave alike for another reason.
+    """
+
+    def __init__(self, params: torch.Tensor, scale: float) -> None:
+        super().__init__()
+        self.scale = scale
+        self.register_buffer("std", params.double().std(0, correction=0))
+
+    def forward(self, params: torch.Tensor) -> torch.Tensor:
+        generator = torch.Generator().manual_seed(0)
+        noise = torch.randn(params.shape, generator=generator, dtype=torch.float64)
+        return (params.double() + self.scale * self.std * noise).to(params.dtype)
+
+
 def settings(args, variant: str) -> dict:
     """Everything that shapes a run's numbers (its record holds them)."""
     return {
@@ -179,10 +204,12 @@ def run(args) -> None:
             continue
         todo.append((name, wanted))
     keep = functools.cache(lambda: KeepMeasure(args.env, curated.params, **KEEP))  # ranks once
-    for k in args.projections:  # references without training: the best rank-k subspaces
-        if not records.has("reference", f"projection_{k}"):
-            judged = judge(args, curated.params, Projection(curated.params, k), keep())
-            records.write("reference", f"projection_{k}", judged)
+    references = {f"projection_{k}": (Projection, k) for k in args.projections}
+    references.update({f"perturbation_{r:g}": (Perturbation, r) for r in args.perturbations})
+    for name, (reference_cls, size) in references.items():  # references without training
+        if not records.has("reference", name):
+            judged = judge(args, curated.params, reference_cls(curated.params, size), keep())
+            records.write("reference", name, judged)
     if not todo:
         return
     store = PolicyPopulationCollector(
@@ -267,6 +294,13 @@ def main() -> None:
         type=int,
         default=[],
         help="references: each policy projected on the dataset's top k principal components",
+    )
+    parser.add_argument(
+        "--perturbations",
+        nargs="*",
+        type=float,
+        default=[],
+        help="references: each policy plus Gaussian noise of r times the dataset's spread",
     )
     args = parser.parse_args()
     args.records = args.records or str(Path(args.work_dir) / "records")
