@@ -1,6 +1,7 @@
 """The Ray backend of the population collector: the same store as the local one, faults survived."""
 
 import os
+import secrets
 import shutil
 import signal
 import tempfile
@@ -23,7 +24,7 @@ pytestmark = pytest.mark.xdist_group("ray")
 
 
 @pytest.fixture(scope="module", autouse=True)
-def local_ray():
+def local_ray(monkeypatch_module):
     """One local Ray for the module (the collector joins a running Ray and leaves it running).
 
     Its session files (logs, sockets) go to a temp dir of its own, removed after: Ray
@@ -31,8 +32,10 @@ def local_ray():
     by ``mkdtemp`` (a short path: Ray's socket paths must stay under 108 bytes). Its workers
     run at the tests' own priority: Ray's default niceness (15) starves them beside a busy
     core (another pytest worker under ``-n auto``, a running experiment): its tests then took
-    minutes each instead of seconds.
+    minutes each instead of seconds. Its authentication token is given by
+    ``RAY_AUTH_TOKEN`` (Ray's token auth otherwise writes one to ``~/.ray/auth_token``).
     """
+    monkeypatch_module.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
     temp_dir = tempfile.mkdtemp(prefix="ray_")
     try:
         ray.init(
@@ -46,6 +49,12 @@ def local_ray():
     finally:
         ray.shutdown()
         shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module():
+    with pytest.MonkeyPatch.context() as patch:
+        yield patch
 
 
 def population(env_name, num_policies, seed=0):
