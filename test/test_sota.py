@@ -243,7 +243,8 @@ def test_keep_study_tiny(tmp_path, run_python, refused_python):
         f"--work-dir={tmp_path / 'work'}",
         "--threads=1",
     ]
-    variants = ["--variants", "mixture", "per_policy_1+prio_1_0.5", "--projections", "2", "10"]
+    variants = ["--variants", "mixture", "per_policy_1+prio_1_0.5+iters_2", "--projections", "2"]
+    variants += ["10"]
     variants += ["--perturbations", "0", "0.5"]
     table = run_python(script, *common, "--iterations=3", *variants)
     records = tmp_path / "work" / "records" / "reacher"
@@ -257,14 +258,15 @@ def test_keep_study_tiny(tmp_path, run_python, refused_python):
     assert perturbed["keep_best"] != unperturbed["keep_best"]
     assert sorted(path.name for path in (records / "run").iterdir()) == [
         "mixture_d2_s0.json",
-        "per_policy_1+prio_1_0.5_d2_s0.json",
+        "per_policy_1+prio_1_0.5+iters_2_d2_s0.json",
     ]
-    run = json.loads((records / "run" / "per_policy_1+prio_1_0.5_d2_s0.json").read_text())
+    run = json.loads((records / "run" / "per_policy_1+prio_1_0.5+iters_2_d2_s0.json").read_text())
     assert run["settings"]["priority_alpha"] == 1.0 and run["settings"]["priority_beta"] == 0.5
+    assert run["settings"]["iterations"] == 2  # the variant's, not --iterations=3
     assert set(run["keep"]["keep_best"]) == {"speed", "radial", "clockwise", "c-clockwise"}
     assert run["yardstick"]["kl_per_policy"] >= 0
     assert (records / "reference" / "untrained_d2_s0.json").is_file()
-    for name in ("untrained_d2_s0", "mixture_d2_s0", "per_policy_1+prio_1_0.5_d2_s0"):
+    for name in ("untrained_d2_s0", "mixture_d2_s0", "per_policy_1+prio_1_0.5+iters_2_d2_s0"):
         assert f"| {name} |" in table
     assert (records / "keep_study.md").read_text() in table
     before = (records / "run" / "mixture_d2_s0.json").read_text()

@@ -18,11 +18,12 @@ Q2 / Q3 default, eq. 1 only) and ``per_policy_<beta>`` (eq. 1 plus ``beta``
 times the per-policy trajectory KL, ``OccupancyKLLoss(per_policy_weight=beta)``),
 each with uniform mini-batches (Alg. 1) or, with ``+prio_<alpha>_<beta>``, drawn
 by each policy's last per-policy KL (:class:`~torchrl_opc.data.DistinctPrioritizedSampler`),
-and the controls ``+hidden_<h1>_<h2>`` (the autoencoder's widths) and ``+lr_<x>``
-(see :func:`variant_settings`). The untrained reference has App. E's widths. References
-without training: ``--projections k`` (the best rank-``k`` linear reconstructions,
-:class:`Projection`) and ``--perturbations r`` (each policy plus noise of ``r`` times the
-dataset's spread, :class:`Perturbation`): how precisely parameters must be matched.
+and the controls ``+hidden_<h1>_<h2>`` (the autoencoder's widths), ``+lr_<x>`` and
+``+iters_<n>`` (see :func:`variant_settings`). The untrained reference has App. E's
+widths. References without training: ``--projections k`` (the best rank-``k`` linear
+reconstructions, :class:`Projection`) and ``--perturbations r`` (each policy plus noise
+of ``r`` times the dataset's spread, :class:`Perturbation`): how precisely parameters
+must be matched.
 
     python sota-implementations/compression/keep_study.py --env hopper \
         --variants mixture per_policy_1
@@ -66,6 +67,7 @@ OPTIONS = {  # a variant's option -> (its settings' names, how each value is rea
     "prio": (("priority_alpha", "priority_beta"), float),
     "hidden": (("hidden_sizes",), int),
     "lr": (("lr",), float),
+    "iters": (("iterations",), int),
 }
 
 
@@ -76,7 +78,8 @@ def variant_settings(variant: str) -> dict:
     (mini-batches drawn by priority, importance exponent ``beta``; without it,
     uniform draws), ``hidden_<h1>_<h2>...`` (the autoencoder's hidden widths;
     without it, App. E's 25, 10), ``lr_<x>`` (Adam's learning rate; without it
-    the Q2 / Q3 default 0.001).
+    the Q2 / Q3 default 0.001), ``iters_<n>`` (``n`` mini-batches; without it
+    ``--iterations``, by default the paper's coverage rule).
     """
     loss, *options = variant.split("+")
     try:
@@ -98,7 +101,8 @@ def variant_settings(variant: str) -> dict:
     except (ValueError, KeyError):
         raise ValueError(
             "variant must be 'mixture' or 'per_policy_<beta>', optionally followed by "
-            f"'+prio_<alpha>_<beta>', '+hidden_<h1>_<h2>' or '+lr_<x>', got {variant!r}."
+            f"'+prio_<alpha>_<beta>', '+hidden_<h1>_<h2>', '+lr_<x>' or '+iters_<n>', got "
+            f"{variant!r}."
         ) from None
     return out
 
@@ -155,10 +159,10 @@ def settings(args, variant: str) -> dict:
         "env": args.env,
         "dataset": "OPC",
         "variant": variant,
-        **variant_settings(variant),
+        "iterations": args.iterations,
+        **variant_settings(variant),  # its iters_<n> before --iterations
         "latent_dim": args.latent_dim,
         "seed": args.seed,
-        "iterations": args.iterations,
         "trajectories_per_policy": 20,
         "particle_stride": PARTICLE_STRIDE.get(args.env, 1),
         "likelihood_stride": LIKELIHOOD_STRIDE.get(args.env, 1),
@@ -237,7 +241,7 @@ def run(args) -> None:
             per_policy_weight=wanted["per_policy_weight"],
             hidden_sizes=tuple(wanted.get("hidden_sizes", HIDDEN_SIZES)),
             **{option: wanted[option] for option in TRAINING_OPTIONS if option in wanted},
-            iterations=args.iterations,
+            iterations=wanted["iterations"],
             seed=args.seed,
             progress=False,
         )
