@@ -58,8 +58,9 @@ def _dataset(n: int = 8) -> TensorDict:
     )
 
 
-def _train(device):
-    torch.manual_seed(0)
+def test_compression_trainer_device_moves_the_loss_and_each_batch():
+    """On the meta device (no GPU here): the loss module, the held-out batch and every
+    mini-batch are moved there before ``prepare``; CPU-to-CPU could not tell."""
     data = _dataset()
     ae = PolicyAutoencoder.from_dataset(data["params"], latent_dim=2)
     trainer = CompressionTrainer(
@@ -69,14 +70,14 @@ def _train(device):
         inner_steps=2,
         iterations=4,
         progress=False,
-        device=device,
+        device="meta",
+        eval_batch=data[:3],
     )
-    return trainer.train(), ae
-
-
-def test_compression_trainer_device_moves_the_loss_and_each_batch():
-    history, ae = _train(None)
-    moved_history, moved = _train("cpu")
-    assert torch.equal(history["loss_occupancy_kl"], moved_history["loss_occupancy_kl"])
-    for a, b in zip(ae.parameters(), moved.parameters(), strict=True):
-        assert torch.equal(a, b)
+    meta = torch.device("meta")
+    assert {t.device for t in [*ae.parameters(), *ae.buffers()]} == {meta}  # moved in place
+    assert {t.device for t in trainer.eval_batch.values(True, True)} == {meta}
+    batch = next(iter(trainer.collector))  # a mini-batch as the trainer draws it, on the CPU
+    moved = []
+    trainer._prepare = lambda policies: moved.append(policies) or policies  # prepare's input
+    trainer._process_batch_hook(batch)  # TorchRL's batch_process ops, in their order
+    assert len(moved) == 1 and {t.device for t in moved[0].values(True, True)} == {meta}

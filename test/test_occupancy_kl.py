@@ -625,14 +625,13 @@ def test_self_normalized_fixed_kernel_is_gamed_by_equally_wrong_actions() -> Non
     assert ratio["loss_occupancy_kl"].item() > 0.5 * error
 
 
-@pytest.mark.parametrize("move", ["to_cpu", "float", "double", "deepcopy"])
+@pytest.mark.parametrize("move", ["float", "double", "deepcopy"])  # a device: test_device.py
 def test_the_loss_survives_moves_before_and_after_prepare(move: str) -> None:
     import copy
 
     torch.manual_seed(0)
     td = make_batch(SPEC, num_policies=3, num_traj=2, horizon=15)
     moves = {
-        "to_cpu": lambda m: m.to("cpu"),
         "float": lambda m: m.float(),
         "double": lambda m: m.double(),
         "deepcopy": copy.deepcopy,
@@ -651,7 +650,8 @@ def test_the_loss_survives_moves_before_and_after_prepare(move: str) -> None:
 def test_losses_are_not_functional_and_give_their_stateful_net(loss_class) -> None:
     ae = PolicyAutoencoder(SPEC.num_params, 2)
     loss_fn = loss_class(ae, SPEC)
-    assert loss_fn.functional is False
+    # not functional: the loss trains the autoencoder's own parameters, no functional copies
+    assert [id(p) for p in loss_fn.parameters()] == [id(p) for p in ae.parameters()]
     assert loss_fn.get_stateful_net("autoencoder") is ae  # the module itself, trained in place
     other = PolicyAutoencoder(SPEC.num_params, 2)
     loss_fn.from_stateful_net("autoencoder", other)

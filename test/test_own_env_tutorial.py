@@ -26,7 +26,7 @@ def _run_tiny(tmp_path: Path, name: str) -> tuple[str, Path, Path, Path]:
         [sys.executable, str(SCRIPT), "--tiny", "--out-dir", str(out_dir)],
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=1800,  # a guard against a hang only: a loaded machine may take minutes
         env=env,
         cwd=cwd,
     )

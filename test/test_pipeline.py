@@ -275,12 +275,11 @@ def test_wandb_is_optional(tmp_path) -> None:
 
 
 def test_driver_rejects_a_bad_task_before_collecting(tmp_path) -> None:
-    start = time.perf_counter()
     out = _run_driver("task=flying", f"paths.work_dir={tmp_path / 'work'}")
     assert out.returncode != 0
     assert "Unknown task 'flying'" in out.stderr
-    assert time.perf_counter() - start < 60  # imports only, no collection
-    assert not (tmp_path / "work").exists()  # not even hydra's folder
+    assert "[1/3 curation]" not in out.stdout  # refused before the first stage
+    assert not (tmp_path / "work").exists()  # nothing collected, not even hydra's folder
 
 
 def test_driver_refuses_a_stale_curation(tmp_path) -> None:
