@@ -408,3 +408,15 @@ def test_trajectory_collectors_refuse_a_static_seed_and_count_their_batches(tmp_
     assert stats["stepped_frames"] == stats["frames"] == store.num_steps
     assert stats["completed_trajectories"] == 6 and stats["trajectory_pending_frames"] == 0
     collector.update_policy_weights_()  # the population acts in this process
+
+
+def test_len_reads_the_store_and_writes_nothing(tmp_path):
+    """``len(collector)`` made the store's lock and meta.json: asking writes nothing now."""
+    pop = population("mountain_car", 5)
+    kwargs = dict(trajectories_per_policy=1, policies_per_chunk=2, progress=False)
+    path = tmp_path / "store"
+    collector = PolicyPopulationCollector("mountain_car", pop, storage_dir=path, **kwargs)
+    assert len(collector) == 3  # 5 policies in chunks of 2
+    assert not path.exists() or list(path.iterdir()) == []
+    collector.collect()
+    assert len(PolicyPopulationCollector("mountain_car", pop, storage_dir=path, **kwargs)) == 0

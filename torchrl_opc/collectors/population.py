@@ -343,7 +343,12 @@ class PolicyPopulationCollector(BaseCollector):
             yield chunk, in_trajectory_order(steps[ours])
 
     def __len__(self) -> int:
-        """Number of chunks that iterating will collect (those not yet committed)."""
+        """Number of chunks that iterating will collect (those not yet committed).
+
+        Reads the store if there is one and writes nothing: without a store, every chunk.
+        """
+        if self._store is None and not (self.storage_dir / META_FILE).is_file():
+            return self.num_chunks
         return self.num_chunks - self.store.num_complete_chunks
 
     def _chunk_size(self, chunk: int) -> int:
