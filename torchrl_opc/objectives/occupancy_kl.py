@@ -977,8 +977,6 @@ class ActionKLLoss(LossKeysMixin, LossModule):
             original = PolicyPopulation(spec, params.detach()).distribution(obs)
         reconstructed = PolicyPopulation(spec, recon).distribution(obs)
         kl = kl_divergence(original, reconstructed)  # [P, B]
-        if self.reduction == "mean":
-            loss = kl.mean()
-        else:  # each policy's mean over its states, [P]
-            loss = kl.mean(-1) if self.reduction == "none" else kl.mean(-1).sum()
+        # each policy's mean over its states, [P], reduced as TorchRL's losses reduce
+        loss = _reduce(kl.mean(-1), self.reduction)
         return TensorDict({"loss_action_kl": loss}, batch_size=[])
