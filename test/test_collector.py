@@ -420,3 +420,13 @@ def test_len_reads_the_store_and_writes_nothing(tmp_path):
     assert not path.exists() or list(path.iterdir()) == []
     collector.collect()
     assert len(PolicyPopulationCollector("mountain_car", pop, storage_dir=path, **kwargs)) == 0
+
+
+def test_rollouts_call_the_policy_by_its_own_keys():
+    """The rollouts read a policy's ``out_keys`` (they read ``"action"`` whatever it wrote)."""
+    pop = population("mountain_car", 2)
+    renamed = PolicyPopulation(pop.policy_spec, pop.params, out_keys=["my_action"])
+    plain = rollout_population(make_env("mountain_car", num_envs=4, seed=0), pop, 30)
+    again = rollout_population(make_env("mountain_car", num_envs=4, seed=0), renamed, 30)
+    assert torch.equal(plain["action"], again["action"])
+    assert torch.equal(plain["observation"], again["observation"])

@@ -39,12 +39,31 @@ __all__ = [
 DONE_KEYS = ("done", "terminated", "truncated")
 
 
+def _act(
+    policy: TensorDictModuleBase, td: TensorDictBase, slots: torch.Tensor, policy_id: torch.Tensor
+) -> torch.Tensor:
+    """``policy``'s actions for ``slots`` of the env's ``td``, as a TorchRL module is called.
+
+    The input holds the policy's ``in_keys`` the env provides (its observation) at
+    those slots and ``"policy_id"`` (each slot's policy); the actions are read from
+    its first ``out_keys`` entry.
+    """
+    present = set(td.keys(True))
+    acting = TensorDict(
+        {key: td[key][slots] for key in policy.in_keys if key in present},
+        batch_size=[len(slots)],
+    )
+    acting.set("policy_id", policy_id)
+    with torch.no_grad():
+        return policy(acting)[policy.out_keys[0]]
+
+
 def count_policies(policy: object, num_policies: int | None) -> int:
     """How many policies ``policy`` holds: its length, its population's, or ``num_policies``."""
     if not isinstance(policy, TensorDictModuleBase):
         raise TypeError(
-            "policy must be a PolicyPopulation or a TensorDictModule reading "
-            f'"observation" and "policy_id", got {type(policy).__name__}.'
+            "policy must be a PolicyPopulation or a TensorDictModule reading the env's "
+            f'observation and "policy_id", got {type(policy).__name__}.'
         )
     held = policy if isinstance(policy, PolicyPopulation) else getattr(policy, "population", None)
     if num_policies is not None:
@@ -76,8 +95,9 @@ def rollout_population(
 
     Slots are policy-major: slot ``j`` is acted on by policy
     ``j // (env.batch_size[0] // num_policies)``. The policy is called as a
-    TorchRL module, ``population(td)``, on the acting slots' ``"observation"``
-    and ``"policy_id"``; a policy whose slots have all ended is no longer
+    TorchRL module, ``population(td)``, on the acting slots' entries of its
+    ``in_keys`` and their ``"policy_id"``, its action read from its first
+    ``out_keys`` entry; a policy whose slots have all ended is no longer
     evaluated (Hopper episodes end at very different times). Runs on one torch
     thread, the caller's count restored after.
 
@@ -85,8 +105,8 @@ def rollout_population(
         env: a batched env whose done slots stay frozen until reset.
         population: the policies: a :class:`PolicyPopulation`, a module holding
             one as ``.population`` (a :class:`~torchrl_opc.modules.LatentDecoderActor`),
-            or any TensorDictModule reading ``"observation"`` and ``"policy_id"``
-            and writing ``"action"`` (give ``num_policies`` then).
+            or any TensorDictModule reading the env's observation and
+            ``"policy_id"`` (give ``num_policies`` then).
         max_steps: the env's episode limit (the padded length ``T``).
         num_policies: the number of policies (dividing the env batch); read
             from the population if ``None``.
@@ -112,13 +132,7 @@ def rollout_population(
     steps, alive = [], torch.ones(num_slots, dtype=torch.bool)
     for t in range(max_steps):
         action = action_spec.zero()
-        acting = TensorDict(
-            observation=td["observation"][slots],
-            policy_id=slots // per_policy,
-            batch_size=[len(slots)],
-        )
-        with torch.no_grad():
-            action[slots] = population(acting)["action"].to(action.dtype)
+        action[slots] = _act(population, td, slots, slots // per_policy).to(action.dtype)
         td.set(env.action_key, action)
         td = env.step(td)
         if t % downsample == 0:
@@ -158,8 +172,9 @@ class ContinuousRollout:
     index. It builds its own env of ``min(num_slots, len(trajectories))``
     slots; rewards are recorded when ``task`` is given. Policies are called as
     TorchRL modules, ``policy(td)``, on a TensorDict of the acting slots'
-    ``"observation"`` and ``"policy_id"``
-    (``i // n - first_policy``: the population may hold a chunk's policies only).
+    entries of their ``in_keys`` and ``"policy_id"`` (``i // n - first_policy``:
+    the population may hold a chunk's policies only), the actions read from
+    their first ``out_keys`` entry.
     """
 
     def __init__(
@@ -218,16 +233,10 @@ class ContinuousRollout:
             self.acting = live.nonzero().squeeze(-1)  # nothing left to start: shrink
         td = self.td
         trajectory = self.slot_trajectory[self.acting]
-        acting = TensorDict(
-            observation=td["observation"][self.acting],
-            policy_id=torch.where(
-                trajectory >= 0, trajectory // self.n - self.first_policy, 0
-            ),  # a slot that has ended acts for policy 0 until the acting set shrinks
-            batch_size=[len(self.acting)],
-        )
+        # a slot that has ended acts for policy 0 until the acting set shrinks
+        policy_id = torch.where(trajectory >= 0, trajectory // self.n - self.first_policy, 0)
         action = self.env.full_action_spec[self.env.action_key].zero()
-        with torch.no_grad():
-            action[self.acting] = self.policy(acting)["action"].to(action.dtype)
+        action[self.acting] = _act(self.policy, td, self.acting, policy_id).to(action.dtype)
         td.set(self.env.action_key, action)
         td = self.env.step(td)
         kept = live & (self.slot_step % self.downsample == 0)
