@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_opc import data, objectives, trainers
+from torchrl_opc import trainers
 from torchrl_opc._io import pack_checked, unpack_checked
 from torchrl_opc.collectors import GenerationCollector
 from torchrl_opc.data import MASK_KEY
@@ -32,14 +32,8 @@ def _batch(reward, mask) -> TensorDict:
 
 
 def test_pgpe_loss_moved_to_objectives_and_exposes_its_keys() -> None:
-    with pytest.warns(DeprecationWarning, match="import it from torchrl_opc.objectives"):
-        assert trainers.PGPELoss is objectives.PGPELoss  # the old import path, one release
-    with pytest.warns(DeprecationWarning, match="torchrl_opc.trainers.episode_returns"):
-        assert trainers.episode_returns is objectives.episode_returns
-    with pytest.warns(DeprecationWarning, match="import it from torchrl_opc.data"):
-        assert trainers.policy_dataset is data.policy_dataset
-    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
-        trainers.nothing  # noqa: B018
+    with pytest.raises(AttributeError, match="has no attribute 'PGPELoss'"):
+        trainers.PGPELoss  # noqa: B018  (the old path is gone: torchrl_opc.objectives)
     loss_fn = PGPELoss(PGPE(2, 4, seed=0))
     assert loss_fn.in_keys == [("next", "reward"), MASK_KEY]
     assert loss_fn.out_keys == [
@@ -185,8 +179,6 @@ def test_checkpoint_holds_the_optimizer_state_once_and_reads_older_ones(tmp_path
     assert torch.equal(resumed_pgpe.center, straight_pgpe.center)
     assert torch.equal(resumed_pgpe.stdev, straight_pgpe.stdev)
     assert resumed.collected_frames == straight.collected_frames
-    with pytest.warns(DeprecationWarning, match="collected_frames"):
-        assert resumed.episode_steps.env_steps == resumed.collected_frames
 
 
 def test_progress_bar_counts_generations_and_finishes(capsys, monkeypatch) -> None:

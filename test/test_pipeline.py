@@ -38,21 +38,6 @@ def test_compression_loss_by_name() -> None:
         compression_loss("mse", ae, spec)
 
 
-def test_british_names_are_deprecated_aliases(monkeypatch) -> None:
-    from torchrl_opc import pipeline
-
-    with pytest.warns(DeprecationWarning, match="optimization=") as caught:
-        with pytest.raises(ValueError, match="generations"):  # checked as optimization=
-            pipeline.check_pipeline("reacher", "speed", optimisation={"generations": 0})
-    assert caught[0].filename == __file__  # reported at the caller
-    with pytest.raises(TypeError, match="optimization only"), pytest.warns(DeprecationWarning):
-        pipeline.check_pipeline("reacher", "speed", optimization={}, optimisation={})
-    monkeypatch.setattr(pipeline, "optimize", lambda *args, **kwargs: (args, kwargs))
-    with pytest.warns(DeprecationWarning, match="use optimize") as caught:
-        assert pipeline.optimise("reacher", "speed", seed=3) == (("reacher", "speed"), {"seed": 3})
-    assert caught[0].filename == __file__
-
-
 def test_curate_refuses_an_unknown_score(tmp_path) -> None:
     with pytest.raises(ValueError, match="score must be 'OPC' or 'APC'"):
         curate("mountain_car", tmp_path, num_policies=4, score="novelty", progress=False)

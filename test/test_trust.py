@@ -1736,14 +1736,3 @@ def test_compression_checkpoint_of_other_trajectories_is_refused(tmp_path, refer
     del state["fingerprint"][TRAJECTORIES_FIELD]
     with pytest.warns(UserWarning, match="does not record which trajectories"):
         trainer.load_state_dict(state)
-
-
-def test_an_optimize_fingerprint_of_the_old_spelling_stays_valid(tmp_path):
-    from torchrl_opc import stage_cache
-
-    path = tmp_path / "trainer.fingerprint.json"
-    expected = {"stage": "optimize", "version": stage_cache.FINGERPRINT_VERSION, "seed": 0}
-    path.write_text(json.dumps({**expected, "stage": "optimise"}))
-    assert stage_cache.fingerprint_problem(path, expected, has_outputs=True) is None
-    path.write_text(json.dumps({**expected, "stage": "optimise", "seed": 1}))
-    assert "seed: found 1, requested 0" in stage_cache.fingerprint_problem(path, expected, True)

@@ -354,7 +354,6 @@ def check_pipeline(
     compression: Mapping[str, Any] | None = None,
     optimization: Mapping[str, Any] | None = None,
     work_dir: str | Path | None = None,
-    optimisation: Mapping[str, Any] | None = None,
 ) -> None:
     """Run the cheap checks of all three stages at once, before any expensive work.
 
@@ -371,23 +370,10 @@ def check_pipeline(
             ``logger`` is ignored).
         optimization: keyword arguments of :func:`optimize` (likewise).
         work_dir: the driver's work directory (must not be a file).
-        optimisation: deprecated spelling of ``optimization`` (warns; removed
-            in the next release).
 
     Raises:
         ValueError: naming the first bad argument.
-        TypeError: if both ``optimization`` and ``optimisation`` are given.
     """
-    if optimisation is not None:
-        warnings.warn(
-            "check_pipeline(optimisation=...) is deprecated: pass optimization=... "
-            "(American spelling, as TorchRL); the old name goes in the next release.",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        if optimization is not None:
-            raise TypeError("pass optimization only, not also its deprecated optimisation.")
-        optimization = optimisation
     ignored = {
         "progress",
         "overwrite",
@@ -1278,21 +1264,3 @@ def optimize(
         if result_file is not None:
             save_checked(result_file, RESULT_FORMAT, RESULT_VERSION, result)
         return result
-
-
-def optimise(*args: Any, **kwargs: Any) -> dict:
-    """Deprecated alias of :func:`optimize` (warns; removed in the next release).
-
-    Examples:
-        >>> import pytest
-        >>> from torchrl_opc import pipeline
-        >>> with pytest.warns(DeprecationWarning, match="use optimize"), pytest.raises(TypeError):
-        ...     pipeline.optimise("reacher", "speed", decoder=None, encoded=None)  # as optimize
-    """
-    warnings.warn(
-        "torchrl_opc.pipeline.optimise is deprecated: use optimize (American spelling, "
-        "as TorchRL); the old name goes in the next release.",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    return optimize(*args, **kwargs)

@@ -51,10 +51,6 @@ FINGERPRINT_VERSION = 1
 _TMP_FILE = re.compile(r"\.[^/]+\.tmp")  # a temporary file of torchrl_opc._io.atomic_write
 
 
-_RENAMED_STAGES = {"optimise": "optimize"}
-"""Stage names older fingerprints hold, and today's: their caches stay valid."""
-
-
 def read_fingerprint(path: Path) -> dict | None:
     """The fingerprint in ``path``, ``None`` if there is none."""
     if not (path.exists() or path.is_symlink()):
@@ -98,8 +94,6 @@ def fingerprint_problem(path: Path, expected: dict, has_outputs: bool) -> str | 
             f"it has no fingerprint {str(path)!r} (an older torchrl_opc or another program "
             "wrote it), so which arguments it is of is unknown"
         )
-    if found.get("stage") in _RENAMED_STAGES:  # written before a rename: the same stage
-        found = {**found, "stage": _RENAMED_STAGES[found["stage"]]}
     if found == expected:
         return None
     fields = describe_differences(differences(found, expected))

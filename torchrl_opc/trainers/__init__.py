@@ -1,12 +1,4 @@
-"""Training loops: behavior compression (Alg. 1), PGPE (one search or many) on TorchRL's Trainer.
-
-``PGPELoss`` and ``episode_returns`` (:mod:`torchrl_opc.objectives`),
-``policy_dataset`` and ``DistinctRandomSampler`` (:mod:`torchrl_opc.data`) are
-importable here too, for one release, with a ``DeprecationWarning``.
-"""
-
-import importlib
-import warnings
+"""Training loops: behavior compression (Alg. 1), PGPE (one search or many) on TorchRL's Trainer."""
 
 from torchrl_opc.trainers.compression import CompressionTrainer, coverage_iterations
 from torchrl_opc.trainers.pgpe import (
@@ -30,23 +22,3 @@ __all__ = [
     "evaluate_latents",
     "latent_warm_start",
 ]
-
-_MOVED = {
-    "PGPELoss": "torchrl_opc.objectives",
-    "episode_returns": "torchrl_opc.objectives",
-    "policy_dataset": "torchrl_opc.data",
-    "DistinctRandomSampler": "torchrl_opc.data",
-}
-
-
-def __getattr__(name: str):
-    """The deprecated aliases of ``_MOVED``: each warns and gives its module's object."""
-    if name not in _MOVED:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    warnings.warn(
-        f"torchrl_opc.trainers.{name} is deprecated: import it from {_MOVED[name]} "
-        "(the alias goes in the next release).",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    return getattr(importlib.import_module(_MOVED[name]), name)

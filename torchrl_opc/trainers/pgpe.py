@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from collections.abc import Mapping
 from pathlib import Path
-from types import SimpleNamespace
 
 import torch
 from tensordict import TensorDictBase
@@ -272,17 +270,6 @@ class PGPETrainer(CheckpointedTrainer):
 
     def _close_bar(self) -> None:
         self._bar.close()
-
-    @property
-    def episode_steps(self) -> SimpleNamespace:
-        """Deprecated: ``episode_steps.env_steps`` is :attr:`collected_frames`."""
-        warnings.warn(
-            "PGPETrainer.episode_steps.env_steps is deprecated: use trainer.collected_frames "
-            "(TorchRL's frame count: the valid env steps).",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return SimpleNamespace(env_steps=self.collected_frames)
 
 
 def evaluate_latents(
