@@ -643,7 +643,9 @@ def test_the_loss_survives_moves_before_and_after_prepare(move: str) -> None:
     prepared = moves[move](prepared)
     out = prepared(td)
     torch.testing.assert_close(out["loss_occupancy_kl"], reference["loss_occupancy_kl"])
-    assert out["loss_occupancy_kl"].dtype == (torch.float64 if move == "double" else torch.float32)
+    dtype = torch.float64 if move == "double" else torch.float32
+    for key, value in out.items():  # every output in the autoencoder's dtype
+        assert value.dtype == (torch.int64 if key == "num_particles" else dtype), key
 
 
 @pytest.mark.parametrize("loss_class", [OccupancyKLLoss, ActionKLLoss])

@@ -814,10 +814,12 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
                     else per_policy.detach() * 0.0
                 ).to(recon.dtype),
                 "per_policy_kl": each_policy.detach().mean().to(recon.dtype),
-                "effective_sample_size": effective_sample_size(log_weights.detach()),
-                "num_particles": torch.tensor(num_particles),
+                "effective_sample_size": effective_sample_size(log_weights.detach()).to(
+                    recon.dtype
+                ),
+                "num_particles": torch.tensor(num_particles, device=recon.device),
                 "mean_action_error": own_error.pow(2).mean().sqrt(),
-                "log_std_at_bound": at_bound.float().mean(),
+                "log_std_at_bound": at_bound.to(recon.dtype).mean(),
                 "own_match_fraction": own_match.to(recon.dtype),
             },
             batch_size=[],
