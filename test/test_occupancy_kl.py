@@ -673,6 +673,24 @@ def test_action_loss_reductions() -> None:
         ActionKLLoss(ae, SPEC, reduction="max")
 
 
+def test_occupancy_loss_reductions_reduce_the_per_policy_term() -> None:
+    """TorchRL's ``reduction``: over the per-policy term; eq. 1's mixture term is one number."""
+    td = make_batch()
+    ae = PolicyAutoencoder(SPEC.num_params, 2)
+    out = {
+        reduction: OccupancyKLLoss(ae, SPEC, k=5, per_policy_weight=1.0, reduction=reduction)(td)
+        for reduction in ("mean", "sum", "none")
+    }
+    per_policy = out["none"]["loss_per_policy_kl"]
+    assert per_policy.shape == (td.batch_size[0],)  # one value per policy of the batch
+    torch.testing.assert_close(per_policy.mean(), out["mean"]["loss_per_policy_kl"])
+    torch.testing.assert_close(per_policy.sum(), out["sum"]["loss_per_policy_kl"])
+    for reduction in ("sum", "none"):
+        assert torch.equal(out[reduction]["loss_occupancy_kl"], out["mean"]["loss_occupancy_kl"])
+    with pytest.raises(ValueError, match="reduction"):
+        OccupancyKLLoss(ae, SPEC, reduction="max")
+
+
 def direct_per_policy_kl(
     autoencoder: nn.Module, spec: PolicySpec, td: TensorDict, bandwidth: float = 0.1
 ) -> torch.Tensor:

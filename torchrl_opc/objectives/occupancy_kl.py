@@ -178,6 +178,16 @@ def _check_memory(num_activations: int, device: torch.device) -> None:
         )
 
 
+REDUCTIONS = ("mean", "sum", "none")
+"""TorchRL's reductions of a loss's per-sample (here: per-policy) terms."""
+
+
+def _check_reduction(reduction: object) -> str:
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
+    return reduction
+
+
 def _reconstruct(autoencoder: nn.Module, params: torch.Tensor) -> torch.Tensor:
     recon = autoencoder(params)
     if recon.shape != params.shape:
@@ -301,6 +311,12 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
             trajectories. 0 (default) is the paper's mixture-only loss, which
             lets a reconstruction stand in for any policy of the batch, and so
             loses the rare behaviors (``sota-implementations/compression/README.md``).
+        reduction: how the per-policy term is reduced over the batch's
+            policies, as TorchRL's losses reduce their per-sample terms:
+            ``"mean"`` (default), ``"sum"`` or ``"none"`` (``[P]``). Eq. 1's
+            mixture term is one estimate for the whole batch (a KL between two
+            mixtures, not a mean of per-policy terms): it is the same whatever
+            the reduction.
 
     Input keys (configurable with :meth:`set_keys`; input batch size ``[P]``):
         * ``params``: ``[P, num_params]`` flat parameters of the original policies.
@@ -314,9 +330,9 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
     Output entries (``out_keys``):
         * ``loss_occupancy_kl``: the differentiable estimate of eq. 1.
         * ``loss_per_policy_kl``: ``per_policy_weight`` times the mean over
-          the batch's policies of :meth:`per_policy_kl` (weighted by
-          ``priority_weight`` when present; differentiable; a detached 0 when
-          the weight is 0).
+          the batch's policies of :meth:`per_policy_kl` (reduced by
+          ``reduction``; weighted by ``priority_weight`` when present;
+          differentiable; a detached 0 when the weight is 0).
         * ``per_policy_kl``: the plain mean over the batch's policies of
           :meth:`per_policy_kl`, the trajectory KL between each original and
           its reconstruction (detached).
@@ -439,6 +455,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         self_normalized: bool = False,
         length_normalized: bool = True,
         per_policy_weight: float = 0.0,
+        reduction: str = "mean",
     ) -> None:
         super().__init__()
         if not isinstance(autoencoder, nn.Module):
@@ -469,6 +486,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         self.per_policy_weight = check_finite_float(
             "per_policy_weight", per_policy_weight, non_negative=True
         )
+        self.reduction = _check_reduction(reduction)
 
     @property
     def functional(self) -> bool:
@@ -792,7 +810,7 @@ class OccupancyKLLoss(LossKeysMixin, LossModule):
         )
         each_policy = self.per_policy_kl(log_prob_target, log_prob_behavior, data)
         tensordict.set(self.tensor_keys.priority, each_policy.detach().clamp_min(0.0))
-        per_policy = _reduce(each_policy, "mean", weights=policy_weights)
+        per_policy = _reduce(each_policy, self.reduction, weights=policy_weights)
         with torch.no_grad():
             # each reconstruction on the valid steps of its own policy's trajectories
             own_match = (log_prob_target.detach().argmax(0) == traj_policy).double().mean()
@@ -924,12 +942,10 @@ class ActionKLLoss(LossKeysMixin, LossModule):
         if not isinstance(policy_spec, PolicySpec):
             raise TypeError(f"policy_spec must be a PolicySpec, got {type(policy_spec).__name__}.")
         _check_sizes(autoencoder, policy_spec)
-        if reduction not in ("mean", "sum", "none"):
-            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
         self.autoencoder = autoencoder
         self.policy_spec = policy_spec
         self.particle_stride = check_positive_int("particle_stride", particle_stride)
-        self.reduction = reduction
+        self.reduction = _check_reduction(reduction)
 
     @property
     def functional(self) -> bool:
