@@ -90,3 +90,22 @@ def test_bad_input(autoencoder) -> None:
         LatentDecoderActor(nn.Linear(3, 10), SPEC, torch.zeros(3))
     with pytest.raises(TypeError, match="decoder must be an nn.Module"):
         LatentDecoderActor(lambda z: z, SPEC)
+
+
+def test_state_dict_round_trip_into_a_fresh_actor():
+    """The decoder's weights and the codes travel; the decoded population is derived, not state
+    (it was ``population.params``, which a fresh actor could not load)."""
+    torch.manual_seed(0)
+    spec = PolicySpec.for_env("mountain_car")
+    actor = LatentDecoderActor(PolicyAutoencoder(spec.num_params, 2), spec, torch.randn(3, 2))
+    state = actor.state_dict()
+    assert not any(key.startswith("population") for key in state)
+    fresh = LatentDecoderActor(PolicyAutoencoder(spec.num_params, 2), spec)
+    fresh.load_state_dict(state)
+    assert torch.equal(fresh.latent, actor.latent)
+    assert torch.equal(fresh.population.params, actor.population.params)  # decoded again
+    td = TensorDict(observation=torch.zeros(3, spec.obs_dim), batch_size=[3])
+    assert torch.equal(fresh(td.clone())["action"], actor(td.clone())["action"])
+    empty = LatentDecoderActor(PolicyAutoencoder(spec.num_params, 2), spec)
+    fresh.load_state_dict(empty.state_dict())  # a state without codes
+    assert fresh.latent is None and fresh.population is None

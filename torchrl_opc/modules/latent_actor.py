@@ -32,6 +32,10 @@ class LatentDecoderActor(TensorDictModuleBase):
     * an entry ``latent_key`` of the input tensordict, ``[*batch, latent_dim]``: every
       slot decodes its own code at every call.
 
+    Its ``state_dict`` holds the decoder's weights and the codes of
+    :meth:`set_latent` (extra state); the decoded population is derived from them,
+    decoded again after ``load_state_dict``, so a fresh actor loads it.
+
     Args:
         decoder: a :class:`~torchrl_opc.modules.PolicyAutoencoder` (its
             :meth:`~torchrl_opc.modules.PolicyAutoencoder.decode` is used) or any
@@ -86,6 +90,7 @@ class LatentDecoderActor(TensorDictModuleBase):
         self.generator = generator
         self.latent: torch.Tensor | None = None
         self.population: PolicyPopulation | None = None
+        self.register_load_state_dict_post_hook(_decode_loaded_latent)
         if latent is not None:
             self.set_latent(latent)
 
@@ -114,8 +119,21 @@ class LatentDecoderActor(TensorDictModuleBase):
         """Decode ``[B, latent_dim]`` (or one ``[latent_dim]``) codes; the actor acts with them."""
         if isinstance(latent, torch.Tensor) and latent.ndim == 1:
             latent = latent.unsqueeze(0)
-        self.population = self._population(self.decode(latent))
+        # derived from the codes and the decoder: not a submodule, so not in the state_dict
+        self.__dict__["population"] = self._population(self.decode(latent))
         self.latent = latent.detach().clone()
+
+    def get_extra_state(self) -> dict:
+        """The codes the actor acts with (the ``state_dict`` holds them beside the decoder)."""
+        return {"latent": self.latent}
+
+    def set_extra_state(self, state: dict) -> None:
+        """Keep the loaded codes; they are decoded once the decoder's weights are loaded too."""
+        if not isinstance(state, dict) or set(state) != {"latent"}:
+            raise ValueError(
+                f"a LatentDecoderActor's extra state is {{'latent': ...}}, got {state!r}."
+            )
+        self._loaded_latent = state["latent"]
 
     def _population(self, params: torch.Tensor) -> PolicyPopulation:
         return PolicyPopulation(
@@ -137,3 +155,18 @@ class LatentDecoderActor(TensorDictModuleBase):
                 f"no latent codes: call set_latent or give the input a {self.latent_key!r} entry."
             )
         return self.population(tensordict)
+
+
+def _decode_loaded_latent(actor: LatentDecoderActor, incompatible_keys) -> None:
+    """After ``load_state_dict``: decode the loaded codes with the loaded decoder.
+
+    A state without codes leaves the actor without codes (and without policies).
+    """
+    if "_loaded_latent" not in actor.__dict__:  # no extra state was loaded (strict=False)
+        return
+    latent = actor.__dict__.pop("_loaded_latent")
+    if latent is None:
+        actor.latent = None
+        actor.__dict__["population"] = None
+    else:
+        actor.set_latent(latent)
