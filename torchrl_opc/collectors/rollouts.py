@@ -39,20 +39,26 @@ __all__ = [
 DONE_KEYS = ("done", "terminated", "truncated")
 
 
+def _env_inputs(policy: TensorDictModuleBase, env: EnvBase) -> list:
+    """The policy's ``in_keys`` the env observes (read once per rollout, not per step)."""
+    observed = set(env.full_observation_spec.keys(True, True))
+    return [key for key in policy.in_keys if key in observed]
+
+
 def _act(
-    policy: TensorDictModuleBase, td: TensorDictBase, slots: torch.Tensor, policy_id: torch.Tensor
+    policy: TensorDictModuleBase,
+    in_keys: list,
+    td: TensorDictBase,
+    slots: torch.Tensor,
+    policy_id: torch.Tensor,
 ) -> torch.Tensor:
     """``policy``'s actions for ``slots`` of the env's ``td``, as a TorchRL module is called.
 
-    The input holds the policy's ``in_keys`` the env provides (its observation) at
-    those slots and ``"policy_id"`` (each slot's policy); the actions are read from
-    its first ``out_keys`` entry.
+    The input holds ``in_keys`` (:func:`_env_inputs`) at those slots and
+    ``"policy_id"`` (each slot's policy); the actions are read from the policy's
+    first ``out_keys`` entry.
     """
-    present = set(td.keys(True))
-    acting = TensorDict(
-        {key: td[key][slots] for key in policy.in_keys if key in present},
-        batch_size=[len(slots)],
-    )
+    acting = TensorDict({key: td[key][slots] for key in in_keys}, batch_size=[len(slots)])
     acting.set("policy_id", policy_id)
     with torch.no_grad():
         return policy(acting)[policy.out_keys[0]]
@@ -126,13 +132,14 @@ def rollout_population(
     per_policy = num_slots // num_policies
     action_spec = env.full_action_spec[env.action_key]
     td = env.reset()
+    in_keys = _env_inputs(population, env)
     active = torch.arange(num_policies)
     slots = torch.arange(num_slots)  # the slots of the acting policies
     dropped = DONE_KEYS if keep_reward else (*DONE_KEYS, ("next", "reward"))
     steps, alive = [], torch.ones(num_slots, dtype=torch.bool)
     for t in range(max_steps):
         action = action_spec.zero()
-        action[slots] = _act(population, td, slots, slots // per_policy).to(action.dtype)
+        action[slots] = _act(population, in_keys, td, slots, slots // per_policy).to(action.dtype)
         td.set(env.action_key, action)
         td = env.step(td)
         if t % downsample == 0:
@@ -202,6 +209,7 @@ class ContinuousRollout:
         self.slot_step = torch.zeros(num_slots, dtype=torch.int64)
         self.acting = torch.arange(num_slots)  # the slots the policy is evaluated on
         self.td = self._start(torch.ones(num_slots, dtype=torch.bool), None)
+        self.in_keys = _env_inputs(policy, self.env)
 
     def _start(self, free: torch.Tensor, td: TensorDictBase | None) -> TensorDictBase | None:
         """Start pending trajectories in the ``free`` slots (as many as are pending)."""
@@ -236,7 +244,9 @@ class ContinuousRollout:
         # a slot that has ended acts for policy 0 until the acting set shrinks
         policy_id = torch.where(trajectory >= 0, trajectory // self.n - self.first_policy, 0)
         action = self.env.full_action_spec[self.env.action_key].zero()
-        action[self.acting] = _act(self.policy, td, self.acting, policy_id).to(action.dtype)
+        action[self.acting] = _act(self.policy, self.in_keys, td, self.acting, policy_id).to(
+            action.dtype
+        )
         td.set(self.env.action_key, action)
         td = self.env.step(td)
         kept = live & (self.slot_step % self.downsample == 0)

@@ -119,9 +119,12 @@ class LatentDecoderActor(TensorDictModuleBase):
         """Decode ``[B, latent_dim]`` (or one ``[latent_dim]``) codes; the actor acts with them."""
         if isinstance(latent, torch.Tensor) and latent.ndim == 1:
             latent = latent.unsqueeze(0)
-        # derived from the codes and the decoder: not a submodule, so not in the state_dict
-        self.__dict__["population"] = self._population(self.decode(latent))
+        self._set_population(self._population(self.decode(latent)))
         self.latent = latent.detach().clone()
+
+    def _set_population(self, population: PolicyPopulation | None) -> None:
+        # derived from the codes and the decoder: not a submodule, so not in the state_dict
+        self.__dict__["population"] = population
 
     def get_extra_state(self) -> dict:
         """The codes the actor acts with (the ``state_dict`` holds them beside the decoder)."""
@@ -167,6 +170,6 @@ def _decode_loaded_latent(actor: LatentDecoderActor, incompatible_keys) -> None:
     latent = actor.__dict__.pop("_loaded_latent")
     if latent is None:
         actor.latent = None
-        actor.__dict__["population"] = None
+        actor._set_population(None)
     else:
         actor.set_latent(latent)
